@@ -1,0 +1,297 @@
+//! The catalog (`logs/` table): one Parquet file per ingested log, written last when a log is
+//! published. It is what makes re-ingest idempotent (content hash) and what tells a reader which
+//! logs are complete.
+
+use std::sync::Arc;
+
+use arrow::array::{
+    Array, ArrayRef, AsArray, Float64Array, Float64Builder, Int64Array, Int64Builder, ListBuilder,
+    RecordBatch, StringArray, StringBuilder, StructBuilder,
+};
+use arrow::datatypes::{Float64Type, Int64Type};
+use mcrl_schemas::tables::{logs_schema, topic_stats_type};
+use serde::{Deserialize, Serialize};
+
+use crate::error::StoreError;
+use crate::layout::{parquet_files, Store};
+use crate::writer::{read_file, write_file, TableKind};
+
+/// Statistics of one topic of a log.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TopicStats {
+    pub topic: String,
+    #[serde(rename = "type")]
+    pub type_name: String,
+    pub messages: i64,
+    pub rate_hz: f64,
+}
+
+/// One row of the catalog.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CatalogEntry {
+    pub log_id: String,
+    pub source_path: String,
+    pub content_hash: String,
+    pub size_bytes: i64,
+    pub format: String,
+    pub message_encoding: String,
+    pub split: String,
+    pub t0_ns: i64,
+    pub t1_ns: i64,
+    pub duration_s: f64,
+    pub n_frames: i64,
+    pub n_valid_frames: i64,
+    pub n_triplets: i64,
+    pub dropped_invalid_windows: i64,
+    pub dropped_no_image_windows: i64,
+    pub camera_topic: String,
+    pub topics: Vec<TopicStats>,
+    pub sync_params: String,
+    pub ingested_at_ns: i64,
+    pub mcrl_version: String,
+}
+
+impl CatalogEntry {
+    pub fn to_batch(&self) -> Result<RecordBatch, StoreError> {
+        let s = |v: &str| -> ArrayRef { Arc::new(StringArray::from(vec![v.to_string()])) };
+        let i = |v: i64| -> ArrayRef { Arc::new(Int64Array::from(vec![v])) };
+        let f = |v: f64| -> ArrayRef { Arc::new(Float64Array::from(vec![v])) };
+        let fields = match topic_stats_type() {
+            arrow::datatypes::DataType::Struct(fields) => fields,
+            _ => return Err(StoreError::Invalid("topic stats type is not a struct".into())),
+        };
+        let mut topics = ListBuilder::new(StructBuilder::new(
+            fields,
+            vec![
+                Box::new(StringBuilder::new()),
+                Box::new(StringBuilder::new()),
+                Box::new(Int64Builder::new()),
+                Box::new(Float64Builder::new()),
+            ],
+        ))
+        .with_field(Arc::new(arrow::datatypes::Field::new(
+            "item",
+            topic_stats_type(),
+            true,
+        )));
+        for t in &self.topics {
+            let st = topics.values();
+            st.field_builder::<StringBuilder>(0)
+                .map(|b| b.append_value(&t.topic));
+            st.field_builder::<StringBuilder>(1)
+                .map(|b| b.append_value(&t.type_name));
+            st.field_builder::<Int64Builder>(2)
+                .map(|b| b.append_value(t.messages));
+            st.field_builder::<Float64Builder>(3)
+                .map(|b| b.append_value(t.rate_hz));
+            st.append(true);
+        }
+        topics.append(true);
+        let columns: Vec<ArrayRef> = vec![
+            s(&self.log_id),
+            s(&self.source_path),
+            s(&self.content_hash),
+            i(self.size_bytes),
+            s(&self.format),
+            s(&self.message_encoding),
+            s(&self.split),
+            i(self.t0_ns),
+            i(self.t1_ns),
+            f(self.duration_s),
+            i(self.n_frames),
+            i(self.n_valid_frames),
+            i(self.n_triplets),
+            i(self.dropped_invalid_windows),
+            i(self.dropped_no_image_windows),
+            s(&self.camera_topic),
+            Arc::new(topics.finish()),
+            s(&self.sync_params),
+            i(self.ingested_at_ns),
+            s(&self.mcrl_version),
+        ];
+        RecordBatch::try_new(logs_schema(), columns).map_err(|source| StoreError::Arrow {
+            context: format!("building the catalog row of {}", self.log_id),
+            source,
+        })
+    }
+
+    /// Decodes the rows of a catalog batch (columns looked up by name).
+    pub fn from_batch(batch: &RecordBatch) -> Result<Vec<CatalogEntry>, StoreError> {
+        let col = |name: &str| {
+            batch
+                .column_by_name(name)
+                .ok_or_else(|| StoreError::Invalid(format!("catalog has no column {name}")))
+        };
+        let strs = |name: &str| -> Result<StringArray, StoreError> {
+            col(name)?
+                .as_string_opt::<i32>()
+                .cloned()
+                .ok_or_else(|| StoreError::Invalid(format!("catalog column {name} is not text")))
+        };
+        let ints = |name: &str| -> Result<Int64Array, StoreError> {
+            col(name)?
+                .as_primitive_opt::<Int64Type>()
+                .cloned()
+                .ok_or_else(|| StoreError::Invalid(format!("catalog column {name} is not Int64")))
+        };
+        let floats = |name: &str| -> Result<Float64Array, StoreError> {
+            col(name)?
+                .as_primitive_opt::<Float64Type>()
+                .cloned()
+                .ok_or_else(|| {
+                    StoreError::Invalid(format!("catalog column {name} is not Float64"))
+                })
+        };
+        let (log_id, source_path, content_hash, format, enc, split, camera, sync, version) = (
+            strs("log_id")?,
+            strs("source_path")?,
+            strs("content_hash")?,
+            strs("format")?,
+            strs("message_encoding")?,
+            strs("split")?,
+            strs("camera_topic")?,
+            strs("sync_params")?,
+            strs("mcrl_version")?,
+        );
+        let (size, t0, t1, nf, nvf, nt, dinv, dimg, at) = (
+            ints("size_bytes")?,
+            ints("t0_ns")?,
+            ints("t1_ns")?,
+            ints("n_frames")?,
+            ints("n_valid_frames")?,
+            ints("n_triplets")?,
+            ints("dropped_invalid_windows")?,
+            ints("dropped_no_image_windows")?,
+            ints("ingested_at_ns")?,
+        );
+        let duration = floats("duration_s")?;
+        let topics = col("topics")?
+            .as_list_opt::<i32>()
+            .cloned()
+            .ok_or_else(|| StoreError::Invalid("catalog column topics is not a list".into()))?;
+        let mut out = Vec::with_capacity(batch.num_rows());
+        for row in 0..batch.num_rows() {
+            let mut stats = Vec::new();
+            if topics.is_valid(row) {
+                let values = topics.value(row);
+                if let Some(st) = values.as_struct_opt() {
+                    let name = st.column(0).as_string::<i32>();
+                    let ty = st.column(1).as_string::<i32>();
+                    let n = st.column(2).as_primitive::<Int64Type>();
+                    let r = st.column(3).as_primitive::<Float64Type>();
+                    for k in 0..st.len() {
+                        stats.push(TopicStats {
+                            topic: name.value(k).to_string(),
+                            type_name: ty.value(k).to_string(),
+                            messages: n.value(k),
+                            rate_hz: r.value(k),
+                        });
+                    }
+                }
+            }
+            out.push(CatalogEntry {
+                log_id: log_id.value(row).to_string(),
+                source_path: source_path.value(row).to_string(),
+                content_hash: content_hash.value(row).to_string(),
+                size_bytes: size.value(row),
+                format: format.value(row).to_string(),
+                message_encoding: enc.value(row).to_string(),
+                split: split.value(row).to_string(),
+                t0_ns: t0.value(row),
+                t1_ns: t1.value(row),
+                duration_s: duration.value(row),
+                n_frames: nf.value(row),
+                n_valid_frames: nvf.value(row),
+                n_triplets: nt.value(row),
+                dropped_invalid_windows: dinv.value(row),
+                dropped_no_image_windows: dimg.value(row),
+                camera_topic: camera.value(row).to_string(),
+                topics: stats,
+                sync_params: sync.value(row).to_string(),
+                ingested_at_ns: at.value(row),
+                mcrl_version: version.value(row).to_string(),
+            });
+        }
+        Ok(out)
+    }
+
+    /// Writes this row as a standalone catalog file.
+    pub fn write(&self, path: &std::path::Path) -> Result<(), StoreError> {
+        let batch = self.to_batch()?;
+        write_file(path, logs_schema(), TableKind::Logs, &[], &[batch])?;
+        Ok(())
+    }
+}
+
+impl Store {
+    /// Every published log, sorted by id.
+    pub fn catalog(&self) -> Result<Vec<CatalogEntry>, StoreError> {
+        let mut entries = Vec::new();
+        for file in parquet_files(&self.table_dir(mcrl_schemas::tables::LOGS))? {
+            for batch in read_file(&file)? {
+                entries.extend(CatalogEntry::from_batch(&batch)?);
+            }
+        }
+        entries.sort_by(|a, b| a.log_id.cmp(&b.log_id));
+        Ok(entries)
+    }
+
+    /// The catalog row of one log, if it is published.
+    pub fn catalog_entry(&self, log_id: &str) -> Result<Option<CatalogEntry>, StoreError> {
+        let file = self.catalog_file(log_id);
+        if !file.exists() {
+            return Ok(None);
+        }
+        let mut rows = Vec::new();
+        for batch in read_file(&file)? {
+            rows.extend(CatalogEntry::from_batch(&batch)?);
+        }
+        Ok(rows.into_iter().find(|e| e.log_id == log_id))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    pub(crate) fn sample_entry(log_id: &str) -> CatalogEntry {
+        CatalogEntry {
+            log_id: log_id.into(),
+            source_path: "/data/x.mcap".into(),
+            content_hash: "abc".into(),
+            size_bytes: 10,
+            format: "mcap".into(),
+            message_encoding: "ros1".into(),
+            split: "train".into(),
+            t0_ns: 1,
+            t1_ns: 2,
+            duration_s: 0.5,
+            n_frames: 3,
+            n_valid_frames: 3,
+            n_triplets: 0,
+            dropped_invalid_windows: 0,
+            dropped_no_image_windows: 1,
+            camera_topic: "/cam".into(),
+            topics: vec![TopicStats {
+                topic: "/imu".into(),
+                type_name: "sensor_msgs/Imu".into(),
+                messages: 400,
+                rate_hz: 399.5,
+            }],
+            sync_params: "{}".into(),
+            ingested_at_ns: 5,
+            mcrl_version: "0.1.0".into(),
+        }
+    }
+
+    #[test]
+    fn catalog_rows_round_trip_through_parquet() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).unwrap();
+        let entry = sample_entry("20210910_13");
+        entry.write(&store.catalog_file(&entry.log_id)).unwrap();
+        assert_eq!(store.catalog().unwrap(), vec![entry.clone()]);
+        assert_eq!(store.catalog_entry("20210910_13").unwrap(), Some(entry));
+        assert_eq!(store.catalog_entry("nope").unwrap(), None);
+    }
+}

@@ -1,0 +1,212 @@
+//! Where things live under a store root: table folders, partition folders, model folders and
+//! the staging area that makes publication atomic.
+
+use std::path::{Path, PathBuf};
+
+use mcrl_schemas::tables::{
+    EMBEDDINGS, FRAMES, LOGS, MODELS, PART_LOG, PART_MODEL, PART_SPLIT, TRIPLETS,
+};
+
+use crate::error::StoreError;
+
+/// Name of the folder (under the root) where work in progress is written before it is renamed
+/// into place. Its leading underscore keeps Parquet engines from listing it.
+pub const STAGING: &str = "_staging";
+
+/// A store rooted at a local folder.
+#[derive(Clone, Debug)]
+pub struct Store {
+    root: PathBuf,
+}
+
+impl Store {
+    /// Opens (and creates, if needed) a store at `root`. A `file://` prefix is accepted.
+    pub fn open(root: impl AsRef<Path>) -> Result<Store, StoreError> {
+        let root = root.as_ref();
+        let root = match root.to_str().and_then(|s| s.strip_prefix("file://")) {
+            Some(stripped) => PathBuf::from(stripped),
+            None => root.to_path_buf(),
+        };
+        if let Some(s) = root.to_str() {
+            if s.contains("://") {
+                return Err(StoreError::Invalid(format!(
+                    "store {s}: only local paths and file:// URLs are supported by this build"
+                )));
+            }
+        }
+        for dir in [LOGS, FRAMES, TRIPLETS, EMBEDDINGS, MODELS, STAGING] {
+            let path = root.join(dir);
+            std::fs::create_dir_all(&path).map_err(StoreError::io("cannot create", &path))?;
+        }
+        Ok(Store { root })
+    }
+
+    /// Opens an existing store without creating anything (for readers).
+    pub fn open_existing(root: impl AsRef<Path>) -> Result<Store, StoreError> {
+        let root = root.as_ref();
+        if !root.join(LOGS).is_dir() && !root.join(EMBEDDINGS).is_dir() {
+            return Err(StoreError::Invalid(format!(
+                "{} is not an mcrl store (no logs/ or embeddings/ folder); run `mcrl ingest --store {}` first",
+                root.display(),
+                root.display()
+            )));
+        }
+        Ok(Store {
+            root: root.to_path_buf(),
+        })
+    }
+
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    pub fn table_dir(&self, table: &str) -> PathBuf {
+        self.root.join(table)
+    }
+
+    pub fn staging_dir(&self) -> PathBuf {
+        self.root.join(STAGING)
+    }
+
+    /// `logs/part-<log_id>.parquet`: the catalog row of one log.
+    pub fn catalog_file(&self, log_id: &str) -> PathBuf {
+        self.root.join(LOGS).join(format!("part-{log_id}.parquet"))
+    }
+
+    pub fn frames_dir(&self, log_id: &str) -> PathBuf {
+        self.root.join(FRAMES).join(format!("{PART_LOG}={log_id}"))
+    }
+
+    pub fn triplets_split_dir(&self, split: &str) -> PathBuf {
+        self.root.join(TRIPLETS).join(format!("{PART_SPLIT}={split}"))
+    }
+
+    pub fn triplets_dir(&self, split: &str, log_id: &str) -> PathBuf {
+        self.triplets_split_dir(split)
+            .join(format!("{PART_LOG}={log_id}"))
+    }
+
+    pub fn embeddings_dir(&self, model_id: &str) -> PathBuf {
+        self.root
+            .join(EMBEDDINGS)
+            .join(format!("{PART_MODEL}={model_id}"))
+    }
+
+    pub fn model_dir(&self, model_id: &str) -> PathBuf {
+        self.root.join(MODELS).join(model_id)
+    }
+
+    /// The splits present in the triplets table.
+    pub fn splits(&self) -> Result<Vec<String>, StoreError> {
+        partition_values(&self.table_dir(TRIPLETS), PART_SPLIT)
+    }
+
+    /// Every triplets folder of a log, whatever its split (a log changes split when a split file
+    /// changes, and its old folder must go).
+    pub fn triplets_dirs_of_log(&self, log_id: &str) -> Result<Vec<PathBuf>, StoreError> {
+        let mut dirs = Vec::new();
+        for split in self.splits()? {
+            let dir = self.triplets_dir(&split, log_id);
+            if dir.is_dir() {
+                dirs.push(dir);
+            }
+        }
+        Ok(dirs)
+    }
+
+    /// `(split, log_id, parquet file)` for every triplet shard, in a stable order. `splits`
+    /// empty means all splits.
+    pub fn triplet_files(
+        &self,
+        splits: &[String],
+    ) -> Result<Vec<(String, String, PathBuf)>, StoreError> {
+        let mut out = Vec::new();
+        for split in self.splits()? {
+            if !splits.is_empty() && !splits.contains(&split) {
+                continue;
+            }
+            let split_dir = self.triplets_split_dir(&split);
+            for log_id in partition_values(&split_dir, PART_LOG)? {
+                for file in parquet_files(&self.triplets_dir(&split, &log_id))? {
+                    out.push((split.clone(), log_id.clone(), file));
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    /// Models that have embeddings in the store.
+    pub fn embedding_models(&self) -> Result<Vec<String>, StoreError> {
+        partition_values(&self.table_dir(EMBEDDINGS), PART_MODEL)
+    }
+}
+
+/// The values `v` of the sub-folders `key=v` of `dir`, sorted. A missing folder has none.
+pub fn partition_values(dir: &Path, key: &str) -> Result<Vec<String>, StoreError> {
+    let prefix = format!("{key}=");
+    let entries = match std::fs::read_dir(dir) {
+        Ok(entries) => entries,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(StoreError::io("cannot list", dir)(e)),
+    };
+    let mut values = Vec::new();
+    for entry in entries {
+        let entry = entry.map_err(StoreError::io("cannot list", dir))?;
+        let name = entry.file_name();
+        if let Some(value) = name.to_str().and_then(|n| n.strip_prefix(&prefix)) {
+            if entry.path().is_dir() {
+                values.push(value.to_string());
+            }
+        }
+    }
+    values.sort();
+    Ok(values)
+}
+
+/// The `*.parquet` files directly in `dir`, sorted; hidden and underscore files are skipped.
+pub fn parquet_files(dir: &Path) -> Result<Vec<PathBuf>, StoreError> {
+    let entries = match std::fs::read_dir(dir) {
+        Ok(entries) => entries,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(StoreError::io("cannot list", dir)(e)),
+    };
+    let mut files = Vec::new();
+    for entry in entries {
+        let entry = entry.map_err(StoreError::io("cannot list", dir))?;
+        let name = entry.file_name();
+        let Some(name) = name.to_str() else { continue };
+        if name.ends_with(".parquet") && !name.starts_with('.') && !name.starts_with('_') {
+            files.push(entry.path());
+        }
+    }
+    files.sort();
+    Ok(files)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn layout_follows_the_contract() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).unwrap();
+        assert!(store
+            .triplets_dir("train", "20210910_13")
+            .ends_with("triplets/split=train/log=20210910_13"));
+        assert!(store
+            .frames_dir("x")
+            .ends_with("frames/log=x"));
+        assert!(store
+            .embeddings_dir("m1")
+            .ends_with("embeddings/model=m1"));
+        std::fs::create_dir_all(store.triplets_dir("test", "b")).unwrap();
+        std::fs::create_dir_all(store.triplets_dir("train", "a")).unwrap();
+        std::fs::write(store.triplets_dir("train", "a").join("part-0.parquet"), b"").unwrap();
+        assert_eq!(store.splits().unwrap(), vec!["test", "train"]);
+        let files = store.triplet_files(&["train".into()]).unwrap();
+        assert_eq!(files.len(), 1);
+        assert_eq!(files[0].1, "a");
+        assert!(Store::open("s3://bucket/x").is_err());
+    }
+}
