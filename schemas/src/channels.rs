@@ -4,7 +4,7 @@
 use std::ops::Range;
 
 /// How a channel is brought from its native rate onto the 400 Hz grid.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Upsampling {
     /// Hold the last sample (commands are piecewise constant).

@@ -1,0 +1,877 @@
+//! Ingest of one log, streaming: messages are read in file order, the mapped fields decoded,
+//! pushed through the resampler and the window assembler, and frames and triplets written to a
+//! staging folder as they complete; only chosen camera frames are decoded (on the rayon pool).
+//! At the end the log is published atomically with its catalog row.
+
+use std::collections::{HashMap, HashSet};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use mcrl_schemas::channels::FRAME_STEP_NS;
+use mcrl_schemas::tables::{frames_schema, triplets_schema, META_CHANNELS, META_SYNC, META_TOPIC_MAP, META_VERSION};
+use mcrl_schemas::{TopicMap, Upsampling, CHANNELS};
+use mcrl_store::catalog::TopicStats;
+use mcrl_store::{CatalogEntry, LogStaging, ParquetSink, Store, TableKind};
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::error::IngestError;
+use crate::frames::FramesBatcher;
+use crate::observation::{make_observation, CameraFrame};
+use crate::ros::{image_view, FieldExtractor, MessageLayout};
+use crate::source::{self, LogFormat, MessageEncoding, RawMessage};
+use crate::split::SplitRule;
+use crate::sync::{Frame, Resampler, StreamSpec, SyncParams};
+use crate::triplets::{triplets_batch, TripletRow, Window, WindowAssembler, WindowCounts};
+
+/// Everything that shapes an ingest.
+#[derive(Clone, Debug)]
+pub struct IngestOptions {
+    pub topic_map: TopicMap,
+    pub params: SyncParams,
+    pub split: SplitRule,
+    /// Redo logs whose content hash is already in the catalog.
+    pub force: bool,
+    /// Drop non-finite, duplicate and out-of-order samples with a warning instead of failing.
+    pub lenient: bool,
+    /// How long (log time) to wait for a preferred alternative topic before using a fallback,
+    /// when the file has no summary that lists its topics.
+    pub topic_grace_ns: i64,
+}
+
+impl Default for IngestOptions {
+    fn default() -> Self {
+        IngestOptions {
+            topic_map: TopicMap::tartandrive(),
+            params: SyncParams::default(),
+            split: SplitRule::default(),
+            force: false,
+            lenient: false,
+            topic_grace_ns: 2_000_000_000,
+        }
+    }
+}
+
+/// What happened to one log.
+#[derive(Clone, Debug, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum LogStatus {
+    Ingested,
+    Skipped,
+    Failed,
+}
+
+/// The per-log part of the JSON summary.
+#[derive(Clone, Debug, Serialize)]
+pub struct LogReport {
+    pub path: String,
+    pub log_id: String,
+    pub status: LogStatus,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+    pub split: String,
+    pub bytes: u64,
+    pub seconds: f64,
+    pub frames: u64,
+    pub valid_frames: u64,
+    pub triplets: u64,
+    pub dropped_invalid_windows: u64,
+    pub dropped_no_image_windows: u64,
+    pub dropped_samples: u64,
+    pub topics: Vec<TopicStats>,
+    pub warnings: Vec<String>,
+}
+
+impl LogReport {
+    pub fn new(path: &Path, log_id: &str) -> LogReport {
+        LogReport {
+            path: path.display().to_string(),
+            log_id: log_id.to_string(),
+            status: LogStatus::Failed,
+            error: None,
+            split: String::new(),
+            bytes: 0,
+            seconds: 0.0,
+            frames: 0,
+            valid_frames: 0,
+            triplets: 0,
+            dropped_invalid_windows: 0,
+            dropped_no_image_windows: 0,
+            dropped_samples: 0,
+            topics: Vec::new(),
+            warnings: Vec::new(),
+        }
+    }
+}
+
+/// The log id of a file: its stem, made safe for a Hive folder name.
+pub fn log_id_of(path: &Path) -> String {
+    let stem = path
+        .file_stem()
+        .map(|s| s.to_string_lossy().to_string())
+        .unwrap_or_else(|| "log".into());
+    stem.chars()
+        .map(|c| if c.is_ascii_alphanumeric() || "-_.".contains(c) { c } else { '_' })
+        .collect()
+}
+
+/// BLAKE3 of the file's bytes, hex.
+pub fn content_hash(path: &Path) -> Result<String, IngestError> {
+    let mut hasher = blake3::Hasher::new();
+    hasher
+        .update_mmap_rayon(path)
+        .map_err(|source| IngestError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+    Ok(hasher.finalize().to_hex().to_string())
+}
+
+/// One decoded field group of a topic feeding one resampler stream.
+struct StreamFeed {
+    stream: usize,
+    /// Positions of this stream's values in the topic's extracted vector.
+    slots: Vec<usize>,
+}
+
+/// How the messages of one topic are used.
+struct TopicPlan {
+    fields: Vec<String>,
+    feeds: Vec<StreamFeed>,
+}
+
+struct TopicCounter {
+    type_name: String,
+    messages: i64,
+    first_ns: i64,
+    last_ns: i64,
+}
+
+/// Streams and topic plans from a resolved choice of source per channel.
+fn build_plans(
+    map: &TopicMap,
+    chosen: &HashMap<String, usize>,
+) -> (Vec<StreamSpec>, HashMap<String, TopicPlan>) {
+    let mut specs: Vec<StreamSpec> = Vec::new();
+    let mut plans: HashMap<String, TopicPlan> = HashMap::new();
+    let mut stream_of: HashMap<(String, Upsampling, bool), usize> = HashMap::new();
+    for (index, channel) in CHANNELS.iter().enumerate() {
+        let Some(source) = map.channel(channel.name) else {
+            continue;
+        };
+        let Some(&alt) = chosen.get(channel.name) else {
+            continue;
+        };
+        let field_source = &source.sources[alt];
+        let upsampling = map.upsampling(channel.name);
+        let key = (field_source.topic.clone(), upsampling, source.relative);
+        let stream = *stream_of.entry(key).or_insert_with(|| {
+            specs.push(StreamSpec {
+                name: field_source.topic.clone(),
+                channels: Vec::new(),
+                upsampling,
+                relative: source.relative,
+            });
+            specs.len() - 1
+        });
+        specs[stream].channels.push(index);
+        let plan = plans
+            .entry(field_source.topic.clone())
+            .or_insert_with(|| TopicPlan {
+                fields: Vec::new(),
+                feeds: Vec::new(),
+            });
+        let slot = match plan.fields.iter().position(|f| *f == field_source.field) {
+            Some(slot) => slot,
+            None => {
+                plan.fields.push(field_source.field.clone());
+                plan.fields.len() - 1
+            }
+        };
+        match plan.feeds.iter_mut().find(|f| f.stream == stream) {
+            Some(feed) => feed.slots.push(slot),
+            None => plan.feeds.push(StreamFeed {
+                stream,
+                slots: vec![slot],
+            }),
+        }
+    }
+    (specs, plans)
+}
+
+/// A decoded sample waiting for topic resolution.
+struct Pending {
+    topic: Arc<str>,
+    t_ns: i64,
+    offset: u64,
+    values: Vec<f64>,
+}
+
+/// The state of one log being ingested.
+struct LogIngest<'a> {
+    path: PathBuf,
+    log_id: String,
+    opts: &'a IngestOptions,
+    /// Index of the chosen alternative for each mapped channel, once resolved.
+    chosen: Option<HashMap<String, usize>>,
+    camera_topic: Option<String>,
+    plans: HashMap<String, TopicPlan>,
+    resampler: Option<Resampler>,
+    windows: WindowAssembler,
+    pending_windows: Vec<Window>,
+    frames: FramesBatcher,
+    frames_sink: ParquetSink,
+    triplets_sink: ParquetSink,
+    pending_samples: Vec<Pending>,
+    pending_camera: Vec<(Arc<str>, CameraFrame)>,
+    encoding: Option<MessageEncoding>,
+    /// Extractors of every candidate topic, used before resolution.
+    candidate_extractors: HashMap<String, (Vec<String>, Option<FieldExtractor>)>,
+    layouts: HashMap<usize, Arc<MessageLayout>>,
+    seen: HashMap<String, TopicCounter>,
+    first_log_ns: Option<i64>,
+    frame_buf: Vec<Frame>,
+    report: LogReport,
+    triplets_written: u64,
+    staging_t0: Option<i64>,
+}
+
+/// Camera frames handed to the rayon pool at once.
+const IMAGE_BATCH: usize = 32;
+/// Camera frames held while the topic choice is pending.
+const PENDING_CAMERA_CAP: usize = 64;
+/// How long (log time) a required topic may stay absent in a file without a topic list.
+const MISSING_TOPIC_WAIT_NS: i64 = 60_000_000_000;
+
+impl<'a> LogIngest<'a> {
+    fn fail_schema(&self, topic: &str, type_name: &str, source: crate::ros::DecodeError) -> IngestError {
+        IngestError::Schema {
+            path: self.path.clone(),
+            topic: topic.to_string(),
+            type_name: type_name.to_string(),
+            source,
+        }
+    }
+
+    fn layout_for(&mut self, msg: &RawMessage) -> Result<Arc<MessageLayout>, IngestError> {
+        let key = Arc::as_ptr(&msg.schema) as usize;
+        if let Some(layout) = self.layouts.get(&key) {
+            return Ok(Arc::clone(layout));
+        }
+        let layout = MessageLayout::parse(&msg.schema)
+            .map_err(|e| self.fail_schema(&msg.topic, &msg.schema.name, e))?;
+        self.layouts.insert(key, Arc::clone(&layout));
+        Ok(layout)
+    }
+
+    /// The stamp of a message: header.stamp when present and non-zero, else log time.
+    fn stamp_of(&self, layout: &MessageLayout, msg: &RawMessage) -> Result<i64, IngestError> {
+        let stamp = layout
+            .header_stamp_ns(&msg.data, msg.encoding)
+            .map_err(|source| self.decode_err(msg, source))?;
+        Ok(stamp.unwrap_or(msg.log_time_ns) as i64)
+    }
+
+    fn decode_err(&self, msg: &RawMessage, source: crate::ros::DecodeError) -> IngestError {
+        IngestError::Decode {
+            path: self.path.clone(),
+            topic: msg.topic.to_string(),
+            offset: msg.offset,
+            source,
+        }
+    }
+
+    /// Tries to fix the source of every channel: the first alternative present, unless a better
+    /// one may still come (within the grace period, when the file has no topic list). A channel
+    /// none of whose topics is present fails the log once the file's topic list, the end of the
+    /// file, or a minute of log time says it will not come.
+    fn try_resolve(
+        &mut self,
+        now_ns: i64,
+        final_call: bool,
+        listed: Option<&HashSet<String>>,
+    ) -> Result<bool, IngestError> {
+        if self.chosen.is_some() {
+            return Ok(true);
+        }
+        let map = &self.opts.topic_map;
+        let known = |topic: &str| -> bool {
+            match listed {
+                Some(list) => list.contains(topic),
+                None => self.seen.contains_key(topic),
+            }
+        };
+        let waited = self.first_log_ns.map_or(0, |first| now_ns.saturating_sub(first));
+        let patient = listed.is_none() && !final_call && waited < self.opts.topic_grace_ns;
+        let give_up = final_call || listed.is_some() || waited > MISSING_TOPIC_WAIT_NS;
+        let mut chosen = HashMap::new();
+        let mut missing: Option<(String, String)> = None;
+        for (name, source) in &map.channels {
+            match source.sources.iter().position(|s| known(&s.topic)) {
+                Some(0) => {
+                    chosen.insert(name.clone(), 0);
+                }
+                Some(_) if patient => return Ok(false),
+                Some(k) => {
+                    chosen.insert(name.clone(), k);
+                }
+                None if !give_up => return Ok(false),
+                None => {
+                    let wanted = source.sources.iter().map(|s| s.topic.as_str()).collect::<Vec<_>>();
+                    missing = Some((name.clone(), wanted.join(" or ")));
+                    break;
+                }
+            }
+        }
+        let camera = map.camera.sources.iter().find(|c| known(&c.topic)).map(|c| c.topic.clone());
+        if missing.is_none() && camera.is_none() {
+            if !give_up {
+                return Ok(false);
+            }
+            let wanted = map.camera.sources.iter().map(|c| c.topic.as_str()).collect::<Vec<_>>();
+            missing = Some(("camera".into(), wanted.join(" or ")));
+        }
+        if let Some((channel, wanted)) = missing {
+            let mut present: Vec<String> = match listed {
+                Some(list) => list.iter().cloned().collect(),
+                None => self.seen.keys().cloned().collect(),
+            };
+            present.sort();
+            return Err(IngestError::MissingTopic {
+                path: self.path.clone(),
+                channel,
+                wanted,
+                present: if present.is_empty() { "none".into() } else { present.join(", ") },
+            });
+        }
+        let (specs, plans) = build_plans(map, &chosen);
+        self.resampler = Some(Resampler::new(specs, &self.opts.params));
+        self.plans = plans;
+        self.chosen = Some(chosen);
+        self.camera_topic = camera;
+        // Replay what was decoded while waiting, dropping the alternatives not chosen.
+        for p in std::mem::take(&mut self.pending_samples) {
+            if let Some(slots) = self.candidate_slots(&p.topic) {
+                let values: Vec<f64> =
+                    slots.iter().map(|&i| p.values.get(i).copied().unwrap_or(f64::NAN)).collect();
+                self.feed(&p.topic, p.t_ns, p.offset, &values)?;
+            }
+        }
+        for (topic, frame) in std::mem::take(&mut self.pending_camera) {
+            if self.camera_topic.as_deref() == Some(&*topic) {
+                self.windows.push_camera(frame);
+            }
+        }
+        Ok(true)
+    }
+
+    /// For a topic, the indices (into its candidate field list) of the fields its plan needs.
+    fn candidate_slots(&self, topic: &str) -> Option<Vec<usize>> {
+        let plan = self.plans.get(topic)?;
+        let (fields, _) = self.candidate_extractors.get(topic)?;
+        plan.fields
+            .iter()
+            .map(|f| fields.iter().position(|c| c == f))
+            .collect()
+    }
+
+    /// Pushes one decoded sample (values in the topic plan's field order) into the resampler.
+    fn feed(&mut self, topic: &str, t_ns: i64, offset: u64, values: &[f64]) -> Result<(), IngestError> {
+        let Some(plan) = self.plans.get(topic) else {
+            return Ok(());
+        };
+        let Some(resampler) = self.resampler.as_mut() else {
+            return Ok(());
+        };
+        // Check every stream first, so that a refused sample leaves no stream half-updated.
+        let mut scratch: Vec<Vec<f64>> = Vec::with_capacity(plan.feeds.len());
+        for feed in &plan.feeds {
+            let v: Vec<f64> = feed.slots.iter().map(|&s| values[s]).collect();
+            if let Err(source) = resampler.check(feed.stream, t_ns, &v) {
+                if self.opts.lenient {
+                    self.report.dropped_samples += 1;
+                    if self.report.dropped_samples <= 10 {
+                        self.report.warnings.push(format!(
+                            "{}: topic {topic}, message at byte offset {offset}: {source}; sample dropped",
+                            self.path.display()
+                        ));
+                    }
+                    return Ok(());
+                }
+                return Err(IngestError::BadSample {
+                    path: self.path.clone(),
+                    topic: topic.to_string(),
+                    offset,
+                    source,
+                });
+            }
+            scratch.push(v);
+        }
+        let mut frames = std::mem::take(&mut self.frame_buf);
+        for (feed, v) in plan.feeds.iter().zip(&scratch) {
+            // Checked above; a failure here cannot happen, but is reported rather than unwrapped.
+            resampler
+                .push(feed.stream, t_ns, v, &mut frames)
+                .map_err(|source| IngestError::BadSample {
+                    path: self.path.clone(),
+                    topic: topic.to_string(),
+                    offset,
+                    source,
+                })?;
+        }
+        if let Some(t0) = resampler.t0() {
+            if self.staging_t0.is_none() {
+                self.staging_t0 = Some(t0);
+                self.windows.set_t0(t0);
+            }
+        }
+        for frame in frames.drain(..) {
+            self.frames.push(&frame);
+            if self.frames.is_full() {
+                self.flush_frames()?;
+            }
+            if let Some(window) = self.windows.push_frame(frame) {
+                self.pending_windows.push(window);
+                if self.pending_windows.len() >= IMAGE_BATCH {
+                    self.flush_windows()?;
+                }
+            }
+        }
+        self.frame_buf = frames;
+        Ok(())
+    }
+
+    fn flush_frames(&mut self) -> Result<(), IngestError> {
+        if self.frames.is_empty() {
+            return Ok(());
+        }
+        let batch = self.frames.take().map_err(|source| IngestError::Arrow {
+            path: self.path.clone(),
+            context: "building a frames batch",
+            source,
+        })?;
+        self.frames_sink
+            .write(&batch)
+            .map_err(|source| IngestError::Store {
+                path: self.path.clone(),
+                source,
+            })
+    }
+
+    /// Decodes the chosen camera frames of the pending windows in parallel and writes triplets.
+    fn flush_windows(&mut self) -> Result<(), IngestError> {
+        if self.pending_windows.is_empty() {
+            return Ok(());
+        }
+        let windows = std::mem::take(&mut self.pending_windows);
+        let (w, h) = (self.opts.params.image_width, self.opts.params.image_height);
+        let results: Vec<_> = windows
+            .into_par_iter()
+            .map(|window| {
+                let obs = make_observation(&window.camera, w, h);
+                (window, obs)
+            })
+            .collect();
+        let mut rows = Vec::with_capacity(results.len());
+        for (window, obs) in results {
+            match obs {
+                Ok(obs) => rows.push(TripletRow {
+                    image_t_ns: window.camera.stamp_ns,
+                    window,
+                    jpeg: obs.jpeg,
+                    width: obs.width,
+                    height: obs.height,
+                }),
+                Err(e) => {
+                    self.windows.counts.dropped_no_image += 1;
+                    self.windows.counts.complete = self.windows.counts.complete.saturating_sub(1);
+                    self.report.warnings.push(format!(
+                        "{}: camera topic {}: {e}; window {} dropped",
+                        self.path.display(),
+                        self.camera_topic.as_deref().unwrap_or("?"),
+                        window.index
+                    ));
+                }
+            }
+        }
+        if rows.is_empty() {
+            return Ok(());
+        }
+        let batch = triplets_batch(&self.log_id, &rows, self.opts.params.window_frames).map_err(
+            |source| IngestError::Arrow {
+                path: self.path.clone(),
+                context: "building a triplets batch",
+                source,
+            },
+        )?;
+        self.triplets_written += rows.len() as u64;
+        self.triplets_sink
+            .write(&batch)
+            .map_err(|source| IngestError::Store {
+                path: self.path.clone(),
+                source,
+            })
+    }
+
+    fn handle(&mut self, msg: RawMessage, listed: Option<&HashSet<String>>) -> Result<(), IngestError> {
+        let now = msg.log_time_ns as i64;
+        self.first_log_ns.get_or_insert(now);
+        self.encoding.get_or_insert(msg.encoding);
+        let is_channel = self.candidate_extractors.contains_key(&*msg.topic);
+        let is_camera = self.opts.topic_map.camera.sources.iter().any(|c| *c.topic == *msg.topic);
+        let stamp = if is_channel || is_camera {
+            let layout = self.layout_for(&msg)?;
+            let stamp = self.stamp_of(&layout, &msg)?;
+            if is_camera {
+                self.offer_camera(&layout, &msg, stamp)?;
+            }
+            if is_channel {
+                self.offer_sample(&layout, &msg, stamp)?;
+            }
+            stamp
+        } else {
+            // Unmapped topics count towards the rates only, by log time.
+            now
+        };
+        let counter = self.seen.entry(msg.topic.to_string()).or_insert_with(|| TopicCounter {
+            type_name: msg.schema.name.clone(),
+            messages: 0,
+            first_ns: stamp,
+            last_ns: stamp,
+        });
+        counter.messages += 1;
+        counter.first_ns = counter.first_ns.min(stamp);
+        counter.last_ns = counter.last_ns.max(stamp);
+        self.try_resolve(now, false, listed)?;
+        Ok(())
+    }
+
+    /// A camera message: kept undecoded for the window assembler to choose from.
+    fn offer_camera(&mut self, layout: &MessageLayout, msg: &RawMessage, stamp: i64) -> Result<(), IngestError> {
+        if self.chosen.is_some() && self.camera_topic.as_deref() != Some(&*msg.topic) {
+            return Ok(());
+        }
+        let view = image_view(layout, &msg.data, msg.encoding).map_err(|source| self.decode_err(msg, source))?;
+        let frame = CameraFrame {
+            stamp_ns: stamp,
+            offset: msg.offset,
+            width: view.width,
+            height: view.height,
+            step: view.step,
+            encoding: view.encoding.map(str::to_string),
+            format: view.format.map(str::to_string),
+            data: msg.data.slice_ref(view.data),
+        };
+        if self.chosen.is_some() {
+            self.windows.push_camera(frame);
+        } else {
+            if self.pending_camera.len() >= PENDING_CAMERA_CAP {
+                self.pending_camera.remove(0);
+            }
+            self.pending_camera.push((Arc::clone(&msg.topic), frame));
+        }
+        Ok(())
+    }
+
+    /// A message of a channel topic: its candidate fields decoded and fed (or held until the
+    /// topic choice is made).
+    fn offer_sample(&mut self, layout: &Arc<MessageLayout>, msg: &RawMessage, stamp: i64) -> Result<(), IngestError> {
+        let topic = &*msg.topic;
+        if self.chosen.is_some() && !self.plans.contains_key(topic) {
+            return Ok(());
+        }
+        let Some((fields, extractor)) = self.candidate_extractors.get(topic) else {
+            return Ok(());
+        };
+        if extractor.as_ref().is_none_or(|ex| !Arc::ptr_eq(ex.layout(), layout)) {
+            let refs: Vec<&str> = fields.iter().map(String::as_str).collect();
+            let compiled = layout
+                .compile_paths(&refs)
+                .map_err(|e| self.fail_schema(topic, &msg.schema.name, e))?;
+            if let Some(entry) = self.candidate_extractors.get_mut(topic) {
+                entry.1 = Some(compiled);
+            }
+        }
+        let mut values = Vec::new();
+        if let Some((_, Some(ex))) = self.candidate_extractors.get(topic) {
+            ex.extract(&msg.data, msg.encoding, &mut values)
+                .map_err(|source| self.decode_err(msg, source))?;
+        }
+        if self.chosen.is_none() {
+            self.pending_samples.push(Pending {
+                topic: Arc::clone(&msg.topic),
+                t_ns: stamp,
+                offset: msg.offset,
+                values,
+            });
+            return Ok(());
+        }
+        if let Some(slots) = self.candidate_slots(topic) {
+            let plan_values: Vec<f64> =
+                slots.iter().map(|&i| values.get(i).copied().unwrap_or(f64::NAN)).collect();
+            self.feed(topic, stamp, msg.offset, &plan_values)?;
+        }
+        Ok(())
+    }
+}
+
+/// Metadata written into every Parquet file of a log.
+fn parquet_metadata(opts: &IngestOptions) -> Vec<(String, String)> {
+    let channels: Vec<&str> = CHANNELS.iter().map(|c| c.name).collect();
+    vec![
+        (META_CHANNELS.into(), serde_json::to_string(&channels).unwrap_or_default()),
+        (META_SYNC.into(), serde_json::to_string(&opts.params).unwrap_or_default()),
+        (META_TOPIC_MAP.into(), opts.topic_map.to_toml()),
+        (META_VERSION.into(), env!("CARGO_PKG_VERSION").into()),
+    ]
+}
+
+/// Ingests one log into the store. Never panics on bad input; the report says what happened.
+pub fn ingest_log(
+    store: &Store,
+    path: &Path,
+    opts: &IngestOptions,
+    progress: &(dyn Fn(u64) + Sync),
+) -> LogReport {
+    let log_id = log_id_of(path);
+    let mut report = LogReport::new(path, &log_id);
+    let started = Instant::now();
+    let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        ingest_log_inner(store, path, &log_id, opts, progress, &mut report)
+    }));
+    let outcome = match result {
+        Ok(r) => r,
+        Err(panic) => {
+            let message = panic
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+                .unwrap_or_else(|| "unknown panic".into());
+            Err(IngestError::Panic {
+                path: path.to_path_buf(),
+                message,
+            })
+        }
+    };
+    match outcome {
+        Ok(status) => report.status = status,
+        Err(e) => {
+            report.status = LogStatus::Failed;
+            report.error = Some(e.to_string());
+        }
+    }
+    report.seconds = started.elapsed().as_secs_f64();
+    report
+}
+
+fn ingest_log_inner(
+    store: &Store,
+    path: &Path,
+    log_id: &str,
+    opts: &IngestOptions,
+    progress: &(dyn Fn(u64) + Sync),
+    report: &mut LogReport,
+) -> Result<LogStatus, IngestError> {
+    let store_err = |source| IngestError::Store {
+        path: path.to_path_buf(),
+        source,
+    };
+    let meta = std::fs::metadata(path).map_err(|source| IngestError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    report.bytes = meta.len();
+    let split = opts.split.split_of(log_id);
+    report.split = split.clone();
+    let hash = content_hash(path)?;
+    if !opts.force {
+        if let Some(entry) = store.catalog_entry(log_id).map_err(store_err)? {
+            if entry.content_hash == hash && entry.split == split {
+                progress(meta.len());
+                report.frames = entry.n_frames as u64;
+                report.valid_frames = entry.n_valid_frames as u64;
+                report.triplets = entry.n_triplets as u64;
+                report.topics = entry.topics;
+                return Ok(LogStatus::Skipped);
+            }
+        }
+    }
+    let format = source::file_kind(path)?;
+    let mut src = source::open(path)?;
+    let listed_topics: Vec<_> = src.topics();
+    let listed: Option<HashSet<String>> = if !listed_topics.is_empty()
+        && listed_topics.iter().all(|t| t.message_count.is_some())
+    {
+        Some(listed_topics.iter().map(|t| t.topic.clone()).collect())
+    } else {
+        None
+    };
+
+    let staging = LogStaging::new(store, log_id).map_err(store_err)?;
+    let metadata = parquet_metadata(opts);
+    let frames_sink = ParquetSink::create(
+        &staging.frames_dir().join("part-0.parquet"),
+        frames_schema(),
+        TableKind::Frames,
+        &metadata,
+    )
+    .map_err(store_err)?;
+    let triplets_sink = ParquetSink::create(
+        &staging.triplets_dir().join("part-0.parquet"),
+        triplets_schema(),
+        TableKind::Triplets,
+        &metadata,
+    )
+    .map_err(store_err)?;
+
+    let mut candidate_extractors = HashMap::new();
+    for source in opts.topic_map.channels.values() {
+        for fs in &source.sources {
+            let entry: &mut (Vec<String>, Option<FieldExtractor>) = candidate_extractors
+                .entry(fs.topic.clone())
+                .or_insert_with(|| (Vec::new(), None));
+            if !entry.0.contains(&fs.field) {
+                entry.0.push(fs.field.clone());
+            }
+        }
+    }
+    let mut ingest = LogIngest {
+        path: path.to_path_buf(),
+        log_id: log_id.to_string(),
+        opts,
+        chosen: None,
+        camera_topic: None,
+        plans: HashMap::new(),
+        resampler: None,
+        windows: WindowAssembler::new(&opts.params),
+        pending_windows: Vec::new(),
+        frames: FramesBatcher::new(log_id),
+        frames_sink,
+        triplets_sink,
+        pending_samples: Vec::new(),
+        pending_camera: Vec::new(),
+        encoding: None,
+        candidate_extractors,
+        layouts: HashMap::new(),
+        seen: HashMap::new(),
+        first_log_ns: None,
+        frame_buf: Vec::new(),
+        report: LogReport::new(path, log_id),
+        triplets_written: 0,
+        staging_t0: None,
+    };
+    if listed.is_some() {
+        ingest.try_resolve(0, false, listed.as_ref())?;
+    }
+    let mut reported = 0u64;
+    let mut count = 0u64;
+    while let Some(msg) = src.next_message() {
+        let msg = msg?;
+        ingest.handle(msg, listed.as_ref())?;
+        count += 1;
+        if count % 1024 == 0 {
+            let read = src.bytes_read();
+            progress(read.saturating_sub(reported));
+            reported = read;
+        }
+    }
+    progress(meta.len().saturating_sub(reported));
+    let mut warnings = src.take_warnings();
+    ingest.try_resolve(i64::MAX, true, listed.as_ref())?;
+    ingest.flush_frames()?;
+    ingest.flush_windows()?;
+
+    let resampler = ingest.resampler.as_ref();
+    let (n_frames, n_valid) = resampler.map(|r| r.frames_emitted()).unwrap_or((0, 0));
+    let (t0, t1) = resampler
+        .map(|r| (r.t0().unwrap_or(0), r.t1().unwrap_or(0)))
+        .unwrap_or((0, 0));
+    let window_s = opts.params.window_frames as f64 * FRAME_STEP_NS as f64 / 1e9;
+    if (n_frames as usize) < opts.params.window_frames {
+        return Err(IngestError::TooShort {
+            path: path.to_path_buf(),
+            seconds: n_frames as f64 * FRAME_STEP_NS as f64 / 1e9,
+            window_s,
+        });
+    }
+    let counts: WindowCounts = ingest.windows.counts.clone();
+    let mut topics: Vec<TopicStats> = ingest
+        .seen
+        .iter()
+        .map(|(topic, c)| {
+            let span = (c.last_ns - c.first_ns) as f64 / 1e9;
+            TopicStats {
+                topic: topic.clone(),
+                type_name: c.type_name.clone(),
+                messages: c.messages,
+                rate_hz: if c.messages > 1 && span > 0.0 {
+                    (c.messages - 1) as f64 / span
+                } else {
+                    0.0
+                },
+            }
+        })
+        .collect();
+    topics.sort_by(|a, b| a.topic.cmp(&b.topic));
+    warnings.append(&mut ingest.report.warnings);
+    let camera_topic = ingest.camera_topic.clone().unwrap_or_default();
+    let dropped_samples = ingest.report.dropped_samples;
+    let triplets_written = ingest.triplets_written;
+    let encoding = ingest.encoding;
+    let LogIngest {
+        frames_sink,
+        triplets_sink,
+        ..
+    } = ingest;
+    frames_sink.finish().map_err(store_err)?;
+    triplets_sink.finish().map_err(store_err)?;
+
+    let entry = CatalogEntry {
+        log_id: log_id.to_string(),
+        source_path: path
+            .canonicalize()
+            .unwrap_or_else(|_| path.to_path_buf())
+            .display()
+            .to_string(),
+        content_hash: hash,
+        size_bytes: meta.len() as i64,
+        format: match format {
+            LogFormat::Mcap => "mcap".into(),
+            LogFormat::Bag => "bag".into(),
+        },
+        message_encoding: match encoding {
+            Some(MessageEncoding::Cdr) => "cdr".into(),
+            _ => "ros1".into(),
+        },
+        split: split.clone(),
+        t0_ns: t0,
+        t1_ns: t1,
+        duration_s: (t1 - t0) as f64 / 1e9,
+        n_frames: n_frames as i64,
+        n_valid_frames: n_valid as i64,
+        n_triplets: triplets_written as i64,
+        dropped_invalid_windows: counts.dropped_invalid as i64,
+        dropped_no_image_windows: counts.dropped_no_image as i64,
+        camera_topic,
+        topics: topics.clone(),
+        sync_params: serde_json::to_string(&opts.params).unwrap_or_default(),
+        ingested_at_ns: std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_nanos() as i64)
+            .unwrap_or(0),
+        mcrl_version: env!("CARGO_PKG_VERSION").into(),
+    };
+    entry.write(&staging.catalog_file()).map_err(store_err)?;
+    staging.publish(store, &split).map_err(store_err)?;
+
+    report.frames = n_frames;
+    report.valid_frames = n_valid;
+    report.triplets = triplets_written;
+    report.dropped_invalid_windows = counts.dropped_invalid;
+    report.dropped_no_image_windows = counts.dropped_no_image;
+    report.dropped_samples = dropped_samples;
+    report.topics = topics;
+    report.warnings = warnings;
+    Ok(LogStatus::Ingested)
+}

@@ -1,0 +1,383 @@
+//! Triplets (SPEC §4): 240-frame windows every `stride` frames, each paired with the first camera
+//! frame at or after its start (plus `image_offset_s`) and no more than one camera period later.
+//! Windows with an invalid frame or without an image are dropped and counted. Camera frames are
+//! held undecoded only while a window that may choose them is still open.
+
+use std::collections::{BTreeMap, VecDeque};
+use std::sync::Arc;
+
+use arrow::array::{
+    ArrayRef, BinaryBuilder, FixedSizeListArray, Float32Array, Int32Array, Int64Array,
+    RecordBatch, StringArray,
+};
+use arrow::datatypes::{DataType, Field};
+use mcrl_schemas::channels::{
+    ACTION_CHANNELS, CH_ACCEL_Z, CH_BRAKE_ON, CH_POS, CH_STEER_CMD, CH_THROTTLE_CMD, FRAME_STEP_NS,
+    N_CHANNELS, STATE_CHANNELS,
+};
+use mcrl_schemas::tables::{triplet_id, triplets_schema, SUMMARY_COLUMNS};
+
+use crate::observation::CameraFrame;
+use crate::sync::{Frame, SyncParams};
+
+/// A complete window with its chosen camera frame, before the image is processed.
+pub struct Window {
+    pub index: u64,
+    pub start_frame: u64,
+    pub t_start_ns: i64,
+    pub image_target_ns: i64,
+    pub camera: Arc<CameraFrame>,
+    /// `window_frames × 27` values, frame-major.
+    pub values: Vec<f32>,
+}
+
+/// Counts of what the assembler dropped.
+#[derive(Clone, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct WindowCounts {
+    pub complete: u64,
+    pub dropped_invalid: u64,
+    pub dropped_no_image: u64,
+}
+
+/// Turns the stream of 40 Hz frames and camera frames into complete windows.
+pub struct WindowAssembler {
+    window: usize,
+    stride: usize,
+    offset_ns: i64,
+    t0: Option<i64>,
+    frames: VecDeque<Frame>,
+    early_camera: VecDeque<Arc<CameraFrame>>,
+    assigned: BTreeMap<u64, Arc<CameraFrame>>,
+    next_unassigned: u64,
+    last_camera_ns: Option<i64>,
+    intervals: Vec<i64>,
+    pub counts: WindowCounts,
+}
+
+/// Camera frames held before the grid start is known.
+const EARLY_CAMERA_CAP: usize = 64;
+/// Intervals kept to estimate the camera period.
+const INTERVAL_SAMPLES: usize = 256;
+
+impl WindowAssembler {
+    pub fn new(params: &SyncParams) -> WindowAssembler {
+        WindowAssembler {
+            window: params.window_frames,
+            stride: params.stride_frames.max(1),
+            offset_ns: (params.image_offset_s * 1e9).round() as i64,
+            t0: None,
+            frames: VecDeque::with_capacity(params.window_frames + 1),
+            early_camera: VecDeque::new(),
+            assigned: BTreeMap::new(),
+            next_unassigned: 0,
+            last_camera_ns: None,
+            intervals: Vec::new(),
+            counts: WindowCounts::default(),
+        }
+    }
+
+    fn target_ns(&self, t0: i64, w: u64) -> i64 {
+        t0 + w as i64 * self.stride as i64 * FRAME_STEP_NS + self.offset_ns
+    }
+
+    /// The estimated camera period: the median interval between camera stamps.
+    pub fn camera_period_ns(&self) -> Option<i64> {
+        if self.intervals.is_empty() {
+            return None;
+        }
+        let mut sorted = self.intervals.clone();
+        sorted.sort_unstable();
+        Some(sorted[sorted.len() / 2])
+    }
+
+    /// Sets the grid start once the resampler knows it.
+    pub fn set_t0(&mut self, t0: i64) {
+        if self.t0.is_some() {
+            return;
+        }
+        self.t0 = Some(t0);
+        for frame in std::mem::take(&mut self.early_camera) {
+            self.assign(frame);
+        }
+    }
+
+    /// Offers a camera frame (in stamp order).
+    pub fn push_camera(&mut self, frame: CameraFrame) {
+        if let Some(last) = self.last_camera_ns {
+            if frame.stamp_ns > last && self.intervals.len() < INTERVAL_SAMPLES {
+                self.intervals.push(frame.stamp_ns - last);
+            }
+        }
+        self.last_camera_ns = Some(frame.stamp_ns);
+        let frame = Arc::new(frame);
+        if self.t0.is_none() {
+            if self.early_camera.len() == EARLY_CAMERA_CAP {
+                self.early_camera.pop_front();
+            }
+            self.early_camera.push_back(frame);
+        } else {
+            self.assign(frame);
+        }
+    }
+
+    fn assign(&mut self, frame: Arc<CameraFrame>) {
+        let Some(t0) = self.t0 else { return };
+        while self.target_ns(t0, self.next_unassigned) <= frame.stamp_ns {
+            self.assigned
+                .insert(self.next_unassigned, Arc::clone(&frame));
+            self.next_unassigned += 1;
+        }
+    }
+
+    /// Adds the next frame; returns the window it completes, if any.
+    pub fn push_frame(&mut self, frame: Frame) -> Option<Window> {
+        if self.frames.len() == self.window {
+            self.frames.pop_front();
+        }
+        let end = frame.index + 1;
+        self.frames.push_back(frame);
+        if (end as usize) < self.window || (end as usize - self.window) % self.stride != 0 {
+            return None;
+        }
+        let start_frame = end - self.window as u64;
+        let w = start_frame / self.stride as u64;
+        let camera = self.assigned.remove(&w);
+        // Windows before this one can no longer complete; forget their images.
+        self.assigned.retain(|&k, _| k > w);
+        if self.frames.iter().any(|f| !f.valid) {
+            self.counts.dropped_invalid += 1;
+            return None;
+        }
+        let t0 = self.t0.unwrap_or(self.frames[0].t_ns);
+        let target = self.target_ns(t0, w);
+        let period = self.camera_period_ns().unwrap_or(100_000_000);
+        let camera = match camera {
+            Some(c) if c.stamp_ns - target <= period => c,
+            _ => {
+                self.counts.dropped_no_image += 1;
+                return None;
+            }
+        };
+        let mut values = Vec::with_capacity(self.window * N_CHANNELS);
+        for f in &self.frames {
+            values.extend_from_slice(&f.values);
+        }
+        self.counts.complete += 1;
+        Some(Window {
+            index: w,
+            start_frame,
+            t_start_ns: self.frames[0].t_ns,
+            image_target_ns: target,
+            camera,
+            values,
+        })
+    }
+}
+
+/// The SQL summary columns of a window, in `SUMMARY_COLUMNS` order.
+pub fn summarize(values: &[f32], frames: usize) -> [f32; SUMMARY_COLUMNS.len()] {
+    let ch = |f: usize, c: usize| f64::from(values[f * N_CHANNELS + c]);
+    let mean = |c: usize| (0..frames).map(|f| ch(f, c)).sum::<f64>() / frames as f64;
+    let std = |c: usize| {
+        let m = mean(c);
+        ((0..frames).map(|f| (ch(f, c) - m).powi(2)).sum::<f64>() / frames as f64).sqrt()
+    };
+    let dt = FRAME_STEP_NS as f64 / 1e9;
+    let speeds: Vec<f64> = (1..frames)
+        .map(|f| {
+            CH_POS
+                .map(|c| (ch(f, c) - ch(f - 1, c)).powi(2))
+                .sum::<f64>()
+                .sqrt()
+                / dt
+        })
+        .collect();
+    let speed_mean = speeds.iter().sum::<f64>() / speeds.len().max(1) as f64;
+    let speed_max = speeds.iter().cloned().fold(0.0, f64::max);
+    let gyro_mag_mean = (0..frames)
+        .map(|f| (2..5).map(|c| ch(f, c).powi(2)).sum::<f64>().sqrt())
+        .sum::<f64>()
+        / frames as f64;
+    let shock_std = (12..16).map(std).sum::<f64>() / 4.0;
+    let steer_abs = (0..frames).map(|f| ch(f, CH_STEER_CMD).abs()).sum::<f64>() / frames as f64;
+    [
+        speed_mean,
+        speed_max,
+        std(CH_ACCEL_Z),
+        gyro_mag_mean,
+        shock_std,
+        mean(CH_THROTTLE_CMD),
+        steer_abs,
+        mean(CH_BRAKE_ON),
+    ]
+    .map(|v| v as f32)
+}
+
+/// A triplet ready to be written.
+pub struct TripletRow {
+    pub window: Window,
+    pub image_t_ns: i64,
+    pub jpeg: Vec<u8>,
+    pub width: u32,
+    pub height: u32,
+}
+
+fn fixed_list(values: Vec<f32>, len: i32) -> Result<ArrayRef, arrow::error::ArrowError> {
+    let field = Arc::new(Field::new("item", DataType::Float32, false));
+    Ok(Arc::new(FixedSizeListArray::try_new(
+        field,
+        len,
+        Arc::new(Float32Array::from(values)),
+        None,
+    )?))
+}
+
+/// Builds a triplets batch (contract schema) from rows.
+pub fn triplets_batch(
+    log_id: &str,
+    rows: &[TripletRow],
+    window_frames: usize,
+) -> Result<RecordBatch, arrow::error::ArrowError> {
+    let n = rows.len();
+    let mut state = Vec::with_capacity(n * window_frames * STATE_CHANNELS.len());
+    let mut action = Vec::with_capacity(n * window_frames * ACTION_CHANNELS.len());
+    let mut images = BinaryBuilder::with_capacity(n, rows.iter().map(|r| r.jpeg.len()).sum());
+    let mut summaries: Vec<Vec<f32>> = vec![Vec::with_capacity(n); SUMMARY_COLUMNS.len()];
+    for row in rows {
+        for f in 0..window_frames {
+            let frame = &row.window.values[f * N_CHANNELS..(f + 1) * N_CHANNELS];
+            state.extend_from_slice(&frame[STATE_CHANNELS]);
+            action.extend_from_slice(&frame[ACTION_CHANNELS]);
+        }
+        images.append_value(&row.jpeg);
+        for (k, v) in summarize(&row.window.values, window_frames).iter().enumerate() {
+            summaries[k].push(*v);
+        }
+    }
+    let window_ns = window_frames as i64 * FRAME_STEP_NS;
+    let mut columns: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from_iter_values(
+            rows.iter()
+                .map(|r| triplet_id(log_id, r.window.start_frame as usize)),
+        )),
+        Arc::new(StringArray::from_iter_values(rows.iter().map(|_| log_id))),
+        Arc::new(Int32Array::from_iter_values(
+            rows.iter().map(|r| r.window.index as i32),
+        )),
+        Arc::new(Int64Array::from_iter_values(
+            rows.iter().map(|r| r.window.start_frame as i64),
+        )),
+        Arc::new(Int64Array::from_iter_values(
+            rows.iter().map(|r| r.window.t_start_ns),
+        )),
+        Arc::new(Int64Array::from_iter_values(
+            rows.iter().map(|r| r.window.t_start_ns + window_ns),
+        )),
+        Arc::new(Int64Array::from_iter_values(rows.iter().map(|r| r.image_t_ns))),
+        Arc::new(images.finish()),
+        Arc::new(Int32Array::from_iter_values(rows.iter().map(|r| r.width as i32))),
+        Arc::new(Int32Array::from_iter_values(rows.iter().map(|r| r.height as i32))),
+        fixed_list(state, (window_frames * STATE_CHANNELS.len()) as i32)?,
+        fixed_list(action, (window_frames * ACTION_CHANNELS.len()) as i32)?,
+    ];
+    for values in summaries {
+        columns.push(Arc::new(Float32Array::from(values)));
+    }
+    RecordBatch::try_new(triplets_schema(), columns)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame(index: u64, valid: bool) -> Frame {
+        let mut values = [0.0; N_CHANNELS];
+        values[CH_POS.start] = index as f32 * 0.025; // 1 m/s along x
+        values[CH_THROTTLE_CMD] = 0.5;
+        Frame {
+            index,
+            t_ns: index as i64 * FRAME_STEP_NS,
+            values,
+            valid,
+        }
+    }
+
+    fn camera(stamp_ns: i64) -> CameraFrame {
+        CameraFrame {
+            stamp_ns,
+            offset: 0,
+            width: None,
+            height: None,
+            step: None,
+            encoding: None,
+            format: Some("jpeg".into()),
+            data: bytes::Bytes::new(),
+        }
+    }
+
+    #[test]
+    fn windows_every_stride_with_the_first_image_at_or_after_the_start() {
+        let mut a = WindowAssembler::new(&SyncParams::default());
+        a.set_t0(0);
+        let mut windows = Vec::new();
+        let mut next_cam = 30_000_000i64; // 10 Hz camera, offset by 30 ms
+        for f in 0..(240 + 80 * 3) {
+            let t = f as i64 * FRAME_STEP_NS;
+            while next_cam <= t {
+                a.push_camera(camera(next_cam));
+                next_cam += 100_000_000;
+            }
+            windows.extend(a.push_frame(frame(f, true)));
+        }
+        assert_eq!(windows.len(), 4);
+        assert_eq!(windows[1].start_frame, 80);
+        assert_eq!(windows[1].t_start_ns, 80 * FRAME_STEP_NS);
+        // Window 1 starts at 2.0 s; the first camera stamp ≥ 2.0 s is 2.03 s.
+        assert_eq!(windows[1].camera.stamp_ns, 2_030_000_000);
+        let s = summarize(&windows[0].values, 240);
+        assert!((s[0] - 1.0).abs() < 1e-3, "speed {}", s[0]);
+        assert!((s[5] - 0.5).abs() < 1e-6);
+    }
+
+    #[test]
+    fn invalid_frames_and_missing_images_drop_windows() {
+        let mut a = WindowAssembler::new(&SyncParams::default());
+        a.set_t0(0);
+        for t in (0..3_000_000_000i64).step_by(100_000_000) {
+            a.push_camera(camera(t));
+        }
+        let mut kept = 0;
+        for f in 0..(240 + 80 * 4) {
+            // A bad frame at 250 kills windows 1, 2 and 3 (start 80, 160, 240).
+            kept += a.push_frame(frame(f, f != 250)).is_some() as u32;
+        }
+        assert_eq!(a.counts.dropped_invalid, 3);
+        // The camera stopped at 2.9 s: window 4 (start 8 s) has no image... and window 0 does.
+        assert_eq!(kept, 1);
+        assert_eq!(a.counts.dropped_no_image, 1);
+    }
+
+    #[test]
+    fn batches_follow_the_contract_schema() {
+        let mut a = WindowAssembler::new(&SyncParams::default());
+        a.set_t0(0);
+        a.push_camera(camera(0));
+        a.push_camera(camera(100_000_000));
+        let mut window = None;
+        for f in 0..240 {
+            window = window.or(a.push_frame(frame(f, true)));
+        }
+        let row = TripletRow {
+            window: window.unwrap(),
+            image_t_ns: 0,
+            jpeg: vec![1, 2, 3],
+            width: 448,
+            height: 112,
+        };
+        let batch = triplets_batch("20210910_13", &[row], 240).unwrap();
+        assert_eq!(batch.num_rows(), 1);
+        assert_eq!(batch.schema(), triplets_schema());
+        let ids = batch.column(0).as_any().downcast_ref::<StringArray>().unwrap();
+        assert_eq!(ids.value(0), "20210910_13:0");
+    }
+}
