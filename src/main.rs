@@ -1,2 +1,71 @@
-//! The `mcrl` command line: one binary for ingest, sql, train, embed, eval and serve.
-fn main() {}
+//! The `mcrl` command line: one binary for every job — `synth` makes logs, `ingest` turns logs
+//! into the store, `sql` explores it, `train`/`embed`/`eval` learn and measure embeddings, and
+//! `serve` answers retrieval and SQL over HTTP.
+
+mod commands;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// Streaming dataset preparation and feature store for multimodal off-road driving logs.
+///
+/// A typical session:
+///
+///   mcrl synth --out logs/ --logs 8 --seconds 120
+///
+///   mcrl ingest logs/ --store store/
+///
+///   mcrl sql "SELECT split, count(*) FROM triplets GROUP BY split" --store store/
+///
+///   mcrl train --store store/ --model-id m1 --vision swin-micro
+///
+///   mcrl eval retrieval --store store/ --model-id m1
+///
+///   mcrl serve --store store/
+#[derive(Parser)]
+#[command(name = "mcrl", version, about, long_about, verbatim_doc_comment)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+    /// Log level for diagnostics on stderr (error, warn, info, debug, trace); RUST_LOG also works.
+    #[arg(long, global = true, default_value = "warn")]
+    log: String,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    Ingest(commands::ingest::IngestArgs),
+    Sql(commands::sql::SqlArgs),
+    Synth(commands::synth::SynthArgs),
+    Train(commands::train::TrainArgs),
+    Embed(commands::train::EmbedArgs),
+    Eval(commands::train::EvalArgs),
+    Serve(commands::serve::ServeArgs),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(&cli.log));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
+    let result = match cli.command {
+        Command::Ingest(args) => commands::ingest::run(args),
+        Command::Sql(args) => commands::sql::run(args),
+        Command::Synth(args) => commands::synth::run(args),
+        Command::Train(args) => commands::train::run_train(args),
+        Command::Embed(args) => commands::train::run_embed(args),
+        Command::Eval(args) => commands::train::run_eval(args),
+        Command::Serve(args) => commands::serve::run(args),
+    };
+    match result {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,133 @@
+//! The one error type of the API and the one place where errors become HTTP statuses: every
+//! failure answers JSON `{"error": "<what was wrong>", "code": "<machine-readable code>"}`.
+//! Anything caused by the request is a 4xx; only a broken store or server is a 5xx.
+
+use axum::extract::rejection::JsonRejection;
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ApiError {
+    /// The request is well-formed JSON but says something invalid (bad k, wrong dims, NaN…).
+    #[error("{0}")]
+    BadRequest(String),
+    /// The body could not be read as the expected JSON (status chosen by the extractor:
+    /// 400 syntax, 413 too large, 415 content type, 422 wrong types or fields).
+    #[error("{message}")]
+    Body { status: StatusCode, message: String },
+    #[error("{0}")]
+    NotFound(String),
+    #[error("method not allowed for this endpoint")]
+    MethodNotAllowed,
+    #[error("missing or invalid bearer token")]
+    Unauthorized,
+    /// SQL that is not a single read-only query.
+    #[error("{0}")]
+    ForbiddenSql(String),
+    /// SQL that fails to parse, plan or run because of the query itself.
+    #[error("{0}")]
+    Sql(String),
+    #[error("the result has more than {0} rows; add a LIMIT or aggregate")]
+    RowLimit(usize),
+    #[error("the query ran longer than {0:?} and was cancelled")]
+    SqlTimeout(std::time::Duration),
+    #[error("{0}")]
+    NotAcceptable(String),
+    /// A feature this build lacks (querying by raw windows without `--features torch`).
+    #[error("{0}")]
+    NotImplemented(String),
+    /// The server is busy, timed out, or the store is (temporarily) unreadable.
+    #[error("{0}")]
+    Unavailable(String),
+    /// Startup or store problems that are not the client's doing.
+    #[error("store error: {0}")]
+    Store(String),
+    #[error("i/o error: {0}")]
+    Io(#[from] std::io::Error),
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+impl ApiError {
+    pub fn status(&self) -> StatusCode {
+        match self {
+            ApiError::BadRequest(_) => StatusCode::BAD_REQUEST,
+            ApiError::Body { status, .. } => *status,
+            ApiError::NotFound(_) => StatusCode::NOT_FOUND,
+            ApiError::Unauthorized => StatusCode::UNAUTHORIZED,
+            ApiError::MethodNotAllowed => StatusCode::METHOD_NOT_ALLOWED,
+            ApiError::ForbiddenSql(_) => StatusCode::FORBIDDEN,
+            ApiError::Sql(_) => StatusCode::BAD_REQUEST,
+            ApiError::RowLimit(_) => StatusCode::UNPROCESSABLE_ENTITY,
+            ApiError::SqlTimeout(_) => StatusCode::REQUEST_TIMEOUT,
+            ApiError::NotAcceptable(_) => StatusCode::NOT_ACCEPTABLE,
+            ApiError::NotImplemented(_) => StatusCode::NOT_IMPLEMENTED,
+            ApiError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
+            ApiError::Store(_) | ApiError::Io(_) | ApiError::Internal(_) => {
+                StatusCode::INTERNAL_SERVER_ERROR
+            }
+        }
+    }
+
+    pub fn code(&self) -> &'static str {
+        match self {
+            ApiError::BadRequest(_) => "bad_request",
+            ApiError::Body { status, .. } => match status.as_u16() {
+                413 => "body_too_large",
+                415 => "unsupported_media_type",
+                422 => "invalid_body",
+                _ => "malformed_json",
+            },
+            ApiError::NotFound(_) => "not_found",
+            ApiError::Unauthorized => "unauthorized",
+            ApiError::MethodNotAllowed => "method_not_allowed",
+            ApiError::ForbiddenSql(_) => "forbidden_sql",
+            ApiError::Sql(_) => "sql_error",
+            ApiError::RowLimit(_) => "row_limit_exceeded",
+            ApiError::SqlTimeout(_) => "sql_timeout",
+            ApiError::NotAcceptable(_) => "not_acceptable",
+            ApiError::NotImplemented(_) => "not_implemented",
+            ApiError::Unavailable(_) => "unavailable",
+            ApiError::Store(_) => "store_error",
+            ApiError::Io(_) => "io_error",
+            ApiError::Internal(_) => "internal",
+        }
+    }
+
+    pub fn bad(msg: impl Into<String>) -> Self {
+        ApiError::BadRequest(msg.into())
+    }
+}
+
+impl From<JsonRejection> for ApiError {
+    fn from(r: JsonRejection) -> Self {
+        let status = r.status();
+        let message = match status.as_u16() {
+            413 => "request body is larger than the server's limit".to_string(),
+            _ => r.body_text(),
+        };
+        ApiError::Body { status, message }
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let status = self.status();
+        if status.is_server_error() {
+            tracing::warn!(error = %self, "request failed");
+        }
+        let mut resp = (
+            status,
+            Json(serde_json::json!({ "error": self.to_string(), "code": self.code() })),
+        )
+            .into_response();
+        if matches!(self, ApiError::Unauthorized) {
+            resp.headers_mut().insert(
+                axum::http::header::WWW_AUTHENTICATE,
+                axum::http::HeaderValue::from_static("Bearer"),
+            );
+        }
+        resp
+    }
+}

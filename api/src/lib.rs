@@ -1,0 +1,259 @@
+//! `mcrl serve`: cross-modal kNN retrieval (locomotion → scene and back) and read-only SQL
+//! over the store, over HTTP (axum on tokio), with a small page at `/` to look at results.
+//!
+//! Layout: [`search`] is the exact/HNSW vector search; `catalog` the loaded, immutable view of
+//! the store (swapped whole on reload); `store` all Parquet access; `sql` the read-only SQL
+//! gate; `handlers` the endpoints; [`ApiError`] the one error type and its HTTP mapping.
+//! The CLI builds a [`ServeConfig`] and calls [`serve`]; tests use [`bind`] or [`router`].
+
+mod catalog;
+mod encoder;
+mod error;
+mod handlers;
+mod metrics;
+pub mod search;
+mod sql;
+mod state;
+mod store;
+mod util;
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use axum::error_handling::HandleErrorLayer;
+use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
+use axum::http::header;
+use axum::middleware::{self, Next};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{BoxError, Router};
+use tower::ServiceBuilder;
+
+pub use catalog::IndexKind;
+pub use error::ApiError;
+pub use state::AppState;
+
+/// Everything `mcrl serve` can be told (clap-free; the CLI maps its flags onto this).
+#[derive(Clone, Debug)]
+pub struct ServeConfig {
+    pub store: PathBuf,
+    pub addr: SocketAddr,
+    /// Model used when a request names none (default: the last model id in sort order).
+    pub default_model: Option<String>,
+    /// Bearer token required on every endpoint but `/healthz`.
+    pub token: Option<String>,
+    pub max_body_bytes: usize,
+    pub request_timeout: Duration,
+    /// Requests served at once; more wait in line (and time out after `request_timeout`).
+    pub concurrency: usize,
+    pub sql_row_limit: usize,
+    pub sql_timeout: Duration,
+    pub index: IndexKind,
+    /// How often the store is polled for new embeddings (`None`: only `/v1/admin/reload`).
+    pub reload_interval: Option<Duration>,
+}
+
+impl ServeConfig {
+    pub const DEFAULT_ADDR: &'static str = "127.0.0.1:8080";
+
+    /// Defaults for everything but the store root.
+    pub fn new(store: impl Into<PathBuf>) -> Self {
+        Self {
+            store: store.into(),
+            addr: SocketAddr::from(([127, 0, 0, 1], 8080)),
+            default_model: None,
+            token: None,
+            max_body_bytes: 4 << 20,
+            request_timeout: Duration::from_secs(30),
+            concurrency: 64,
+            sql_row_limit: 10_000,
+            sql_timeout: Duration::from_secs(10),
+            index: IndexKind::Exact,
+            reload_interval: Some(Duration::from_secs(3)),
+        }
+    }
+}
+
+/// The application's routes, with auth, metrics, body limit, timeout and concurrency limit.
+pub fn router(state: AppState) -> Router {
+    let cfg = &state.cfg;
+    let api = Router::new()
+        .route("/", get(handlers::index_page))
+        .route("/healthz", get(handlers::healthz))
+        .route("/metrics", get(handlers::metrics))
+        .route("/v1/openapi.json", get(handlers::openapi))
+        .route("/v1/models", get(handlers::models))
+        .route("/v1/search/scenes", post(handlers::search_scenes))
+        .route("/v1/search/locomotion", post(handlers::search_locomotion))
+        .route("/v1/triplets", get(handlers::list_triplets))
+        .route("/v1/triplets/{id}", get(handlers::get_triplet))
+        .route("/v1/triplets/{id}/image", get(handlers::get_image))
+        .route("/v1/sql", post(handlers::sql))
+        .route("/v1/admin/reload", post(handlers::reload))
+        .route_layer(middleware::from_fn_with_state(state.clone(), track))
+        .fallback(handlers::not_found)
+        .method_not_allowed_fallback(handlers::method_not_allowed);
+    api.layer(middleware::from_fn_with_state(state.clone(), auth))
+        .layer(
+            ServiceBuilder::new()
+                .layer(HandleErrorLayer::new(overloaded))
+                .timeout(cfg.request_timeout)
+                .layer(tower::limit::GlobalConcurrencyLimitLayer::new(
+                    cfg.concurrency.max(1),
+                )),
+        )
+        .layer(DefaultBodyLimit::max(cfg.max_body_bytes))
+        .with_state(state)
+}
+
+async fn overloaded(e: BoxError) -> ApiError {
+    if e.is::<tower::timeout::error::Elapsed>() {
+        ApiError::Unavailable("the request took too long and was cancelled".into())
+    } else {
+        ApiError::Unavailable(format!("server unavailable: {e}"))
+    }
+}
+
+/// Records count and latency per matched route.
+async fn track(State(st): State<AppState>, req: Request, next: Next) -> Response {
+    let route = req
+        .extensions()
+        .get::<MatchedPath>()
+        .map_or_else(|| "unmatched".to_string(), |p| p.as_str().to_string());
+    let method = req.method().to_string();
+    let t0 = Instant::now();
+    let resp = next.run(req).await;
+    st.metrics
+        .observe(&route, &method, resp.status().as_u16(), t0.elapsed());
+    resp
+}
+
+const TOKEN_COOKIE: &str = "mcrl_token";
+
+/// Constant-time comparison, so the token cannot be guessed byte by byte from timings.
+fn same(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+/// Bearer-token check (everything but `/healthz`). Browsers can open `/?token=…` once: the
+/// page then gets an HttpOnly cookie that its own fetches and `<img>` loads carry.
+async fn auth(State(st): State<AppState>, req: Request, next: Next) -> Response {
+    let Some(token) = st.cfg.token.clone() else {
+        return next.run(req).await;
+    };
+    if req.uri().path() == "/healthz" {
+        return next.run(req).await;
+    }
+    let t = token.as_bytes();
+    let headers = req.headers();
+    let bearer = headers
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "))
+        .is_some_and(|v| same(v.trim().as_bytes(), t));
+    let cookie = headers
+        .get_all(header::COOKIE)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(';'))
+        .filter_map(|kv| kv.trim().strip_prefix(TOKEN_COOKIE)?.strip_prefix('='))
+        .any(|v| same(v.as_bytes(), t));
+    if bearer || cookie {
+        return next.run(req).await;
+    }
+    let query_token = (req.uri().path() == "/")
+        .then(|| req.uri().query())
+        .flatten()
+        .into_iter()
+        .flat_map(|q| q.split('&'))
+        .filter_map(|kv| kv.strip_prefix("token="))
+        .any(|v| same(v.as_bytes(), t));
+    if query_token {
+        let mut resp = next.run(req).await;
+        let cookie = format!("{TOKEN_COOKIE}={token}; HttpOnly; SameSite=Strict; Path=/");
+        if let Ok(v) = header::HeaderValue::from_str(&cookie) {
+            resp.headers_mut().insert(header::SET_COOKIE, v);
+        }
+        return resp;
+    }
+    ApiError::Unauthorized.into_response()
+}
+
+/// A bound, loaded server that has not started serving yet.
+pub struct Server {
+    listener: tokio::net::TcpListener,
+    state: AppState,
+}
+
+impl Server {
+    pub fn local_addr(&self) -> Result<SocketAddr, ApiError> {
+        Ok(self.listener.local_addr()?)
+    }
+
+    pub fn state(&self) -> &AppState {
+        &self.state
+    }
+
+    /// Serves until `shutdown` resolves or the process gets SIGTERM / ctrl-c, then lets the
+    /// requests in flight finish.
+    pub async fn run(
+        self,
+        shutdown: impl Future<Output = ()> + Send + 'static,
+    ) -> Result<(), ApiError> {
+        let watcher = tokio::spawn(self.state.clone().watch());
+        let app = router(self.state.clone());
+        let result = axum::serve(self.listener, app)
+            .with_graceful_shutdown(async move {
+                tokio::select! {
+                    _ = shutdown => {},
+                    _ = signal() => tracing::info!("signal received, shutting down"),
+                }
+            })
+            .await;
+        watcher.abort();
+        Ok(result?)
+    }
+}
+
+async fn signal() {
+    let ctrl_c = async {
+        if tokio::signal::ctrl_c().await.is_err() {
+            std::future::pending::<()>().await
+        }
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! { _ = ctrl_c => {}, _ = term => {} }
+}
+
+/// Loads the store and binds the address (port 0 picks a free one; see
+/// [`Server::local_addr`]).
+pub async fn bind(cfg: ServeConfig) -> Result<Server, ApiError> {
+    let addr = cfg.addr;
+    let state = tokio::task::spawn_blocking(move || AppState::load(cfg))
+        .await
+        .map_err(|e| ApiError::Internal(format!("load task: {e}")))??;
+    let listener = tokio::net::TcpListener::bind(addr).await?;
+    Ok(Server { listener, state })
+}
+
+/// `mcrl serve`: load, bind, serve until `shutdown` (or SIGTERM / ctrl-c).
+pub async fn serve(
+    cfg: ServeConfig,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), ApiError> {
+    let server = bind(cfg).await?;
+    tracing::info!(addr = %server.local_addr()?, "mcrl serve listening");
+    server.run(shutdown).await
+}

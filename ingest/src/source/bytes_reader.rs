@@ -1,0 +1,76 @@
+//! Bounds-checked little-endian field parsing over an in-memory record body, used by both
+//! container readers. Every read returns None past the end so corrupt lengths become errors,
+//! never panics.
+
+use bytes::Bytes;
+
+pub(crate) struct FieldReader {
+    data: Bytes,
+    pos: usize,
+}
+
+impl FieldReader {
+    pub fn new(data: Bytes) -> Self {
+        FieldReader { data, pos: 0 }
+    }
+
+    pub fn position(&self) -> usize {
+        self.pos
+    }
+
+    pub fn remaining(&self) -> usize {
+        self.data.len().saturating_sub(self.pos)
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.remaining() == 0
+    }
+
+    /// A zero-copy slice of the next `count` bytes.
+    pub fn bytes(&mut self, count: usize) -> Option<Bytes> {
+        let end = self
+            .pos
+            .checked_add(count)
+            .filter(|&end| end <= self.data.len())?;
+        let slice = self.data.slice(self.pos..end);
+        self.pos = end;
+        Some(slice)
+    }
+
+    fn array<const N: usize>(&mut self) -> Option<[u8; N]> {
+        let slice = self.bytes(N)?;
+        let mut array = [0u8; N];
+        array.copy_from_slice(&slice);
+        Some(array)
+    }
+
+    pub fn u8(&mut self) -> Option<u8> {
+        Some(self.array::<1>()?[0])
+    }
+
+    pub fn u16(&mut self) -> Option<u16> {
+        self.array().map(u16::from_le_bytes)
+    }
+
+    pub fn u32(&mut self) -> Option<u32> {
+        self.array().map(u32::from_le_bytes)
+    }
+
+    pub fn u64(&mut self) -> Option<u64> {
+        self.array().map(u64::from_le_bytes)
+    }
+
+    /// MCAP string: uint32 length + UTF-8 bytes.
+    pub fn string(&mut self) -> Option<String> {
+        let length = self.u32()? as usize;
+        let bytes = self.bytes(length)?;
+        Some(String::from_utf8_lossy(&bytes).into_owned())
+    }
+
+    /// The rest of the body.
+    pub fn rest(&mut self) -> Bytes {
+        let start = self.pos.min(self.data.len());
+        self.pos = self.data.len();
+        self.data.slice(start..)
+    }
+}

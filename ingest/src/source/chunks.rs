@@ -1,0 +1,175 @@
+//! Chunk decompression (zstd, LZ4 frame, bzip2, none) with CRC checking, run on the rayon pool so
+//! that the next few chunks decompress while the caller works through the current one. The
+//! readers keep the pending chunks in file order, so message order is preserved.
+
+use std::io::Read;
+use std::path::Path;
+use std::sync::mpsc;
+use std::sync::{Arc, Mutex};
+
+use bytes::Bytes;
+
+use super::SourceError;
+
+/// A chunk compression scheme.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Compression {
+    None,
+    Zstd,
+    /// LZ4 frame format: MCAP `lz4` and ROS bag `lz4` (roslz4 writes standard frames).
+    Lz4Frame,
+    Bz2,
+}
+
+impl Compression {
+    pub fn name(self) -> &'static str {
+        match self {
+            Compression::None => "none",
+            Compression::Zstd => "zstd",
+            Compression::Lz4Frame => "lz4",
+            Compression::Bz2 => "bz2",
+        }
+    }
+}
+
+/// One compressed chunk to decompress and check.
+pub(crate) struct ChunkJob {
+    pub path: Arc<Path>,
+    /// File offset of the chunk record, for error messages.
+    pub offset: u64,
+    pub compression: Compression,
+    pub compressed: Bytes,
+    /// Size the header promises, checked after decompression.
+    pub uncompressed_size: u64,
+    /// CRC32 of the decompressed bytes; None (MCAP CRC 0, or bags) means "not computed".
+    pub crc: Option<u32>,
+}
+
+/// Largest record (chunk, message, ...) read into memory. Real chunks are a few MB; a larger
+/// length is a corrupt length field, and reading it would exhaust memory on a many-GB file.
+pub(crate) const MAX_RECORD_LEN: u64 = 1 << 30;
+
+/// Most bytes reserved up front for one chunk; larger chunks grow as they decompress, so a
+/// corrupt size field cannot reserve gigabytes.
+const MAX_UPFRONT_RESERVATION: u64 = 64 << 20;
+
+pub(crate) fn decompress(job: &ChunkJob) -> Result<Bytes, SourceError> {
+    let decompress_error = |reason: String| SourceError::Decompress {
+        path: job.path.to_path_buf(),
+        offset: job.offset,
+        compression: job.compression.name().to_string(),
+        reason,
+    };
+    let data = match job.compression {
+        Compression::None => job.compressed.clone(),
+        compressed_kind => {
+            let input: &[u8] = &job.compressed;
+            let mut decoder: Box<dyn Read + '_> = match compressed_kind {
+                Compression::Zstd => Box::new(
+                    zstd::stream::read::Decoder::new(input)
+                        .map_err(|e| decompress_error(e.to_string()))?,
+                ),
+                Compression::Lz4Frame => Box::new(lz4_flex::frame::FrameDecoder::new(input)),
+                Compression::Bz2 => Box::new(bzip2::read::BzDecoder::new(input)),
+                Compression::None => Box::new(input),
+            };
+            // Read one byte more than promised so an over-long stream is noticed.
+            let mut output =
+                Vec::with_capacity(job.uncompressed_size.min(MAX_UPFRONT_RESERVATION) as usize);
+            decoder
+                .by_ref()
+                .take(job.uncompressed_size.saturating_add(1))
+                .read_to_end(&mut output)
+                .map_err(|e| decompress_error(e.to_string()))?;
+            Bytes::from(output)
+        }
+    };
+    let actual = data.len() as u64;
+    if actual > job.uncompressed_size {
+        return Err(decompress_error(format!(
+            "it decompresses to more than the {} bytes its header promises",
+            job.uncompressed_size
+        )));
+    }
+    if actual < job.uncompressed_size {
+        return Err(decompress_error(format!(
+            "it decompresses to {actual} bytes but its header promises {}",
+            job.uncompressed_size
+        )));
+    }
+    if let Some(stored) = job.crc {
+        let computed = crc32fast::hash(&data);
+        if computed != stored {
+            return Err(SourceError::ChunkCrc {
+                path: job.path.to_path_buf(),
+                offset: job.offset,
+                stored,
+                computed,
+            });
+        }
+    }
+    Ok(data)
+}
+
+/// A chunk queued for decompression on the pool.
+///
+/// The job sits in a shared slot that either a pool thread or the waiting reader takes, whichever
+/// comes first. This matters when the reader itself runs on a rayon worker (the pipeline ingests
+/// logs with `par_iter`): if every worker blocked on a chunk still queued behind it, the pool
+/// would deadlock; instead the reader decompresses the chunk itself.
+pub(crate) struct PendingChunk {
+    job: Arc<Mutex<Option<ChunkJob>>>,
+    receiver: mpsc::Receiver<Result<Bytes, SourceError>>,
+    path: Arc<Path>,
+    offset: u64,
+}
+
+fn take_job(slot: &Mutex<Option<ChunkJob>>) -> Option<ChunkJob> {
+    // A panic elsewhere cannot leave the Option half-written, so a poisoned lock is still usable.
+    slot.lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner())
+        .take()
+}
+
+impl PendingChunk {
+    /// Starts decompressing in the background.
+    pub fn spawn(job: ChunkJob) -> PendingChunk {
+        let (sender, receiver) = mpsc::sync_channel(1);
+        let path = Arc::clone(&job.path);
+        let offset = job.offset;
+        let slot = Arc::new(Mutex::new(Some(job)));
+        let worker_slot = Arc::clone(&slot);
+        rayon::spawn(move || {
+            if let Some(job) = take_job(&worker_slot) {
+                // The reader may have been dropped meanwhile; then nobody wants the result.
+                let _ = sender.send(decompress(&job));
+            }
+        });
+        PendingChunk {
+            job: slot,
+            receiver,
+            path,
+            offset,
+        }
+    }
+
+    /// The decompressed bytes: decompresses here if no pool thread has started yet, else waits.
+    pub fn wait(self) -> Result<Bytes, SourceError> {
+        if let Some(job) = take_job(&self.job) {
+            return decompress(&job);
+        }
+        self.receiver.recv().unwrap_or_else(|_| {
+            Err(SourceError::Decompress {
+                path: self.path.to_path_buf(),
+                offset: self.offset,
+                compression: "?".to_string(),
+                reason: "the decompression task stopped without a result".to_string(),
+            })
+        })
+    }
+}
+
+/// How many chunks to decompress ahead of the one being read.
+pub(crate) fn lookahead_chunks() -> usize {
+    (2 * rayon::current_num_threads()).clamp(2, 16)
+}

@@ -1,0 +1,203 @@
+//! `mcrl ingest`: drive logs → synchronised frames and triplets in the store.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{bail, Context};
+use clap::Args;
+use mcrl_ingest::{IngestOptions, LogStatus, Shard, SplitRule, SyncParams};
+use mcrl_schemas::TopicMap;
+use mcrl_store::Store;
+
+/// Ingest MCAP files and ROS 1 bags into the store.
+///
+/// Every log is read as a stream; each of the 27 channels is resampled to a 400 Hz grid
+/// (zero-order hold for commands, linear for sensors, normalised lerp for the orientation),
+/// averaged to 40 Hz frames, and cut into 6 s windows every 2 s, each paired with the first
+/// camera frame of the window (its lower half, 448×112 JPEG). Logs are published atomically:
+/// frames, then triplets, then their catalog row. An unchanged log (same content hash) is
+/// skipped; --force redoes it.
+///
+/// Examples:
+///
+///   mcrl ingest logs/ --store store/
+///
+///   mcrl ingest bags/*.bag --store store/ --split-file train.csv --split-file test.csv
+///
+///   mcrl ingest logs/ --store store/ --shard $JOB_COMPLETION_INDEX/8 --json > summary.json
+///
+/// The exit code is 1 when any log failed; the other logs still land.
+#[derive(Args)]
+#[command(verbatim_doc_comment)]
+pub struct IngestArgs {
+    /// Log files (.mcap, .bag) or folders to walk for them.
+    #[arg(required = true)]
+    inputs: Vec<PathBuf>,
+    /// Store root (a local folder or file:// URL).
+    #[arg(long)]
+    store: PathBuf,
+    /// Topic map TOML replacing the built-in TartanDrive map (see schemas/maps/tartandrive.toml).
+    #[arg(long)]
+    topics: Option<PathBuf>,
+    /// Put every log into this split.
+    #[arg(long, conflicts_with = "split_file")]
+    split: Option<String>,
+    /// TartanDrive partition file (bag names separated by ", "); its file stem names the split.
+    /// Repeat for several splits. Logs in no file fall back to the hash split.
+    #[arg(long)]
+    split_file: Vec<PathBuf>,
+    /// Share of logs that the stable hash split sends to `train` (the rest go to `test`).
+    #[arg(long, default_value_t = 75, value_parser = clap::value_parser!(u8).range(0..=100))]
+    train_percent: u8,
+    /// Redo logs that are already in the catalog with the same content hash.
+    #[arg(long)]
+    force: bool,
+    /// Drop non-finite, duplicate and out-of-order samples with a warning instead of failing the log.
+    #[arg(long)]
+    lenient: bool,
+    /// Logs ingested in parallel (default: the number of cores).
+    #[arg(long, short = 'j')]
+    jobs: Option<usize>,
+    /// Take only this worker's share of the logs: I/N by a stable hash of the log id.
+    #[arg(long)]
+    shard: Option<Shard>,
+    /// Longest interval between two samples that interpolation may bridge, in seconds.
+    #[arg(long, default_value_t = mcrl_schemas::channels::DEFAULT_MAX_GAP_S)]
+    max_gap_s: f64,
+    /// Window stride in seconds (the paper uses 2 s; the reference code 0.25 s).
+    #[arg(long, default_value_t = 2.0)]
+    stride_s: f64,
+    /// Pick the camera frame this long after the window start (the reference code uses 4 s).
+    #[arg(long, default_value_t = 0.0)]
+    image_offset_s: f64,
+    /// Stored observation size, WIDTHxHEIGHT.
+    #[arg(long, default_value = "448x112")]
+    image_size: String,
+    /// Print the summary as JSON on stdout (for scripts).
+    #[arg(long)]
+    json: bool,
+    /// No progress bar.
+    #[arg(long, short = 'q')]
+    quiet: bool,
+}
+
+fn parse_size(s: &str) -> anyhow::Result<(u32, u32)> {
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .with_context(|| format!("--image-size takes WIDTHxHEIGHT, got {s:?}"))?;
+    let (w, h): (u32, u32) = (w.trim().parse()?, h.trim().parse()?);
+    if w < 8 || h < 8 || w > 4096 || h > 4096 {
+        bail!("--image-size {s}: each side must be between 8 and 4096 pixels");
+    }
+    Ok((w, h))
+}
+
+pub fn run(args: IngestArgs) -> anyhow::Result<ExitCode> {
+    let topic_map = match &args.topics {
+        Some(path) => TopicMap::from_file(path)?,
+        None => TopicMap::tartandrive(),
+    };
+    let split = match (&args.split, args.split_file.is_empty()) {
+        (Some(name), _) => {
+            if name.is_empty() || name.contains(['/', '=']) {
+                bail!("--split {name:?}: a split name must be non-empty and hold no '/' or '='");
+            }
+            SplitRule::Fixed(name.clone())
+        }
+        (None, false) => match SplitRule::from_files(&args.split_file).map_err(anyhow::Error::msg)? {
+            SplitRule::Files { assignment, .. } => SplitRule::Files {
+                assignment,
+                train_percent: args.train_percent,
+            },
+            other => other,
+        },
+        (None, true) => SplitRule::Hash {
+            train_percent: args.train_percent,
+        },
+    };
+    let stride_frames = (args.stride_s * 40.0).round();
+    if !(1.0..=100_000.0).contains(&stride_frames) {
+        bail!("--stride-s {}: must be at least one frame (0.025 s)", args.stride_s);
+    }
+    if !(args.max_gap_s > 0.0 && args.max_gap_s.is_finite()) {
+        bail!("--max-gap-s {}: must be a positive number of seconds", args.max_gap_s);
+    }
+    if !(args.image_offset_s >= 0.0 && args.image_offset_s < 6.0) {
+        bail!("--image-offset-s {}: must be within the 6 s window", args.image_offset_s);
+    }
+    let (image_width, image_height) = parse_size(&args.image_size)?;
+    let params = SyncParams {
+        max_gap_s: args.max_gap_s,
+        stride_frames: stride_frames as usize,
+        image_offset_s: args.image_offset_s,
+        image_width,
+        image_height,
+        ..SyncParams::default()
+    };
+    let opts = IngestOptions {
+        topic_map,
+        params,
+        split,
+        force: args.force,
+        lenient: args.lenient,
+        ..IngestOptions::default()
+    };
+    let store = Store::open(&args.store)?;
+    let files = mcrl_ingest::expand_inputs(&args.inputs).map_err(anyhow::Error::msg)?;
+    if files.is_empty() {
+        bail!("no .mcap or .bag files found under {:?}", args.inputs);
+    }
+    let total: u64 = files
+        .iter()
+        .filter_map(|f| std::fs::metadata(f).ok())
+        .map(|m| m.len())
+        .sum();
+    let bar = super::byte_progress(total, args.quiet || args.json, "ingest");
+    let jobs = args.jobs.unwrap_or_else(|| {
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+    });
+    let summary = mcrl_ingest::ingest_paths(&store, &files, &opts, args.shard, jobs, &|n| {
+        bar.inc(n)
+    })
+    .map_err(anyhow::Error::msg)?;
+    bar.finish_and_clear();
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        for log in &summary.logs {
+            match log.status {
+                LogStatus::Ingested => eprintln!(
+                    "ingested {} → split={} ({} frames, {} triplets; dropped {} invalid and {} imageless windows)",
+                    log.log_id, log.split, log.frames, log.triplets,
+                    log.dropped_invalid_windows, log.dropped_no_image_windows
+                ),
+                LogStatus::Skipped => eprintln!("skipped {} (unchanged since its last ingest; --force redoes it)", log.log_id),
+                LogStatus::Failed => eprintln!(
+                    "FAILED {}: {}",
+                    log.log_id,
+                    log.error.as_deref().unwrap_or("unknown error")
+                ),
+            }
+            for w in &log.warnings {
+                eprintln!("  warning: {w}");
+            }
+        }
+        eprintln!(
+            "{} ingested, {} skipped, {} failed; {:.1} MB in {:.1} s ({:.1} MB/s), {} triplets",
+            summary.ingested,
+            summary.skipped,
+            summary.failed,
+            summary.bytes as f64 / 1e6,
+            summary.seconds,
+            summary.mb_per_s,
+            summary.triplets
+        );
+    }
+    Ok(if summary.failed > 0 {
+        ExitCode::FAILURE
+    } else {
+        ExitCode::SUCCESS
+    })
+}

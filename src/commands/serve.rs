@@ -1,0 +1,87 @@
+//! `mcrl serve`: retrieval and SQL over HTTP, with a page to look at the results.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use clap::{Args, ValueEnum};
+use mcrl_api::{IndexKind, ServeConfig};
+
+#[derive(Clone, Copy, ValueEnum)]
+enum IndexArg {
+    Exact,
+    Hnsw,
+}
+
+/// Serve kNN cross-modal retrieval and read-only SQL over the store.
+///
+/// Endpoints (JSON, under /v1; OpenAPI at /v1/openapi.json): POST /v1/search/scenes
+/// (locomotion → scene), POST /v1/search/locomotion (scene → locomotion), GET /v1/triplets/{id},
+/// GET /v1/triplets/{id}/image, GET /v1/models, POST /v1/sql, GET /healthz, GET /metrics.
+/// The page at / plots a locomotion window and shows the retrieved scenes.
+///
+///   mcrl serve --store store/
+///
+///   curl -s localhost:8080/v1/search/scenes -d '{"triplet_id": "20210910_13:0", "k": 5}' -H 'content-type: application/json'
+///
+/// New embeddings that land in the store are picked up without a restart.
+#[derive(Args)]
+#[command(verbatim_doc_comment)]
+pub struct ServeArgs {
+    /// Store root.
+    #[arg(long)]
+    store: PathBuf,
+    /// Address to listen on (loopback by default; use 0.0.0.0:8080 inside a container).
+    #[arg(long, default_value = ServeConfig::DEFAULT_ADDR)]
+    addr: SocketAddr,
+    /// Model used when a request names none (default: the newest).
+    #[arg(long)]
+    model: Option<String>,
+    /// Bearer token required on every endpoint but /healthz.
+    #[arg(long, env = "MCRL_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+    /// Search index: exact (default) or HNSW (approximate, for large stores).
+    #[arg(long, value_enum, default_value = "exact")]
+    index: IndexArg,
+    /// Largest request body in bytes.
+    #[arg(long, default_value_t = 8 * 1024 * 1024)]
+    max_body_bytes: usize,
+    /// Requests served at once.
+    #[arg(long, default_value_t = 64)]
+    concurrency: usize,
+    /// Seconds a request may take.
+    #[arg(long, default_value_t = 30)]
+    timeout_s: u64,
+    /// Most rows a SQL query may return.
+    #[arg(long, default_value_t = 10_000)]
+    sql_row_limit: usize,
+    /// Seconds between checks of the store for new embeddings (0: only POST /v1/admin/reload).
+    #[arg(long, default_value_t = 5)]
+    reload_s: u64,
+}
+
+pub fn run(args: ServeArgs) -> anyhow::Result<ExitCode> {
+    let mut cfg = ServeConfig::new(&args.store);
+    cfg.addr = args.addr;
+    cfg.default_model = args.model;
+    cfg.token = args.token.filter(|t| !t.is_empty());
+    cfg.index = match args.index {
+        IndexArg::Exact => IndexKind::Exact,
+        IndexArg::Hnsw => IndexKind::Hnsw,
+    };
+    cfg.max_body_bytes = args.max_body_bytes;
+    cfg.concurrency = args.concurrency.max(1);
+    cfg.request_timeout = Duration::from_secs(args.timeout_s.max(1));
+    cfg.sql_row_limit = args.sql_row_limit;
+    cfg.reload_interval = (args.reload_s > 0).then(|| Duration::from_secs(args.reload_s));
+    let runtime = tokio::runtime::Runtime::new()?;
+    runtime.block_on(async move {
+        let server = mcrl_api::bind(cfg).await?;
+        let addr = server.local_addr()?;
+        eprintln!("mcrl serve: listening on http://{addr}/ (page), http://{addr}/v1/openapi.json (API)");
+        server.run(std::future::pending()).await?;
+        anyhow::Ok(())
+    })?;
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,81 @@
+//! `mcrl sql`: DataFusion over the store's tables.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::{Args, ValueEnum};
+use mcrl_store::Store;
+
+#[derive(Clone, Copy, ValueEnum)]
+enum Format {
+    Table,
+    Csv,
+    Json,
+    Parquet,
+}
+
+/// Run SQL over the store: tables `logs`, `frames`, `triplets`, `embeddings`.
+///
+/// Partition keys are columns: `split` and `log` on triplets, `log` on frames, `model` on
+/// embeddings. Examples:
+///
+///   mcrl sql "SELECT split, avg(accel_z_std) FROM triplets GROUP BY split" --store store/
+///
+///   mcrl sql "SELECT triplet_id, accel_z_std FROM triplets ORDER BY accel_z_std DESC LIMIT 10" --store store/
+///
+///   mcrl sql "SELECT log_id, n_triplets, duration_s FROM logs" --store store/ --format csv
+#[derive(Args)]
+#[command(verbatim_doc_comment)]
+pub struct SqlArgs {
+    /// The query.
+    query: String,
+    /// Store root.
+    #[arg(long)]
+    store: PathBuf,
+    /// Output format.
+    #[arg(long, value_enum, default_value = "table")]
+    format: Format,
+    /// Write to this file instead of stdout (required for parquet).
+    #[arg(long, short = 'o')]
+    output: Option<PathBuf>,
+}
+
+pub fn run(args: SqlArgs) -> anyhow::Result<ExitCode> {
+    let store = Store::open_existing(&args.store)?;
+    let runtime = tokio::runtime::Runtime::new()?;
+    let (schema, batches) = runtime.block_on(store.query(&args.query))?;
+    let mut out: Box<dyn std::io::Write> = match &args.output {
+        Some(path) => Box::new(
+            std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?,
+        ),
+        None => Box::new(std::io::stdout().lock()),
+    };
+    match args.format {
+        Format::Table => {
+            let text = arrow::util::pretty::pretty_format_batches(&batches)?;
+            writeln!(out, "{text}")?;
+        }
+        Format::Csv => {
+            let mut writer = arrow::csv::WriterBuilder::new().with_header(true).build(out);
+            for batch in &batches {
+                writer.write(batch)?;
+            }
+        }
+        Format::Json => {
+            let mut writer = arrow::json::ArrayWriter::new(out);
+            let refs: Vec<&arrow::array::RecordBatch> = batches.iter().collect();
+            writer.write_batches(&refs)?;
+            writer.finish()?;
+            println!();
+        }
+        Format::Parquet => {
+            let Some(path) = &args.output else {
+                anyhow::bail!("--format parquet needs --output FILE");
+            };
+            drop(out);
+            mcrl_store::writer::write_file(path, schema, mcrl_store::TableKind::Logs, &[], &batches)?;
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,204 @@
+//! The files of a model under `<store>/models/<id>/`:
+//!
+//! ```text
+//! config.json                 {"model": ModelConfig, "train": TrainConfig}
+//! ckpt/weights.safetensors    every variable of the model (incl. BatchNorm running stats)
+//! ckpt/optimizer.safetensors  Adam moments m.<var>, v.<var>
+//! ckpt/state.json             epochs done, global step, Adam step, per-epoch metrics
+//! metrics.csv, metrics.json   one row per finished epoch
+//! export/*.safetensors        the encoders for PyTorch users (see `export_encoders`)
+//! ```
+//!
+//! A checkpoint is written to `.ckpt-tmp/` and renamed into place (the previous one renamed
+//! aside first and removed after), so a killed run leaves either the old or the new one.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use tch::nn::VarStore;
+use tch::{Device, Tensor};
+
+use mcrl_schemas::tables::MODELS;
+
+use crate::error::TrainError;
+use crate::model::{Mcrl, ModelConfig};
+
+/// Metrics of one finished epoch.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpochMetrics {
+    pub epoch: usize,
+    pub steps: u64,
+    pub samples: u64,
+    pub loss_mean: f64,
+    pub loss_last: f64,
+    pub temperature: f64,
+    pub lr: f64,
+    pub grad_norm_mean: f64,
+    pub seconds: f64,
+    pub samples_per_s: f64,
+    /// Seconds the training step waited for the loader.
+    pub loader_wait_s: f64,
+}
+
+/// `ckpt/state.json`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct TrainerState {
+    pub epochs_done: usize,
+    pub global_step: u64,
+    pub adam_step: i64,
+    pub metrics: Vec<EpochMetrics>,
+}
+
+pub fn model_dir(store: &Path, model_id: &str) -> PathBuf {
+    store.join(MODELS).join(model_id)
+}
+
+pub(crate) fn ckpt_dir(dir: &Path) -> PathBuf {
+    dir.join("ckpt")
+}
+
+/// The live checkpoint folder, falling back to the one renamed aside by an interrupted swap.
+pub fn find_checkpoint(dir: &Path) -> Option<PathBuf> {
+    [dir.join("ckpt"), dir.join(".ckpt-old")]
+        .into_iter()
+        .find(|d| d.join("state.json").is_file() && d.join("weights.safetensors").is_file())
+}
+
+pub(crate) fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), TrainError> {
+    let text = serde_json::to_string_pretty(value).map_err(|source| TrainError::Json {
+        what: path.display().to_string(),
+        source,
+    })?;
+    let tmp = path.with_extension("json.tmp");
+    std::fs::write(&tmp, text).map_err(TrainError::io("write", &tmp))?;
+    std::fs::rename(&tmp, path).map_err(TrainError::io("rename into place", path))
+}
+
+pub(crate) fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, TrainError> {
+    let text = std::fs::read_to_string(path).map_err(TrainError::io("read", path))?;
+    serde_json::from_str(&text).map_err(|source| TrainError::Json {
+        what: path.display().to_string(),
+        source,
+    })
+}
+
+/// Every variable of `vs` as CPU tensors, sorted by name.
+pub fn named_cpu(vs: &VarStore) -> Vec<(String, Tensor)> {
+    let mut v: Vec<(String, Tensor)> = vs
+        .variables()
+        .into_iter()
+        .map(|(k, t)| (k, t.detach().to_device(Device::Cpu)))
+        .collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+pub(crate) fn save_checkpoint(
+    dir: &Path,
+    vs: &VarStore,
+    opt: &crate::optim::Adam,
+    state: &TrainerState,
+) -> Result<(), TrainError> {
+    let tmp = dir.join(".ckpt-tmp");
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(TrainError::io("remove", &tmp))?;
+    }
+    std::fs::create_dir_all(&tmp).map_err(TrainError::io("create", &tmp))?;
+    Tensor::write_safetensors(&named_cpu(vs), tmp.join("weights.safetensors"))
+        .map_err(TrainError::torch("saving the weights"))?;
+    opt.save(&tmp.join("optimizer.safetensors"))?;
+    write_json(&tmp.join("state.json"), state)?;
+    let live = ckpt_dir(dir);
+    let old = dir.join(".ckpt-old");
+    if old.exists() {
+        std::fs::remove_dir_all(&old).map_err(TrainError::io("remove", &old))?;
+    }
+    if live.exists() {
+        std::fs::rename(&live, &old).map_err(TrainError::io("rename aside", &live))?;
+    }
+    std::fs::rename(&tmp, &live).map_err(TrainError::io("rename into place", &tmp))?;
+    if old.exists() {
+        std::fs::remove_dir_all(&old).map_err(TrainError::io("remove", &old))?;
+    }
+    Ok(())
+}
+
+/// Copies the saved weights into `vs` (every variable must be present).
+pub(crate) fn load_weights(vs: &mut VarStore, ckpt: &Path, model_id: &str) -> Result<(), TrainError> {
+    let path = ckpt.join("weights.safetensors");
+    vs.load(&path).map_err(|e| TrainError::BadCheckpoint {
+        model_id: model_id.to_string(),
+        reason: format!("{} does not fit the model: {e}", path.display()),
+    })
+}
+
+/// `config.json` of a model.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct ModelFile {
+    pub model: ModelConfig,
+    pub train: serde_json::Value,
+}
+
+/// A trained model loaded for inference (eval mode, no gradients needed).
+pub struct LoadedModel {
+    pub vs: VarStore,
+    pub model: Mcrl,
+    pub config: ModelConfig,
+    pub state: TrainerState,
+}
+
+/// Loads `models/<id>/` onto `device`.
+pub fn load_model(store: &Path, model_id: &str, device: Device) -> Result<LoadedModel, TrainError> {
+    let dir = model_dir(store, model_id);
+    let ckpt = find_checkpoint(&dir).ok_or_else(|| TrainError::NoCheckpoint {
+        model_id: model_id.to_string(),
+        dir: dir.clone(),
+    })?;
+    let file: ModelFile = read_json(&dir.join("config.json"))?;
+    let state: TrainerState = read_json(&ckpt.join("state.json"))?;
+    let mut vs = VarStore::new(device);
+    let model = Mcrl::new(&vs.root(), &file.model);
+    load_weights(&mut vs, &ckpt, model_id)?;
+    Ok(LoadedModel {
+        vs,
+        model,
+        config: file.model,
+        state,
+    })
+}
+
+/// Writes `export/`: `vision_encoder.safetensors` (torchvision `swin_t` names — `features.*`,
+/// `norm.*` — plus our `head.0`/`head.2`; `swin_t().load_state_dict(sd, strict=False)` takes the
+/// backbone), `state_encoder.safetensors`, `action_encoder.safetensors` (names as in
+/// `model::sensor`) and `heads.safetensors` (fusion, projectors, `logit_scale`, full names).
+pub fn export_encoders(dir: &Path, vs: &VarStore) -> Result<PathBuf, TrainError> {
+    let out = dir.join("export");
+    std::fs::create_dir_all(&out).map_err(TrainError::io("create", &out))?;
+    let all = named_cpu(vs);
+    let mut heads = Vec::new();
+    let mut groups: Vec<(&str, Vec<(String, Tensor)>)> = vec![
+        ("vision", Vec::new()),
+        ("state_encoder", Vec::new()),
+        ("action_encoder", Vec::new()),
+    ];
+    'vars: for (name, t) in all {
+        for (prefix, bucket) in groups.iter_mut() {
+            if let Some(rest) = name.strip_prefix(&format!("{prefix}.")) {
+                bucket.push((rest.to_string(), t));
+                continue 'vars;
+            }
+        }
+        heads.push((name, t));
+    }
+    for (prefix, bucket) in &groups {
+        let file = match *prefix {
+            "vision" => "vision_encoder",
+            p => p,
+        };
+        let path = out.join(format!("{file}.safetensors"));
+        Tensor::write_safetensors(bucket, &path).map_err(TrainError::torch("exporting an encoder"))?;
+    }
+    Tensor::write_safetensors(&heads, out.join("heads.safetensors"))
+        .map_err(TrainError::torch("exporting the heads"))?;
+    Ok(out)
+}

@@ -1,0 +1,413 @@
+//! Streaming loader of the store's triplet shards (SPEC §5): Parquet files of the chosen splits
+//! are read row group by row group (only the columns training needs), passed through a seeded
+//! shuffle buffer, batched, their JPEGs decoded on a rayon pool, and the batches handed over a
+//! bounded channel by a background thread so the training step never waits on I/O when the
+//! loader keeps up. The order of samples is a pure function of (seed, epoch).
+
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::sync::mpsc::{sync_channel, Receiver};
+use std::thread::JoinHandle;
+
+use arrow::array::{Array, AsArray, BinaryArray, FixedSizeListArray, Float32Array, StringArray};
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::arrow::ProjectionMask;
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use tch::Tensor;
+
+use mcrl_schemas::channels::{N_ACTION, N_STATE, WINDOW_FRAMES};
+use mcrl_schemas::tables::{
+    COL_ACTION, COL_IMAGE, COL_STATE, COL_TRIPLET_ID, PART_LOG, PART_SPLIT, TRIPLETS,
+};
+
+use crate::error::TrainError;
+
+/// One triplet shard: `triplets/split=<split>/log=<log>/<file>`.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct TripletFile {
+    pub split: String,
+    pub log: String,
+    pub path: PathBuf,
+}
+
+fn sorted_dir(dir: &Path) -> Result<Vec<PathBuf>, TrainError> {
+    let mut out = Vec::new();
+    for entry in std::fs::read_dir(dir).map_err(TrainError::io("list", dir))? {
+        out.push(entry.map_err(TrainError::io("list", dir))?.path());
+    }
+    out.sort();
+    Ok(out)
+}
+
+/// The Parquet shards of `splits` in a stable order (split, log, file name). Hidden and
+/// underscore-prefixed names (staging, `_SUCCESS`) are skipped.
+pub fn triplet_files(root: &Path, splits: &[String]) -> Result<Vec<TripletFile>, TrainError> {
+    let mut files = Vec::new();
+    for split in splits {
+        let sdir = root.join(TRIPLETS).join(format!("{PART_SPLIT}={split}"));
+        if !sdir.is_dir() {
+            continue;
+        }
+        for ldir in sorted_dir(&sdir)? {
+            let Some(log) = ldir
+                .file_name()
+                .and_then(|n| n.to_str())
+                .and_then(|n| n.strip_prefix(&format!("{PART_LOG}=")))
+                .map(str::to_owned)
+            else {
+                continue;
+            };
+            if !ldir.is_dir() {
+                continue;
+            }
+            for f in sorted_dir(&ldir)? {
+                let name = f.file_name().and_then(|n| n.to_str()).unwrap_or("");
+                if name.ends_with(".parquet") && !name.starts_with('.') && !name.starts_with('_') {
+                    files.push(TripletFile {
+                        split: split.clone(),
+                        log: log.clone(),
+                        path: f,
+                    });
+                }
+            }
+        }
+    }
+    Ok(files)
+}
+
+/// A triplet as stored: JPEG bytes and the raw state/action windows.
+#[derive(Clone, Debug)]
+pub struct RawTriplet {
+    pub id: String,
+    pub jpeg: Vec<u8>,
+    pub state: Vec<f32>,
+    pub action: Vec<f32>,
+}
+
+const STATE_LEN: usize = WINDOW_FRAMES * N_STATE;
+const ACTION_LEN: usize = WINDOW_FRAMES * N_ACTION;
+
+fn f32_row(list: &FixedSizeListArray, row: usize, want: usize) -> Result<Vec<f32>, String> {
+    if list.value_length() as usize != want {
+        return Err(format!(
+            "it has {} values per window where {want} are expected",
+            list.value_length()
+        ));
+    }
+    if list.is_null(row) {
+        return Err("its window is null".into());
+    }
+    let v = list.value(row);
+    let v = v
+        .as_any()
+        .downcast_ref::<Float32Array>()
+        .ok_or("its window is not Float32")?;
+    Ok(v.values().to_vec())
+}
+
+/// Reads every triplet of one shard, `batch_rows` rows at a time, calling `f` on each chunk.
+pub fn read_triplets(
+    path: &Path,
+    batch_rows: usize,
+    mut f: impl FnMut(Vec<RawTriplet>) -> Result<(), TrainError>,
+) -> Result<(), TrainError> {
+    let perr = |e: &dyn std::fmt::Display| TrainError::Parquet {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    };
+    let file = File::open(path).map_err(TrainError::io("open", path))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| perr(&e))?;
+    let schema = builder.schema().clone();
+    let mut roots = Vec::new();
+    for col in [COL_TRIPLET_ID, COL_IMAGE, COL_STATE, COL_ACTION] {
+        let (i, _) = schema
+            .column_with_name(col)
+            .ok_or_else(|| perr(&format!("it has no `{col}` column")))?;
+        roots.push(i);
+    }
+    let mask = ProjectionMask::roots(builder.parquet_schema(), roots);
+    let reader = builder
+        .with_projection(mask)
+        .with_batch_size(batch_rows.max(1))
+        .build()
+        .map_err(|e| perr(&e))?;
+    for batch in reader {
+        let batch = batch.map_err(|e| perr(&e))?;
+        let col = |name: &str| {
+            batch
+                .column_by_name(name)
+                .ok_or_else(|| perr(&format!("it has no `{name}` column")))
+        };
+        let ids = col(COL_TRIPLET_ID)?
+            .as_any()
+            .downcast_ref::<StringArray>()
+            .ok_or_else(|| perr(&"`triplet_id` is not Utf8"))?
+            .clone();
+        let images = col(COL_IMAGE)?
+            .as_any()
+            .downcast_ref::<BinaryArray>()
+            .ok_or_else(|| perr(&"`image` is not Binary"))?
+            .clone();
+        let states = col(COL_STATE)?
+            .as_fixed_size_list_opt()
+            .ok_or_else(|| perr(&"`state` is not a FixedSizeList"))?
+            .clone();
+        let actions = col(COL_ACTION)?
+            .as_fixed_size_list_opt()
+            .ok_or_else(|| perr(&"`action` is not a FixedSizeList"))?
+            .clone();
+        let mut rows = Vec::with_capacity(batch.num_rows());
+        for r in 0..batch.num_rows() {
+            let id = ids.value(r).to_string();
+            let bad = |reason: String| TrainError::BadTriplet {
+                path: path.to_path_buf(),
+                triplet_id: id.clone(),
+                reason,
+            };
+            let state = f32_row(&states, r, STATE_LEN).map_err(|e| bad(format!("state: {e}")))?;
+            let action =
+                f32_row(&actions, r, ACTION_LEN).map_err(|e| bad(format!("action: {e}")))?;
+            if images.is_null(r) {
+                return Err(bad("its image is null".into()));
+            }
+            rows.push(RawTriplet {
+                id: id.clone(),
+                jpeg: images.value(r).to_vec(),
+                state,
+                action,
+            });
+        }
+        f(rows)?;
+    }
+    Ok(())
+}
+
+/// Decodes a stored JPEG to RGB u8, H×W×3, resized to (height, width) when it differs.
+pub fn decode_image(jpeg: &[u8], height: u32, width: u32) -> Result<Vec<u8>, String> {
+    let img = image::load_from_memory_with_format(jpeg, image::ImageFormat::Jpeg)
+        .map_err(|e| format!("its image is not a decodable JPEG ({e})"))?
+        .to_rgb8();
+    let img = if img.width() != width || img.height() != height {
+        image::imageops::resize(&img, width, height, image::imageops::FilterType::Triangle)
+    } else {
+        img
+    };
+    Ok(img.into_raw())
+}
+
+/// A decoded batch on the CPU: images u8 (B, H, W, 3), states (B, 240, 25), actions (B, 240, 2).
+#[derive(Debug)]
+pub struct Batch {
+    pub ids: Vec<String>,
+    pub images: Tensor,
+    pub state: Tensor,
+    pub action: Tensor,
+}
+
+impl Batch {
+    pub fn len(&self) -> usize {
+        self.ids.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.ids.is_empty()
+    }
+}
+
+/// Decodes raw triplets into a batch (JPEGs in parallel on the current rayon pool).
+pub fn make_batch(raw: Vec<RawTriplet>, height: u32, width: u32) -> Result<Batch, TrainError> {
+    let decoded: Vec<Result<Vec<u8>, TrainError>> = raw
+        .par_iter()
+        .map(|t| {
+            decode_image(&t.jpeg, height, width).map_err(|reason| TrainError::BadTriplet {
+                path: PathBuf::new(),
+                triplet_id: t.id.clone(),
+                reason,
+            })
+        })
+        .collect();
+    let b = raw.len() as i64;
+    let mut pixels = Vec::with_capacity(raw.len() * (height * width * 3) as usize);
+    for d in decoded {
+        pixels.extend_from_slice(&d?);
+    }
+    let mut state = Vec::with_capacity(raw.len() * STATE_LEN);
+    let mut action = Vec::with_capacity(raw.len() * ACTION_LEN);
+    let mut ids = Vec::with_capacity(raw.len());
+    for t in raw {
+        state.extend_from_slice(&t.state);
+        action.extend_from_slice(&t.action);
+        ids.push(t.id);
+    }
+    let w = WINDOW_FRAMES as i64;
+    Ok(Batch {
+        ids,
+        images: Tensor::from_slice(&pixels).view([b, height as i64, width as i64, 3]),
+        state: Tensor::from_slice(&state).view([b, w, N_STATE as i64]),
+        action: Tensor::from_slice(&action).view([b, w, N_ACTION as i64]),
+    })
+}
+
+/// How one pass over the shards is read.
+#[derive(Clone, Debug)]
+pub struct LoaderConfig {
+    pub batch_size: usize,
+    /// Samples held for shuffling; 0 or 1 keeps the stored order (and the file order).
+    pub shuffle_buffer: usize,
+    pub seed: u64,
+    pub epoch: usize,
+    /// Drop a last incomplete batch (training: InfoNCE and BatchNorm want full batches).
+    pub drop_last: bool,
+    pub threads: usize,
+    /// Batches decoded ahead of the consumer.
+    pub prefetch: usize,
+    pub image_height: u32,
+    pub image_width: u32,
+}
+
+/// The background loader of one epoch; iterate it for batches.
+pub struct Loader {
+    rx: Receiver<Result<Batch, TrainError>>,
+    handle: Option<JoinHandle<()>>,
+}
+
+fn epoch_rng(seed: u64, epoch: usize) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (epoch as u64 + 1))
+}
+
+impl Loader {
+    pub fn start(files: Vec<TripletFile>, cfg: LoaderConfig) -> Result<Self, TrainError> {
+        if cfg.batch_size == 0 {
+            return Err(TrainError::Config("batch size must be at least 1".into()));
+        }
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(cfg.threads.max(1))
+            .thread_name(|i| format!("mcrl-decode-{i}"))
+            .build()
+            .map_err(|e| TrainError::Config(format!("cannot start the decode pool ({e})")))?;
+        let (tx, rx) = sync_channel(cfg.prefetch.max(1));
+        let handle = std::thread::Builder::new()
+            .name("mcrl-loader".into())
+            .spawn(move || {
+                let result = pool.install(|| run_loader(files, &cfg, &mut |b| tx.send(Ok(b)).is_ok()));
+                if let Err(e) = result {
+                    let _ = tx.send(Err(e));
+                }
+            })
+            .map_err(TrainError::io("spawn the loader thread for", PathBuf::new()))?;
+        Ok(Self {
+            rx,
+            handle: Some(handle),
+        })
+    }
+}
+
+impl Iterator for Loader {
+    type Item = Result<Batch, TrainError>;
+    fn next(&mut self) -> Option<Self::Item> {
+        self.rx.recv().ok()
+    }
+}
+
+impl Drop for Loader {
+    fn drop(&mut self) {
+        // Unblock the sender, then wait for it to notice.
+        let (_tx, rx) = sync_channel(1);
+        drop(std::mem::replace(&mut self.rx, rx));
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+struct Stop;
+
+/// The loader loop; `emit` returns false when the consumer has gone.
+fn run_loader(
+    mut files: Vec<TripletFile>,
+    cfg: &LoaderConfig,
+    emit: &mut dyn FnMut(Batch) -> bool,
+) -> Result<(), TrainError> {
+    let mut rng = epoch_rng(cfg.seed, cfg.epoch);
+    let shuffle = cfg.shuffle_buffer > 1;
+    if shuffle {
+        files.shuffle(&mut rng);
+    }
+    let mut buffer: Vec<RawTriplet> = Vec::with_capacity(cfg.shuffle_buffer);
+    let mut pending: Vec<RawTriplet> = Vec::with_capacity(cfg.batch_size);
+    let mut flush = |pending: &mut Vec<RawTriplet>| -> Result<Option<Stop>, TrainError> {
+        let raw = std::mem::replace(pending, Vec::with_capacity(cfg.batch_size));
+        let batch = make_batch(raw, cfg.image_height, cfg.image_width)?;
+        Ok(if emit(batch) { None } else { Some(Stop) })
+    };
+    for file in &files {
+        let mut stopped = false;
+        let res = read_triplets(&file.path, cfg.batch_size.max(64), |rows| {
+            for t in rows {
+                let out = if shuffle {
+                    if buffer.len() < cfg.shuffle_buffer {
+                        buffer.push(t);
+                        continue;
+                    }
+                    let i = rng.gen_range(0..buffer.len());
+                    std::mem::replace(&mut buffer[i], t)
+                } else {
+                    t
+                };
+                pending.push(out);
+                if pending.len() == cfg.batch_size && flush(&mut pending)?.is_some() {
+                    stopped = true;
+                    return Err(TrainError::LoaderGone);
+                }
+            }
+            Ok(())
+        });
+        match res {
+            Err(TrainError::LoaderGone) if stopped => return Ok(()),
+            Err(TrainError::BadTriplet {
+                triplet_id, reason, ..
+            }) => {
+                return Err(TrainError::BadTriplet {
+                    path: file.path.clone(),
+                    triplet_id,
+                    reason,
+                })
+            }
+            other => other?,
+        }
+    }
+    buffer.shuffle(&mut rng);
+    for t in buffer {
+        pending.push(t);
+        if pending.len() == cfg.batch_size && flush(&mut pending)?.is_some() {
+            return Ok(());
+        }
+    }
+    if !pending.is_empty() && !cfg.drop_last {
+        flush(&mut pending)?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn epoch_rngs_differ_and_repeat() {
+        let a: u64 = epoch_rng(7, 0).gen();
+        let b: u64 = epoch_rng(7, 0).gen();
+        let c: u64 = epoch_rng(7, 1).gen();
+        assert_eq!(a, b);
+        assert_ne!(a, c);
+    }
+
+    #[test]
+    fn bad_jpeg_is_reported() {
+        let e = decode_image(b"not a jpeg", 28, 112).unwrap_err();
+        assert!(e.contains("JPEG"), "{e}");
+    }
+}

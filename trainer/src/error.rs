@@ -1,0 +1,85 @@
+//! The trainer's errors, each one a sentence that says what went wrong and where.
+
+use std::path::PathBuf;
+
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum TrainError {
+    #[error("cannot {action} {path}: {source}")]
+    Io {
+        action: &'static str,
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("the store at {root} has no triplet shards for split(s) {splits:?} (expected triplets/split=<split>/log=<id>/part-*.parquet)")]
+    NoTriplets { root: PathBuf, splits: Vec<String> },
+    #[error("cannot read Parquet file {path}: {reason}")]
+    Parquet { path: PathBuf, reason: String },
+    #[error("triplet {triplet_id} in {path} is malformed: {reason}")]
+    BadTriplet {
+        path: PathBuf,
+        triplet_id: String,
+        reason: String,
+    },
+    #[error("libtorch failed while {action}: {source}")]
+    Torch {
+        action: &'static str,
+        #[source]
+        source: tch::TchError,
+    },
+    #[error("device `{0}` is not one of auto, cpu, cuda or cuda:N (or CUDA is not available in this build)")]
+    Device(String),
+    #[error("the training configuration is invalid: {0}")]
+    Config(String),
+    #[error("cannot load pretrained Swin weights from {path}: {reason}")]
+    Pretrained { path: PathBuf, reason: String },
+    #[error("training diverged at epoch {epoch}, step {step}: the {what} is {value}; stopped, and the last good checkpoint (epoch {last_good:?}) is kept")]
+    NonFinite {
+        epoch: usize,
+        step: u64,
+        what: &'static str,
+        value: f64,
+        last_good: Option<usize>,
+    },
+    #[error("model `{model_id}` has no checkpoint under {dir}: train it first")]
+    NoCheckpoint { model_id: String, dir: PathBuf },
+    #[error("model `{model_id}`'s checkpoint is unusable: {reason}")]
+    BadCheckpoint { model_id: String, reason: String },
+    #[error("cannot resume model `{model_id}`: {reason}")]
+    Resume { model_id: String, reason: String },
+    #[error("model `{model_id}` has no embeddings for {missing} of the {total} {split} triplets (first: {first}); run `mcrl embed --model-id {model_id}`")]
+    MissingEmbeddings {
+        model_id: String,
+        split: String,
+        missing: usize,
+        total: usize,
+        first: String,
+    },
+    #[error("input is malformed: {0}")]
+    Input(String),
+    #[error("the data loader stopped unexpectedly")]
+    LoaderGone,
+    #[error("cannot (de)serialise {what}: {source}")]
+    Json {
+        what: String,
+        #[source]
+        source: serde_json::Error,
+    },
+}
+
+impl TrainError {
+    pub(crate) fn io(action: &'static str, path: impl Into<PathBuf>) -> impl FnOnce(std::io::Error) -> Self {
+        let path = path.into();
+        move |source| TrainError::Io {
+            action,
+            path,
+            source,
+        }
+    }
+
+    pub(crate) fn torch(action: &'static str) -> impl FnOnce(tch::TchError) -> Self {
+        move |source| TrainError::Torch { action, source }
+    }
+}

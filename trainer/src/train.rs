@@ -1,0 +1,479 @@
+//! Contrastive pretraining (paper §3.4, SPEC §6): Adam with the linear warm-up schedule,
+//! symmetric InfoNCE, gradient clipping, a NaN guard, a checkpoint per epoch with exact resume
+//! (weights, BatchNorm statistics, Adam moments and step, data order and torch RNG seeded per
+//! epoch), metrics per epoch, a progress bar, and the encoders exported at the end.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+use tch::nn::VarStore;
+use tch::Device;
+
+use crate::checkpoint::{
+    self, find_checkpoint, load_weights, model_dir, save_checkpoint, write_json, EpochMetrics,
+    ModelFile, TrainerState,
+};
+use crate::data::{triplet_files, Loader, LoaderConfig};
+use crate::embed::{embed, EmbedReport};
+use crate::error::TrainError;
+use crate::model::{swin, FusionKind, Mcrl, ModelConfig, SensorEncoderKind, VisionPreset};
+use crate::optim::Adam;
+
+/// Everything `mcrl train` can set; [`TrainConfig::new`] holds the SPEC defaults.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    pub store: PathBuf,
+    pub model_id: String,
+    /// `auto` (CUDA when available), `cpu`, `cuda` or `cuda:N`.
+    pub device: String,
+    pub vision: VisionPreset,
+    pub sensor_encoder: SensorEncoderKind,
+    pub fusion: FusionKind,
+    /// torchvision `swin_t` ImageNet weights as safetensors (swin-t preset only).
+    pub pretrained: Option<PathBuf>,
+    /// ImageNet mean/std normalisation of pixels (off: the reference's [0, 1] pixels).
+    pub imagenet_norm: bool,
+    pub epochs: usize,
+    pub batch_size: usize,
+    /// Learning rate of epoch 0, rising linearly to `lr_peak` at `warmup_epochs`, then constant.
+    pub lr_start: f64,
+    pub lr_peak: f64,
+    pub warmup_epochs: usize,
+    pub mask_action: bool,
+    pub seed: u64,
+    /// Continue from the last checkpoint of `model_id` (a fresh start when it has none).
+    pub resume: bool,
+    pub splits: Vec<String>,
+    /// Samples held by the shuffle buffer (≤ 1: stored order).
+    pub shuffle_buffer: usize,
+    /// JPEG decode threads.
+    pub loader_threads: usize,
+    /// Batches decoded ahead of the training step.
+    pub prefetch: usize,
+    /// libtorch intra-op threads (None: libtorch's default).
+    pub torch_threads: Option<usize>,
+    /// Global gradient-norm clip (None: no clipping).
+    pub grad_clip: Option<f64>,
+    /// Stop after this many optimiser steps in all (tests, demos); the epoch it falls in is
+    /// checkpointed as finished.
+    pub max_steps: Option<u64>,
+    pub progress: bool,
+    /// Write `embeddings/model=<id>/` for every triplet after training.
+    pub embed_after: bool,
+}
+
+impl TrainConfig {
+    pub fn new(store: impl Into<PathBuf>, model_id: impl Into<String>) -> Self {
+        Self {
+            store: store.into(),
+            model_id: model_id.into(),
+            device: "auto".into(),
+            vision: VisionPreset::SwinT,
+            sensor_encoder: SensorEncoderKind::Imu2clip,
+            fusion: FusionKind::Mlp,
+            pretrained: None,
+            imagenet_norm: true,
+            epochs: 20,
+            batch_size: 64,
+            lr_start: 1e-4,
+            lr_peak: 1e-3,
+            warmup_epochs: 10,
+            mask_action: false,
+            seed: 0,
+            resume: false,
+            splits: vec!["train".into()],
+            shuffle_buffer: 2048,
+            loader_threads: 2,
+            prefetch: 4,
+            torch_threads: None,
+            grad_clip: Some(1.0),
+            max_steps: None,
+            progress: true,
+            embed_after: true,
+        }
+    }
+
+    pub fn model_config(&self) -> ModelConfig {
+        let mut m = ModelConfig::new(self.vision, self.sensor_encoder, self.fusion, self.mask_action);
+        m.imagenet_norm = self.imagenet_norm;
+        m
+    }
+
+    /// The learning rate of an epoch (0-based).
+    pub fn lr_at(&self, epoch: usize) -> f64 {
+        if self.warmup_epochs == 0 {
+            return self.lr_peak;
+        }
+        let f = (epoch.min(self.warmup_epochs)) as f64 / self.warmup_epochs as f64;
+        self.lr_start + (self.lr_peak - self.lr_start) * f
+    }
+
+    fn validate(&self) -> Result<(), TrainError> {
+        let bad = |m: &str| Err(TrainError::Config(m.to_string()));
+        if self.model_id.is_empty()
+            || self.model_id.contains(['/', '\\'])
+            || self.model_id.starts_with('.')
+        {
+            return bad("the model id must be a plain, non-empty folder name");
+        }
+        if self.batch_size < 2 {
+            return bad("the batch size must be at least 2 (InfoNCE needs negatives)");
+        }
+        if self.epochs == 0 {
+            return bad("epochs must be at least 1");
+        }
+        if self.splits.is_empty() {
+            return bad("at least one split must be given");
+        }
+        if !(self.lr_start > 0.0 && self.lr_peak > 0.0) {
+            return bad("learning rates must be positive");
+        }
+        if self.pretrained.is_some() && self.vision != VisionPreset::SwinT {
+            return bad("pretrained torchvision weights fit only the swin-t preset");
+        }
+        Ok(())
+    }
+}
+
+/// What a training run did.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct TrainReport {
+    pub model_id: String,
+    pub model_dir: PathBuf,
+    pub device: String,
+    /// Epoch the run started at (> 0 when resumed).
+    pub start_epoch: usize,
+    pub epochs_done: usize,
+    pub global_step: u64,
+    /// Metrics of every finished epoch of the model (resumed ones included).
+    pub metrics: Vec<EpochMetrics>,
+    pub samples_per_s: f64,
+    pub parameters: i64,
+    pub embed: Option<EmbedReport>,
+}
+
+/// `auto` → CUDA 0 when available, else CPU.
+pub fn parse_device(s: &str) -> Result<Device, TrainError> {
+    let cuda = |i: usize| {
+        if tch::Cuda::is_available() && (i as i64) < tch::Cuda::device_count() {
+            Ok(Device::Cuda(i))
+        } else {
+            Err(TrainError::Device(s.to_string()))
+        }
+    };
+    match s {
+        "auto" => Ok(Device::cuda_if_available()),
+        "cpu" => Ok(Device::Cpu),
+        "cuda" => cuda(0),
+        other => match other.strip_prefix("cuda:").map(str::parse::<usize>) {
+            Some(Ok(i)) => cuda(i),
+            _ => Err(TrainError::Device(s.to_string())),
+        },
+    }
+}
+
+pub(crate) fn device_name(d: Device) -> String {
+    match d {
+        Device::Cpu => "cpu".into(),
+        Device::Cuda(i) => format!("cuda:{i}"),
+        other => format!("{other:?}").to_lowercase(),
+    }
+}
+
+fn all_finite(vs: &VarStore) -> bool {
+    let _g = tch::no_grad_guard();
+    vs.variables()
+        .values()
+        .all(|t| t.isfinite().all().int64_value(&[]) == 1)
+}
+
+fn write_metrics(dir: &std::path::Path, metrics: &[EpochMetrics]) -> Result<(), TrainError> {
+    write_json(&dir.join("metrics.json"), &metrics)?;
+    let mut csv = String::from(
+        "epoch,steps,samples,loss_mean,loss_last,temperature,lr,grad_norm_mean,seconds,samples_per_s,loader_wait_s\n",
+    );
+    for m in metrics {
+        csv.push_str(&format!(
+            "{},{},{},{:.6},{:.6},{:.6},{:.3e},{:.4},{:.2},{:.2},{:.2}\n",
+            m.epoch,
+            m.steps,
+            m.samples,
+            m.loss_mean,
+            m.loss_last,
+            m.temperature,
+            m.lr,
+            m.grad_norm_mean,
+            m.seconds,
+            m.samples_per_s,
+            m.loader_wait_s
+        ));
+    }
+    let path = dir.join("metrics.csv");
+    std::fs::write(&path, csv).map_err(TrainError::io("write", &path))
+}
+
+fn total_rows(files: &[crate::data::TripletFile]) -> u64 {
+    files
+        .iter()
+        .filter_map(|f| {
+            let file = std::fs::File::open(&f.path).ok()?;
+            let r = parquet::file::reader::SerializedFileReader::new(file).ok()?;
+            use parquet::file::reader::FileReader;
+            Some(r.metadata().file_metadata().num_rows() as u64)
+        })
+        .sum()
+}
+
+/// Trains `cfg.model_id` on the store's triplets; see the module doc.
+pub fn train(cfg: &TrainConfig) -> Result<TrainReport, TrainError> {
+    cfg.validate()?;
+    let device = parse_device(&cfg.device)?;
+    if let Some(n) = cfg.torch_threads {
+        tch::set_num_threads(n as i32);
+    }
+    let files = triplet_files(&cfg.store, &cfg.splits)?;
+    if files.is_empty() {
+        return Err(TrainError::NoTriplets {
+            root: cfg.store.clone(),
+            splits: cfg.splits.clone(),
+        });
+    }
+    let dir = model_dir(&cfg.store, &cfg.model_id);
+    let existing = find_checkpoint(&dir);
+    let mcfg = cfg.model_config();
+    if existing.is_some() && !cfg.resume {
+        return Err(TrainError::Config(format!(
+            "model `{}` already has a checkpoint in {}; pass resume to continue it or pick another id",
+            cfg.model_id,
+            dir.display()
+        )));
+    }
+    std::fs::create_dir_all(&dir).map_err(TrainError::io("create", &dir))?;
+
+    tch::manual_seed(cfg.seed as i64);
+    let mut vs = VarStore::new(device);
+    let model = Mcrl::new(&vs.root(), &mcfg);
+    let mut opt = Adam::new(&vs, cfg.lr_at(0));
+    let mut state = TrainerState::default();
+    if let Some(ckpt) = existing.as_ref().filter(|_| cfg.resume) {
+        let saved: ModelFile = checkpoint::read_json(&dir.join("config.json"))?;
+        if saved.model != mcfg {
+            return Err(TrainError::Resume {
+                model_id: cfg.model_id.clone(),
+                reason: format!(
+                    "its model configuration differs from the requested one (saved {:?} / {:?} / {:?}, mask_action {})",
+                    saved.model.vision_preset,
+                    saved.model.sensor_encoder,
+                    saved.model.fusion,
+                    saved.model.mask_action
+                ),
+            });
+        }
+        state = checkpoint::read_json(&ckpt.join("state.json"))?;
+        load_weights(&mut vs, ckpt, &cfg.model_id)?;
+        opt.load(&ckpt.join("optimizer.safetensors"), state.adam_step)
+            .map_err(|e| TrainError::Resume {
+                model_id: cfg.model_id.clone(),
+                reason: e.to_string(),
+            })?;
+        tracing::info!(model = %cfg.model_id, epochs_done = state.epochs_done, "resuming");
+    } else if let Some(path) = &cfg.pretrained {
+        let n = swin::load_torchvision(&vs, "vision", path)?;
+        tracing::info!(tensors = n, path = %path.display(), "loaded ImageNet Swin-T weights");
+    }
+    write_json(
+        &dir.join("config.json"),
+        &ModelFile {
+            model: mcfg.clone(),
+            train: serde_json::to_value(cfg).map_err(|source| TrainError::Json {
+                what: "the training configuration".into(),
+                source,
+            })?,
+        },
+    )?;
+
+    let parameters: i64 = vs.trainable_variables().iter().map(|t| t.numel() as i64).sum();
+    let start_epoch = state.epochs_done;
+    let rows = total_rows(&files);
+    let steps_per_epoch = rows / cfg.batch_size as u64;
+    let (h, w) = (mcfg.vision.image_height as u32, mcfg.vision.image_width as u32);
+    let mut run_samples = 0u64;
+    let mut run_seconds = 0f64;
+    let last_good = |s: &TrainerState| s.epochs_done.checked_sub(1);
+
+    for epoch in start_epoch..cfg.epochs {
+        if cfg.max_steps.is_some_and(|m| state.global_step >= m) {
+            break;
+        }
+        opt.lr = cfg.lr_at(epoch);
+        tch::manual_seed(cfg.seed.wrapping_add(1 + epoch as u64) as i64);
+        let loader = Loader::start(
+            files.clone(),
+            LoaderConfig {
+                batch_size: cfg.batch_size,
+                shuffle_buffer: cfg.shuffle_buffer,
+                seed: cfg.seed,
+                epoch,
+                drop_last: true,
+                threads: cfg.loader_threads,
+                prefetch: cfg.prefetch,
+                image_height: h,
+                image_width: w,
+            },
+        )?;
+        let pb = progress_bar(cfg.progress, steps_per_epoch, epoch, cfg.epochs);
+        let t0 = Instant::now();
+        let mut wait = 0f64;
+        let (mut steps, mut samples, mut loss_sum, mut loss_last, mut gn_sum) =
+            (0u64, 0u64, 0f64, f64::NAN, 0f64);
+        let mut tw = Instant::now();
+        for batch in loader {
+            let batch = batch?;
+            wait += tw.elapsed().as_secs_f64();
+            let n = batch.len() as u64;
+            let images = batch.images.to_device(device);
+            let st = batch.state.to_device(device);
+            let ac = batch.action.to_device(device);
+            let e = model.forward(&images, &st, &ac, true);
+            let loss = model.loss(&e);
+            let lv = loss.double_value(&[]);
+            let diverged = |what, value| TrainError::NonFinite {
+                epoch,
+                step: state.global_step,
+                what,
+                value,
+                last_good: last_good(&state),
+            };
+            if !lv.is_finite() {
+                return Err(diverged("loss", lv));
+            }
+            opt.zero_grad();
+            loss.backward();
+            let gn = opt.clip_grad_norm(cfg.grad_clip);
+            if !gn.is_finite() {
+                return Err(diverged("gradient norm", gn));
+            }
+            opt.step();
+            state.global_step += 1;
+            steps += 1;
+            samples += n;
+            loss_sum += lv;
+            loss_last = lv;
+            gn_sum += gn;
+            let el = t0.elapsed().as_secs_f64();
+            pb.set_message(format!(
+                "loss {lv:.4} T {:.4} {:.1} samples/s",
+                model.temperature(),
+                samples as f64 / el.max(1e-9)
+            ));
+            pb.inc(1);
+            if cfg.max_steps.is_some_and(|m| state.global_step >= m) {
+                break;
+            }
+            tw = Instant::now();
+        }
+        pb.finish_and_clear();
+        if steps == 0 {
+            return Err(TrainError::Config(format!(
+                "split(s) {:?} hold {rows} triplets, fewer than one batch of {}",
+                cfg.splits, cfg.batch_size
+            )));
+        }
+        if !all_finite(&vs) {
+            return Err(TrainError::NonFinite {
+                epoch,
+                step: state.global_step,
+                what: "model weights",
+                value: f64::NAN,
+                last_good: last_good(&state),
+            });
+        }
+        let seconds = t0.elapsed().as_secs_f64();
+        run_samples += samples;
+        run_seconds += seconds;
+        let m = EpochMetrics {
+            epoch,
+            steps,
+            samples,
+            loss_mean: loss_sum / steps as f64,
+            loss_last,
+            temperature: model.temperature(),
+            lr: opt.lr,
+            grad_norm_mean: gn_sum / steps as f64,
+            seconds,
+            samples_per_s: samples as f64 / seconds.max(1e-9),
+            loader_wait_s: wait,
+        };
+        tracing::info!(
+            epoch,
+            loss = m.loss_mean,
+            temperature = m.temperature,
+            samples_per_s = m.samples_per_s,
+            "epoch done"
+        );
+        state.metrics.push(m);
+        state.epochs_done = epoch + 1;
+        state.adam_step = opt.step;
+        save_checkpoint(&dir, &vs, &opt, &state)?;
+        write_metrics(&dir, &state.metrics)?;
+    }
+    checkpoint::export_encoders(&dir, &vs)?;
+    drop(model);
+    drop(vs);
+    let embed = if cfg.embed_after {
+        Some(embed(&cfg.store, &cfg.model_id, &cfg.device)?)
+    } else {
+        None
+    };
+    Ok(TrainReport {
+        model_id: cfg.model_id.clone(),
+        model_dir: dir,
+        device: device_name(device),
+        start_epoch,
+        epochs_done: state.epochs_done,
+        global_step: state.global_step,
+        metrics: state.metrics,
+        samples_per_s: run_samples as f64 / run_seconds.max(1e-9),
+        parameters,
+        embed,
+    })
+}
+
+fn progress_bar(on: bool, steps: u64, epoch: usize, epochs: usize) -> indicatif::ProgressBar {
+    if !on {
+        return indicatif::ProgressBar::hidden();
+    }
+    let pb = indicatif::ProgressBar::new(steps);
+    let style = indicatif::ProgressStyle::with_template(
+        "{prefix} [{elapsed_precise}] {bar:30} {pos}/{len} {msg}",
+    )
+    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar());
+    pb.set_style(style);
+    pb.set_prefix(format!("epoch {}/{epochs}", epoch + 1));
+    pb
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn schedule_is_linear_then_constant() {
+        let c = TrainConfig::new("/tmp/x", "m");
+        assert!((c.lr_at(0) - 1e-4).abs() < 1e-12);
+        assert!((c.lr_at(5) - 5.5e-4).abs() < 1e-12);
+        assert!((c.lr_at(10) - 1e-3).abs() < 1e-12);
+        assert!((c.lr_at(19) - 1e-3).abs() < 1e-12);
+    }
+
+    #[test]
+    fn devices_parse() {
+        assert_eq!(parse_device("cpu").ok(), Some(Device::Cpu));
+        assert!(parse_device("tpu").is_err());
+        assert!(parse_device("auto").is_ok());
+        if !tch::Cuda::is_available() {
+            assert!(parse_device("cuda:0").is_err());
+        }
+    }
+}

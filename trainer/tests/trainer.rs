@@ -1,0 +1,398 @@
+//! End-to-end tests of the trainer on tiny synthetic stores written here (CPU, nano preset):
+//! training beats random retrieval by a margin an untrained model cannot reach, resume is
+//! exact, the NaN guard keeps the last good checkpoint, embeddings are written atomically and
+//! read back, and retrieval numbers match a hand computation from Parquet.
+//!
+//! The synthetic task: each triplet is on one of two terrains, whose colour the image shows and
+//! which sets the amplitude of a 10 Hz vibration in the state; the action is a pair of random
+//! low-frequency sinusoids that the state mixes linearly. So (image, action) determines the
+//! state: a working model retrieves each triplet's own state, a "mask a" model only its terrain
+//! (rank-10 ≈ 10/32 on 64 test triplets), an untrained one nothing (≈ 10/64).
+
+use std::f32::consts::PI;
+use std::fs::File;
+use std::path::Path;
+use std::sync::Arc;
+
+use arrow::array::{
+    ArrayRef, BinaryArray, FixedSizeListArray, Float32Array, Int32Array, Int64Array, RecordBatch,
+    StringArray,
+};
+use arrow::datatypes::{DataType, Field};
+use parquet::arrow::ArrowWriter;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use mcrl_schemas::channels::{N_ACTION, N_STATE, WINDOW_FRAMES};
+use mcrl_schemas::tables::{embeddings_schema, triplets_schema, SUMMARY_COLUMNS};
+use mcrl_trainer::{
+    embed, eval_retrieval, read_embeddings, train, FusionKind, QueryEncoder, SensorEncoderKind,
+    TrainConfig, TrainError, VisionPreset,
+};
+
+fn f32_list(values: Vec<f32>, len: i32) -> FixedSizeListArray {
+    FixedSizeListArray::new(
+        Arc::new(Field::new("item", DataType::Float32, false)),
+        len,
+        Arc::new(Float32Array::from(values)),
+        None,
+    )
+}
+
+fn jpeg(rgb: [f32; 3], rng: &mut ChaCha8Rng) -> Vec<u8> {
+    let (w, h) = (448u32, 112u32);
+    let mut px = Vec::with_capacity((w * h * 3) as usize);
+    for _ in 0..w * h {
+        for c in rgb {
+            let v = c * 255.0 + rng.gen_range(-4.0..4.0);
+            px.push(v.clamp(0.0, 255.0) as u8);
+        }
+    }
+    let mut out = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 85)
+        .encode(&px, w, h, image::ExtendedColorType::Rgb8)
+        .expect("encode a synthetic JPEG");
+    out
+}
+
+/// Writes `triplets/split=<split>/log=<log>/part-00000.parquet` with `n` synthetic triplets.
+fn write_log(root: &Path, split: &str, log: &str, n: usize, seed: u64, nan_state: bool) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    // A mixing shared by every log (same seed): state_k = W_k · action + amp(colour)_k · vib.
+    let mut mix = ChaCha8Rng::seed_from_u64(12345);
+    let w: Vec<[f32; 2]> = (0..N_STATE)
+        .map(|_| [mix.gen_range(-0.5..0.5), mix.gen_range(-0.5..0.5)])
+        .collect();
+    let vib_w: Vec<f32> = (0..N_STATE).map(|_| mix.gen_range(0.5..1.0)).collect();
+    let t = WINDOW_FRAMES;
+    let (mut ids, mut logs, mut widx, mut start, mut images) = (vec![], vec![], vec![], vec![], vec![]);
+    let (mut states, mut actions) = (Vec::new(), Vec::new());
+    for i in 0..n {
+        // Two terrains: smooth (greenish, weak vibration) and rough (brown, strong vibration).
+        let rough = rng.gen_bool(0.5);
+        let base = if rough { [0.55, 0.38, 0.22] } else { [0.30, 0.62, 0.25] };
+        let rgb = base.map(|c: f32| c + rng.gen_range(-0.04..0.04));
+        let amp = if rough { 0.6 } else { 0.1 };
+        images.push(jpeg(rgb, &mut rng));
+        let f = [rng.gen_range(0.2..1.5f32), rng.gen_range(0.2..1.5f32)];
+        let ph = [rng.gen_range(0.0..2.0 * PI), rng.gen_range(0.0..2.0 * PI)];
+        let vib_ph = rng.gen_range(0.0..2.0 * PI);
+        let mut a = vec![0f32; t * N_ACTION];
+        let mut s = vec![0f32; t * N_STATE];
+        for j in 0..t {
+            let tt = j as f32 / 40.0;
+            let a0 = 0.8 * (2.0 * PI * f[0] * tt + ph[0]).sin();
+            let a1 = 0.8 * (2.0 * PI * f[1] * tt + ph[1]).sin();
+            a[j * 2] = a0;
+            a[j * 2 + 1] = a1;
+            let vib = (2.0 * PI * 10.0 * tt + vib_ph).sin();
+            for k in 0..N_STATE {
+                let noise: f32 = rng.gen_range(-0.02..0.02);
+                let mut v = w[k][0] * a0 + w[k][1] * a1 + amp * vib_w[k] * vib + noise;
+                if nan_state && j == 100 {
+                    v = f32::NAN;
+                }
+                s[j * N_STATE + k] = v;
+            }
+        }
+        states.extend(s);
+        actions.extend(a);
+        ids.push(format!("{log}:{}", i * 80));
+        logs.push(log.to_string());
+        widx.push(i as i32);
+        start.push((i * 80) as i64);
+    }
+    let t0: Vec<i64> = start.iter().map(|s| s * 25_000_000).collect();
+    let mut cols: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from(ids)),
+        Arc::new(StringArray::from(logs)),
+        Arc::new(Int32Array::from(widx)),
+        Arc::new(Int64Array::from(start)),
+        Arc::new(Int64Array::from(t0.clone())),
+        Arc::new(Int64Array::from(t0.iter().map(|t| t + 6_000_000_000).collect::<Vec<_>>())),
+        Arc::new(Int64Array::from(t0)),
+        Arc::new(BinaryArray::from_iter_values(images.iter())),
+        Arc::new(Int32Array::from(vec![448; n])),
+        Arc::new(Int32Array::from(vec![112; n])),
+        Arc::new(f32_list(states, (t * N_STATE) as i32)),
+        Arc::new(f32_list(actions, (t * N_ACTION) as i32)),
+    ];
+    for _ in SUMMARY_COLUMNS {
+        cols.push(Arc::new(Float32Array::from(vec![0f32; n])));
+    }
+    let batch = RecordBatch::try_new(triplets_schema(), cols).expect("a triplet batch");
+    let dir = root.join(format!("triplets/split={split}/log={log}"));
+    std::fs::create_dir_all(&dir).expect("create the log folder");
+    let file = File::create(dir.join("part-00000.parquet")).expect("create a shard");
+    let props = parquet::file::properties::WriterProperties::builder()
+        .set_max_row_group_row_count(Some(16))
+        .build();
+    let mut w = ArrowWriter::try_new(file, triplets_schema(), Some(props)).expect("writer");
+    w.write(&batch).expect("write triplets");
+    w.close().expect("close shard");
+}
+
+fn make_store(root: &Path, train_logs: usize, test_logs: usize, per_log: usize) {
+    for l in 0..train_logs {
+        write_log(root, "train", &format!("20210910_{l:02}"), per_log, 100 + l as u64, false);
+    }
+    for l in 0..test_logs {
+        write_log(root, "test", &format!("20211010_{l:02}"), per_log, 900 + l as u64, false);
+    }
+}
+
+fn nano(root: &Path, id: &str) -> TrainConfig {
+    let mut c = TrainConfig::new(root, id);
+    c.device = "cpu".into();
+    c.vision = VisionPreset::SwinNano;
+    c.sensor_encoder = SensorEncoderKind::Cnn1d;
+    c.fusion = FusionKind::Mlp;
+    c.batch_size = 32;
+    c.lr_start = 1e-3;
+    c.lr_peak = 1e-3;
+    c.warmup_epochs = 0;
+    c.shuffle_buffer = 128;
+    c.loader_threads = 1;
+    c.progress = false;
+    c.seed = 7;
+    c
+}
+
+#[test]
+fn training_beats_random_mask_a_and_an_untrained_model() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let root = dir.path();
+    make_store(root, 8, 2, 32);
+
+    let mut cfg = nano(root, "ours");
+    cfg.epochs = 5;
+    let rep = train(&cfg).expect("training runs");
+    for m in &rep.metrics {
+        println!(
+            "epoch {} loss {:.3} {:.1} samples/s, loader wait {:.2}s of {:.2}s",
+            m.epoch, m.loss_mean, m.samples_per_s, m.loader_wait_s, m.seconds
+        );
+    }
+    assert_eq!(rep.epochs_done, 5);
+    assert_eq!(rep.global_step, 5 * 8);
+    let first = rep.metrics[0].loss_mean;
+    let last = rep.metrics.last().map(|m| m.loss_mean).unwrap_or(f64::NAN);
+    assert!(last < first * 0.7, "loss {first} -> {last}");
+    let emb = rep.embed.as_ref().expect("embeddings written after training");
+    assert_eq!(emb.rows, 320);
+
+    let mut masked = nano(root, "mask-a");
+    masked.epochs = 5;
+    masked.mask_action = true;
+    train(&masked).expect("mask-a training runs");
+
+    let mut untrained = nano(root, "untrained");
+    untrained.epochs = 1;
+    untrained.lr_start = 1e-12;
+    untrained.lr_peak = 1e-12;
+    train(&untrained).expect("a no-op run");
+
+    let report = eval_retrieval(root, "ours", Some("mask-a"), "test").expect("eval");
+    println!("{report}");
+    assert_eq!(report.n, 64);
+    // random rank-10 = 10/64 = 15.6 %.
+    let k10 = 2;
+    assert_eq!(report.ks[k10], 10);
+    assert!((report.random[k10] - 10.0 / 64.0).abs() < 1e-12);
+    let ours = (
+        report.scores.locomotion_to_scene[k10],
+        report.scores.scene_to_locomotion[k10],
+    );
+    assert!(ours.0 >= 0.5 && ours.1 >= 0.5, "rank-10 {ours:?}");
+    let b = report.baseline.as_ref().expect("baseline scores");
+    assert!(ours.0 > b.scores.locomotion_to_scene[k10], "{b:?}");
+    assert!(ours.1 > b.scores.scene_to_locomotion[k10], "{b:?}");
+
+    let control = eval_retrieval(root, "untrained", None, "test").expect("eval untrained");
+    assert!(
+        control.scores.locomotion_to_scene[k10] < 0.5 && control.scores.scene_to_locomotion[k10] < 0.5,
+        "an untrained model passes the bound: {control:?}"
+    );
+    assert!(root.join("models/ours/retrieval-test.json").is_file());
+
+    // The stored embeddings are unit vectors for every triplet, and the query path reproduces them.
+    let stored = read_embeddings(root, "ours").expect("read embeddings");
+    assert_eq!(stored.ids.len(), 320);
+    let norm: f32 = stored.scene[..128].iter().map(|x| x * x).sum::<f32>().sqrt();
+    assert!((norm - 1.0).abs() < 1e-4);
+    assert!(stored.vision.is_some());
+    let q = QueryEncoder::load(root, "ours", "cpu").expect("load the query encoder");
+    let mut first_test = None;
+    mcrl_trainer::data::read_triplets(
+        &root.join("triplets/split=test/log=20211010_00/part-00000.parquet"),
+        4,
+        |rows| {
+            if first_test.is_none() {
+                first_test = rows.into_iter().next();
+            }
+            Ok(())
+        },
+    )
+    .expect("read a test shard");
+    let t = first_test.expect("a test triplet");
+    let i = stored.index[&t.id];
+    let loc = q.encode_state(&t.state).expect("encode state");
+    let scene = q.encode_scene(&t.jpeg, &t.action).expect("encode scene");
+    let max_diff = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+    assert!(max_diff(&loc, &stored.locomotion[i * 128..(i + 1) * 128]) < 1e-4);
+    assert!(max_diff(&scene, &stored.scene[i * 128..(i + 1) * 128]) < 1e-4);
+    assert!(q.encode_state(&t.state[..100]).is_err());
+
+    // Exports for PyTorch users.
+    for f in ["vision_encoder", "state_encoder", "action_encoder", "heads"] {
+        assert!(root.join(format!("models/ours/export/{f}.safetensors")).is_file(), "{f}");
+    }
+}
+
+fn weights(root: &Path, id: &str) -> Vec<(String, tch::Tensor)> {
+    let mut v = tch::Tensor::read_safetensors(root.join(format!("models/{id}/ckpt/weights.safetensors")))
+        .expect("read weights");
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+#[test]
+fn resume_continues_exactly_and_the_nan_guard_keeps_the_last_checkpoint() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let root = dir.path();
+    make_store(root, 2, 0, 32);
+    let mut base = nano(root, "straight");
+    base.batch_size = 16;
+    base.embed_after = false;
+    base.epochs = 2;
+    base.lr_start = 1e-4;
+    base.lr_peak = 1e-3;
+    base.warmup_epochs = 2;
+    train(&base).expect("two epochs");
+
+    let mut a = base.clone();
+    a.model_id = "resumed".into();
+    a.epochs = 1;
+    train(&a).expect("first epoch");
+    // Without resume an existing model is not overwritten.
+    assert!(matches!(train(&a), Err(TrainError::Config(_))));
+    a.epochs = 2;
+    a.resume = true;
+    let rep = train(&a).expect("resumed epoch");
+    assert_eq!(rep.start_epoch, 1);
+    assert_eq!(rep.metrics.len(), 2);
+    let (w1, w2) = (weights(root, "straight"), weights(root, "resumed"));
+    assert_eq!(w1.len(), w2.len());
+    for ((n1, t1), (n2, t2)) in w1.iter().zip(&w2) {
+        assert_eq!(n1, n2);
+        let d = (t1 - t2).abs().max().double_value(&[]);
+        assert!(d == 0.0, "{n1} differs by {d} after resume");
+    }
+
+    // A log with NaN states makes the loss non-finite: the run stops, epoch 1's checkpoint stays.
+    write_log(root, "train", "20210910_99", 32, 5, true);
+    let mut c = a.clone();
+    c.epochs = 3;
+    match train(&c) {
+        Err(TrainError::NonFinite { last_good, epoch, .. }) => {
+            assert_eq!(epoch, 2);
+            assert_eq!(last_good, Some(1));
+        }
+        other => panic!("expected the NaN guard, got {other:?}"),
+    }
+    let state: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(root.join("models/resumed/ckpt/state.json")).expect("state"),
+    )
+    .expect("json");
+    assert_eq!(state["epochs_done"], 2);
+    for (_, t) in weights(root, "resumed") {
+        assert_eq!(t.isfinite().all().int64_value(&[]), 1);
+    }
+}
+
+#[test]
+fn embeddings_replace_atomically_and_eval_matches_a_hand_computation() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let root = dir.path();
+    make_store(root, 1, 1, 20);
+    let mut cfg = nano(root, "m");
+    cfg.batch_size = 10;
+    cfg.epochs = 1;
+    cfg.max_steps = Some(1);
+    let rep = train(&cfg).expect("one step");
+    assert_eq!(rep.global_step, 1);
+    let again = embed(root, "m", "cpu").expect("re-embed");
+    assert_eq!(again.rows, 40);
+    let emb_root = root.join("embeddings");
+    let names: Vec<String> = std::fs::read_dir(&emb_root)
+        .expect("list")
+        .filter_map(|e| e.ok().map(|e| e.file_name().to_string_lossy().into_owned()))
+        .collect();
+    assert_eq!(names, vec!["model=m".to_string()], "no leftovers beside the table");
+    let staging: Vec<_> = std::fs::read_dir(root.join("_staging")).expect("staging").collect();
+    assert!(staging.is_empty());
+
+    // Hand case: overwrite model=hand with 3 test triplets in 2-d (padded to 128).
+    let ids: Vec<String> = {
+        let mut v = Vec::new();
+        mcrl_trainer::data::read_triplets(
+            &root.join("triplets/split=test/log=20211010_00/part-00000.parquet"),
+            64,
+            |rows| {
+                v.extend(rows.into_iter().map(|r| r.id));
+                Ok(())
+            },
+        )
+        .expect("ids");
+        v
+    };
+    let n = ids.len();
+    // locomotion_i = e_i and scene_i = e_i, except scene_0 (below).
+    let unit = |i: usize| {
+        let mut v = vec![0f32; 128];
+        v[i % 128] = 1.0;
+        v
+    };
+    let loc: Vec<f32> = (0..n).flat_map(unit).collect();
+    let mut scene_rows: Vec<Vec<f32>> = (0..n).map(unit).collect();
+    // Triplet 0's scene points halfway between e0 and e1: loc_0 and loc_1 both score 0.707.
+    scene_rows[0] = {
+        let mut v = vec![0f32; 128];
+        v[0] = std::f32::consts::FRAC_1_SQRT_2;
+        v[1] = std::f32::consts::FRAC_1_SQRT_2;
+        v
+    };
+    let scene: Vec<f32> = scene_rows.concat();
+    let out = root.join("embeddings/model=hand");
+    std::fs::create_dir_all(&out).expect("mkdir");
+    let cols: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from(ids.clone())),
+        Arc::new(f32_list(loc, 128)),
+        Arc::new(f32_list(scene, 128)),
+        Arc::new(arrow::array::new_null_array(&embeddings_schema().field(3).data_type().clone(), n)),
+    ];
+    let batch = RecordBatch::try_new(embeddings_schema(), cols).expect("batch");
+    let mut w = ArrowWriter::try_new(File::create(out.join("part-00000.parquet")).expect("file"), embeddings_schema(), None)
+        .expect("writer");
+    w.write(&batch).expect("write");
+    w.close().expect("close");
+    let r = eval_retrieval(root, "hand", None, "test").expect("eval hand");
+    // loc → scene: query 0 sees scene_0 = .707 (own) and nothing higher → rank 0; query 1
+    // sees own 1.0 → rank 0; all others rank 0: rank-1 = 100 %.
+    assert_eq!(r.scores.locomotion_to_scene[0], 1.0);
+    // scene → loc: scene_0's column is loc_0 · s0 = .707 and loc_1 · s0 = .707, a tie counted
+    // against the query → rank 1; the others rank 0. rank-1 = (n-1)/n, rank-5 = 1.
+    assert!((r.scores.scene_to_locomotion[0] - (n as f64 - 1.0) / n as f64).abs() < 1e-12);
+    assert_eq!(r.scores.scene_to_locomotion[1], 1.0);
+    assert!((r.random[0] - 1.0 / n as f64).abs() < 1e-12);
+
+    // Missing embeddings are reported, not skipped.
+    assert!(matches!(
+        eval_retrieval(root, "nope", None, "test"),
+        Err(TrainError::Io { .. })
+    ));
+    assert!(matches!(
+        train(&nano(&root.join("empty"), "x")),
+        Err(TrainError::NoTriplets { .. })
+    ));
+}
