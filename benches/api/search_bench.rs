@@ -1,2 +1,296 @@
-//! placeholder
-fn main() {}
+//! `search_bench`: exact top-k search of `mcrl_api::search` over random unit 128-d vectors
+//! (one query at a time, and batches), against FAISS `IndexFlatIP` on the same data files and
+//! thread count (`faiss_baseline.py`, run as a subprocess), plus HNSW recall@10 and speed-up
+//! over exact search at the largest size.
+//!
+//! ```text
+//! cargo run -p mcrl-api --example search_bench -- [--n 100000,1000000] [--threads N] [--k 50]
+//!     [--batch 64] [--single 100] [--reps 5] [--no-faiss] [--hnsw-n 1000000] [--dir /tmp/x]
+//! ```
+//! Build with optimisation (`--release`, or the `--config` overrides in the README).
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Instant;
+
+use mcrl_api::search::{self, HnswIndex, HnswParams, Matrix};
+use rayon::prelude::*;
+
+const DIM: usize = 128;
+
+struct Args {
+    sizes: Vec<usize>,
+    threads: usize,
+    k: usize,
+    batch: usize,
+    single: usize,
+    reps: usize,
+    faiss: bool,
+    hnsw_n: Option<usize>,
+    hnsw_queries: usize,
+    dir: PathBuf,
+}
+
+fn args() -> Args {
+    let mut a = Args {
+        sizes: vec![100_000, 1_000_000],
+        threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
+        k: 50,
+        batch: 64,
+        single: 100,
+        reps: 5,
+        faiss: true,
+        hnsw_n: Some(1_000_000),
+        hnsw_queries: 200,
+        dir: std::env::temp_dir().join("mcrl-search-bench"),
+    };
+    let mut it = std::env::args().skip(1);
+    while let Some(flag) = it.next() {
+        let mut val = || it.next().unwrap_or_else(|| panic!("{flag} needs a value"));
+        match flag.as_str() {
+            "--n" => {
+                a.sizes = val()
+                    .split(',')
+                    .map(|s| s.parse().expect("--n: numbers"))
+                    .collect()
+            }
+            "--threads" => a.threads = val().parse().expect("--threads"),
+            "--k" => a.k = val().parse().expect("--k"),
+            "--batch" => a.batch = val().parse().expect("--batch"),
+            "--single" => a.single = val().parse().expect("--single"),
+            "--reps" => a.reps = val().parse().expect("--reps"),
+            "--hnsw-n" => {
+                let v: usize = val().parse().expect("--hnsw-n");
+                a.hnsw_n = (v > 0).then_some(v);
+            }
+            "--hnsw-queries" => a.hnsw_queries = val().parse().expect("--hnsw-queries"),
+            "--no-faiss" => a.faiss = false,
+            "--dir" => a.dir = PathBuf::from(val()),
+            other => panic!("unknown flag {other}"),
+        }
+    }
+    a
+}
+
+/// Random unit vectors (Gaussian via Box–Muller on splitmix64), reproducible by seed.
+fn random_unit(n: usize, seed: u64) -> Vec<f32> {
+    let mut out = vec![0f32; n * DIM];
+    out.par_chunks_mut(DIM * 1024)
+        .enumerate()
+        .for_each(|(c, chunk)| {
+            let mut s = seed ^ (c as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+            let mut next = || {
+                s = s.wrapping_add(0x9E37_79B9_7F4A_7C15);
+                let mut z = s;
+                z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+                z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+                ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+            };
+            for v in chunk.chunks_mut(2) {
+                let (u1, u2) = (next().max(1e-300), next());
+                let r = (-2.0 * u1.ln()).sqrt();
+                let t = 2.0 * std::f64::consts::PI * u2;
+                v[0] = (r * t.cos()) as f32;
+                if v.len() > 1 {
+                    v[1] = (r * t.sin()) as f32;
+                }
+            }
+            for row in chunk.chunks_mut(DIM) {
+                search::normalize(row);
+            }
+        });
+    out
+}
+
+fn write_f32(path: &Path, v: &[f32]) {
+    let mut f = std::io::BufWriter::new(std::fs::File::create(path).expect("create data file"));
+    for x in v {
+        f.write_all(&x.to_le_bytes()).expect("write data file");
+    }
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+struct Faiss {
+    single_ms: f64,
+    batch_ms: f64,
+    top_ids: Vec<u64>,
+    version: String,
+}
+
+fn run_faiss(a: &Args, base: &Path, queries: &Path) -> Option<Faiss> {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../benches/api/faiss_baseline.py");
+    let out = Command::new("python3")
+        .arg(script)
+        .args(["--base", &base.display().to_string()])
+        .args(["--queries", &queries.display().to_string()])
+        .args(["--dim", &DIM.to_string(), "--k", &a.k.to_string()])
+        .args(["--threads", &a.threads.to_string()])
+        .args(["--single", &a.single.to_string()])
+        .args(["--batch", &a.batch.to_string(), "--reps", &a.reps.to_string()])
+        .env("OMP_NUM_THREADS", a.threads.to_string())
+        .output()
+        .ok()?;
+    if !out.status.success() {
+        eprintln!(
+            "faiss baseline failed (pip install faiss-cpu numpy?): {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        return None;
+    }
+    let line = String::from_utf8_lossy(&out.stdout);
+    let j = parse_json_line(line.trim())?;
+    Some(Faiss {
+        single_ms: j.0,
+        batch_ms: j.1,
+        top_ids: j.2,
+        version: j.3,
+    })
+}
+
+/// Pulls the four fields out of the baseline's JSON line (no JSON crate needed here).
+fn parse_json_line(s: &str) -> Option<(f64, f64, Vec<u64>, String)> {
+    let num = |key: &str| -> Option<f64> {
+        let i = s.find(&format!("\"{key}\": "))? + key.len() + 4;
+        let rest = &s[i..];
+        let end = rest.find([',', '}'])?;
+        rest[..end].trim().parse().ok()
+    };
+    let ids = {
+        let i = s.find("\"top_ids\": [")? + 12;
+        let end = s[i..].find(']')? + i;
+        s[i..end]
+            .split(',')
+            .filter_map(|x| x.trim().parse().ok())
+            .collect()
+    };
+    let version = {
+        let i = s.find("\"faiss\": \"")? + 10;
+        let end = s[i..].find('"')? + i;
+        s[i..end].to_string()
+    };
+    Some((num("single_ms")?, num("batch_ms")?, ids, version))
+}
+
+fn main() {
+    let a = args();
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(a.threads)
+        .build_global()
+        .expect("rayon pool");
+    std::fs::create_dir_all(&a.dir).expect("bench dir");
+    println!(
+        "search_bench: dim {DIM}, k {}, threads {}, batch {}, {} single queries, {} batches",
+        a.k, a.threads, a.batch, a.single, a.reps
+    );
+    let nq = a.single.max(a.batch * a.reps).max(a.hnsw_queries);
+    let queries = random_unit(nq, 42);
+    let qpath = a.dir.join("queries.f32");
+    write_f32(&qpath, &queries);
+
+    for &n in &a.sizes {
+        let t = Instant::now();
+        let base = random_unit(n, 1000 + n as u64);
+        let m = Matrix::from_rows(&base, DIM);
+        println!("\n== n = {n} (data {:.0} ms)", ms(t));
+
+        // Warm-up.
+        let _ = search::top_k(&m, &queries[..DIM], a.k, None);
+        let t = Instant::now();
+        for q in queries.chunks(DIM).take(a.single) {
+            std::hint::black_box(search::top_k(&m, q, a.k, None));
+        }
+        let single = ms(t) / a.single as f64;
+        let _ = search::top_k_batch(&m, &queries[..a.batch * DIM], a.k, None);
+        let t = Instant::now();
+        for r in 0..a.reps {
+            let off = r * a.batch * DIM;
+            std::hint::black_box(search::top_k_batch(
+                &m,
+                &queries[off..off + a.batch * DIM],
+                a.k,
+                None,
+            ));
+        }
+        let batch = ms(t) / a.reps as f64;
+        println!(
+            "mcrl exact   single query {single:8.3} ms   batch of {} {batch:8.2} ms ({:.3} ms/query)",
+            a.batch,
+            batch / a.batch as f64
+        );
+        let ours_top: Vec<u64> = search::top_k(&m, &queries[..DIM], a.k, None)
+            .iter()
+            .map(|h| h.index as u64)
+            .collect();
+        if a.faiss {
+            let bpath = a.dir.join(format!("base_{n}.f32"));
+            write_f32(&bpath, &base);
+            match run_faiss(&a, &bpath, &qpath) {
+                Some(f) => {
+                    println!(
+                        "faiss {} IndexFlatIP single query {:8.3} ms   batch of {} {:8.2} ms ({:.3} ms/query)",
+                        f.version,
+                        f.single_ms,
+                        a.batch,
+                        f.batch_ms,
+                        f.batch_ms / a.batch as f64
+                    );
+                    println!(
+                        "ratio mcrl/faiss (≤ 1.0 is the goal): single {:.2}×   batch {:.2}×   top-{} agree: {}/{}",
+                        single / f.single_ms,
+                        batch / f.batch_ms,
+                        a.k,
+                        ours_top.iter().filter(|i| f.top_ids.contains(i)).count(),
+                        a.k
+                    );
+                }
+                None => println!("faiss baseline unavailable"),
+            }
+            let _ = std::fs::remove_file(&bpath);
+        }
+
+        if a.hnsw_n == Some(n) {
+            let t = Instant::now();
+            let idx = HnswIndex::build(&m, HnswParams::default());
+            let build_s = ms(t) / 1e3;
+            let qs: Vec<&[f32]> = queries.chunks(DIM).take(a.hnsw_queries).collect();
+            let exact: Vec<Vec<u32>> = qs
+                .iter()
+                .map(|q| {
+                    search::top_k(&m, q, 10, None)
+                        .iter()
+                        .map(|h| h.index)
+                        .collect()
+                })
+                .collect();
+            let t = Instant::now();
+            let approx: Vec<Vec<u32>> = qs
+                .iter()
+                .map(|q| idx.search(q, 10, None).iter().map(|h| h.index).collect())
+                .collect();
+            let hnsw_ms = ms(t) / qs.len() as f64;
+            let found: usize = approx
+                .iter()
+                .zip(&exact)
+                .map(|(a, e)| a.iter().filter(|i| e.contains(i)).count())
+                .sum();
+            let recall = found as f64 / (10 * qs.len()) as f64;
+            let t = Instant::now();
+            for q in &qs {
+                std::hint::black_box(search::top_k(&m, q, 10, None));
+            }
+            let exact10_ms = ms(t) / qs.len() as f64;
+            println!(
+                "hnsw (M 32, ef_construction {}, ef_search {}): build {build_s:.1} s, recall@10 {recall:.3}, \
+                 {hnsw_ms:.3} ms/query vs exact top-10 {exact10_ms:.3} ms/query ({} threads): speed-up {:.1}×",
+                idx.params().ef_construction,
+                idx.params().ef_search,
+                a.threads,
+                exact10_ms / hnsw_ms
+            );
+        }
+    }
+}

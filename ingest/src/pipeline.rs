@@ -703,7 +703,13 @@ fn ingest_log_inner(
     let listed: Option<HashSet<String>> = if !listed_topics.is_empty()
         && listed_topics.iter().all(|t| t.message_count.is_some())
     {
-        Some(listed_topics.iter().map(|t| t.topic.clone()).collect())
+        Some(
+            listed_topics
+                .iter()
+                .filter(|t| t.message_count.unwrap_or(0) > 0)
+                .map(|t| t.topic.clone())
+                .collect(),
+        )
     } else {
         None
     };
@@ -783,6 +789,16 @@ fn ingest_log_inner(
     ingest.flush_windows()?;
 
     let resampler = ingest.resampler.as_ref();
+    if let Some(silent) = resampler.map(|r| r.silent_streams()).filter(|s| !s.is_empty()) {
+        let mut present: Vec<String> = ingest.seen.keys().cloned().collect();
+        present.sort();
+        return Err(IngestError::MissingTopic {
+            path: path.to_path_buf(),
+            channel: "its mapped channels".into(),
+            wanted: silent.join(", "),
+            present: present.join(", "),
+        });
+    }
     let (n_frames, n_valid) = resampler.map(|r| r.frames_emitted()).unwrap_or((0, 0));
     let (t0, t1) = resampler
         .map(|r| (r.t0().unwrap_or(0), r.t1().unwrap_or(0)))

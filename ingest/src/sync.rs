@@ -224,10 +224,15 @@ impl Resampler {
             if self.streams.iter().all(|s| s.first_t.is_some()) {
                 self.t0 = self.streams.iter().filter_map(|s| s.first_t).max();
             } else {
-                // Until every stream has begun only the latest sample of each can matter.
-                let s = &mut self.streams[stream];
-                while s.samples.len() > 1 {
-                    s.samples.pop_front();
+                // The grid cannot start before the latest first sample seen so far, so each
+                // stream needs only its samples from the last one at or before that time.
+                let start_bound = self.streams.iter().filter_map(|s| s.first_t).max();
+                if let Some(bound) = start_bound {
+                    for s in &mut self.streams {
+                        while s.samples.len() > 1 && s.samples[1].t_ns <= bound {
+                            s.samples.pop_front();
+                        }
+                    }
                 }
                 return Ok(());
             }
@@ -512,6 +517,32 @@ mod tests {
         assert_eq!(frames[0].values[CH_THROTTLE_ON], 1.0);
         assert_eq!(frames.last().unwrap().values[CH_THROTTLE_ON], 0.0);
         assert!(frames.iter().all(|f| f.values[CH_BRAKE_ON] == 1.0));
+    }
+
+    #[test]
+    fn samples_after_the_start_that_arrive_before_the_last_topic_begins_are_kept() {
+        // /a runs from 0; /b's first sample (stamp 1.0 s) arrives after /a's samples up to 1.1 s,
+        // as happens when /b's messages are logged with more latency.
+        let mut r = Resampler::new(
+            vec![
+                spec("/a", &["rpm_fl"], Upsampling::Linear),
+                spec("/b", &["rpm_fr"], Upsampling::Linear),
+            ],
+            &SyncParams::default(),
+        );
+        let mut out = Vec::new();
+        for k in 0..=55 {
+            r.push(0, k * S / 50, &[1.0], &mut out).unwrap();
+        }
+        for k in 0..=60 {
+            r.push(1, S + k * S / 50, &[2.0], &mut out).unwrap();
+        }
+        for k in 56..=120 {
+            r.push(0, k * S / 50, &[1.0], &mut out).unwrap();
+        }
+        assert_eq!(r.t0(), Some(S));
+        assert!(!out.is_empty());
+        assert!(out.iter().all(|f| f.valid), "the first frame is valid too");
     }
 
     #[test]

@@ -66,6 +66,27 @@ pub enum Compression {
     None,
 }
 
+/// Parses the CLI spellings: `ros1|cdr`, `mcap|bag`, `raw|jpeg`, `zstd|lz4|bz2|none`.
+macro_rules! from_str {
+    ($t:ty, $what:literal, $($name:literal => $v:expr),+) => {
+        impl std::str::FromStr for $t {
+            type Err = SynthError;
+            fn from_str(s: &str) -> Result<Self, SynthError> {
+                match s.to_ascii_lowercase().as_str() {
+                    $($name => Ok($v),)+
+                    _ => Err(SynthError::Config(format!(
+                        concat!("unknown ", $what, " {:?}; expected one of: ", $($name, " "),+), s
+                    ))),
+                }
+            }
+        }
+    };
+}
+from_str!(Encoding, "encoding", "ros1" => Encoding::Ros1, "cdr" => Encoding::Cdr);
+from_str!(Format, "format", "mcap" => Format::Mcap, "bag" => Format::Bag);
+from_str!(ImageMode, "image mode", "raw" => ImageMode::Raw, "jpeg" => ImageMode::Jpeg);
+from_str!(Compression, "compression", "zstd" => Compression::Zstd, "lz4" => Compression::Lz4, "bz2" => Compression::Bz2, "none" => Compression::None);
+
 /// What to generate.
 #[derive(Debug, Clone)]
 pub struct SynthConfig {

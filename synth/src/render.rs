@@ -93,15 +93,23 @@ pub fn render(
                     c[2] + (205.0 - c[2]) * haze,
                 ]
             } else {
-                let az = dw[1].atan2(dw[0]);
-                let tree = 0.02 + 0.035 * vnoise(seed_sky, az * 9.0, 0.0) as f32;
+                // Seamless in azimuth: noise over the unit horizontal direction.
+                let (hx, hy) = (dw[0] / horiz.max(1e-9), dw[1] / horiz.max(1e-9));
+                let tree = 0.02 + 0.035 * vnoise(seed_sky, hx * 7.0 + 11.0, hy * 7.0 + 11.0) as f32;
                 if (elev as f32) < tree {
-                    let n = vnoise(seed_sky ^ 1, az * 120.0, elev * 120.0) as f32;
+                    let n = vnoise(seed_sky ^ 1, hx * 60.0, hy * 60.0 + elev * 120.0) as f32;
                     [40.0 + 25.0 * n, 62.0 + 30.0 * n, 38.0 + 15.0 * n]
                 } else {
                     let e = (elev.min(1.0)) as f32;
-                    let cloud = vnoise(seed_sky ^ 2, az * 6.0, elev * 14.0) as f32;
-                    let cl = ((cloud - 0.55) * 3.0).clamp(0.0, 1.0);
+                    // Clouds on a plane 1 km up, fading toward the horizon.
+                    let k = 1000.0 / elev.max(0.02);
+                    let cloud = vnoise(
+                        seed_sky ^ 2,
+                        (pose.x + hx * k) / 900.0,
+                        (pose.y + hy * k) / 900.0,
+                    ) as f32;
+                    let fade = (elev as f32 * 6.0).min(1.0);
+                    let cl = ((cloud - 0.55) * 3.0).clamp(0.0, 1.0) * fade;
                     let sky = [200.0 - 90.0 * e, 215.0 - 65.0 * e, 235.0 - 25.0 * e];
                     [
                         sky[0] + (240.0 - sky[0]) * cl,

@@ -264,7 +264,7 @@ impl Sim {
         self.t += DT;
 
         // Vibration under the wheels: amplitude and frequency scale with speed and throttle.
-        let sf = (self.v / 5.0).powf(0.9).min(2.2);
+        let sf = (self.v / 5.0).powf(0.6).min(2.0);
         let amp = p.vib_amp * sf * (1.0 + 0.25 * thr);
         let freq = p.vib_freq * (0.55 + 0.45 * (self.v / 5.0).min(2.5));
         let mut front = [0.0; 2];
@@ -411,8 +411,8 @@ pub fn quaternion(roll: f64, pitch: f64, yaw: f64) -> [f64; 4] {
 mod tests {
     use super::*;
 
-    fn drive(t: Terrain, seconds: f64) -> (f64, f64, f64) {
-        let mut sim = Sim::new(7, TerrainMap::new(3), Some(t));
+    fn drive(t: Terrain, seconds: f64, seed: u64) -> (f64, f64, f64) {
+        let mut sim = Sim::new(seed, TerrainMap::new(3), Some(t));
         let n = (seconds * SIM_HZ) as usize;
         let (mut s1, mut s2, mut v, mut ratio, mut cnt) = (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0f64);
         for _ in 0..n {
@@ -436,7 +436,17 @@ mod tests {
 
     #[test]
     fn terrains_feel_distinct() {
-        let r: Vec<_> = Terrain::ALL.iter().map(|t| (*t, drive(*t, 60.0))).collect();
+        // Averaged over two policy seeds so that one lucky drive cannot decide.
+        let r: Vec<_> = Terrain::ALL
+            .iter()
+            .map(|t| {
+                let (a, b) = (drive(*t, 60.0, 7), drive(*t, 60.0, 8));
+                (
+                    *t,
+                    ((a.0 + b.0) / 2.0, (a.1 + b.1) / 2.0, (a.2 + b.2) / 2.0),
+                )
+            })
+            .collect();
         for (t, (std, v, ratio)) in &r {
             eprintln!(
                 "{:7} accel_z std {std:.3} speed {v:.2} rpm/free {ratio:.3}",

@@ -66,7 +66,7 @@ impl Terrain {
             },
             Terrain::Gravel => Props {
                 rolling: 0.045,
-                vib_amp: 1.60,
+                vib_amp: 2.20,
                 vib_freq: 16.0,
                 vib_zeta: 0.12,
                 rough_mm: 6.0,
@@ -76,7 +76,7 @@ impl Terrain {
             },
             Terrain::Rocks => Props {
                 rolling: 0.075,
-                vib_amp: 4.00,
+                vib_amp: 5.50,
                 vib_freq: 9.0,
                 vib_zeta: 0.85,
                 rough_mm: 22.0,
@@ -306,14 +306,17 @@ impl TerrainMap {
                 [138.0 * k, 134.0 * k, 126.0 * k]
             }
             Terrain::Rocks => {
-                let r = vnoise(s ^ 7, x * 1.6, y * 1.6) as f32;
-                let r2 = vnoise(s ^ 8, x * 5.0, y * 5.0) as f32 - 0.5;
-                if r > 0.52 {
-                    let shade = 0.75 + 0.6 * (r - 0.52) + 0.3 * r2 * fine;
-                    [150.0 * shade, 143.0 * shade, 135.0 * shade]
+                // Stones of two sizes on dark soil, lit from one side for relief.
+                let big = vnoise(s ^ 7, x * 1.6, y * 1.6);
+                let small = vnoise(s ^ 8, x * 4.5, y * 4.5);
+                let r = big.max(small * 0.95) as f32;
+                if r > 0.56 {
+                    let gx = (vnoise(s ^ 7, (x + 0.08) * 1.6, y * 1.6) - big) as f32;
+                    let shade = (0.95 + 4.0 * gx + 0.4 * (r - 0.56)).clamp(0.55, 1.25);
+                    [146.0 * shade, 138.0 * shade, 128.0 * shade]
                 } else {
-                    let shade = 0.55 + 0.5 * r;
-                    [78.0 * shade, 66.0 * shade, 55.0 * shade]
+                    let shade = 0.5 + 0.6 * r;
+                    [80.0 * shade, 66.0 * shade, 52.0 * shade]
                 }
             }
             Terrain::Mud => {

@@ -511,3 +511,13 @@ fn bad_configs_are_refused_with_a_sentence() {
     };
     assert!(write_logs(dir.path(), &cfg, &|_| {}).is_err());
 }
+
+#[test]
+fn cli_spellings_parse() {
+    assert_eq!("CDR".parse::<Encoding>().unwrap(), Encoding::Cdr);
+    assert_eq!("bag".parse::<Format>().unwrap(), Format::Bag);
+    assert_eq!("raw".parse::<ImageMode>().unwrap(), ImageMode::Raw);
+    assert_eq!("none".parse::<Compression>().unwrap(), Compression::None);
+    let e = "brotli".parse::<Compression>().unwrap_err().to_string();
+    assert!(e.contains("unknown compression \"brotli\""), "{e}");
+}

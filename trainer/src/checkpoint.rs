@@ -124,7 +124,11 @@ pub(crate) fn save_checkpoint(
 }
 
 /// Copies the saved weights into `vs` (every variable must be present).
-pub(crate) fn load_weights(vs: &mut VarStore, ckpt: &Path, model_id: &str) -> Result<(), TrainError> {
+pub(crate) fn load_weights(
+    vs: &mut VarStore,
+    ckpt: &Path,
+    model_id: &str,
+) -> Result<(), TrainError> {
     let path = ckpt.join("weights.safetensors");
     vs.load(&path).map_err(|e| TrainError::BadCheckpoint {
         model_id: model_id.to_string(),
@@ -196,7 +200,8 @@ pub fn export_encoders(dir: &Path, vs: &VarStore) -> Result<PathBuf, TrainError>
             p => p,
         };
         let path = out.join(format!("{file}.safetensors"));
-        Tensor::write_safetensors(bucket, &path).map_err(TrainError::torch("exporting an encoder"))?;
+        Tensor::write_safetensors(bucket, &path)
+            .map_err(TrainError::torch("exporting an encoder"))?;
     }
     Tensor::write_safetensors(&heads, out.join("heads.safetensors"))
         .map_err(TrainError::torch("exporting the heads"))?;

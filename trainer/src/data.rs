@@ -292,12 +292,16 @@ impl Loader {
         let handle = std::thread::Builder::new()
             .name("mcrl-loader".into())
             .spawn(move || {
-                let result = pool.install(|| run_loader(files, &cfg, &mut |b| tx.send(Ok(b)).is_ok()));
+                let result =
+                    pool.install(|| run_loader(files, &cfg, &mut |b| tx.send(Ok(b)).is_ok()));
                 if let Err(e) = result {
                     let _ = tx.send(Err(e));
                 }
             })
-            .map_err(TrainError::io("spawn the loader thread for", PathBuf::new()))?;
+            .map_err(TrainError::io(
+                "spawn the loader thread for",
+                PathBuf::new(),
+            ))?;
         Ok(Self {
             rx,
             handle: Some(handle),

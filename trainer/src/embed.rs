@@ -45,7 +45,9 @@ pub struct EmbedReport {
 
 /// `<store>/embeddings/model=<id>`.
 pub fn embeddings_dir(store: &Path, model_id: &str) -> PathBuf {
-    store.join(EMBEDDINGS).join(format!("{PART_MODEL}={model_id}"))
+    store
+        .join(EMBEDDINGS)
+        .join(format!("{PART_MODEL}={model_id}"))
 }
 
 fn to_rows(t: &Tensor) -> Result<Vec<f32>, TrainError> {
@@ -126,7 +128,10 @@ pub(crate) fn swap_into_place(staged: &Path, target: &Path) -> Result<(), TrainE
     }
     let aside = target.with_file_name(format!(
         ".{}.old-{}",
-        target.file_name().and_then(|n| n.to_str()).unwrap_or("table"),
+        target
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or("table"),
         unique()
     ));
     let had_old = target.exists();
@@ -161,7 +166,9 @@ pub fn embed(store: &Path, model_id: &str, device: &str) -> Result<EmbedReport, 
             splits,
         });
     }
-    let staging = store.join("_staging").join(format!("embeddings-{model_id}-{}", unique()));
+    let staging = store
+        .join("_staging")
+        .join(format!("embeddings-{model_id}-{}", unique()));
     std::fs::create_dir_all(&staging).map_err(TrainError::io("create", &staging))?;
     let result = (|| {
         let cfg = &loaded.config;
@@ -331,8 +338,11 @@ pub fn read_embeddings(store: &Path, model_id: &str) -> Result<StoredEmbeddings,
                 out.index.insert(ids.value(i).to_string(), out.ids.len());
                 out.ids.push(ids.value(i).to_string());
             }
-            out.locomotion
-                .extend(f32_list_values(&col(COL_LOCOMOTION)?, COL_LOCOMOTION, path)?);
+            out.locomotion.extend(f32_list_values(
+                &col(COL_LOCOMOTION)?,
+                COL_LOCOMOTION,
+                path,
+            )?);
             out.scene
                 .extend(f32_list_values(&col(COL_SCENE)?, COL_SCENE, path)?);
             let vision = col(COL_VISION)?;

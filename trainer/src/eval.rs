@@ -8,8 +8,8 @@
 use std::fmt;
 use std::path::Path;
 
-use serde::{Deserialize, Serialize};
 use arrow::array::Array;
+use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
 use mcrl_schemas::channels::EMBED_DIM;
@@ -129,7 +129,12 @@ fn split_ids(store: &Path, split: &str) -> Result<Vec<String>, TrainError> {
 }
 
 /// Scores of one model on the given triplet ids.
-fn score_model(store: &Path, model_id: &str, split: &str, ids: &[String]) -> Result<DirectionScores, TrainError> {
+fn score_model(
+    store: &Path,
+    model_id: &str,
+    split: &str,
+    ids: &[String],
+) -> Result<DirectionScores, TrainError> {
     let emb = read_embeddings(store, model_id)?;
     let mut loc = Vec::with_capacity(ids.len() * EMBED_DIM);
     let mut scene = Vec::with_capacity(ids.len() * EMBED_DIM);
@@ -189,7 +194,10 @@ pub fn eval_retrieval(
         n,
         ks: RANKS.to_vec(),
         scores,
-        random: RANKS.iter().map(|&k| (k.min(n)) as f64 / n as f64).collect(),
+        random: RANKS
+            .iter()
+            .map(|&k| (k.min(n)) as f64 / n as f64)
+            .collect(),
         baseline,
     };
     let dir = model_dir(store, model_id);
@@ -223,13 +231,23 @@ impl fmt::Display for RetrievalReport {
         writeln!(f, "{rule}")?;
         line(f, "o&a -> s", "rand.", &self.random)?;
         if let Some(b) = &self.baseline {
-            line(f, "o&a -> s", &format!("mask a ({})", b.model_id), &b.scores.scene_to_locomotion)?;
+            line(
+                f,
+                "o&a -> s",
+                &format!("mask a ({})", b.model_id),
+                &b.scores.scene_to_locomotion,
+            )?;
         }
         line(f, "o&a -> s", "ours", &self.scores.scene_to_locomotion)?;
         writeln!(f, "{rule}")?;
         line(f, "s -> o&a", "rand.", &self.random)?;
         if let Some(b) = &self.baseline {
-            line(f, "s -> o&a", &format!("mask a ({})", b.model_id), &b.scores.locomotion_to_scene)?;
+            line(
+                f,
+                "s -> o&a",
+                &format!("mask a ({})", b.model_id),
+                &b.scores.locomotion_to_scene,
+            )?;
         }
         line(f, "s -> o&a", "ours", &self.scores.locomotion_to_scene)
     }

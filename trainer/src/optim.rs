@@ -104,7 +104,8 @@ impl Adam {
             named.push((format!("m.{name}"), m.to_device(Device::Cpu)));
             named.push((format!("v.{name}"), v.to_device(Device::Cpu)));
         }
-        Tensor::write_safetensors(&named, path).map_err(TrainError::torch("saving the optimiser state"))
+        Tensor::write_safetensors(&named, path)
+            .map_err(TrainError::torch("saving the optimiser state"))
     }
 
     pub fn load(&mut self, path: &Path, step: i64) -> Result<(), TrainError> {

@@ -70,7 +70,9 @@ impl QueryEncoder {
             )));
         }
         if values.iter().any(|v| !v.is_finite()) {
-            return Err(TrainError::Input(format!("the {what} window holds a NaN or infinite value")));
+            return Err(TrainError::Input(format!(
+                "the {what} window holds a NaN or infinite value"
+            )));
         }
         Ok(Tensor::from_slice(values)
             .view([1, WINDOW_FRAMES as i64, channels as i64])
@@ -93,9 +95,14 @@ impl QueryEncoder {
     /// ignored by a mask-action model).
     pub fn encode_scene(&self, jpeg: &[u8], action: &[f32]) -> Result<Vec<f32>, TrainError> {
         let a = self.window(action, N_ACTION, "action")?;
-        let (h, w) = (self.config.vision.image_height, self.config.vision.image_width);
+        let (h, w) = (
+            self.config.vision.image_height,
+            self.config.vision.image_width,
+        );
         let pixels = decode_image(jpeg, h as u32, w as u32).map_err(TrainError::Input)?;
-        let img = Tensor::from_slice(&pixels).view([1, h, w, 3]).to_device(self.device);
+        let img = Tensor::from_slice(&pixels)
+            .view([1, h, w, 3])
+            .to_device(self.device);
         let (scene, _) = self.with_model(|m| m.model.encode_scene(&img, &a, false));
         Self::to_vec(&scene)
     }

@@ -95,7 +95,12 @@ impl TrainConfig {
     }
 
     pub fn model_config(&self) -> ModelConfig {
-        let mut m = ModelConfig::new(self.vision, self.sensor_encoder, self.fusion, self.mask_action);
+        let mut m = ModelConfig::new(
+            self.vision,
+            self.sensor_encoder,
+            self.fusion,
+            self.mask_action,
+        );
         m.imagenet_norm = self.imagenet_norm;
         m
     }
@@ -293,11 +298,18 @@ pub fn train(cfg: &TrainConfig) -> Result<TrainReport, TrainError> {
         },
     )?;
 
-    let parameters: i64 = vs.trainable_variables().iter().map(|t| t.numel() as i64).sum();
+    let parameters: i64 = vs
+        .trainable_variables()
+        .iter()
+        .map(|t| t.numel() as i64)
+        .sum();
     let start_epoch = state.epochs_done;
     let rows = total_rows(&files);
     let steps_per_epoch = rows / cfg.batch_size as u64;
-    let (h, w) = (mcfg.vision.image_height as u32, mcfg.vision.image_width as u32);
+    let (h, w) = (
+        mcfg.vision.image_height as u32,
+        mcfg.vision.image_width as u32,
+    );
     let mut run_samples = 0u64;
     let mut run_seconds = 0f64;
     let last_good = |s: &TrainerState| s.epochs_done.checked_sub(1);

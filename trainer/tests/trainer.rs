@@ -65,12 +65,17 @@ fn write_log(root: &Path, split: &str, log: &str, n: usize, seed: u64, nan_state
         .collect();
     let vib_w: Vec<f32> = (0..N_STATE).map(|_| mix.gen_range(0.5..1.0)).collect();
     let t = WINDOW_FRAMES;
-    let (mut ids, mut logs, mut widx, mut start, mut images) = (vec![], vec![], vec![], vec![], vec![]);
+    let (mut ids, mut logs, mut widx, mut start, mut images) =
+        (vec![], vec![], vec![], vec![], vec![]);
     let (mut states, mut actions) = (Vec::new(), Vec::new());
     for i in 0..n {
         // Two terrains: smooth (greenish, weak vibration) and rough (brown, strong vibration).
         let rough = rng.gen_bool(0.5);
-        let base = if rough { [0.55, 0.38, 0.22] } else { [0.30, 0.62, 0.25] };
+        let base = if rough {
+            [0.55, 0.38, 0.22]
+        } else {
+            [0.30, 0.62, 0.25]
+        };
         let rgb = base.map(|c: f32| c + rng.gen_range(-0.04..0.04));
         let amp = if rough { 0.6 } else { 0.1 };
         images.push(jpeg(rgb, &mut rng));
@@ -109,7 +114,9 @@ fn write_log(root: &Path, split: &str, log: &str, n: usize, seed: u64, nan_state
         Arc::new(Int32Array::from(widx)),
         Arc::new(Int64Array::from(start)),
         Arc::new(Int64Array::from(t0.clone())),
-        Arc::new(Int64Array::from(t0.iter().map(|t| t + 6_000_000_000).collect::<Vec<_>>())),
+        Arc::new(Int64Array::from(
+            t0.iter().map(|t| t + 6_000_000_000).collect::<Vec<_>>(),
+        )),
         Arc::new(Int64Array::from(t0)),
         Arc::new(BinaryArray::from_iter_values(images.iter())),
         Arc::new(Int32Array::from(vec![448; n])),
@@ -134,10 +141,24 @@ fn write_log(root: &Path, split: &str, log: &str, n: usize, seed: u64, nan_state
 
 fn make_store(root: &Path, train_logs: usize, test_logs: usize, per_log: usize) {
     for l in 0..train_logs {
-        write_log(root, "train", &format!("20210910_{l:02}"), per_log, 100 + l as u64, false);
+        write_log(
+            root,
+            "train",
+            &format!("20210910_{l:02}"),
+            per_log,
+            100 + l as u64,
+            false,
+        );
     }
     for l in 0..test_logs {
-        write_log(root, "test", &format!("20211010_{l:02}"), per_log, 900 + l as u64, false);
+        write_log(
+            root,
+            "test",
+            &format!("20211010_{l:02}"),
+            per_log,
+            900 + l as u64,
+            false,
+        );
     }
 }
 
@@ -178,7 +199,10 @@ fn training_beats_random_mask_a_and_an_untrained_model() {
     let first = rep.metrics[0].loss_mean;
     let last = rep.metrics.last().map(|m| m.loss_mean).unwrap_or(f64::NAN);
     assert!(last < first * 0.7, "loss {first} -> {last}");
-    let emb = rep.embed.as_ref().expect("embeddings written after training");
+    let emb = rep
+        .embed
+        .as_ref()
+        .expect("embeddings written after training");
     assert_eq!(emb.rows, 320);
 
     let mut masked = nano(root, "mask-a");
@@ -210,7 +234,8 @@ fn training_beats_random_mask_a_and_an_untrained_model() {
 
     let control = eval_retrieval(root, "untrained", None, "test").expect("eval untrained");
     assert!(
-        control.scores.locomotion_to_scene[k10] < 0.5 && control.scores.scene_to_locomotion[k10] < 0.5,
+        control.scores.locomotion_to_scene[k10] < 0.5
+            && control.scores.scene_to_locomotion[k10] < 0.5,
         "an untrained model passes the bound: {control:?}"
     );
     assert!(root.join("models/ours/retrieval-test.json").is_file());
@@ -218,7 +243,11 @@ fn training_beats_random_mask_a_and_an_untrained_model() {
     // The stored embeddings are unit vectors for every triplet, and the query path reproduces them.
     let stored = read_embeddings(root, "ours").expect("read embeddings");
     assert_eq!(stored.ids.len(), 320);
-    let norm: f32 = stored.scene[..128].iter().map(|x| x * x).sum::<f32>().sqrt();
+    let norm: f32 = stored.scene[..128]
+        .iter()
+        .map(|x| x * x)
+        .sum::<f32>()
+        .sqrt();
     assert!((norm - 1.0).abs() < 1e-4);
     assert!(stored.vision.is_some());
     let q = QueryEncoder::load(root, "ours", "cpu").expect("load the query encoder");
@@ -238,20 +267,30 @@ fn training_beats_random_mask_a_and_an_untrained_model() {
     let i = stored.index[&t.id];
     let loc = q.encode_state(&t.state).expect("encode state");
     let scene = q.encode_scene(&t.jpeg, &t.action).expect("encode scene");
-    let max_diff = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+    let max_diff = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max)
+    };
     assert!(max_diff(&loc, &stored.locomotion[i * 128..(i + 1) * 128]) < 1e-4);
     assert!(max_diff(&scene, &stored.scene[i * 128..(i + 1) * 128]) < 1e-4);
     assert!(q.encode_state(&t.state[..100]).is_err());
 
     // Exports for PyTorch users.
     for f in ["vision_encoder", "state_encoder", "action_encoder", "heads"] {
-        assert!(root.join(format!("models/ours/export/{f}.safetensors")).is_file(), "{f}");
+        assert!(
+            root.join(format!("models/ours/export/{f}.safetensors"))
+                .is_file(),
+            "{f}"
+        );
     }
 }
 
 fn weights(root: &Path, id: &str) -> Vec<(String, tch::Tensor)> {
-    let mut v = tch::Tensor::read_safetensors(root.join(format!("models/{id}/ckpt/weights.safetensors")))
-        .expect("read weights");
+    let mut v =
+        tch::Tensor::read_safetensors(root.join(format!("models/{id}/ckpt/weights.safetensors")))
+            .expect("read weights");
     v.sort_by(|a, b| a.0.cmp(&b.0));
     v
 }
@@ -294,7 +333,9 @@ fn resume_continues_exactly_and_the_nan_guard_keeps_the_last_checkpoint() {
     let mut c = a.clone();
     c.epochs = 3;
     match train(&c) {
-        Err(TrainError::NonFinite { last_good, epoch, .. }) => {
+        Err(TrainError::NonFinite {
+            last_good, epoch, ..
+        }) => {
             assert_eq!(epoch, 2);
             assert_eq!(last_good, Some(1));
         }
@@ -328,8 +369,14 @@ fn embeddings_replace_atomically_and_eval_matches_a_hand_computation() {
         .expect("list")
         .filter_map(|e| e.ok().map(|e| e.file_name().to_string_lossy().into_owned()))
         .collect();
-    assert_eq!(names, vec!["model=m".to_string()], "no leftovers beside the table");
-    let staging: Vec<_> = std::fs::read_dir(root.join("_staging")).expect("staging").collect();
+    assert_eq!(
+        names,
+        vec!["model=m".to_string()],
+        "no leftovers beside the table"
+    );
+    let staging: Vec<_> = std::fs::read_dir(root.join("_staging"))
+        .expect("staging")
+        .collect();
     assert!(staging.is_empty());
 
     // Hand case: overwrite model=hand with 3 test triplets in 2-d (padded to 128).
@@ -369,11 +416,18 @@ fn embeddings_replace_atomically_and_eval_matches_a_hand_computation() {
         Arc::new(StringArray::from(ids.clone())),
         Arc::new(f32_list(loc, 128)),
         Arc::new(f32_list(scene, 128)),
-        Arc::new(arrow::array::new_null_array(&embeddings_schema().field(3).data_type().clone(), n)),
+        Arc::new(arrow::array::new_null_array(
+            &embeddings_schema().field(3).data_type().clone(),
+            n,
+        )),
     ];
     let batch = RecordBatch::try_new(embeddings_schema(), cols).expect("batch");
-    let mut w = ArrowWriter::try_new(File::create(out.join("part-00000.parquet")).expect("file"), embeddings_schema(), None)
-        .expect("writer");
+    let mut w = ArrowWriter::try_new(
+        File::create(out.join("part-00000.parquet")).expect("file"),
+        embeddings_schema(),
+        None,
+    )
+    .expect("writer");
     w.write(&batch).expect("write");
     w.close().expect("close");
     let r = eval_retrieval(root, "hand", None, "test").expect("eval hand");

@@ -5,6 +5,7 @@
 //! [`FieldExtractor`] that reads only the requested numeric fields and skips everything else.
 //! Both the ROS 1 wire format and CDR (ROS 2, both byte orders) are supported.
 
+mod cache;
 mod extract;
 mod msgdef;
 mod value;
@@ -13,6 +14,7 @@ mod wire;
 #[cfg(test)]
 pub(crate) mod tests;
 
+pub use cache::LayoutCache;
 pub use extract::{image_view, FieldExtractor, ImageView};
 pub use msgdef::{
     ArrayKind, DefinitionFlavor, FieldDef, FieldKind, MessageLayout, MessageType, Primitive,
@@ -23,7 +25,7 @@ pub use value::{decode, Value};
 ///
 /// Decoding errors name the message type, the field and the byte offset inside the message; the
 /// caller adds the file and topic, which this module does not know.
-#[derive(Debug, thiserror::Error)]
+#[derive(Debug, Clone, thiserror::Error)]
 pub enum DecodeError {
     /// The definition text does not follow the ROS .msg grammar.
     #[error("the message definition of {type_name} does not parse at line {line}: {reason}")]

@@ -161,7 +161,7 @@ float64 y
 float64 z
 ";
 
-fn ros1_imu_text() -> String {
+pub(crate) fn ros1_imu_text() -> String {
     format!(
         "# This is a message to hold data from an IMU (Inertial Measurement Unit)
 #
@@ -283,6 +283,15 @@ fn encode_imu(enc: &mut Encoder, frame_id: &str) -> Vec<u8> {
         enc.f64(300.0 + f64::from(i));
     }
     enc.finish()
+}
+
+/// A ROS 1 IMU message for benchmarks.
+pub(crate) fn encode_ros1_imu(index: u64) -> Vec<u8> {
+    let mut enc = Encoder::ros1();
+    encode_imu(&mut enc, "imu_link");
+    let mut bytes = enc.finish();
+    bytes[..4].copy_from_slice(&(index as u32).to_le_bytes());
+    bytes
 }
 
 const IMU_PATHS: [&str; 8] = [
@@ -971,4 +980,17 @@ fn truncated_and_corrupted_messages_give_errors_not_panics() {
         decode(&layout, &enc.finish(), MessageEncoding::Ros1),
         Err(DecodeError::ImpossibleLength { .. })
     ));
+}
+
+#[test]
+fn layout_cache_compiles_each_schema_once() {
+    let mut cache = LayoutCache::new();
+    let imu = Arc::new(schema("sensor_msgs/Imu", "ros1msg", &ros1_imu_text()));
+    let first = cache.get(&imu).unwrap();
+    assert!(Arc::ptr_eq(&first, &cache.get(&imu).unwrap()));
+    let same_text = Arc::new(schema("sensor_msgs/Imu", "ros1msg", &ros1_imu_text()));
+    assert!(Arc::ptr_eq(&first, &cache.get(&same_text).unwrap()));
+    let broken = Arc::new(schema("pkg/Bad", "ros1msg", "Mystery m\n"));
+    assert!(cache.get(&broken).is_err());
+    assert!(cache.get(&broken).is_err(), "errors are cached too");
 }

@@ -84,6 +84,7 @@ enum Queued {
     },
     Chunk {
         offset: u64,
+        partial: bool,
         pending: PendingChunk,
     },
     Truncated {
@@ -96,6 +97,8 @@ enum Queued {
 struct CurrentChunk {
     offset: u64,
     records: FieldReader,
+    /// Cut off by the end of the file: a short last record is expected, not corruption.
+    partial: bool,
 }
 
 /// A streaming reader of one ROS 1 bag v2.0 file.
@@ -125,64 +128,106 @@ enum ReadRecord {
         data: Bytes,
     },
     End,
-    Truncated(String),
+    /// The input ends inside the record; a complete header and the data present up to the cut
+    /// are kept so that a cut-off chunk can still give its first messages.
+    Truncated {
+        description: String,
+        header: Option<Bytes>,
+        partial_data: Option<Bytes>,
+    },
     /// A length field too large to be real (corrupt data).
     TooLarge(String),
 }
 
-/// Reads one record from `reader`, refusing lengths beyond `available` bytes.
+/// One length-prefixed part (header or data) of a record.
+enum Part {
+    Complete(Bytes),
+    /// Nothing at all was left to read.
+    Nothing,
+    Short {
+        description: String,
+        partial: Option<Bytes>,
+    },
+    TooLarge(String),
+}
+
+fn read_part(
+    reader: &mut impl Read,
+    what: &str,
+    remaining: u64,
+    consumed: &mut u64,
+) -> std::io::Result<Part> {
+    let mut length_bytes = [0u8; 4];
+    let got = read_up_to(reader, &mut length_bytes)?;
+    *consumed += got as u64;
+    if got == 0 {
+        return Ok(Part::Nothing);
+    }
+    if got < 4 {
+        return Ok(Part::Short {
+            description: format!("is cut off inside the length of a record {what}"),
+            partial: None,
+        });
+    }
+    let length = u64::from(u32::from_le_bytes(length_bytes));
+    let left = remaining.saturating_sub(4);
+    let wanted = length.min(left);
+    if wanted > MAX_RECORD_LEN {
+        return Ok(Part::TooLarge(format!(
+            "a record {what} claims {length} bytes, more than the {MAX_RECORD_LEN} bytes this reader accepts"
+        )));
+    }
+    let mut buffer = vec![0u8; wanted as usize];
+    let got = read_up_to(reader, &mut buffer)?;
+    *consumed += got as u64;
+    buffer.truncate(got);
+    if (got as u64) < length {
+        return Ok(Part::Short {
+            description: format!(
+                "is cut off inside a record {what} that needs {length} bytes but only {got} remain"
+            ),
+            partial: Some(Bytes::from(buffer)),
+        });
+    }
+    Ok(Part::Complete(Bytes::from(buffer)))
+}
+
+/// Reads one record from `reader`, never reading more than `available` bytes.
 fn read_record(
     reader: &mut impl Read,
     available: u64,
     consumed: &mut u64,
 ) -> std::io::Result<ReadRecord> {
-    let mut read_part = |reader: &mut dyn Read,
-                         what: &str,
-                         remaining: u64|
-     -> std::io::Result<Result<Bytes, ReadRecord>> {
-        let mut length_bytes = [0u8; 4];
-        let got = read_up_to(reader, &mut length_bytes)?;
-        *consumed += got as u64;
-        if got == 0 && what == "header" {
-            return Ok(Err(ReadRecord::End));
+    let header = match read_part(reader, "header", available, consumed)? {
+        Part::Complete(header) => header,
+        Part::Nothing => return Ok(ReadRecord::End),
+        Part::Short { description, .. } => {
+            return Ok(ReadRecord::Truncated {
+                description,
+                header: None,
+                partial_data: None,
+            })
         }
-        if got < 4 {
-            return Ok(Err(ReadRecord::Truncated(format!(
-                "is cut off inside the length of a record {what}"
-            ))));
-        }
-        let length = u64::from(u32::from_le_bytes(length_bytes));
-        if length > remaining.saturating_sub(4) {
-            return Ok(Err(ReadRecord::Truncated(format!(
-                "is cut off inside a record {what} that needs {length} bytes but only {} remain",
-                remaining.saturating_sub(4)
-            ))));
-        }
-        if length > MAX_RECORD_LEN {
-            return Ok(Err(ReadRecord::TooLarge(format!(
-                "a record {what} claims {length} bytes, more than the {MAX_RECORD_LEN} bytes this reader accepts"
-            ))));
-        }
-        let mut buffer = vec![0u8; length as usize];
-        let got = read_up_to(reader, &mut buffer)?;
-        *consumed += got as u64;
-        if got < buffer.len() {
-            return Ok(Err(ReadRecord::Truncated(format!(
-                "is cut off inside a record {what}"
-            ))));
-        }
-        Ok(Ok(Bytes::from(buffer)))
-    };
-    let header = match read_part(reader, "header", available)? {
-        Ok(header) => header,
-        Err(outcome) => return Ok(outcome),
+        Part::TooLarge(reason) => return Ok(ReadRecord::TooLarge(reason)),
     };
     let remaining = available.saturating_sub(4 + header.len() as u64);
-    let data = match read_part(reader, "data", remaining)? {
-        Ok(data) => data,
-        Err(outcome) => return Ok(outcome),
-    };
-    Ok(ReadRecord::Record { header, data })
+    match read_part(reader, "data", remaining, consumed)? {
+        Part::Complete(data) => Ok(ReadRecord::Record { header, data }),
+        Part::Nothing => Ok(ReadRecord::Truncated {
+            description: "is cut off after a record header".to_string(),
+            header: Some(header),
+            partial_data: Some(Bytes::new()),
+        }),
+        Part::Short {
+            description,
+            partial,
+        } => Ok(ReadRecord::Truncated {
+            description,
+            header: Some(header),
+            partial_data: partial,
+        }),
+        Part::TooLarge(reason) => Ok(ReadRecord::TooLarge(reason)),
+    }
 }
 
 impl BagSource {
@@ -272,11 +317,18 @@ impl BagSource {
             ReadRecord::TooLarge(reason) => {
                 return Some(Queued::Error(self.corrupt(offset, reason)))
             }
-            ReadRecord::Truncated(description) => {
+            ReadRecord::Truncated {
+                description,
+                header,
+                partial_data,
+            } => {
+                if let (Some(header), Some(partial_data)) = (header, partial_data) {
+                    self.salvage_partial_chunk(header, partial_data, offset);
+                }
                 return Some(Queued::Truncated {
                     offset,
                     description,
-                })
+                });
             }
             ReadRecord::Record { header, data } => (header, data),
         };
@@ -286,7 +338,7 @@ impl BagSource {
             ));
         };
         match header.u8("op") {
-            Some(OP_CHUNK) => Some(self.start_chunk(&header, data, offset)),
+            Some(OP_CHUNK) => Some(self.start_chunk(&header, data, offset, false)),
             Some(OP_BAG_HEADER) => {
                 let index_pos = header.u64("index_pos").unwrap_or(0);
                 self.index_pos = Some(index_pos);
@@ -307,7 +359,28 @@ impl BagSource {
         }
     }
 
-    fn start_chunk(&self, header: &HeaderFields, compressed: Bytes, offset: u64) -> Queued {
+    /// Queues what a chunk cut off by the end of the file holds before the cut.
+    fn salvage_partial_chunk(&mut self, header: Bytes, partial_data: Bytes, offset: u64) {
+        let Some(header) = HeaderFields::parse(header) else {
+            return;
+        };
+        if header.u8("op") != Some(OP_CHUNK) {
+            return;
+        }
+        let chunk = self.start_chunk(&header, partial_data, offset, true);
+        if matches!(chunk, Queued::Chunk { .. }) {
+            self.queued_chunks += 1;
+            self.queue.push_back(chunk);
+        }
+    }
+
+    fn start_chunk(
+        &self,
+        header: &HeaderFields,
+        compressed: Bytes,
+        offset: u64,
+        partial: bool,
+    ) -> Queued {
         let compression_name = header.string("compression").unwrap_or_default();
         let Some(size) = header.u32("size") else {
             return Queued::Error(
@@ -334,9 +407,11 @@ impl BagSource {
             compressed,
             uncompressed_size: u64::from(size),
             crc: None,
+            partial,
         };
         Queued::Chunk {
             offset,
+            partial,
             pending: PendingChunk::spawn(job),
         }
     }
@@ -421,6 +496,7 @@ impl BagSource {
                 return None;
             }
             let chunk_offset = chunk.offset;
+            let chunk_is_partial = chunk.partial;
             let inner_offset = chunk.records.position();
             let record = (|| {
                 let header_len = chunk.records.u32()? as usize;
@@ -431,6 +507,9 @@ impl BagSource {
             })();
             let Some((header, data)) = record else {
                 self.current_chunk = None;
+                if chunk_is_partial {
+                    return None;
+                }
                 return Some(Err(self.corrupt(
                     chunk_offset,
                     format!("the record at byte {inner_offset} of the decompressed chunk is malformed or runs past its end"),
@@ -495,13 +574,18 @@ impl MessageSource for BagSource {
                     Some(ok) => return Some(ok),
                     None => continue,
                 },
-                Some(Queued::Chunk { offset, pending }) => {
+                Some(Queued::Chunk {
+                    offset,
+                    partial,
+                    pending,
+                }) => {
                     self.queued_chunks = self.queued_chunks.saturating_sub(1);
                     match pending.wait() {
                         Ok(records) => {
                             self.current_chunk = Some(CurrentChunk {
                                 offset,
                                 records: FieldReader::new(records),
+                                partial,
                             })
                         }
                         Err(error) => return self.fail(error),
@@ -565,7 +649,7 @@ fn read_index_topics(path: &Path, index_pos: u64, file_len: u64) -> Option<Vec<T
         let available = (file_len - index_pos).saturating_sub(consumed);
         match read_record(&mut reader, available, &mut consumed).ok()? {
             ReadRecord::End => break,
-            ReadRecord::Truncated(_) | ReadRecord::TooLarge(_) => return None,
+            ReadRecord::Truncated { .. } | ReadRecord::TooLarge(_) => return None,
             ReadRecord::Record { header, data } => {
                 let header = HeaderFields::parse(header)?;
                 match header.u8("op")? {

@@ -43,6 +43,8 @@ pub(crate) struct ChunkJob {
     pub uncompressed_size: u64,
     /// CRC32 of the decompressed bytes; None (MCAP CRC 0, or bags) means "not computed".
     pub crc: Option<u32>,
+    /// The file was cut inside this chunk: decompress what is there and skip the checks.
+    pub partial: bool,
 }
 
 /// Largest record (chunk, message, ...) read into memory. Real chunks are a few MB; a larger
@@ -60,6 +62,10 @@ pub(crate) fn decompress(job: &ChunkJob) -> Result<Bytes, SourceError> {
         compression: job.compression.name().to_string(),
         reason,
     };
+    if job.uncompressed_size == 0 && job.compressed.is_empty() {
+        // An empty chunk (a recorder killed before it rewrote the chunk header) holds nothing.
+        return Ok(Bytes::new());
+    }
     let data = match job.compression {
         Compression::None => job.compressed.clone(),
         compressed_kind => {
@@ -76,14 +82,22 @@ pub(crate) fn decompress(job: &ChunkJob) -> Result<Bytes, SourceError> {
             // Read one byte more than promised so an over-long stream is noticed.
             let mut output =
                 Vec::with_capacity(job.uncompressed_size.min(MAX_UPFRONT_RESERVATION) as usize);
-            decoder
+            let outcome = decoder
                 .by_ref()
                 .take(job.uncompressed_size.saturating_add(1))
-                .read_to_end(&mut output)
-                .map_err(|e| decompress_error(e.to_string()))?;
+                .read_to_end(&mut output);
+            match outcome {
+                Ok(_) => {}
+                // A cut-off stream ends in an error; what decoded before it is still good.
+                Err(_) if job.partial => {}
+                Err(e) => return Err(decompress_error(e.to_string())),
+            }
             Bytes::from(output)
         }
     };
+    if job.partial {
+        return Ok(data);
+    }
     let actual = data.len() as u64;
     if actual > job.uncompressed_size {
         return Err(decompress_error(format!(

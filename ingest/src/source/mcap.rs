@@ -52,6 +52,7 @@ enum Queued {
     },
     Chunk {
         offset: u64,
+        partial: bool,
         pending: PendingChunk,
     },
     /// The input ended early; the description is completed when it is reached.
@@ -65,6 +66,8 @@ enum Queued {
 struct CurrentChunk {
     offset: u64,
     records: FieldReader,
+    /// Cut off by the end of the file: a short last record is expected, not corruption.
+    partial: bool,
 }
 
 /// A streaming reader of one MCAP file.
@@ -190,6 +193,9 @@ impl McapSource {
         let length = u64::from_le_bytes(length_bytes);
         let available = self.file_len.saturating_sub(self.position);
         if length > available {
+            if opcode == OP_CHUNK && available <= MAX_RECORD_LEN {
+                self.salvage_partial_chunk(available, record_offset);
+            }
             return Some(Queued::Truncated {
                 offset: record_offset,
                 description: format!(
@@ -222,7 +228,7 @@ impl McapSource {
                     Err(item) => return Some(item),
                 };
                 if opcode == OP_CHUNK {
-                    Some(self.start_chunk(body, record_offset))
+                    Some(self.start_chunk(body, record_offset, false))
                 } else {
                     Some(Queued::Record {
                         opcode,
@@ -264,7 +270,20 @@ impl McapSource {
         Ok(Bytes::from(body))
     }
 
-    fn start_chunk(&self, body: Bytes, offset: u64) -> Queued {
+    /// Queues the complete records at the start of a chunk that the file cuts off: recorders
+    /// killed mid-write lose only what was really not written.
+    fn salvage_partial_chunk(&mut self, available: u64, offset: u64) {
+        let Ok(body) = self.read_body(available) else {
+            return;
+        };
+        let chunk = self.start_chunk(body, offset, true);
+        if matches!(chunk, Queued::Chunk { .. }) {
+            self.queued_chunks += 1;
+            self.queue.push_back(chunk);
+        }
+    }
+
+    fn start_chunk(&self, body: Bytes, offset: u64, partial: bool) -> Queued {
         let mut fields = FieldReader::new(body);
         let header = (|| {
             let _message_start_time = fields.u64()?;
@@ -285,6 +304,11 @@ impl McapSource {
                 offset,
                 "the chunk header is shorter than the format requires",
             ));
+        };
+        let records_len = if partial {
+            records_len.min(fields.remaining() as u64)
+        } else {
+            records_len
         };
         let compressed = match usize::try_from(records_len).ok().and_then(|len| fields.bytes(len)) {
             Some(records) => records,
@@ -319,9 +343,11 @@ impl McapSource {
             uncompressed_size,
             // A CRC of 0 means the writer did not compute one.
             crc: (crc != 0).then_some(crc),
+            partial,
         };
         Queued::Chunk {
             offset,
+            partial,
             pending: PendingChunk::spawn(job),
         }
     }
@@ -464,6 +490,7 @@ impl McapSource {
                 return None;
             }
             let chunk_offset = chunk.offset;
+            let chunk_is_partial = chunk.partial;
             let inner_offset = chunk.records.position();
             let prefix = (|| Some((chunk.records.u8()?, chunk.records.u64()?)))();
             let record = prefix.and_then(|(opcode, length)| {
@@ -474,6 +501,9 @@ impl McapSource {
             });
             let Some((opcode, body)) = record else {
                 self.current_chunk = None;
+                if chunk_is_partial {
+                    return None;
+                }
                 return Some(Err(self.corrupt(
                     chunk_offset,
                     format!(
@@ -523,13 +553,18 @@ impl MessageSource for McapSource {
                     Some(ok) => return Some(ok),
                     None => continue,
                 },
-                Some(Queued::Chunk { offset, pending }) => {
+                Some(Queued::Chunk {
+                    offset,
+                    partial,
+                    pending,
+                }) => {
                     self.queued_chunks = self.queued_chunks.saturating_sub(1);
                     match pending.wait() {
                         Ok(records) => {
                             self.current_chunk = Some(CurrentChunk {
                                 offset,
                                 records: FieldReader::new(records),
+                                partial,
                             })
                         }
                         Err(error) => return self.fail(error),

@@ -930,3 +930,135 @@ fn reading_inside_a_busy_rayon_pool_does_not_deadlock() {
     assert_eq!(mcap_outcome.messages, expected);
     assert_eq!(bag_outcome.messages, expected_bag);
 }
+
+/// Rough throughput check (run with `--ignored --nocapture`): reads a zstd MCAP of 200k ROS 1
+/// IMU messages and extracts six fields from each.
+#[test]
+#[ignore]
+fn throughput_of_reading_and_extracting_imu() {
+    let dir = temp_dir();
+    let path = dir.path().join("imu.mcap");
+    let imu_text = crate::ros::tests::ros1_imu_text();
+    let file = std::io::BufWriter::new(std::fs::File::create(&path).unwrap());
+    let mut writer = ::mcap::WriteOptions::new()
+        .compression(Some(::mcap::Compression::Zstd))
+        .create(file)
+        .unwrap();
+    let schema = writer
+        .add_schema("sensor_msgs/Imu", "ros1msg", imu_text.as_bytes())
+        .unwrap();
+    let channel = writer
+        .add_channel(schema, "/imu", "ros1", &BTreeMap::new())
+        .unwrap();
+    let count = 200_000u64;
+    for index in 0..count {
+        let data = crate::ros::tests::encode_ros1_imu(index);
+        let header = ::mcap::records::MessageHeader {
+            channel_id: channel,
+            sequence: 0,
+            log_time: index,
+            publish_time: 0,
+        };
+        writer.write_to_known_channel(&header, &data).unwrap();
+    }
+    writer.finish().unwrap();
+    drop(writer);
+    let started = std::time::Instant::now();
+    let mut source = open(&path).unwrap();
+    let mut extractor = None;
+    let mut out = Vec::new();
+    let mut sum = 0.0;
+    let mut bytes = 0usize;
+    while let Some(message) = source.next_message() {
+        let message = message.unwrap();
+        bytes += message.data.len();
+        let extractor = extractor.get_or_insert_with(|| {
+            MessageLayout::parse(&message.schema)
+                .unwrap()
+                .compile_paths(&[
+                    "header.stamp",
+                    "angular_velocity.x",
+                    "angular_velocity.y",
+                    "angular_velocity.z",
+                    "linear_acceleration.x",
+                    "linear_acceleration.z",
+                ])
+                .unwrap()
+        });
+        extractor
+            .extract(&message.data, message.encoding, &mut out)
+            .unwrap();
+        sum += out[5];
+    }
+    let seconds = started.elapsed().as_secs_f64();
+    println!(
+        "{count} messages ({:.1} MB) in {seconds:.3} s: {:.0} messages/s, {:.0} MB/s (checksum {sum})",
+        bytes as f64 / 1e6,
+        count as f64 / seconds,
+        bytes as f64 / 1e6 / seconds
+    );
+}
+
+#[test]
+fn a_chunk_cut_off_by_the_end_of_the_file_still_gives_its_complete_messages() {
+    let dir = temp_dir();
+    // MCAP: one big uncompressed chunk, cut in its middle.
+    let full = dir.path().join("one-chunk.mcap");
+    let mut writer = ::mcap::WriteOptions::new()
+        .compression(None)
+        .chunk_size(Some(1 << 20))
+        .create(std::io::BufWriter::new(
+            std::fs::File::create(&full).unwrap(),
+        ))
+        .unwrap();
+    let schema = writer
+        .add_schema("pkg/Imu", "ros1msg", IMU_DEF.as_bytes())
+        .unwrap();
+    let channel = writer
+        .add_channel(schema, "/imu", "ros1", &BTreeMap::new())
+        .unwrap();
+    for index in 0..400u64 {
+        let header = ::mcap::records::MessageHeader {
+            channel_id: channel,
+            sequence: 0,
+            log_time: index,
+            publish_time: 0,
+        };
+        writer
+            .write_to_known_channel(&header, &ros1_message(index))
+            .unwrap();
+    }
+    writer.finish().unwrap();
+    drop(writer);
+    let bytes = std::fs::read(&full).unwrap();
+    assert_eq!(chunk_offsets(&bytes).len(), 1);
+    let cut = dir.path().join("one-chunk-cut.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let outcome = read_all(&cut);
+    assert!(outcome.error.is_none(), "{:?}", outcome.error);
+    assert!(
+        outcome.messages.len() > 100,
+        "salvaged only {}",
+        outcome.messages.len()
+    );
+    assert!(
+        outcome.warnings.iter().any(|w| w.contains("cut off")),
+        "{:?}",
+        outcome.warnings
+    );
+
+    // Bag: one uncompressed chunk (the writer flushes at 1500 bytes, so use few messages).
+    let full = dir.path().join("one-chunk.bag");
+    let expected = write_test_bag(&full, "none", true, 12);
+    let bytes = std::fs::read(&full).unwrap();
+    let cut = dir.path().join("one-chunk-cut.bag");
+    std::fs::write(&cut, &bytes[..BAG_MAGIC.len() + BAG_HEADER_LEN + 700]).unwrap();
+    let outcome = read_all(&cut);
+    assert!(outcome.error.is_none(), "{:?}", outcome.error);
+    assert!(!outcome.messages.is_empty() && is_prefix(&outcome.messages, &expected));
+    assert!(
+        outcome.warnings.iter().any(|w| w.contains("byte offset")),
+        "{:?}",
+        outcome.warnings
+    );
+}

@@ -235,7 +235,13 @@ impl Mcrl {
         (l2(&self.scene_projector.forward_t(&fused, train)), v)
     }
 
-    pub fn forward(&self, images: &Tensor, state: &Tensor, action: &Tensor, train: bool) -> Embeddings {
+    pub fn forward(
+        &self,
+        images: &Tensor,
+        state: &Tensor,
+        action: &Tensor,
+        train: bool,
+    ) -> Embeddings {
         let locomotion = self.encode_state(state, train);
         let (scene, vision) = self.encode_scene(images, action, train);
         Embeddings {

@@ -25,7 +25,9 @@ impl std::str::FromStr for SensorEncoderKind {
         match s {
             "cnn1d" => Ok(Self::Cnn1d),
             "imu2clip" => Ok(Self::Imu2clip),
-            o => Err(format!("unknown sensor encoder `{o}` (expected cnn1d or imu2clip)")),
+            o => Err(format!(
+                "unknown sensor encoder `{o}` (expected cnn1d or imu2clip)"
+            )),
         }
     }
 }
@@ -84,8 +86,16 @@ pub fn sensor_1dcnn(p: &nn::Path, in_ch: i64) -> nn::SequentialT {
     nn::seq_t().add_fn(move |xs| {
         let x = left_pad(&normalise_window(xs)).apply(&gn0).transpose(1, 2);
         let x = x.apply(&c0).gelu("none").avg_pool1d(5, 5, 0, false, true);
-        let x = x.apply(&gn1).apply(&c1).gelu("none").avg_pool1d(4, 4, 0, false, true);
-        let x = x.apply(&gn2).apply(&c2).gelu("none").avg_pool1d(4, 4, 0, false, true);
+        let x = x
+            .apply(&gn1)
+            .apply(&c1)
+            .gelu("none")
+            .avg_pool1d(4, 4, 0, false, true);
+        let x = x
+            .apply(&gn2)
+            .apply(&c2)
+            .gelu("none")
+            .avg_pool1d(4, 4, 0, false, true);
         x.apply(&gn3).apply(&c3).gelu("none").flatten(1, -1)
     })
 }
@@ -94,7 +104,11 @@ pub fn sensor_1dcnn(p: &nn::Path, in_ch: i64) -> nn::SequentialT {
 /// → ReLU → MaxPool(2) (widths 64, 128, 128), GroupNorm, a GRU over the 30 remaining steps,
 /// its last hidden state → 128.
 pub fn imu2clip(p: &nn::Path, in_ch: i64) -> nn::SequentialT {
-    let widths = [(in_ch, 64, 9), (64, SENSOR_DIM, 5), (SENSOR_DIM, SENSOR_DIM, 5)];
+    let widths = [
+        (in_ch, 64, 9),
+        (64, SENSOR_DIM, 5),
+        (SENSOR_DIM, SENSOR_DIM, 5),
+    ];
     let blocks: Vec<(nn::Conv1D, nn::GroupNorm)> = widths
         .iter()
         .enumerate()
@@ -165,7 +179,11 @@ mod tests {
     fn normalisation_is_per_sample_and_channel() {
         let x = Tensor::randn([3, 240, 4], (Kind::Float, Device::Cpu)) * 10.0 + 5.0;
         let y = normalise_window(&x);
-        let m = y.mean_dim(1, false, Kind::Float).abs().max().double_value(&[]);
+        let m = y
+            .mean_dim(1, false, Kind::Float)
+            .abs()
+            .max()
+            .double_value(&[]);
         assert!(m < 1e-4, "mean {m}");
         // Small signals are only centred (std clamped at 1).
         let small = Tensor::randn([2, 240, 2], (Kind::Float, Device::Cpu)) * 0.1;

@@ -104,7 +104,8 @@ fn stochastic_depth(xs: Tensor, p: f64, train: bool) -> Tensor {
     let survival = 1.0 - p;
     let mut shape = vec![xs.size()[0]];
     shape.extend(std::iter::repeat_n(1, xs.dim() - 1));
-    let noise = Tensor::empty(shape.as_slice(), (xs.kind(), xs.device())).bernoulli_float_(survival);
+    let noise =
+        Tensor::empty(shape.as_slice(), (xs.kind(), xs.device())).bernoulli_float_(survival);
     xs * (noise / survival)
 }
 
@@ -242,7 +243,7 @@ impl WindowAttention {
             .view([n, n, self.heads])
             .permute([2, 0, 1])
             .unsqueeze(0);
-        attn = attn + bias;
+        attn += bias;
         if sh + sw > 0 {
             let mask = self.mask(ph, pw, sh, sw, xs.device());
             attn = (attn.view([b, nwin, self.heads, n, n]) + mask.unsqueeze(1).unsqueeze(0))
@@ -280,12 +281,23 @@ impl ModuleT for SwinBlock {
     fn forward_t(&self, xs: &Tensor, train: bool) -> Tensor {
         let y = self.attn.forward(&xs.apply(&self.norm1));
         let xs = xs + stochastic_depth(y, self.sd_prob, train);
-        let y = xs.apply(&self.norm2).apply(&self.fc1).gelu("none").apply(&self.fc2);
+        let y = xs
+            .apply(&self.norm2)
+            .apply(&self.fc1)
+            .gelu("none")
+            .apply(&self.fc2);
         &xs + stochastic_depth(y, self.sd_prob, train)
     }
 }
 
-fn swin_block(p: nn::Path, dim: i64, heads: i64, cfg: &SwinConfig, shift: i64, sd: f64) -> SwinBlock {
+fn swin_block(
+    p: nn::Path,
+    dim: i64,
+    heads: i64,
+    cfg: &SwinConfig,
+    shift: i64,
+    sd: f64,
+) -> SwinBlock {
     let hidden = (dim as f64 * cfg.mlp_ratio) as i64;
     SwinBlock {
         norm1: layer_norm(&p / "norm1", dim),
@@ -308,7 +320,9 @@ fn patch_merging(p: nn::Path, dim: i64) -> nn::Func<'static> {
         let x1 = x.slice(1, 1, None, 2).slice(2, 0, None, 2);
         let x2 = x.slice(1, 0, None, 2).slice(2, 1, None, 2);
         let x3 = x.slice(1, 1, None, 2).slice(2, 1, None, 2);
-        Tensor::cat(&[x0, x1, x2, x3], -1).apply(&norm).apply(&reduction)
+        Tensor::cat(&[x0, x1, x2, x3], -1)
+            .apply(&norm)
+            .apply(&reduction)
     })
 }
 
@@ -346,7 +360,10 @@ pub fn swin(p: &nn::Path, cfg: &SwinConfig) -> nn::SequentialT {
         }
     }
     let norm = layer_norm(p / "norm", dim);
-    seq.add_fn(move |xs| xs.apply(&norm).mean_dim([1i64, 2].as_slice(), false, Kind::Float))
+    seq.add_fn(move |xs| {
+        xs.apply(&norm)
+            .mean_dim([1i64, 2].as_slice(), false, Kind::Float)
+    })
 }
 
 /// Loads torchvision `swin_t` ImageNet weights exported as safetensors
@@ -357,7 +374,11 @@ pub fn swin(p: &nn::Path, cfg: &SwinConfig) -> nn::SequentialT {
 /// `features.*.attn.relative_position_index` (a buffer, recomputed here) and `head.*` (the
 /// ImageNet classifier, replaced by our projection head) are skipped. Every backbone variable
 /// must be present with the same shape, else the load fails and names the first offender.
-pub fn load_torchvision(vs: &nn::VarStore, prefix: &str, file: &FsPath) -> Result<usize, TrainError> {
+pub fn load_torchvision(
+    vs: &nn::VarStore,
+    prefix: &str,
+    file: &FsPath,
+) -> Result<usize, TrainError> {
     let tensors = Tensor::read_safetensors(file).map_err(|e| TrainError::Pretrained {
         path: file.to_path_buf(),
         reason: e.to_string(),
@@ -384,7 +405,9 @@ pub fn load_torchvision(vs: &nn::VarStore, prefix: &str, file: &FsPath) -> Resul
             path: file.to_path_buf(),
             reason: format!("it has no tensor `{key}`"),
         })?;
-        let Some(dst) = ours.get_mut(&name) else { continue };
+        let Some(dst) = ours.get_mut(&name) else {
+            continue;
+        };
         if src.size() != dst.size() {
             return Err(TrainError::Pretrained {
                 path: file.to_path_buf(),
@@ -431,7 +454,10 @@ mod tests {
         let vs = nn::VarStore::new(Device::Cpu);
         let cfg = SwinConfig::swin_nano();
         let net = swin(&vs.root(), &cfg);
-        let x = Tensor::rand([2, 3, cfg.image_height, cfg.image_width], (Kind::Float, Device::Cpu));
+        let x = Tensor::rand(
+            [2, 3, cfg.image_height, cfg.image_width],
+            (Kind::Float, Device::Cpu),
+        );
         let y = net.forward_t(&x, true);
         assert_eq!(y.size(), vec![2, cfg.out_dim()]);
         assert_eq!(y.isfinite().all().int64_value(&[]), 1);
@@ -459,7 +485,10 @@ mod tests {
         let v = vs.variables();
         let shape = |k: &str| v.get(k).map(|t| t.size()).unwrap_or_default();
         assert_eq!(shape("features.0.0.weight"), vec![96, 3, 4, 4]);
-        assert_eq!(shape("features.1.1.attn.relative_position_bias_table"), vec![169, 3]);
+        assert_eq!(
+            shape("features.1.1.attn.relative_position_bias_table"),
+            vec![169, 3]
+        );
         assert_eq!(shape("features.5.5.attn.qkv.weight"), vec![1152, 384]);
         assert_eq!(shape("features.6.reduction.weight"), vec![768, 1536]);
         assert_eq!(shape("norm.weight"), vec![768]);

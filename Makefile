@@ -1,0 +1,65 @@
+# mcrl — the two commands a new user runs are `make demo` and `make test`; each installs what
+# it needs (Debian packages, a Python venv for the independent test writers, libtorch from
+# PyPI's torch wheel) by itself, idempotently.
+
+SHELL := /bin/bash
+ROOT := $(abspath .)
+VENV := $(ROOT)/.venv
+PY := $(VENV)/bin/python
+export LIBTORCH := $(ROOT)/.cache/libtorch-2.11/torch
+export LD_LIBRARY_PATH := $(LIBTORCH)/lib:$(LD_LIBRARY_PATH)
+export MCRL_PYTHON := $(PY)
+export CARGO_TERM_COLOR ?= never
+DEMO := $(ROOT)/demo
+MCRL := $(ROOT)/target/release/mcrl
+APT_PACKAGES := chromium
+
+.PHONY: demo test build bench deps apt venv libtorch lint clean-demo
+
+## Debian packages (headless Chromium for the page test).
+apt:
+	@missing=""; for p in $(APT_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+	  echo "installing Debian packages:$$missing"; \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq --no-install-recommends $$missing >/dev/null; \
+	fi
+
+## Python venv with the independent MCAP/bag writers used by the tests.
+venv: $(VENV)/.installed
+$(VENV)/.installed: requirements-test.txt tests/fixtures/requirements.txt
+	python3 -m venv $(VENV)
+	$(PY) -m pip install -q --disable-pip-version-check -r requirements-test.txt
+	touch $@
+
+## libtorch 2.11 (CPU use of PyPI's torch==2.11.0 wheel, no Python deps) into .cache/.
+libtorch:
+	@bash scripts/libtorch.sh >/dev/null
+
+deps: apt venv libtorch
+
+## Release binary with training (libtorch) at target/release/mcrl.
+build: libtorch
+	cargo build --release --features torch
+	@echo "built $(MCRL)"
+
+## The whole test suite: unit tests, end-to-end tests with files from independent writers,
+## the HTTP server, the page in headless Chromium, and tiny training runs on CPU.
+test: deps
+	cargo test --workspace --features mcrl/torch
+
+lint:
+	cargo fmt --all -- --check
+	cargo clippy --workspace --all-targets --features mcrl/torch -- -D warnings
+
+## The main job end to end on a local store: synthetic logs → ingest → SQL → train → embed →
+## retrieval report → serve.
+demo: build
+	bash scripts/demo.sh
+
+## Benchmarks; each prints a ratio against a baseline measured in the same run.
+bench: build venv
+	bash scripts/bench.sh
+
+clean-demo:
+	rm -rf $(DEMO)

@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# `make demo`: the main job end to end on a local store — synthetic logs → ingest → SQL →
+# train a CPU-sized model → embeddings → retrieval report → serve. Sized for ~10 minutes on
+# 2 cores after the build. Override with DEMO_LOGS, DEMO_SECONDS, DEMO_EPOCHS, DEMO_ADDR.
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+MCRL="$ROOT/target/release/mcrl"
+DEMO="${DEMO_DIR:-$ROOT/demo}"
+LOGS="${DEMO_LOGS:-12}"
+SECONDS_PER_LOG="${DEMO_SECONDS:-150}"
+EPOCHS="${DEMO_EPOCHS:-6}"
+ADDR="${DEMO_ADDR:-127.0.0.1:8080}"
+STORE="$DEMO/store"
+
+step() { printf '\n\033[1m== %s\033[0m\n' "$*"; }
+
+step "1/6 synthesise $LOGS drive logs of ${SECONDS_PER_LOG} s into $DEMO/logs"
+"$MCRL" synth --out "$DEMO/logs" --logs "$LOGS" --seconds "$SECONDS_PER_LOG" --seed 7
+
+step "2/6 ingest them into $STORE (a second run is a no-op)"
+"$MCRL" ingest "$DEMO/logs" --store "$STORE"
+
+step "3/6 explore with SQL"
+"$MCRL" sql "SELECT split, count(*) AS triplets, round(avg(speed_mean), 2) AS speed, round(avg(accel_z_std), 3) AS accel_z_std FROM triplets GROUP BY split ORDER BY split" --store "$STORE"
+"$MCRL" sql "SELECT triplet_id, round(accel_z_std, 3) AS roughness, round(speed_mean, 2) AS speed FROM triplets ORDER BY accel_z_std DESC LIMIT 5" --store "$STORE"
+
+step "4/6 train MCRL4OR (swin-micro, $EPOCHS epochs, CPU) and write embeddings"
+"$MCRL" train --store "$STORE" --model-id demo --vision swin-micro --epochs "$EPOCHS" --batch-size 32 --warmup-epochs 2 --device auto
+"$MCRL" train --store "$STORE" --model-id demo-mask-a --vision swin-micro --epochs "$EPOCHS" --batch-size 32 --warmup-epochs 2 --device auto --mask-action
+
+step "5/6 retrieval on the test split (SPEC §7, Table 1 style)"
+"$MCRL" eval retrieval --store "$STORE" --model-id demo --baseline demo-mask-a
+
+step "6/6 serve"
+echo "page:    http://$ADDR/"
+echo "example: curl -s http://$ADDR/v1/search/scenes -H 'content-type: application/json' -d '{\"triplet_id\": \"$("$MCRL" sql "SELECT triplet_id FROM triplets WHERE split = 'test' LIMIT 1" --store "$STORE" --format csv | tail -n1)\", \"k\": 5}'"
+echo "(ctrl-c to stop)"
+exec "$MCRL" serve --store "$STORE" --addr "$ADDR" --model demo

@@ -1,0 +1,119 @@
+//! Training-step and loader throughput, to compare with `benches/trainer/torch_baseline.py`.
+//!
+//! ```text
+//! cargo run -p mcrl-trainer --example throughput -- \
+//!     [--preset swin-nano|swin-micro|swin-t] [--sensor cnn1d|imu2clip] [--batch 16] \
+//!     [--steps 20] [--warmup 3] [--threads 2] [--device cpu|cuda:0] [--store <root>]
+//! ```
+//!
+//! The step is the one `train` runs (forward, symmetric InfoNCE, backward, clipping, Adam) on
+//! random inputs already on the device; with `--store` it also times the loader alone over the
+//! train split (Parquet read, shuffle, JPEG decode, batching). Prints one JSON line.
+
+use std::time::Instant;
+
+use mcrl_trainer::data::{triplet_files, Loader, LoaderConfig};
+use mcrl_trainer::model::{FusionKind, Mcrl, ModelConfig, SensorEncoderKind, VisionPreset};
+use mcrl_trainer::optim::Adam;
+use mcrl_trainer::parse_device;
+use tch::{nn, Kind, Tensor};
+
+fn arg(args: &[String], name: &str) -> Option<String> {
+    args.iter()
+        .position(|a| a == name)
+        .and_then(|i| args.get(i + 1).cloned())
+}
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let args: Vec<String> = std::env::args().collect();
+    let preset: VisionPreset = arg(&args, "--preset")
+        .unwrap_or_else(|| "swin-micro".into())
+        .parse()?;
+    let sensor: SensorEncoderKind = arg(&args, "--sensor")
+        .unwrap_or_else(|| "cnn1d".into())
+        .parse()?;
+    let batch: i64 = arg(&args, "--batch").unwrap_or_else(|| "16".into()).parse()?;
+    let steps: usize = arg(&args, "--steps").unwrap_or_else(|| "20".into()).parse()?;
+    let warmup: usize = arg(&args, "--warmup").unwrap_or_else(|| "3".into()).parse()?;
+    let threads: i32 = arg(&args, "--threads").unwrap_or_else(|| "2".into()).parse()?;
+    let device = parse_device(&arg(&args, "--device").unwrap_or_else(|| "cpu".into()))?;
+    tch::set_num_threads(threads);
+    tch::manual_seed(0);
+
+    let cfg = ModelConfig::new(preset, sensor, FusionKind::Mlp, false);
+    let vs = nn::VarStore::new(device);
+    let model = Mcrl::new(&vs.root(), &cfg);
+    let mut opt = Adam::new(&vs, 1e-4);
+    let params: i64 = vs
+        .trainable_variables()
+        .iter()
+        .map(|t| t.numel() as i64)
+        .sum();
+    let (h, w) = (cfg.vision.image_height, cfg.vision.image_width);
+    let images = Tensor::randint(256, [batch, h, w, 3], (Kind::Uint8, device));
+    let state = Tensor::randn([batch, 240, 25], (Kind::Float, device));
+    let action = Tensor::randn([batch, 240, 2], (Kind::Float, device));
+    let mut t0 = Instant::now();
+    let mut last = 0.0;
+    for i in 0..warmup + steps {
+        if i == warmup {
+            if device.is_cuda() {
+                tch::Cuda::synchronize(0);
+            }
+            t0 = Instant::now();
+        }
+        let e = model.forward(&images, &state, &action, true);
+        let loss = model.loss(&e);
+        opt.zero_grad();
+        loss.backward();
+        opt.clip_grad_norm(Some(1.0));
+        opt.step();
+        last = loss.double_value(&[]);
+    }
+    if device.is_cuda() {
+        tch::Cuda::synchronize(0);
+    }
+    let secs = t0.elapsed().as_secs_f64();
+    let step_sps = (steps as f64 * batch as f64) / secs;
+
+    let mut loader_sps = None;
+    if let Some(store) = arg(&args, "--store") {
+        let files = triplet_files(std::path::Path::new(&store), &["train".to_string()])?;
+        let t = Instant::now();
+        let mut n = 0usize;
+        for b in Loader::start(
+            files,
+            LoaderConfig {
+                batch_size: batch as usize,
+                shuffle_buffer: 1024,
+                seed: 0,
+                epoch: 0,
+                drop_last: true,
+                threads: threads as usize,
+                prefetch: 4,
+                image_height: h as u32,
+                image_width: w as u32,
+            },
+        )? {
+            n += b?.len();
+        }
+        loader_sps = Some(n as f64 / t.elapsed().as_secs_f64());
+    }
+    println!(
+        "{}",
+        serde_json::json!({
+            "impl": "mcrl-trainer (tch)",
+            "preset": preset.name(),
+            "sensor": format!("{sensor:?}").to_lowercase(),
+            "batch": batch,
+            "threads": threads,
+            "device": format!("{device:?}"),
+            "parameters": params,
+            "steps": steps,
+            "step_samples_per_s": step_sps,
+            "loader_samples_per_s": loader_sps,
+            "last_loss": last,
+        })
+    );
+    Ok(())
+}
