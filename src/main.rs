@@ -42,6 +42,8 @@ enum Command {
     Embed(commands::train::EmbedArgs),
     Eval(commands::train::EvalArgs),
     Serve(commands::serve::ServeArgs),
+    /// Benchmarks that print a ratio against a baseline measured in the same run.
+    Bench(commands::bench::BenchArgs),
 }
 
 fn main() -> ExitCode {
@@ -60,6 +62,7 @@ fn main() -> ExitCode {
         Command::Embed(args) => commands::train::run_embed(args),
         Command::Eval(args) => commands::train::run_eval(args),
         Command::Serve(args) => commands::serve::run(args),
+        Command::Bench(args) => commands::bench::run(args),
     };
     match result {
         Ok(code) => code,

@@ -284,8 +284,9 @@ fn main() {
             }
             let exact10_ms = ms(t) / qs.len() as f64;
             println!(
-                "hnsw (M 32, ef_construction {}, ef_search {}): build {build_s:.1} s, recall@10 {recall:.3}, \
+                "hnsw (M {}, ef_construction {}, ef_search {}): build {build_s:.1} s, recall@10 {recall:.3}, \
                  {hnsw_ms:.3} ms/query vs exact top-10 {exact10_ms:.3} ms/query ({} threads): speed-up {:.1}×",
+                idx.params().m,
                 idx.params().ef_construction,
                 idx.params().ef_search,
                 a.threads,

@@ -7,6 +7,7 @@
 //! - [`sync`] is the resampler, [`triplets`] the windowing, [`observation`] the images;
 //! - [`pipeline`] runs one log, and [`ingest_paths`] a batch of them in parallel.
 
+pub mod bench;
 pub mod error;
 pub mod frames;
 pub mod observation;

@@ -1,5 +1,6 @@
 //! One module per subcommand: argument parsing (clap) and output; the work lives in the crates.
 
+pub mod bench;
 pub mod ingest;
 pub mod serve;
 pub mod sql;

@@ -3,8 +3,12 @@
 //! ```text
 //! cargo run -p mcrl-trainer --example throughput -- \
 //!     [--preset swin-nano|swin-micro|swin-t] [--sensor cnn1d|imu2clip] [--batch 16] \
-//!     [--steps 20] [--warmup 3] [--threads 2] [--device cpu|cuda:0] [--store <root>]
+//!     [--steps 20] [--warmup 3] [--threads 2] [--device cpu|cuda:0] [--store <root>] \
+//!     [--make-store <root> --logs 8 --per-log 64]
 //! ```
+//!
+//! `--make-store` first writes a synthetic store (`mcrl_trainer::synthetic`) and times the
+//! loader on it.
 //!
 //! The step is the one `train` runs (forward, symmetric InfoNCE, backward, clipping, Adam) on
 //! random inputs already on the device; with `--store` it also times the loader alone over the
@@ -32,10 +36,18 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let sensor: SensorEncoderKind = arg(&args, "--sensor")
         .unwrap_or_else(|| "cnn1d".into())
         .parse()?;
-    let batch: i64 = arg(&args, "--batch").unwrap_or_else(|| "16".into()).parse()?;
-    let steps: usize = arg(&args, "--steps").unwrap_or_else(|| "20".into()).parse()?;
-    let warmup: usize = arg(&args, "--warmup").unwrap_or_else(|| "3".into()).parse()?;
-    let threads: i32 = arg(&args, "--threads").unwrap_or_else(|| "2".into()).parse()?;
+    let batch: i64 = arg(&args, "--batch")
+        .unwrap_or_else(|| "16".into())
+        .parse()?;
+    let steps: usize = arg(&args, "--steps")
+        .unwrap_or_else(|| "20".into())
+        .parse()?;
+    let warmup: usize = arg(&args, "--warmup")
+        .unwrap_or_else(|| "3".into())
+        .parse()?;
+    let threads: i32 = arg(&args, "--threads")
+        .unwrap_or_else(|| "2".into())
+        .parse()?;
     let device = parse_device(&arg(&args, "--device").unwrap_or_else(|| "cpu".into()))?;
     tch::set_num_threads(threads);
     tch::manual_seed(0);
@@ -76,8 +88,17 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let secs = t0.elapsed().as_secs_f64();
     let step_sps = (steps as f64 * batch as f64) / secs;
 
+    let mut store = arg(&args, "--store");
+    if let Some(root) = arg(&args, "--make-store") {
+        let logs: usize = arg(&args, "--logs").unwrap_or_else(|| "8".into()).parse()?;
+        let per_log: usize = arg(&args, "--per-log")
+            .unwrap_or_else(|| "64".into())
+            .parse()?;
+        mcrl_trainer::synthetic::make_store(std::path::Path::new(&root), logs, 0, per_log)?;
+        store = Some(root);
+    }
     let mut loader_sps = None;
-    if let Some(store) = arg(&args, "--store") {
+    if let Some(store) = store {
         let files = triplet_files(std::path::Path::new(&store), &["train".to_string()])?;
         let t = Instant::now();
         let mut n = 0usize;

@@ -19,6 +19,7 @@ pub mod eval;
 pub mod model;
 pub mod optim;
 pub mod query;
+pub mod synthetic;
 pub mod train;
 
 pub use checkpoint::{EpochMetrics, TrainerState};

@@ -107,3 +107,13 @@ impl QueryEncoder {
         Self::to_vec(&scene)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    fn send_sync<T: Send + Sync>() {}
+
+    #[test]
+    fn query_encoder_can_be_shared_across_threads() {
+        send_sync::<super::QueryEncoder>();
+    }
+}

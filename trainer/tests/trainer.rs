@@ -3,163 +3,26 @@
 //! exact, the NaN guard keeps the last good checkpoint, embeddings are written atomically and
 //! read back, and retrieval numbers match a hand computation from Parquet.
 //!
-//! The synthetic task: each triplet is on one of two terrains, whose colour the image shows and
-//! which sets the amplitude of a 10 Hz vibration in the state; the action is a pair of random
-//! low-frequency sinusoids that the state mixes linearly. So (image, action) determines the
-//! state: a working model retrieves each triplet's own state, a "mask a" model only its terrain
-//! (rank-10 ≈ 10/32 on 64 test triplets), an untrained one nothing (≈ 10/64).
+//! The data is `mcrl_trainer::synthetic` (see its doc): a working model retrieves each
+//! triplet's own state, a "mask a" model only its terrain (rank-10 ≈ 10/32 on 64 test
+//! triplets), an untrained one nothing (≈ 10/64).
 
-use std::f32::consts::PI;
 use std::fs::File;
 use std::path::Path;
 use std::sync::Arc;
 
-use arrow::array::{
-    ArrayRef, BinaryArray, FixedSizeListArray, Float32Array, Int32Array, Int64Array, RecordBatch,
-    StringArray,
-};
-use arrow::datatypes::{DataType, Field};
+use arrow::array::{ArrayRef, RecordBatch, StringArray};
 use parquet::arrow::ArrowWriter;
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 
-use mcrl_schemas::channels::{N_ACTION, N_STATE, WINDOW_FRAMES};
-use mcrl_schemas::tables::{embeddings_schema, triplets_schema, SUMMARY_COLUMNS};
+use mcrl_schemas::tables::embeddings_schema;
+use mcrl_trainer::synthetic;
 use mcrl_trainer::{
     embed, eval_retrieval, read_embeddings, train, FusionKind, QueryEncoder, SensorEncoderKind,
     TrainConfig, TrainError, VisionPreset,
 };
 
-fn f32_list(values: Vec<f32>, len: i32) -> FixedSizeListArray {
-    FixedSizeListArray::new(
-        Arc::new(Field::new("item", DataType::Float32, false)),
-        len,
-        Arc::new(Float32Array::from(values)),
-        None,
-    )
-}
-
-fn jpeg(rgb: [f32; 3], rng: &mut ChaCha8Rng) -> Vec<u8> {
-    let (w, h) = (448u32, 112u32);
-    let mut px = Vec::with_capacity((w * h * 3) as usize);
-    for _ in 0..w * h {
-        for c in rgb {
-            let v = c * 255.0 + rng.gen_range(-4.0..4.0);
-            px.push(v.clamp(0.0, 255.0) as u8);
-        }
-    }
-    let mut out = Vec::new();
-    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 85)
-        .encode(&px, w, h, image::ExtendedColorType::Rgb8)
-        .expect("encode a synthetic JPEG");
-    out
-}
-
-/// Writes `triplets/split=<split>/log=<log>/part-00000.parquet` with `n` synthetic triplets.
-fn write_log(root: &Path, split: &str, log: &str, n: usize, seed: u64, nan_state: bool) {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    // A mixing shared by every log (same seed): state_k = W_k · action + amp(colour)_k · vib.
-    let mut mix = ChaCha8Rng::seed_from_u64(12345);
-    let w: Vec<[f32; 2]> = (0..N_STATE)
-        .map(|_| [mix.gen_range(-0.5..0.5), mix.gen_range(-0.5..0.5)])
-        .collect();
-    let vib_w: Vec<f32> = (0..N_STATE).map(|_| mix.gen_range(0.5..1.0)).collect();
-    let t = WINDOW_FRAMES;
-    let (mut ids, mut logs, mut widx, mut start, mut images) =
-        (vec![], vec![], vec![], vec![], vec![]);
-    let (mut states, mut actions) = (Vec::new(), Vec::new());
-    for i in 0..n {
-        // Two terrains: smooth (greenish, weak vibration) and rough (brown, strong vibration).
-        let rough = rng.gen_bool(0.5);
-        let base = if rough {
-            [0.55, 0.38, 0.22]
-        } else {
-            [0.30, 0.62, 0.25]
-        };
-        let rgb = base.map(|c: f32| c + rng.gen_range(-0.04..0.04));
-        let amp = if rough { 0.6 } else { 0.1 };
-        images.push(jpeg(rgb, &mut rng));
-        let f = [rng.gen_range(0.2..1.5f32), rng.gen_range(0.2..1.5f32)];
-        let ph = [rng.gen_range(0.0..2.0 * PI), rng.gen_range(0.0..2.0 * PI)];
-        let vib_ph = rng.gen_range(0.0..2.0 * PI);
-        let mut a = vec![0f32; t * N_ACTION];
-        let mut s = vec![0f32; t * N_STATE];
-        for j in 0..t {
-            let tt = j as f32 / 40.0;
-            let a0 = 0.8 * (2.0 * PI * f[0] * tt + ph[0]).sin();
-            let a1 = 0.8 * (2.0 * PI * f[1] * tt + ph[1]).sin();
-            a[j * 2] = a0;
-            a[j * 2 + 1] = a1;
-            let vib = (2.0 * PI * 10.0 * tt + vib_ph).sin();
-            for k in 0..N_STATE {
-                let noise: f32 = rng.gen_range(-0.02..0.02);
-                let mut v = w[k][0] * a0 + w[k][1] * a1 + amp * vib_w[k] * vib + noise;
-                if nan_state && j == 100 {
-                    v = f32::NAN;
-                }
-                s[j * N_STATE + k] = v;
-            }
-        }
-        states.extend(s);
-        actions.extend(a);
-        ids.push(format!("{log}:{}", i * 80));
-        logs.push(log.to_string());
-        widx.push(i as i32);
-        start.push((i * 80) as i64);
-    }
-    let t0: Vec<i64> = start.iter().map(|s| s * 25_000_000).collect();
-    let mut cols: Vec<ArrayRef> = vec![
-        Arc::new(StringArray::from(ids)),
-        Arc::new(StringArray::from(logs)),
-        Arc::new(Int32Array::from(widx)),
-        Arc::new(Int64Array::from(start)),
-        Arc::new(Int64Array::from(t0.clone())),
-        Arc::new(Int64Array::from(
-            t0.iter().map(|t| t + 6_000_000_000).collect::<Vec<_>>(),
-        )),
-        Arc::new(Int64Array::from(t0)),
-        Arc::new(BinaryArray::from_iter_values(images.iter())),
-        Arc::new(Int32Array::from(vec![448; n])),
-        Arc::new(Int32Array::from(vec![112; n])),
-        Arc::new(f32_list(states, (t * N_STATE) as i32)),
-        Arc::new(f32_list(actions, (t * N_ACTION) as i32)),
-    ];
-    for _ in SUMMARY_COLUMNS {
-        cols.push(Arc::new(Float32Array::from(vec![0f32; n])));
-    }
-    let batch = RecordBatch::try_new(triplets_schema(), cols).expect("a triplet batch");
-    let dir = root.join(format!("triplets/split={split}/log={log}"));
-    std::fs::create_dir_all(&dir).expect("create the log folder");
-    let file = File::create(dir.join("part-00000.parquet")).expect("create a shard");
-    let props = parquet::file::properties::WriterProperties::builder()
-        .set_max_row_group_row_count(Some(16))
-        .build();
-    let mut w = ArrowWriter::try_new(file, triplets_schema(), Some(props)).expect("writer");
-    w.write(&batch).expect("write triplets");
-    w.close().expect("close shard");
-}
-
 fn make_store(root: &Path, train_logs: usize, test_logs: usize, per_log: usize) {
-    for l in 0..train_logs {
-        write_log(
-            root,
-            "train",
-            &format!("20210910_{l:02}"),
-            per_log,
-            100 + l as u64,
-            false,
-        );
-    }
-    for l in 0..test_logs {
-        write_log(
-            root,
-            "test",
-            &format!("20211010_{l:02}"),
-            per_log,
-            900 + l as u64,
-            false,
-        );
-    }
+    synthetic::make_store(root, train_logs, test_logs, per_log).expect("write a synthetic store");
 }
 
 fn nano(root: &Path, id: &str) -> TrainConfig {
@@ -329,7 +192,7 @@ fn resume_continues_exactly_and_the_nan_guard_keeps_the_last_checkpoint() {
     }
 
     // A log with NaN states makes the loss non-finite: the run stops, epoch 1's checkpoint stays.
-    write_log(root, "train", "20210910_99", 32, 5, true);
+    synthetic::write_log(root, "train", "20210910_99", 32, 5, true).expect("write a NaN log");
     let mut c = a.clone();
     c.epochs = 3;
     match train(&c) {
@@ -414,8 +277,8 @@ fn embeddings_replace_atomically_and_eval_matches_a_hand_computation() {
     std::fs::create_dir_all(&out).expect("mkdir");
     let cols: Vec<ArrayRef> = vec![
         Arc::new(StringArray::from(ids.clone())),
-        Arc::new(f32_list(loc, 128)),
-        Arc::new(f32_list(scene, 128)),
+        Arc::new(synthetic::f32_list(loc, 128)),
+        Arc::new(synthetic::f32_list(scene, 128)),
         Arc::new(arrow::array::new_null_array(
             &embeddings_schema().field(3).data_type().clone(),
             n,

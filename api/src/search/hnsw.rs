@@ -1,83 +1,66 @@
-//! Approximate search: an HNSW graph (the `instant-distance` crate: small, pure Rust, its few
-//! dependencies are already in our tree) over the rows of a [`Matrix`], distance `1 − cosine`.
-//! Points are `(shared row-major buffer, row index)` so the graph holds no copy per point.
-//! Filters are applied after the graph search; callers fall back to exact search when too few
-//! hits survive or `k` exceeds `ef_search`.
+//! Approximate search: an HNSW graph (the `hnsw_rs` crate: maintained, parallel insertion,
+//! filtered search) over the rows of a [`Matrix`], distance `1 − cosine` computed by our SIMD
+//! dot product. Filters are applied inside the graph search; callers fall back to exact search
+//! when too few hits survive or `k` exceeds `ef_search`.
 
-use std::cell::RefCell;
-use std::sync::Arc;
-
-use instant_distance::{Builder, Hnsw, Point, Search};
+use hnsw_rs::anndists::dist::Distance;
+use hnsw_rs::hnsw::Hnsw;
 
 use super::{dot, Hit, Matrix, RowFilter};
 
 /// Build and search parameters.
 #[derive(Clone, Copy, Debug)]
 pub struct HnswParams {
+    /// Links per node (layer 0 keeps twice as many).
+    pub m: usize,
     pub ef_construction: usize,
     pub ef_search: usize,
-    pub seed: u64,
 }
 
 impl Default for HnswParams {
     fn default() -> Self {
         Self {
+            m: 16,
             ef_construction: 100,
             ef_search: 128,
-            seed: 0x6d63_726c,
         }
     }
 }
 
-#[derive(Clone)]
-struct Row {
-    data: Arc<[f32]>,
-    idx: u32,
-    dim: u32,
-}
+/// `1 − a·b` on unit vectors.
+#[derive(Clone, Copy, Default)]
+pub struct CosineDot;
 
-impl Row {
-    fn values(&self) -> &[f32] {
-        let (d, i) = (self.dim as usize, self.idx as usize);
-        &self.data[i * d..(i + 1) * d]
-    }
-}
-
-impl Point for Row {
-    fn distance(&self, other: &Self) -> f32 {
-        1.0 - dot(self.values(), other.values())
+impl Distance<f32> for CosineDot {
+    fn eval(&self, a: &[f32], b: &[f32]) -> f32 {
+        (1.0 - dot(a, b)).max(0.0)
     }
 }
 
 /// An HNSW index over the rows of one matrix.
 pub struct HnswIndex {
-    graph: Hnsw<Row>,
+    graph: Hnsw<'static, f32, CosineDot>,
     dim: usize,
     len: usize,
     params: HnswParams,
-}
-
-thread_local! {
-    static SEARCH: RefCell<Search> = RefCell::new(Search::default());
 }
 
 impl HnswIndex {
     /// Builds the graph (parallel over rayon's pool).
     pub fn build(m: &Matrix, params: HnswParams) -> Self {
         let dim = m.dim();
-        let data: Arc<[f32]> = m.to_rows().into();
-        let points: Vec<Row> = (0..m.len() as u32)
-            .map(|idx| Row {
-                data: data.clone(),
-                idx,
-                dim: dim as u32,
-            })
-            .collect();
-        let (graph, _) = Builder::default()
-            .ef_construction(params.ef_construction)
-            .ef_search(params.ef_search)
-            .seed(params.seed)
-            .build_hnsw(points);
+        let rows = m.to_rows();
+        let max_layer = 16;
+        let mut graph = Hnsw::new(
+            params.m,
+            m.len().max(1),
+            max_layer,
+            params.ef_construction,
+            CosineDot,
+        );
+        let items: Vec<(&[f32], usize)> = rows.chunks(dim).zip(0..).collect();
+        graph.parallel_insert_slice(&items);
+        graph.set_searching_mode(true);
         Self {
             graph,
             dim,
@@ -98,27 +81,30 @@ impl HnswIndex {
         self.params
     }
 
-    /// Up to `k` approximate nearest rows that pass `filter`, best first. May return fewer
-    /// than `k` (at most `ef_search` candidates are examined).
+    /// Up to `k` approximate nearest rows that pass `filter`, best first.
     pub fn search(&self, query: &[f32], k: usize, filter: RowFilter<'_>) -> Vec<Hit> {
         assert_eq!(query.len(), self.dim, "query has the wrong dimension");
-        let q = Row {
-            data: query.into(),
-            idx: 0,
-            dim: self.dim as u32,
+        if self.len == 0 || k == 0 {
+            return Vec::new();
+        }
+        let ef = self.params.ef_search.max(k);
+        let found = match filter {
+            None => self.graph.search(query, k, ef),
+            Some(mask) => {
+                let f = |id: &usize| mask.get(*id).copied().unwrap_or(false);
+                self.graph.search_filter(query, k, ef, Some(&f))
+            }
         };
-        SEARCH.with(|s| {
-            let mut s = s.borrow_mut();
-            self.graph
-                .search(&q, &mut s)
-                .map(|item| Hit {
-                    index: item.point.idx,
-                    score: 1.0 - item.distance,
-                })
-                .filter(|h| filter.is_none_or(|f| f[h.index as usize]))
-                .take(k)
-                .collect()
-        })
+        let mut hits: Vec<Hit> = found
+            .into_iter()
+            .map(|n| Hit {
+                index: n.d_id as u32,
+                score: 1.0 - n.distance,
+            })
+            .collect();
+        hits.sort_by(super::better);
+        hits.truncate(k);
+        hits
     }
 }
 

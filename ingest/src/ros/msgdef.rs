@@ -447,7 +447,19 @@ fn parse_field_line(raw_line: &str) -> Result<Option<ParsedField>, String> {
     if name.is_empty() {
         return Err(format!("expected a field name after type {type_token:?}"));
     }
-    let after_name = rest[name_end..].trim_start();
+    let raw_after_name = &rest[name_end..];
+    let after_name = raw_after_name.trim_start();
+    // A name ends at white space, a comment or a constant's `=`; `name[[` or `na-me` is a typo.
+    if !(raw_after_name.is_empty()
+        || raw_after_name.starts_with(char::is_whitespace)
+        || raw_after_name.starts_with(['#', '=']))
+    {
+        return Err(format!(
+            "field name {:?} is followed by {:?}; expected white space, a comment or `=`",
+            name,
+            raw_after_name.chars().next().unwrap_or(' ')
+        ));
+    }
     if after_name.starts_with('=') {
         // A constant (`int32 FOO=1`, `string S=abc # not a comment`): not on the wire.
         return Ok(None);

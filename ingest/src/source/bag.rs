@@ -247,7 +247,7 @@ impl BagSource {
                 magic: format!("{:?}", String::from_utf8_lossy(&magic[..got])),
             });
         }
-        Ok(BagSource {
+        let mut source = BagSource {
             path: Arc::from(path),
             reader,
             file_len,
@@ -264,7 +264,13 @@ impl BagSource {
             index_pos: None,
             warnings: Vec::new(),
             messages_yielded: 0,
-        })
+        };
+        // The bag header comes first; reading it now makes `topics()` answer from the index
+        // before the first message is requested.
+        if let Some(item) = source.read_top_level() {
+            source.enqueue(item);
+        }
+        Ok(source)
     }
 
     /// Sets how many chunks may be decompressing ahead of the reader (at least 1).
@@ -286,15 +292,19 @@ impl BagSource {
                 || (self.queued_chunks < self.lookahead && self.queue.len() < MAX_QUEUED_RECORDS))
         {
             if let Some(item) = self.read_top_level() {
-                if matches!(item, Queued::Chunk { .. }) {
-                    self.queued_chunks += 1;
-                }
-                if matches!(item, Queued::Error(_) | Queued::Truncated { .. }) {
-                    self.input_done = true;
-                }
-                self.queue.push_back(item);
+                self.enqueue(item);
             }
         }
+    }
+
+    fn enqueue(&mut self, item: Queued) {
+        if matches!(item, Queued::Chunk { .. }) {
+            self.queued_chunks += 1;
+        }
+        if matches!(item, Queued::Error(_) | Queued::Truncated { .. }) {
+            self.input_done = true;
+        }
+        self.queue.push_back(item);
     }
 
     fn read_top_level(&mut self) -> Option<Queued> {
@@ -596,7 +606,7 @@ impl MessageSource for BagSource {
                     description,
                 }) => {
                     self.warnings.push(format!(
-                        "{} {description} at byte offset {offset}; it was probably cut off while recording. \
+                        "{} {description} at byte offset {offset}; the recording was probably interrupted. \
                          Read {} messages before that point",
                         self.path.display(),
                         self.messages_yielded

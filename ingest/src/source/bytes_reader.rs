@@ -37,10 +37,18 @@ impl FieldReader {
         Some(slice)
     }
 
+    /// The next `count` bytes, borrowed (no reference-count traffic for small fields).
+    fn borrow(&mut self, count: usize) -> Option<&[u8]> {
+        let end = self.pos.checked_add(count)?;
+        let slice = self.data.get(self.pos..end)?;
+        self.pos = end;
+        Some(slice)
+    }
+
     fn array<const N: usize>(&mut self) -> Option<[u8; N]> {
-        let slice = self.bytes(N)?;
+        let slice = self.borrow(N)?;
         let mut array = [0u8; N];
-        array.copy_from_slice(&slice);
+        array.copy_from_slice(slice);
         Some(array)
     }
 
@@ -63,8 +71,8 @@ impl FieldReader {
     /// MCAP string: uint32 length + UTF-8 bytes.
     pub fn string(&mut self) -> Option<String> {
         let length = self.u32()? as usize;
-        let bytes = self.bytes(length)?;
-        Some(String::from_utf8_lossy(&bytes).into_owned())
+        let bytes = self.borrow(length)?;
+        Some(String::from_utf8_lossy(bytes).into_owned())
     }
 
     /// The rest of the body.

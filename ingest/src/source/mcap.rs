@@ -575,7 +575,7 @@ impl MessageSource for McapSource {
                     description,
                 }) => {
                     self.warnings.push(format!(
-                        "{} {description} at byte offset {offset}; it was probably cut off while recording. \
+                        "{} {description} at byte offset {offset}; the recording was probably interrupted. \
                          Read {} messages before that point",
                         self.path.display(),
                         self.messages_yielded

@@ -963,6 +963,12 @@ fn throughput_of_reading_and_extracting_imu() {
     }
     writer.finish().unwrap();
     drop(writer);
+    let read_only = std::time::Instant::now();
+    let mut source = open(&path).unwrap();
+    while let Some(message) = source.next_message() {
+        message.unwrap();
+    }
+    println!("reading alone: {:.3} s", read_only.elapsed().as_secs_f64());
     let started = std::time::Instant::now();
     let mut source = open(&path).unwrap();
     let mut extractor = None;
@@ -1060,5 +1066,37 @@ fn a_chunk_cut_off_by_the_end_of_the_file_still_gives_its_complete_messages() {
         outcome.warnings.iter().any(|w| w.contains("byte offset")),
         "{:?}",
         outcome.warnings
+    );
+}
+
+#[test]
+fn topics_come_from_the_summary_or_index_before_any_message_is_read() {
+    let dir = temp_dir();
+    let bag = dir.path().join("topics.bag");
+    write_test_bag(&bag, "none", true, 40);
+    let mcap_path = dir.path().join("topics.mcap");
+    write_mcap(
+        &mcap_path,
+        &McapSpec {
+            compression: Some(::mcap::Compression::Zstd),
+            use_chunks: true,
+            summary: true,
+            messages: 30,
+        },
+    );
+    let bag_topics = open(&bag).unwrap().topics();
+    let shock = bag_topics
+        .iter()
+        .find(|t| t.topic == "/shock_pos")
+        .expect("shock topic");
+    assert_eq!(shock.message_count, Some(10));
+    let mcap_topics = open(&mcap_path).unwrap().topics();
+    let blob = mcap_topics
+        .iter()
+        .find(|t| t.topic == "/blob")
+        .expect("blob topic");
+    assert_eq!(
+        (blob.type_name.as_str(), blob.message_count),
+        ("pkg/msg/Blob", Some(10))
     );
 }

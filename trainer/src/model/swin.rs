@@ -496,4 +496,45 @@ mod tests {
         let n: i64 = v.values().map(|t| t.numel() as i64).sum();
         assert_eq!(n, 28_288_354 - 769_000);
     }
+
+    #[test]
+    fn torchvision_weights_load_by_name_and_shape() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let cfg = SwinConfig::swin_nano();
+        tch::manual_seed(10);
+        let src = nn::VarStore::new(Device::Cpu);
+        let _a = swin(&src.root(), &cfg);
+        // A torchvision-style file: bare names, plus a buffer and a classifier head to skip.
+        let mut named: Vec<(String, Tensor)> = src.variables().into_iter().collect();
+        named.push((
+            "features.1.0.attn.relative_position_index".into(),
+            relative_position_index(7, Device::Cpu),
+        ));
+        named.push((
+            "head.weight".into(),
+            Tensor::zeros([1000, 128], (Kind::Float, Device::Cpu)),
+        ));
+        let file = dir.path().join("swin.safetensors");
+        Tensor::write_safetensors(&named, &file).expect("write");
+
+        tch::manual_seed(11);
+        let dst = nn::VarStore::new(Device::Cpu);
+        let _b = swin(&(dst.root() / "vision"), &cfg);
+        let n = load_torchvision(&dst, "vision", &file).expect("load");
+        assert_eq!(n, src.variables().len());
+        let theirs = src.variables();
+        for (k, v) in dst.variables() {
+            let d = (&v - &theirs[&k["vision.".len()..]])
+                .abs()
+                .max()
+                .double_value(&[]);
+            assert_eq!(d, 0.0, "{k}");
+        }
+        // A bigger model does not fit: the error names the tensor.
+        let wide = nn::VarStore::new(Device::Cpu);
+        let _c = swin(&(wide.root() / "vision"), &SwinConfig::swin_micro());
+        let e = load_torchvision(&wide, "vision", &file).expect_err("mismatch");
+        assert!(matches!(e, TrainError::Pretrained { .. }), "{e}");
+        assert!(e.to_string().contains("features."), "{e}");
+    }
 }
