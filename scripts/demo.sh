@@ -6,9 +6,10 @@ set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 MCRL="$ROOT/target/release/mcrl"
 DEMO="${DEMO_DIR:-$ROOT/demo}"
-LOGS="${DEMO_LOGS:-12}"
-SECONDS_PER_LOG="${DEMO_SECONDS:-150}"
+LOGS="${DEMO_LOGS:-10}"
+SECONDS_PER_LOG="${DEMO_SECONDS:-120}"
 EPOCHS="${DEMO_EPOCHS:-6}"
+VISION="${DEMO_VISION:-swin-nano}"
 ADDR="${DEMO_ADDR:-127.0.0.1:8080}"
 STORE="$DEMO/store"
 
@@ -24,9 +25,9 @@ step "3/6 explore with SQL"
 "$MCRL" sql "SELECT split, count(*) AS triplets, round(avg(speed_mean), 2) AS speed, round(avg(accel_z_std), 3) AS accel_z_std FROM triplets GROUP BY split ORDER BY split" --store "$STORE"
 "$MCRL" sql "SELECT triplet_id, round(accel_z_std, 3) AS roughness, round(speed_mean, 2) AS speed FROM triplets ORDER BY accel_z_std DESC LIMIT 5" --store "$STORE"
 
-step "4/6 train MCRL4OR (swin-micro, $EPOCHS epochs, CPU) and write embeddings"
-"$MCRL" train --store "$STORE" --model-id demo --vision swin-micro --epochs "$EPOCHS" --batch-size 32 --warmup-epochs 2 --device auto
-"$MCRL" train --store "$STORE" --model-id demo-mask-a --vision swin-micro --epochs "$EPOCHS" --batch-size 32 --warmup-epochs 2 --device auto --mask-action
+step "4/6 train MCRL4OR ($VISION, $EPOCHS epochs, CPU) and the mask-a baseline and write embeddings"
+"$MCRL" train --store "$STORE" --model-id demo --vision "$VISION" --epochs "$EPOCHS" --batch-size 32 --warmup-epochs 2 --device auto
+"$MCRL" train --store "$STORE" --model-id demo-mask-a --vision "$VISION" --epochs "$EPOCHS" --batch-size 32 --warmup-epochs 2 --device auto --mask-action
 
 step "5/6 retrieval on the test split (SPEC §7, Table 1 style)"
 "$MCRL" eval retrieval --store "$STORE" --model-id demo --baseline demo-mask-a

@@ -241,9 +241,20 @@ impl Catalog {
                 },
             );
         }
+        // Default: the model named in the config, else the newest (latest file mtime; ties
+        // go to the larger id).
+        let newest = |m: &ModelIndex| {
+            m.files
+                .iter()
+                .filter_map(|f| f.metadata().and_then(|md| md.modified()).ok())
+                .max()
+        };
         let default_model = match default_model {
             Some(m) => Some(m.to_string()),
-            None => models.keys().next_back().cloned(),
+            None => models
+                .values()
+                .max_by(|a, b| newest(a).cmp(&newest(b)).then(a.id.cmp(&b.id)))
+                .map(|m| m.id.clone()),
         };
         Ok(Self {
             triplets,

@@ -40,7 +40,7 @@ pub use state::AppState;
 pub struct ServeConfig {
     pub store: PathBuf,
     pub addr: SocketAddr,
-    /// Model used when a request names none (default: the last model id in sort order).
+    /// Model used when a request names none (default: the newest, by file modification time).
     pub default_model: Option<String>,
     /// Bearer token required on every endpoint but `/healthz`.
     pub token: Option<String>,

@@ -29,6 +29,7 @@ struct Args {
     faiss: bool,
     hnsw_n: Option<usize>,
     hnsw_queries: usize,
+    sigma: f32,
     dir: PathBuf,
 }
 
@@ -43,6 +44,7 @@ fn args() -> Args {
         faiss: true,
         hnsw_n: Some(1_000_000),
         hnsw_queries: 200,
+        sigma: 0.6,
         dir: std::env::temp_dir().join("mcrl-search-bench"),
     };
     let mut it = std::env::args().skip(1);
@@ -65,6 +67,7 @@ fn args() -> Args {
                 a.hnsw_n = (v > 0).then_some(v);
             }
             "--hnsw-queries" => a.hnsw_queries = val().parse().expect("--hnsw-queries"),
+            "--sigma" => a.sigma = val().parse().expect("--sigma"),
             "--no-faiss" => a.faiss = false,
             "--dir" => a.dir = PathBuf::from(val()),
             other => panic!("unknown flag {other}"),
@@ -103,6 +106,19 @@ fn random_unit(n: usize, seed: u64) -> Vec<f32> {
     out
 }
 
+/// Clustered unit vectors (like real embeddings, unlike uniform noise): `normalize(c + σ·u)`
+/// with `c` one of `centers` and `u` a random unit vector.
+fn clustered(centers: &[f32], n: usize, sigma: f32, seed: u64) -> Vec<f32> {
+    let nc = centers.len() / DIM;
+    let mut out = random_unit(n, seed);
+    out.par_chunks_mut(DIM).enumerate().for_each(|(i, row)| {
+        let c = &centers[(i * 7919 % nc) * DIM..][..DIM];
+        row.iter_mut().zip(c).for_each(|(x, c)| *x = c + sigma * *x);
+        search::normalize(row);
+    });
+    out
+}
+
 fn write_f32(path: &Path, v: &[f32]) {
     let mut f = std::io::BufWriter::new(std::fs::File::create(path).expect("create data file"));
     for x in v {
@@ -130,7 +146,12 @@ fn run_faiss(a: &Args, base: &Path, queries: &Path) -> Option<Faiss> {
         .args(["--dim", &DIM.to_string(), "--k", &a.k.to_string()])
         .args(["--threads", &a.threads.to_string()])
         .args(["--single", &a.single.to_string()])
-        .args(["--batch", &a.batch.to_string(), "--reps", &a.reps.to_string()])
+        .args([
+            "--batch",
+            &a.batch.to_string(),
+            "--reps",
+            &a.reps.to_string(),
+        ])
         .env("OMP_NUM_THREADS", a.threads.to_string())
         .output()
         .ok()?;
@@ -253,6 +274,17 @@ fn main() {
         }
 
         if a.hnsw_n == Some(n) {
+            drop(m);
+            let centers = random_unit((n / 256).max(1), 77);
+            let data = clustered(&centers, n, a.sigma, 78);
+            let queries = clustered(&centers, a.hnsw_queries, a.sigma, 79);
+            let m = Matrix::from_rows(&data, DIM);
+            drop(data);
+            println!(
+                "hnsw data: {n} clustered unit vectors ({} centres, σ {})",
+                centers.len() / DIM,
+                a.sigma
+            );
             let t = Instant::now();
             let idx = HnswIndex::build(&m, HnswParams::default());
             let build_s = ms(t) / 1e3;

@@ -6,20 +6,20 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum IngestError {
     #[error(transparent)]
-    Source(#[from] crate::source::SourceError),
+    Source(Box<crate::source::SourceError>),
     #[error("{}: topic {topic} (type {type_name}): {source}", path.display())]
     Schema {
         path: PathBuf,
         topic: String,
         type_name: String,
-        source: crate::ros::DecodeError,
+        source: Box<crate::ros::DecodeError>,
     },
     #[error("{}: topic {topic}, message at byte offset {offset}: {source}", path.display())]
     Decode {
         path: PathBuf,
         topic: String,
         offset: u64,
-        source: crate::ros::DecodeError,
+        source: Box<crate::ros::DecodeError>,
     },
     #[error("{}: topic {topic}, message at byte offset {offset}: {source} (use --lenient to drop such samples instead)", path.display())]
     BadSample {
@@ -66,4 +66,10 @@ pub enum IngestError {
     },
     #[error("{}: ingest panicked (a bug in mcrl; please report it): {message}", path.display())]
     Panic { path: PathBuf, message: String },
+}
+
+impl From<crate::source::SourceError> for IngestError {
+    fn from(e: crate::source::SourceError) -> Self {
+        IngestError::Source(Box::new(e))
+    }
 }

@@ -250,7 +250,7 @@ impl<'a> LogIngest<'a> {
             path: self.path.clone(),
             topic: topic.to_string(),
             type_name: type_name.to_string(),
-            source,
+            source: Box::new(source),
         }
     }
 
@@ -278,7 +278,7 @@ impl<'a> LogIngest<'a> {
             path: self.path.clone(),
             topic: msg.topic.to_string(),
             offset: msg.offset,
-            source,
+            source: Box::new(source),
         }
     }
 
@@ -776,7 +776,7 @@ fn ingest_log_inner(
         let msg = msg?;
         ingest.handle(msg, listed.as_ref())?;
         count += 1;
-        if count % 1024 == 0 {
+        if count.is_multiple_of(1024) {
             let read = src.bytes_read();
             progress(read.saturating_sub(reported));
             reported = read;

@@ -369,11 +369,11 @@ mod tests {
         }
     }
 
+    /// A sampled signal: first and last stamp, step (ns), and its values at a time in seconds.
+    type Signal = (i64, i64, i64, Box<dyn Fn(f64) -> Vec<f64>>);
+
     /// Pushes samples of two streams interleaved by time, like a log would.
-    fn run(
-        specs: Vec<StreamSpec>,
-        signals: Vec<(i64, i64, i64, Box<dyn Fn(f64) -> Vec<f64>>)>,
-    ) -> Vec<Frame> {
+    fn run(specs: Vec<StreamSpec>, signals: Vec<Signal>) -> Vec<Frame> {
         let mut r = Resampler::new(specs, &SyncParams::default());
         let mut events: Vec<(i64, usize)> = Vec::new();
         for (k, (start, end, step, _)) in signals.iter().enumerate() {

@@ -136,7 +136,7 @@ impl WindowAssembler {
         }
         let end = frame.index + 1;
         self.frames.push_back(frame);
-        if (end as usize) < self.window || (end as usize - self.window) % self.stride != 0 {
+        if (end as usize) < self.window || !(end as usize - self.window).is_multiple_of(self.stride) {
             return None;
         }
         let start_frame = end - self.window as u64;

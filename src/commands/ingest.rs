@@ -33,9 +33,13 @@ pub struct IngestArgs {
     /// Log files (.mcap, .bag) or folders to walk for them.
     #[arg(required = true)]
     inputs: Vec<PathBuf>,
-    /// Store root (a local folder or file:// URL).
+    /// Store root: a local folder, a file:// URL or s3://bucket/prefix (credentials and
+    /// endpoint from AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY, AWS_REGION, AWS_ENDPOINT_URL).
     #[arg(long)]
-    store: PathBuf,
+    store: String,
+    /// Local work folder for an s3:// store (default: a cache folder named after the URL).
+    #[arg(long)]
+    work_dir: Option<PathBuf>,
     /// Topic map TOML replacing the built-in TartanDrive map (see schemas/maps/tartandrive.toml).
     #[arg(long)]
     topics: Option<PathBuf>,
@@ -142,7 +146,8 @@ pub fn run(args: IngestArgs) -> anyhow::Result<ExitCode> {
         lenient: args.lenient,
         ..IngestOptions::default()
     };
-    let store = Store::open(&args.store)?;
+    let target = super::remote::Ingesting::open(&args.store, args.work_dir.as_deref())?;
+    let store: Store = target.store.clone();
     let files = mcrl_ingest::expand_inputs(&args.inputs).map_err(anyhow::Error::msg)?;
     if files.is_empty() {
         bail!("no .mcap or .bag files found under {:?}", args.inputs);
@@ -163,6 +168,7 @@ pub fn run(args: IngestArgs) -> anyhow::Result<ExitCode> {
     })
     .map_err(anyhow::Error::msg)?;
     bar.finish_and_clear();
+    let summary = target.finish(summary);
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {

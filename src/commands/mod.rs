@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod ingest;
+pub mod remote;
 pub mod serve;
 pub mod sql;
 pub mod synth;

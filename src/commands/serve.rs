@@ -29,9 +29,15 @@ enum IndexArg {
 #[derive(Args)]
 #[command(verbatim_doc_comment)]
 pub struct ServeArgs {
-    /// Store root.
+    /// Store root: a local folder, a file:// URL or s3://bucket/prefix (pulled into --work-dir).
     #[arg(long)]
-    store: PathBuf,
+    store: String,
+    /// Local copy of an s3:// store (default: a cache folder named after the URL).
+    #[arg(long)]
+    work_dir: Option<PathBuf>,
+    /// Seconds between pulls of an s3:// store (0: pull once at start).
+    #[arg(long, default_value_t = 60)]
+    pull_s: u64,
     /// Address to listen on (loopback by default; use 0.0.0.0:8080 inside a container).
     #[arg(long, default_value = ServeConfig::DEFAULT_ADDR)]
     addr: SocketAddr,
@@ -62,7 +68,10 @@ pub struct ServeArgs {
 }
 
 pub fn run(args: ServeArgs) -> anyhow::Result<ExitCode> {
-    let mut cfg = ServeConfig::new(&args.store);
+    let runtime = tokio::runtime::Runtime::new()?;
+    let (root, remote) =
+        runtime.block_on(super::remote::pull_for_reading(&args.store, args.work_dir.as_deref()))?;
+    let mut cfg = ServeConfig::new(root);
     cfg.addr = args.addr;
     cfg.default_model = args.model;
     cfg.token = args.token.filter(|t| !t.is_empty());
@@ -75,8 +84,10 @@ pub fn run(args: ServeArgs) -> anyhow::Result<ExitCode> {
     cfg.request_timeout = Duration::from_secs(args.timeout_s.max(1));
     cfg.sql_row_limit = args.sql_row_limit;
     cfg.reload_interval = (args.reload_s > 0).then(|| Duration::from_secs(args.reload_s));
-    let runtime = tokio::runtime::Runtime::new()?;
     runtime.block_on(async move {
+        if let (Some((store, remote)), true) = (remote, args.pull_s > 0) {
+            super::remote::keep_pulling(store, remote, Duration::from_secs(args.pull_s));
+        }
         let server = mcrl_api::bind(cfg).await?;
         let addr = server.local_addr()?;
         eprintln!("mcrl serve: listening on http://{addr}/ (page), http://{addr}/v1/openapi.json (API)");

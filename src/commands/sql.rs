@@ -5,7 +5,6 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Args, ValueEnum};
-use mcrl_store::Store;
 
 #[derive(Clone, Copy, ValueEnum)]
 enum Format {
@@ -30,9 +29,9 @@ enum Format {
 pub struct SqlArgs {
     /// The query.
     query: String,
-    /// Store root.
+    /// Store root: a local folder, a file:// URL or s3://bucket/prefix (queried in place).
     #[arg(long)]
-    store: PathBuf,
+    store: String,
     /// Output format.
     #[arg(long, value_enum, default_value = "table")]
     format: Format,
@@ -42,9 +41,8 @@ pub struct SqlArgs {
 }
 
 pub fn run(args: SqlArgs) -> anyhow::Result<ExitCode> {
-    let store = Store::open_existing(&args.store)?;
     let runtime = tokio::runtime::Runtime::new()?;
-    let (schema, batches) = runtime.block_on(store.query(&args.query))?;
+    let (schema, batches) = runtime.block_on(super::remote::query(&args.store, &args.query))?;
     let mut out: Box<dyn std::io::Write> = match &args.output {
         Some(path) => Box::new(
             std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?,

@@ -76,14 +76,18 @@ impl CatalogEntry {
         )));
         for t in &self.topics {
             let st = topics.values();
-            st.field_builder::<StringBuilder>(0)
-                .map(|b| b.append_value(&t.topic));
-            st.field_builder::<StringBuilder>(1)
-                .map(|b| b.append_value(&t.type_name));
-            st.field_builder::<Int64Builder>(2)
-                .map(|b| b.append_value(t.messages));
-            st.field_builder::<Float64Builder>(3)
-                .map(|b| b.append_value(t.rate_hz));
+            if let Some(b) = st.field_builder::<StringBuilder>(0) {
+                b.append_value(&t.topic);
+            }
+            if let Some(b) = st.field_builder::<StringBuilder>(1) {
+                b.append_value(&t.type_name);
+            }
+            if let Some(b) = st.field_builder::<Int64Builder>(2) {
+                b.append_value(t.messages);
+            }
+            if let Some(b) = st.field_builder::<Float64Builder>(3) {
+                b.append_value(t.rate_hz);
+            }
             st.append(true);
         }
         topics.append(true);
@@ -251,7 +255,7 @@ impl Store {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     pub(crate) fn sample_entry(log_id: &str) -> CatalogEntry {

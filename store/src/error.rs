@@ -1,4 +1,4 @@
-//! The store's errors. Each names the path it was working on.
+//! The store's errors. Each names the path or URL it was working on.
 
 use std::path::PathBuf;
 
@@ -24,6 +24,12 @@ pub enum StoreError {
     },
     #[error("SQL error: {0}")]
     Sql(#[from] datafusion::error::DataFusionError),
+    #[error("{action} {url}: {source}")]
+    Remote {
+        action: &'static str,
+        url: String,
+        source: object_store::Error,
+    },
     #[error("{0}")]
     Invalid(String),
 }

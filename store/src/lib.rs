@@ -3,17 +3,22 @@
 //! This crate knows where every table lives, writes Parquet the way the contract asks (zstd,
 //! key-value metadata, row groups sized for image columns), publishes a log atomically through
 //! a staging folder, keeps the catalog of ingested logs, and opens the tables for SQL with
-//! DataFusion. It knows nothing of how logs are decoded or models trained.
+//! DataFusion. The `remote` module mirrors such a tree to and from S3-compatible object
+//! storage. It knows nothing of how logs are decoded or models trained.
 
 pub mod catalog;
 pub mod error;
 pub mod layout;
 pub mod publish;
+pub mod remote;
 pub mod sql;
+pub mod url;
 pub mod writer;
 
 pub use catalog::CatalogEntry;
 pub use error::StoreError;
 pub use layout::Store;
 pub use publish::{LogStaging, StagedDir};
+pub use remote::{prepare_local, Remote};
+pub use url::StoreUrl;
 pub use writer::{ParquetSink, TableKind};

@@ -29,6 +29,31 @@ pub fn table_definitions() -> Vec<(&'static str, SchemaRef, Vec<&'static str>)> 
     ]
 }
 
+/// Registers one table as a Hive-partitioned Parquet listing table at `url` (a local folder or
+/// an object-store URL whose store is registered in the session).
+pub(crate) fn register_table(
+    ctx: &SessionContext,
+    name: &str,
+    schema: SchemaRef,
+    partitions: &[&str],
+    url: ListingTableUrl,
+) -> Result<(), StoreError> {
+    let options = ListingOptions::new(Arc::new(ParquetFormat::default()))
+        .with_file_extension(".parquet")
+        .with_table_partition_cols(
+            partitions
+                .iter()
+                .map(|p| (p.to_string(), DataType::Utf8))
+                .collect(),
+        );
+    let config = ListingTableConfig::new(url)
+        .with_listing_options(options)
+        .with_schema(schema);
+    let table = ListingTable::try_new(config)?;
+    ctx.register_table(name, Arc::new(table))?;
+    Ok(())
+}
+
 impl Store {
     /// A DataFusion session with the store's tables registered.
     pub fn session(&self) -> Result<SessionContext, StoreError> {
@@ -47,19 +72,7 @@ impl Store {
                 .canonicalize()
                 .map_err(StoreError::io("cannot resolve", &dir))?;
             let url = ListingTableUrl::parse(format!("{}/", dir.display()))?;
-            let options = ListingOptions::new(Arc::new(ParquetFormat::default()))
-                .with_file_extension(".parquet")
-                .with_table_partition_cols(
-                    partitions
-                        .iter()
-                        .map(|p| (p.to_string(), DataType::Utf8))
-                        .collect(),
-                );
-            let config = ListingTableConfig::new(url)
-                .with_listing_options(options)
-                .with_schema(schema);
-            let table = ListingTable::try_new(config)?;
-            ctx.register_table(name, Arc::new(table))?;
+            register_table(ctx, name, schema, &partitions, url)?;
         }
         Ok(())
     }

@@ -50,7 +50,9 @@ impl StoreUrl {
         }
         if let Some(path) = trimmed.strip_prefix("file://") {
             if path.is_empty() {
-                return Err(StoreError::Invalid(format!("store {s}: the file:// URL has no path")));
+                return Err(StoreError::Invalid(format!(
+                    "store {s}: the file:// URL has no path"
+                )));
             }
             return Ok(StoreUrl::Local(PathBuf::from(path)));
         }
@@ -110,8 +112,18 @@ mod tests {
         );
         assert_eq!(s3.to_string(), "s3://fleet-logs/runs/2026");
         assert!(s3.is_remote());
-        assert_eq!(StoreUrl::parse("s3://bucket").unwrap().to_string(), "s3://bucket");
-        for bad in ["", "s3://", "s3://Bad_Bucket/x", "s3://b/x", "s3://bucket/a/../b", "gs://b/x"] {
+        assert_eq!(
+            StoreUrl::parse("s3://bucket").unwrap().to_string(),
+            "s3://bucket"
+        );
+        for bad in [
+            "",
+            "s3://",
+            "s3://Bad_Bucket/x",
+            "s3://b/x",
+            "s3://bucket/a/../b",
+            "gs://b/x",
+        ] {
             let err = StoreUrl::parse(bad).unwrap_err().to_string();
             assert!(!err.is_empty(), "{bad}");
         }

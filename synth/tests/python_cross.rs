@@ -1,6 +1,6 @@
 //! Cross-checks against the independent Python writers/readers (tests/fixtures/make_fixtures.py).
-//! Runs only where the project venv exists (`make test` creates it; or set MCRL_PYTHON);
-//! otherwise each test says so on stderr and passes.
+//! They need the project venv (`make test` creates it; or set MCRL_PYTHON) and fail without it,
+//! saying how to make it.
 
 use mcrl_synth::{write_log, Compression, Encoding, Format, ImageMode, SynthConfig};
 use std::collections::BTreeMap;
@@ -13,7 +13,9 @@ fn root() -> PathBuf {
 
 fn python() -> Option<PathBuf> {
     if let Ok(p) = std::env::var("MCRL_PYTHON") {
-        return Some(PathBuf::from(p));
+        if PathBuf::from(&p).exists() {
+            return Some(PathBuf::from(p));
+        }
     }
     let p = root().join(".venv/bin/python");
     let ok = p.exists()
@@ -30,10 +32,9 @@ fn script() -> PathBuf {
 
 #[test]
 fn python_fixtures_read_back_with_the_mcap_crate() {
-    let Some(py) = python() else {
-        eprintln!("skipped: no Python venv with the fixture dependencies");
-        return;
-    };
+    let py = python().expect(
+        "no Python venv with the fixture dependencies: run `make test` or `make venv` first",
+    );
     let dir = tempfile::tempdir().unwrap();
     let out = Command::new(py)
         .arg(script())
@@ -85,10 +86,9 @@ fn python_fixtures_read_back_with_the_mcap_crate() {
 
 #[test]
 fn rust_logs_read_back_with_python_readers() {
-    let Some(py) = python() else {
-        eprintln!("skipped: no Python venv with the fixture dependencies");
-        return;
-    };
+    let py = python().expect(
+        "no Python venv with the fixture dependencies: run `make test` or `make venv` first",
+    );
     let dir = tempfile::tempdir().unwrap();
     let base = SynthConfig {
         seconds: 3.0,

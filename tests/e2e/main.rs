@@ -7,3 +7,5 @@ mod common;
 mod independent_writers;
 mod ingest_behaviour;
 mod bad_inputs;
+mod containers;
+mod object_store;

@@ -1,0 +1,71 @@
+# Training on one GPU (tch has no collective communication: one GPU per run). The store is
+# pulled into the pod, the model trained there, and the model folder and embeddings pushed back
+# to s3://mcrl-fleet/store.
+#
+#   kubectl apply -f docker/k8s/train-job.yaml
+apiVersion: batch/v1
+kind: Job
+metadata:
+  name: mcrl-train
+  labels:
+    app.kubernetes.io/name: mcrl
+    app.kubernetes.io/component: train
+spec:
+  backoffLimit: 1
+  template:
+    metadata:
+      labels:
+        app.kubernetes.io/name: mcrl
+        app.kubernetes.io/component: train
+    spec:
+      restartPolicy: Never
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+        fsGroup: 10001
+      containers:
+        - name: train
+          image: ghcr.io/example/mcrl:trainer
+          args:
+            - train
+            - --store
+            - s3://mcrl-fleet/store
+            - --model-id
+            - swin-t-run1
+            - --vision
+            - swin-t
+            - --device
+            - cuda
+          envFrom:
+            - secretRef:
+                name: mcrl-s3
+          env:
+            - name: AWS_REGION
+              value: us-east-1
+            - name: MCRL_CACHE_DIR
+              value: /cache
+          resources:
+            requests:
+              cpu: "8"
+              memory: 32Gi
+            limits:
+              nvidia.com/gpu: 1
+              memory: 64Gi
+          volumeMounts:
+            - name: cache
+              mountPath: /cache
+            # libtorch's data loaders and NCCL-free CUDA still want a real /dev/shm.
+            - name: shm
+              mountPath: /dev/shm
+      tolerations:
+        - key: nvidia.com/gpu
+          operator: Exists
+          effect: NoSchedule
+      volumes:
+        - name: cache
+          emptyDir: {}
+        - name: shm
+          emptyDir:
+            medium: Memory
+            sizeLimit: 8Gi

@@ -1,0 +1,129 @@
+//! `--store` for every command: a local folder, a `file://` URL or `s3://bucket/prefix`.
+//!
+//! Commands work on a local folder. For an `s3://` store that folder is a work folder
+//! (`--work-dir`, else a cache folder named after the URL): ingest pulls the remote catalog
+//! into it first (so unchanged logs are skipped) and pushes every log it ingested; readers
+//! (serve, and train/embed/eval through `mcrl_store::prepare_local`) pull the tables first.
+//! `mcrl sql` queries the bucket directly.
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use anyhow::Context;
+use arrow::array::RecordBatch;
+use arrow::datatypes::SchemaRef;
+use mcrl_ingest::{IngestSummary, LogStatus};
+use mcrl_schemas::tables::LOGS;
+use mcrl_store::remote::{ALL_TABLES, STALE_STAGING_AGE};
+use mcrl_store::{Remote, Store, StoreUrl};
+
+/// The store an ingest writes to, with the bucket it mirrors when `--store` is `s3://`.
+pub struct Ingesting {
+    pub store: Store,
+    remote: Option<(Remote, tokio::runtime::Runtime)>,
+    url: String,
+}
+
+impl Ingesting {
+    /// Opens the local store or work folder; for a remote store, sweeps stale staging keys and
+    /// pulls the remote catalog so that logs already in the bucket are skipped.
+    pub fn open(url: &str, work_dir: Option<&Path>) -> anyhow::Result<Ingesting> {
+        let (store, remote) = mcrl_store::prepare_local(url, work_dir)?;
+        let remote = match remote {
+            None => None,
+            Some(remote) => {
+                let runtime = tokio::runtime::Runtime::new()?;
+                runtime
+                    .block_on(async {
+                        remote.clean_stale_staging(STALE_STAGING_AGE).await?;
+                        remote.pull(&store, &[LOGS]).await
+                    })
+                    .with_context(|| {
+                        format!(
+                            "cannot read the catalog of {url} into {}",
+                            store.root().display()
+                        )
+                    })?;
+                Some((remote, runtime))
+            }
+        };
+        Ok(Ingesting {
+            store,
+            remote,
+            url: url.to_string(),
+        })
+    }
+
+    /// Pushes every log the ingest published to the bucket (catalog row last). A log whose
+    /// upload fails is reported as failed; the next ingest redoes it.
+    pub fn finish(&self, mut summary: IngestSummary) -> IngestSummary {
+        let Some((remote, runtime)) = &self.remote else {
+            return summary;
+        };
+        summary.store = self.url.clone();
+        for log in &mut summary.logs {
+            if log.status != LogStatus::Ingested {
+                continue;
+            }
+            if let Err(e) = runtime.block_on(remote.push_log(&self.store, &log.log_id)) {
+                log.status = LogStatus::Failed;
+                log.error = Some(format!(
+                    "ingested into {} but not uploaded to {}: {e}",
+                    self.store.root().display(),
+                    self.url
+                ));
+                summary.ingested -= 1;
+                summary.failed += 1;
+            }
+        }
+        summary
+    }
+}
+
+/// The local folder a reader works on: `url` itself, or for an `s3://` store a work folder into
+/// which every table has been pulled (returned with the remote to pull from again).
+pub async fn pull_for_reading(
+    url: &str,
+    work_dir: Option<&Path>,
+) -> anyhow::Result<(PathBuf, Option<(Store, Remote)>)> {
+    match StoreUrl::parse(url)? {
+        StoreUrl::Local(path) => Ok((path, None)),
+        _ => {
+            let (store, remote) = mcrl_store::prepare_local(url, work_dir)?;
+            let remote = remote.context("an s3:// store has a remote")?;
+            let report = remote
+                .pull(&store, &ALL_TABLES)
+                .await
+                .with_context(|| format!("cannot pull {url} into {}", store.root().display()))?;
+            tracing::info!(
+                "pulled {url} into {}: {} files downloaded ({:.1} MB), {} unchanged, {} removed",
+                store.root().display(),
+                report.downloaded,
+                report.bytes as f64 / 1e6,
+                report.unchanged,
+                report.removed
+            );
+            Ok((store.root().to_path_buf(), Some((store, remote))))
+        }
+    }
+}
+
+/// Pulls again every `every` (new embeddings, new logs) until the process ends.
+pub fn keep_pulling(store: Store, remote: Remote, every: Duration) {
+    tokio::spawn(async move {
+        loop {
+            tokio::time::sleep(every).await;
+            if let Err(e) = remote.pull(&store, &ALL_TABLES).await {
+                tracing::warn!("cannot refresh the local copy of {}: {e}", remote.url());
+            }
+        }
+    });
+}
+
+/// Runs one query: on the local folder, or directly on the bucket of an `s3://` store.
+pub async fn query(url: &str, sql: &str) -> anyhow::Result<(SchemaRef, Vec<RecordBatch>)> {
+    match StoreUrl::parse(url)? {
+        StoreUrl::Local(path) => Ok(Store::open_existing(path)?.query(sql).await?),
+        parsed => Ok(Remote::from_url(&parsed)?.query(sql).await?),
+    }
+}

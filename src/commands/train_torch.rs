@@ -1,0 +1,201 @@
+//! `mcrl train`, `mcrl embed`, `mcrl eval retrieval` on libtorch (the `torch` feature).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Args, Subcommand};
+use mcrl_trainer::{FusionKind, SensorEncoderKind, TrainConfig, VisionPreset};
+
+/// Pretrain the three MCRL4OR encoders on the store's triplets and write embeddings back.
+///
+/// Defaults follow the paper (SPEC §6): Swin-T vision, IMU2CLIP-style sensor encoders, MLP
+/// fusion, symmetric InfoNCE with a learnable temperature, Adam with lr 1e-4 → 1e-3 over 10
+/// epochs then constant, 20 epochs, batch 64. Checkpoints every epoch under models/<id>/;
+/// --resume continues a killed run where it stopped.
+///
+///   mcrl train --store store/ --model-id m1 --vision swin-micro --epochs 8
+///
+///   mcrl train --store store/ --model-id m1-mask-a --mask-action      # the "mask a" baseline
+///
+///   mcrl train --store store/ --model-id ref --sensor-encoder cnn1d --fusion linear   # reference code
+#[derive(Args)]
+#[command(verbatim_doc_comment)]
+pub struct TrainArgs {
+    #[arg(long)]
+    store: PathBuf,
+    #[arg(long)]
+    model_id: String,
+    /// auto (CUDA when available), cpu, cuda or cuda:N.
+    #[arg(long, default_value = "auto")]
+    device: String,
+    /// swin-t (the paper), swin-micro (CPU-sized), swin-nano (tests).
+    #[arg(long, default_value = "swin-t")]
+    vision: VisionPreset,
+    /// imu2clip (the paper) or cnn1d (the reference code's Sensor1DCNN).
+    #[arg(long, default_value = "imu2clip")]
+    sensor_encoder: SensorEncoderKind,
+    /// mlp (the paper) or linear (the reference code).
+    #[arg(long, default_value = "mlp")]
+    fusion: FusionKind,
+    /// torchvision swin_t ImageNet weights exported as safetensors (swin-t only).
+    #[arg(long)]
+    pretrained: Option<PathBuf>,
+    /// Feed pixels in [0, 1] like the reference code instead of ImageNet-normalised.
+    #[arg(long)]
+    no_imagenet_norm: bool,
+    #[arg(long, default_value_t = 20)]
+    epochs: usize,
+    #[arg(long, default_value_t = 64)]
+    batch_size: usize,
+    #[arg(long, default_value_t = 1e-4)]
+    lr_start: f64,
+    #[arg(long, default_value_t = 1e-3)]
+    lr_peak: f64,
+    /// Epochs of the linear warm-up from --lr-start to --lr-peak.
+    #[arg(long, default_value_t = 10)]
+    warmup_epochs: usize,
+    /// Train the "mask a" baseline: the action input is zeroed in training and queries.
+    #[arg(long)]
+    mask_action: bool,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Continue from the model's last checkpoint.
+    #[arg(long)]
+    resume: bool,
+    /// Splits to train on.
+    #[arg(long, default_value = "train", value_delimiter = ',')]
+    splits: Vec<String>,
+    #[arg(long, default_value_t = 2048)]
+    shuffle_buffer: usize,
+    /// JPEG decode threads.
+    #[arg(long, default_value_t = 2)]
+    loader_threads: usize,
+    /// libtorch threads (default: libtorch's choice).
+    #[arg(long)]
+    torch_threads: Option<usize>,
+    /// Gradient-norm clip (0 disables).
+    #[arg(long, default_value_t = 1.0)]
+    grad_clip: f64,
+    /// Stop after this many optimiser steps.
+    #[arg(long)]
+    max_steps: Option<u64>,
+    /// Do not write embeddings after training.
+    #[arg(long)]
+    no_embed: bool,
+    /// Print the report as JSON on stdout.
+    #[arg(long)]
+    json: bool,
+    #[arg(long, short = 'q')]
+    quiet: bool,
+}
+
+/// Write embeddings/model=<id>/ for every triplet with an existing checkpoint.
+#[derive(Args)]
+pub struct EmbedArgs {
+    #[arg(long)]
+    store: PathBuf,
+    #[arg(long)]
+    model_id: String,
+    #[arg(long, default_value = "auto")]
+    device: String,
+}
+
+#[derive(Args)]
+pub struct EvalArgs {
+    #[command(subcommand)]
+    what: EvalWhat,
+}
+
+#[derive(Subcommand)]
+enum EvalWhat {
+    Retrieval(RetrievalArgs),
+}
+
+/// Rank-1/5/10/50 cross-modal retrieval on the test split (SPEC §7), from stored embeddings,
+/// with the random baseline and optionally a "mask a" model, as in the paper's Table 1.
+#[derive(Args)]
+struct RetrievalArgs {
+    #[arg(long)]
+    store: PathBuf,
+    #[arg(long)]
+    model_id: String,
+    /// A model trained with --mask-action, reported beside.
+    #[arg(long)]
+    baseline: Option<String>,
+    #[arg(long, default_value = "test")]
+    split: String,
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run_train(a: TrainArgs) -> anyhow::Result<ExitCode> {
+    let mut cfg = TrainConfig::new(&a.store, &a.model_id);
+    cfg.device = a.device;
+    cfg.vision = a.vision;
+    cfg.sensor_encoder = a.sensor_encoder;
+    cfg.fusion = a.fusion;
+    cfg.pretrained = a.pretrained;
+    cfg.imagenet_norm = !a.no_imagenet_norm;
+    cfg.epochs = a.epochs;
+    cfg.batch_size = a.batch_size;
+    cfg.lr_start = a.lr_start;
+    cfg.lr_peak = a.lr_peak;
+    cfg.warmup_epochs = a.warmup_epochs;
+    cfg.mask_action = a.mask_action;
+    cfg.seed = a.seed;
+    cfg.resume = a.resume;
+    cfg.splits = a.splits;
+    cfg.shuffle_buffer = a.shuffle_buffer;
+    cfg.loader_threads = a.loader_threads.max(1);
+    cfg.torch_threads = a.torch_threads;
+    cfg.grad_clip = (a.grad_clip > 0.0).then_some(a.grad_clip);
+    cfg.max_steps = a.max_steps;
+    cfg.progress = !a.quiet && !a.json;
+    cfg.embed_after = !a.no_embed;
+    let report = mcrl_trainer::train(&cfg)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        eprintln!(
+            "trained {} on {}: {} epochs, {} steps, {:.1} samples/s, {} parameters → {}",
+            report.model_id,
+            report.device,
+            report.epochs_done,
+            report.global_step,
+            report.samples_per_s,
+            report.parameters,
+            report.model_dir.display()
+        );
+        if let Some(e) = &report.embed {
+            eprintln!("wrote {} embeddings to {}", e.rows, e.path.display());
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+pub fn run_embed(a: EmbedArgs) -> anyhow::Result<ExitCode> {
+    let report = mcrl_trainer::embed(&a.store, &a.model_id, &a.device)?;
+    eprintln!(
+        "wrote {} embeddings of {} to {} in {:.1} s",
+        report.rows,
+        report.model_id,
+        report.path.display(),
+        report.seconds
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+pub fn run_eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
+    match a.what {
+        EvalWhat::Retrieval(r) => {
+            let report =
+                mcrl_trainer::eval_retrieval(&r.store, &r.model_id, r.baseline.as_deref(), &r.split)?;
+            if r.json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                println!("{report}");
+            }
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,312 @@
+//! Object storage as the store, against a real S3-compatible server: the test starts PyPI's
+//! `moto[server]` (from the test venv) on loopback, creates a bucket, and runs `mcrl ingest`,
+//! `mcrl sql` and `mcrl serve` with `--store s3://…`, comparing with a local ingest.
+
+use std::io::{Read, Write};
+use std::net::TcpStream;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use crate::common::*;
+
+/// A moto S3 server on a free loopback port, killed on drop.
+struct Moto {
+    child: Child,
+    port: u16,
+}
+
+impl Moto {
+    fn start() -> Moto {
+        let bin = python()
+            .parent()
+            .map(|d| d.join("moto_server"))
+            .unwrap_or_else(|| PathBuf::from("moto_server"));
+        assert!(
+            bin.exists(),
+            "{} is missing: run `make venv` (requirements-test.txt installs moto[server])",
+            bin.display()
+        );
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .and_then(|l| l.local_addr())
+            .map(|a| a.port())
+            .expect("a free loopback port");
+        let log = std::fs::File::create(scratch("moto").join(format!("moto-{port}.log")))
+            .expect("moto log file");
+        let child = Command::new(&bin)
+            .args(["-H", "127.0.0.1", "-p", &port.to_string()])
+            .stdout(Stdio::null())
+            .stderr(log)
+            .spawn()
+            .expect("moto_server starts");
+        let moto = Moto { child, port };
+        let started = Instant::now();
+        while http(port, "GET", "/moto-api/", b"").is_none() {
+            assert!(
+                started.elapsed() < Duration::from_secs(60),
+                "moto_server did not answer on 127.0.0.1:{port} within 60 s"
+            );
+            std::thread::sleep(Duration::from_millis(200));
+        }
+        moto
+    }
+
+    fn endpoint(&self) -> String {
+        format!("http://127.0.0.1:{}", self.port)
+    }
+
+    fn create_bucket(&self, bucket: &str) {
+        let (status, body) =
+            http(self.port, "PUT", &format!("/{bucket}"), b"").expect("PUT bucket");
+        assert_eq!(status, 200, "cannot create bucket {bucket}: {body}");
+    }
+
+    /// Every key of the bucket (moto answers unsigned requests).
+    fn keys(&self, bucket: &str) -> Vec<String> {
+        let (status, body) = http(
+            self.port,
+            "GET",
+            &format!("/{bucket}?list-type=2&max-keys=1000"),
+            b"",
+        )
+        .expect("list bucket");
+        assert_eq!(status, 200, "{body}");
+        assert!(
+            !body.contains("<IsTruncated>true"),
+            "more keys than one listing page"
+        );
+        let mut keys: Vec<String> = body
+            .split("<Key>")
+            .skip(1)
+            .filter_map(|s| s.split("</Key>").next())
+            .map(str::to_string)
+            .collect();
+        keys.sort();
+        keys
+    }
+
+    /// `mcrl` with the AWS variables pointing at this server.
+    fn mcrl(&self) -> Command {
+        let mut cmd = mcrl();
+        for var in [
+            "HTTP_PROXY",
+            "HTTPS_PROXY",
+            "ALL_PROXY",
+            "http_proxy",
+            "https_proxy",
+            "all_proxy",
+        ] {
+            cmd.env_remove(var);
+        }
+        cmd.env("AWS_ACCESS_KEY_ID", "test")
+            .env("AWS_SECRET_ACCESS_KEY", "test")
+            .env("AWS_REGION", "us-east-1")
+            .env("AWS_ENDPOINT_URL", self.endpoint())
+            .env("AWS_ALLOW_HTTP", "true")
+            .env("MCRL_CACHE_DIR", scratch("s3-default-cache"));
+        cmd
+    }
+}
+
+impl Drop for Moto {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// One HTTP/1.1 request on loopback; `(status, body)` or None when nothing answers.
+fn http(port: u16, method: &str, path: &str, body: &[u8]) -> Option<(u16, String)> {
+    let mut stream = TcpStream::connect(("127.0.0.1", port)).ok()?;
+    stream
+        .set_read_timeout(Some(Duration::from_secs(30)))
+        .ok()?;
+    let head = format!(
+        "{method} {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Type: application/json\r\n\
+         Content-Length: {}\r\nConnection: close\r\n\r\n",
+        body.len()
+    );
+    stream.write_all(head.as_bytes()).ok()?;
+    stream.write_all(body).ok()?;
+    let mut response = Vec::new();
+    stream.read_to_end(&mut response).ok()?;
+    let text = String::from_utf8_lossy(&response).to_string();
+    let status = text.split_whitespace().nth(1)?.parse().ok()?;
+    let body = text
+        .split_once("\r\n\r\n")
+        .map(|(_, b)| b.to_string())
+        .unwrap_or_default();
+    Some((status, body))
+}
+
+fn ingest_s3(moto: &Moto, logs: &Path, url: &str, work: &Path) -> serde_json::Value {
+    let o = moto
+        .mcrl()
+        .arg("ingest")
+        .arg(logs)
+        .args(["--store", url, "--json", "--jobs", "2", "--work-dir"])
+        .arg(work)
+        .output()
+        .expect("mcrl runs");
+    assert!(
+        o.status.success(),
+        "ingest into {url} failed: {}",
+        stderr(&o)
+    );
+    serde_json::from_slice(&o.stdout).expect("ingest prints a JSON summary")
+}
+
+fn sql_count(cmd: &mut Command, query: &str, store: &str) -> i64 {
+    let o = cmd
+        .args(["sql", query, "--store", store, "--format", "csv"])
+        .output()
+        .expect("mcrl runs");
+    assert!(o.status.success(), "sql on {store} failed: {}", stderr(&o));
+    stdout(&o)
+        .lines()
+        .nth(1)
+        .and_then(|l| l.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no count in {:?}", stdout(&o)))
+}
+
+/// Relative paths of every file under `root` (sorted, `/`-separated).
+fn local_files(root: &Path) -> Vec<String> {
+    fn walk(dir: &Path, root: &Path, out: &mut Vec<String>) {
+        for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                walk(&p, root, out);
+            } else if let Ok(rel) = p.strip_prefix(root) {
+                out.push(rel.to_string_lossy().replace('\\', "/"));
+            }
+        }
+    }
+    let mut out = Vec::new();
+    walk(root, root, &mut out);
+    out.sort();
+    out
+}
+
+#[test]
+fn ingest_sql_and_serve_on_an_s3_compatible_server() {
+    let moto = Moto::start();
+    let bucket = "mcrl-e2e";
+    moto.create_bucket(bucket);
+    let logs = synth_logs();
+    let url = format!("s3://{bucket}/fleet/store");
+
+    let first = ingest_s3(&moto, logs, &url, &scratch("s3-work-1"));
+    assert_eq!(first["ingested"], 3, "{first}");
+    assert_eq!(first["store"], url.as_str());
+
+    // A second ingest from a fresh work folder skips everything: the bucket's catalog decides.
+    let again = ingest_s3(&moto, logs, &url, &scratch("s3-work-2"));
+    assert_eq!(
+        (again["ingested"].as_u64(), again["skipped"].as_u64()),
+        (Some(0), Some(3)),
+        "{again}"
+    );
+
+    // The bucket holds exactly what a local ingest writes, and no staging leftovers.
+    let local = scratch("s3-local-reference");
+    let (reference, out) = ingest_json(&[logs.as_path()], &local, &[]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let keys = moto.keys(bucket);
+    assert!(keys.iter().all(|k| !k.contains("_staging")), "{keys:#?}");
+    let remote: Vec<String> = keys
+        .iter()
+        .map(|k| {
+            k.strip_prefix("fleet/store/")
+                .unwrap_or_else(|| panic!("{k} outside the prefix"))
+                .to_string()
+        })
+        .collect();
+    let expected: Vec<String> = local_files(&local)
+        .into_iter()
+        .filter(|f| !f.starts_with("_staging/"))
+        .collect();
+    assert_eq!(remote, expected);
+    assert_eq!(
+        remote
+            .iter()
+            .filter(|k| k.starts_with("logs/part-"))
+            .count(),
+        3
+    );
+
+    // SQL on the bucket, in place, agrees with SQL on the local store.
+    let q = "SELECT count(*) AS n FROM triplets";
+    let local_count = sql_count(&mut mcrl(), q, local.to_str().unwrap());
+    assert_eq!(local_count, reference["triplets"].as_i64().unwrap_or(-1));
+    assert!(local_count > 0);
+    assert_eq!(sql_count(&mut moto.mcrl(), q, &url), local_count);
+    assert_eq!(
+        sql_count(
+            &mut moto.mcrl(),
+            "SELECT count(*) FROM logs WHERE split = 'train' OR split <> 'train'",
+            &url
+        ),
+        3
+    );
+    let o = moto
+        .mcrl()
+        .args(["sql", q, "--store", "s3://no-such-bucket/x"])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("no-such-bucket"), "{}", stderr(&o));
+
+    // serve pulls the bucket into its work folder and answers from it.
+    let work = scratch("s3-serve");
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map(|a| a.port())
+        .unwrap();
+    let child = moto
+        .mcrl()
+        .args([
+            "serve",
+            "--store",
+            &url,
+            "--addr",
+            &format!("127.0.0.1:{port}"),
+            "--work-dir",
+        ])
+        .arg(&work)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let _serve = KillOnDrop(child);
+    let started = Instant::now();
+    while http(port, "GET", "/healthz", b"").map(|r| r.0) != Some(200) {
+        assert!(
+            started.elapsed() < Duration::from_secs(60),
+            "serve did not start"
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let (status, body) = http(
+        port,
+        "POST",
+        "/v1/sql",
+        br#"{"query": "SELECT count(*) AS n FROM triplets"}"#,
+    )
+    .expect("serve answers");
+    assert_eq!(status, 200, "{body}");
+    assert!(body.contains(&local_count.to_string()), "{body}");
+    let pulled: Vec<String> = local_files(&work)
+        .into_iter()
+        .filter(|f| !f.starts_with('_') && !f.starts_with('.'))
+        .collect();
+    assert_eq!(pulled, expected);
+}
+
+struct KillOnDrop(Child);
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
