@@ -127,3 +127,57 @@ pub async fn query(url: &str, sql: &str) -> anyhow::Result<(SchemaRef, Vec<Recor
         parsed => Ok(Remote::from_url(&parsed)?.query(sql).await?),
     }
 }
+
+/// A local copy of the store for the training commands (train, embed, eval), which are
+/// synchronous: for an `s3://` store every table is pulled into the work folder on open, and
+/// [`Mirrored::push_model`] sends a trained model folder and its embeddings back.
+///
+/// ```text
+/// let store = super::remote::Mirrored::open(&a.store, a.work_dir.as_deref())?;
+/// let mut cfg = TrainConfig::new(store.root(), &a.model_id);
+/// ... train ...
+/// store.push_model(&a.model_id)?;
+/// ```
+#[cfg_attr(not(feature = "torch"), allow(dead_code))]
+pub struct Mirrored {
+    root: PathBuf,
+    remote: Option<(Store, Remote, tokio::runtime::Runtime)>,
+}
+
+#[cfg_attr(not(feature = "torch"), allow(dead_code))]
+impl Mirrored {
+    /// Opens a local store as it is, or pulls an `s3://` store into its work folder. Call it
+    /// outside any tokio runtime.
+    pub fn open(url: &str, work_dir: Option<&Path>) -> anyhow::Result<Mirrored> {
+        let runtime = tokio::runtime::Runtime::new()?;
+        let (root, remote) = runtime.block_on(pull_for_reading(url, work_dir))?;
+        Ok(Mirrored {
+            root,
+            remote: remote.map(|(store, remote)| (store, remote, runtime)),
+        })
+    }
+
+    /// The local folder to read and write.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// Pushes `models/<model_id>/` and, if written, `embeddings/model=<model_id>/` to the bucket
+    /// (each through a temporary prefix; old keys of the model go last). A no-op for a local store.
+    pub fn push_model(&self, model_id: &str) -> anyhow::Result<()> {
+        let Some((store, remote, runtime)) = &self.remote else {
+            return Ok(());
+        };
+        runtime
+            .block_on(async {
+                if store.model_dir(model_id).is_dir() {
+                    remote.push_model(store, model_id).await?;
+                }
+                if store.embeddings_dir(model_id).is_dir() {
+                    remote.push_embeddings(store, model_id).await?;
+                }
+                anyhow::Ok(())
+            })
+            .with_context(|| format!("cannot upload model {model_id} to {}", remote.url()))
+    }
+}

@@ -30,7 +30,8 @@ impl Store {
         if let Some(s) = root.to_str() {
             if s.contains("://") {
                 return Err(StoreError::Invalid(format!(
-                    "store {s}: only local paths and file:// URLs are supported by this build"
+                    "store {s}: Store::open takes a local folder; open object storage with \
+                     mcrl_store::prepare_local (a local work folder and the remote)"
                 )));
             }
         }
