@@ -138,13 +138,13 @@ pub async fn query(url: &str, sql: &str) -> anyhow::Result<(SchemaRef, Vec<Recor
 /// ... train ...
 /// store.push_model(&a.model_id)?;
 /// ```
-#[cfg_attr(not(feature = "torch"), allow(dead_code))]
+#[allow(dead_code)] // used by train_torch.rs once it takes s3:// stores
 pub struct Mirrored {
     root: PathBuf,
     remote: Option<(Store, Remote, tokio::runtime::Runtime)>,
 }
 
-#[cfg_attr(not(feature = "torch"), allow(dead_code))]
+#[allow(dead_code)] // used by train_torch.rs once it takes s3:// stores
 impl Mirrored {
     /// Opens a local store as it is, or pulls an `s3://` store into its work folder. Call it
     /// outside any tokio runtime.

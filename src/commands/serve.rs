@@ -69,8 +69,10 @@ pub struct ServeArgs {
 
 pub fn run(args: ServeArgs) -> anyhow::Result<ExitCode> {
     let runtime = tokio::runtime::Runtime::new()?;
-    let (root, remote) =
-        runtime.block_on(super::remote::pull_for_reading(&args.store, args.work_dir.as_deref()))?;
+    let (root, remote) = runtime.block_on(super::remote::pull_for_reading(
+        &args.store,
+        args.work_dir.as_deref(),
+    ))?;
     let mut cfg = ServeConfig::new(root);
     cfg.addr = args.addr;
     cfg.default_model = args.model;

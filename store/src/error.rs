@@ -28,14 +28,18 @@ pub enum StoreError {
     Remote {
         action: &'static str,
         url: String,
-        source: object_store::Error,
+        // Boxed: object_store's error is large, and every Result of the ingest carries this type.
+        source: Box<object_store::Error>,
     },
     #[error("{0}")]
     Invalid(String),
 }
 
 impl StoreError {
-    pub fn io(action: &'static str, path: impl Into<PathBuf>) -> impl FnOnce(std::io::Error) -> Self {
+    pub fn io(
+        action: &'static str,
+        path: impl Into<PathBuf>,
+    ) -> impl FnOnce(std::io::Error) -> Self {
         let path = path.into();
         move |source| StoreError::Io {
             action,

@@ -103,7 +103,7 @@ impl Remote {
             .map_err(|source| StoreError::Remote {
                 action: "cannot set up the S3 client for",
                 url: url.to_string(),
-                source,
+                source: Box::new(source),
             })?;
         let base = Url::parse(&format!("s3://{bucket}"))
             .map_err(|e| StoreError::Invalid(format!("store {url}: bad bucket URL: {e}")))?;
@@ -180,7 +180,7 @@ impl Remote {
         move |source| StoreError::Remote {
             action,
             url,
-            source,
+            source: Box::new(source),
         }
     }
 
