@@ -3,8 +3,8 @@
 //! Commands work on a local folder. For an `s3://` store that folder is a work folder
 //! (`--work-dir`, else a cache folder named after the URL): ingest pulls the remote catalog
 //! into it first (so unchanged logs are skipped) and pushes every log it ingested; readers
-//! (serve, and train/embed/eval through `mcrl_store::prepare_local`) pull the tables first.
-//! `mcrl sql` queries the bucket directly.
+//! (serve, train, embed, eval) pull every table first, and train/embed/eval push the model's
+//! folder and embeddings back when they finish. `mcrl sql` queries the bucket directly.
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -132,19 +132,13 @@ pub async fn query(url: &str, sql: &str) -> anyhow::Result<(SchemaRef, Vec<Recor
 /// synchronous: for an `s3://` store every table is pulled into the work folder on open, and
 /// [`Mirrored::push_model`] sends a trained model folder and its embeddings back.
 ///
-/// ```text
-/// let store = super::remote::Mirrored::open(&a.store, a.work_dir.as_deref())?;
-/// let mut cfg = TrainConfig::new(store.root(), &a.model_id);
-/// ... train ...
-/// store.push_model(&a.model_id)?;
-/// ```
-#[allow(dead_code)] // used by train_torch.rs once it takes s3:// stores
+#[cfg_attr(not(feature = "torch"), allow(dead_code))]
 pub struct Mirrored {
     root: PathBuf,
     remote: Option<(Store, Remote, tokio::runtime::Runtime)>,
 }
 
-#[allow(dead_code)] // used by train_torch.rs once it takes s3:// stores
+#[cfg_attr(not(feature = "torch"), allow(dead_code))]
 impl Mirrored {
     /// Opens a local store as it is, or pulls an `s3://` store into its work folder. Call it
     /// outside any tokio runtime.

@@ -4,6 +4,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Args, Subcommand};
+use super::remote::Mirrored;
 use mcrl_trainer::{FusionKind, SensorEncoderKind, TrainConfig, VisionPreset};
 
 /// Pretrain the three MCRL4OR encoders on the store's triplets and write embeddings back.
@@ -21,8 +22,12 @@ use mcrl_trainer::{FusionKind, SensorEncoderKind, TrainConfig, VisionPreset};
 #[derive(Args)]
 #[command(verbatim_doc_comment)]
 pub struct TrainArgs {
+    /// A folder, file:// URL or s3://bucket/prefix (pulled into --work-dir, results pushed back).
     #[arg(long)]
-    store: PathBuf,
+    store: String,
+    /// Local copy of an s3:// store (default: a cache folder named after the URL).
+    #[arg(long)]
+    work_dir: Option<PathBuf>,
     #[arg(long)]
     model_id: String,
     /// auto (CUDA when available), cpu, cuda or cuda:N.
@@ -92,8 +97,12 @@ pub struct TrainArgs {
 /// Write embeddings/model=<id>/ for every triplet with an existing checkpoint.
 #[derive(Args)]
 pub struct EmbedArgs {
+    /// A folder, file:// URL or s3://bucket/prefix (pulled into --work-dir, results pushed back).
     #[arg(long)]
-    store: PathBuf,
+    store: String,
+    /// Local copy of an s3:// store (default: a cache folder named after the URL).
+    #[arg(long)]
+    work_dir: Option<PathBuf>,
     #[arg(long)]
     model_id: String,
     #[arg(long, default_value = "auto")]
@@ -115,8 +124,12 @@ enum EvalWhat {
 /// with the random baseline and optionally a "mask a" model, as in the paper's Table 1.
 #[derive(Args)]
 struct RetrievalArgs {
+    /// A folder, file:// URL or s3://bucket/prefix (pulled into --work-dir, results pushed back).
     #[arg(long)]
-    store: PathBuf,
+    store: String,
+    /// Local copy of an s3:// store (default: a cache folder named after the URL).
+    #[arg(long)]
+    work_dir: Option<PathBuf>,
     #[arg(long)]
     model_id: String,
     /// A model trained with --mask-action, reported beside.
@@ -129,7 +142,8 @@ struct RetrievalArgs {
 }
 
 pub fn run_train(a: TrainArgs) -> anyhow::Result<ExitCode> {
-    let mut cfg = TrainConfig::new(&a.store, &a.model_id);
+    let store = Mirrored::open(&a.store, a.work_dir.as_deref())?;
+    let mut cfg = TrainConfig::new(store.root(), &a.model_id);
     cfg.device = a.device;
     cfg.vision = a.vision;
     cfg.sensor_encoder = a.sensor_encoder;
@@ -153,6 +167,7 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<ExitCode> {
     cfg.progress = !a.quiet && !a.json;
     cfg.embed_after = !a.no_embed;
     let report = mcrl_trainer::train(&cfg)?;
+    store.push_model(&a.model_id)?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
@@ -174,7 +189,9 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<ExitCode> {
 }
 
 pub fn run_embed(a: EmbedArgs) -> anyhow::Result<ExitCode> {
-    let report = mcrl_trainer::embed(&a.store, &a.model_id, &a.device)?;
+    let store = Mirrored::open(&a.store, a.work_dir.as_deref())?;
+    let report = mcrl_trainer::embed(store.root(), &a.model_id, &a.device)?;
+    store.push_model(&a.model_id)?;
     eprintln!(
         "wrote {} embeddings of {} to {} in {:.1} s",
         report.rows,
@@ -188,8 +205,15 @@ pub fn run_embed(a: EmbedArgs) -> anyhow::Result<ExitCode> {
 pub fn run_eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
     match a.what {
         EvalWhat::Retrieval(r) => {
-            let report =
-                mcrl_trainer::eval_retrieval(&r.store, &r.model_id, r.baseline.as_deref(), &r.split)?;
+            let store = Mirrored::open(&r.store, r.work_dir.as_deref())?;
+            let report = mcrl_trainer::eval_retrieval(
+                store.root(),
+                &r.model_id,
+                r.baseline.as_deref(),
+                &r.split,
+            )?;
+            // The report is also written as models/<id>/retrieval-<split>.json.
+            store.push_model(&r.model_id)?;
             if r.json {
                 println!("{}", serde_json::to_string_pretty(&report)?);
             } else {

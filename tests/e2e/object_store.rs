@@ -310,3 +310,66 @@ impl Drop for KillOnDrop {
         let _ = self.0.wait();
     }
 }
+
+/// The training worker on an `s3://` store: `mcrl train` pulls the tables into its work folder,
+/// trains, and pushes `models/<id>/` and `embeddings/model=<id>/` back; `mcrl eval` from a
+/// fresh work folder then finds them in the bucket.
+#[cfg(feature = "torch")]
+#[test]
+fn train_and_eval_on_an_s3_compatible_server() {
+    let moto = Moto::start();
+    let bucket = "mcrl-e2e-train";
+    moto.create_bucket(bucket);
+    let url = format!("s3://{bucket}/store");
+    let first = ingest_s3(&moto, synth_logs(), &url, &scratch("s3-train-ingest"));
+    assert_eq!(first["ingested"], 3, "{first}");
+
+    let o = moto
+        .mcrl()
+        .args([
+            "train", "--store", &url, "--model-id", "tiny", "--device", "cpu", "--vision",
+            "swin-nano", "--sensor-encoder", "cnn1d", "--epochs", "1", "--batch-size", "8",
+            "--splits", "train,test", "--json", "--work-dir",
+        ])
+        .arg(scratch("s3-train-work"))
+        .output()
+        .expect("mcrl runs");
+    assert!(o.status.success(), "train on {url} failed: {}", stderr(&o));
+    let report: serde_json::Value =
+        serde_json::from_slice(&o.stdout).expect("train --json prints its report");
+    assert_eq!(report["epochs_done"], 1, "{report}");
+
+    let keys = moto.keys(bucket);
+    for wanted in [
+        "store/models/tiny/config.json",
+        "store/models/tiny/ckpt/weights.safetensors",
+        "store/models/tiny/export/vision_encoder.safetensors",
+    ] {
+        assert!(keys.iter().any(|k| k == wanted), "{wanted} not in {keys:#?}");
+    }
+    assert!(
+        keys.iter()
+            .any(|k| k.starts_with("store/embeddings/model=tiny/") && k.ends_with(".parquet")),
+        "no embeddings in {keys:#?}"
+    );
+    assert!(keys.iter().all(|k| !k.contains("_staging")), "{keys:#?}");
+
+    let o = moto
+        .mcrl()
+        .args([
+            "eval", "retrieval", "--store", &url, "--model-id", "tiny", "--split", "train",
+            "--json", "--work-dir",
+        ])
+        .arg(scratch("s3-eval-work"))
+        .output()
+        .expect("mcrl runs");
+    assert!(o.status.success(), "eval on {url} failed: {}", stderr(&o));
+    let eval: serde_json::Value =
+        serde_json::from_slice(&o.stdout).expect("eval --json prints its report");
+    let train_triplets = sql_count(
+        &mut moto.mcrl(),
+        "SELECT count(*) FROM triplets WHERE split = 'train'",
+        &url,
+    );
+    assert_eq!(eval["n"], train_triplets, "{eval}");
+}
