@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # `make demo`: the main job end to end on a local store — synthetic logs → ingest → SQL →
 # train a CPU-sized model → embeddings → retrieval report → serve. Sized for ~10 minutes on
-# 2 cores after the build. Override with DEMO_LOGS, DEMO_SECONDS, DEMO_EPOCHS, DEMO_ADDR.
+# 2 cores after the build; a rerun reuses what is there (--resume). Override with DEMO_LOGS, DEMO_SECONDS, DEMO_EPOCHS, DEMO_ADDR.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 MCRL="$ROOT/target/release/mcrl"
@@ -26,8 +26,8 @@ step "3/6 explore with SQL"
 "$MCRL" sql "SELECT triplet_id, round(accel_z_std, 3) AS roughness, round(speed_mean, 2) AS speed FROM triplets ORDER BY accel_z_std DESC LIMIT 5" --store "$STORE"
 
 step "4/6 train MCRL4OR ($VISION, $EPOCHS epochs, CPU) and the mask-a baseline and write embeddings"
-"$MCRL" train --store "$STORE" --model-id demo --vision "$VISION" --epochs "$EPOCHS" --batch-size 32 --warmup-epochs 2 --device auto
-"$MCRL" train --store "$STORE" --model-id demo-mask-a --vision "$VISION" --epochs "$EPOCHS" --batch-size 32 --warmup-epochs 2 --device auto --mask-action
+"$MCRL" train --store "$STORE" --model-id demo --vision "$VISION" --epochs "$EPOCHS" --batch-size 32 --warmup-epochs 2 --device auto --resume
+"$MCRL" train --store "$STORE" --model-id demo-mask-a --vision "$VISION" --epochs "$EPOCHS" --batch-size 32 --warmup-epochs 2 --device auto --resume --mask-action
 
 step "5/6 retrieval on the test split (SPEC §7, Table 1 style)"
 "$MCRL" eval retrieval --store "$STORE" --model-id demo --baseline demo-mask-a

@@ -139,7 +139,9 @@ struct Faiss {
 
 fn run_faiss(a: &Args, base: &Path, queries: &Path) -> Option<Faiss> {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../benches/api/faiss_baseline.py");
-    let out = Command::new("python3")
+    // The test venv has faiss-cpu; MCRL_PYTHON names it (the Makefile exports it).
+    let python = std::env::var("MCRL_PYTHON").unwrap_or_else(|_| "python3".into());
+    let out = Command::new(python)
         .arg(script)
         .args(["--base", &base.display().to_string()])
         .args(["--queries", &queries.display().to_string()])

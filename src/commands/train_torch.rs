@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Args, Subcommand};
-use super::remote::Mirrored;
+use crate::commands::remote::Mirrored;
 use mcrl_trainer::{FusionKind, SensorEncoderKind, TrainConfig, VisionPreset};
 
 /// Pretrain the three MCRL4OR encoders on the store's triplets and write embeddings back.

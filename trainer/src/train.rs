@@ -249,7 +249,7 @@ pub fn train(cfg: &TrainConfig) -> Result<TrainReport, TrainError> {
     let mcfg = cfg.model_config();
     if existing.is_some() && !cfg.resume {
         return Err(TrainError::Config(format!(
-            "model `{}` already has a checkpoint in {}; pass resume to continue it or pick another id",
+            "model `{}` already has a checkpoint in {}; pass --resume to continue it, or pick another --model-id",
             cfg.model_id,
             dir.display()
         )));
