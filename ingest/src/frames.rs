@@ -53,9 +53,10 @@ impl FramesBatcher {
     /// Takes the buffered rows as a batch.
     pub fn take(&mut self) -> Result<RecordBatch, arrow::error::ArrowError> {
         let mut columns: Vec<ArrayRef> = vec![
-            Arc::new(StringArray::from_iter_values(
-                std::iter::repeat_n(self.log_id.as_str(), self.rows),
-            )),
+            Arc::new(StringArray::from_iter_values(std::iter::repeat_n(
+                self.log_id.as_str(),
+                self.rows,
+            ))),
             Arc::new(self.t_ns.finish()),
         ];
         for builder in &mut self.channels {

@@ -82,8 +82,7 @@ pub fn expand_inputs(inputs: &[PathBuf]) -> Result<Vec<PathBuf>, String> {
         let meta = std::fs::metadata(input)
             .map_err(|e| format!("cannot read input {}: {e}", input.display()))?;
         if meta.is_dir() {
-            walk(input, &mut files)
-                .map_err(|e| format!("cannot walk {}: {e}", input.display()))?;
+            walk(input, &mut files).map_err(|e| format!("cannot walk {}: {e}", input.display()))?;
         } else {
             files.push(input.clone());
         }
@@ -163,7 +162,11 @@ pub fn ingest_paths(
         failed: count(LogStatus::Failed),
         bytes,
         seconds,
-        mb_per_s: if seconds > 0.0 { bytes as f64 / 1e6 / seconds } else { 0.0 },
+        mb_per_s: if seconds > 0.0 {
+            bytes as f64 / 1e6 / seconds
+        } else {
+            0.0
+        },
         triplets: logs.iter().map(|l| l.triplets).sum(),
         frames: logs.iter().map(|l| l.frames).sum(),
         not_in_shard: ids.len() - mine.len(),

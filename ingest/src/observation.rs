@@ -154,7 +154,13 @@ pub fn solid_jpeg(width: u32, height: u32, value: u8) -> Vec<u8> {
 mod tests {
     use super::*;
 
-    fn raw(encoding: &str, w: u32, h: u32, bpp: usize, fill: impl Fn(u32, u32) -> Vec<u8>) -> CameraFrame {
+    fn raw(
+        encoding: &str,
+        w: u32,
+        h: u32,
+        bpp: usize,
+        fill: impl Fn(u32, u32) -> Vec<u8>,
+    ) -> CameraFrame {
         let mut data = Vec::new();
         for y in 0..h {
             for x in 0..w {
@@ -178,7 +184,13 @@ mod tests {
     #[test]
     fn keeps_the_lower_half_and_swaps_bgr() {
         // Top half blue, bottom half red, in bgr8.
-        let frame = raw("bgr8", 64, 32, 3, |_, y| if y < 16 { vec![255, 0, 0] } else { vec![0, 0, 255] });
+        let frame = raw("bgr8", 64, 32, 3, |_, y| {
+            if y < 16 {
+                vec![255, 0, 0]
+            } else {
+                vec![0, 0, 255]
+            }
+        });
         let obs = make_observation(&frame, 32, 8).unwrap();
         let img = image::load_from_memory(&obs.jpeg).unwrap().to_rgb8();
         assert_eq!((img.width(), img.height()), (32, 8));
@@ -188,7 +200,13 @@ mod tests {
 
     #[test]
     fn every_raw_encoding_and_compressed_formats_decode() {
-        for (enc, bpp) in [("rgb8", 3), ("rgba8", 4), ("bgra8", 4), ("mono8", 1), ("mono16", 2)] {
+        for (enc, bpp) in [
+            ("rgb8", 3),
+            ("rgba8", 4),
+            ("bgra8", 4),
+            ("mono8", 1),
+            ("mono16", 2),
+        ] {
             let frame = raw(enc, 16, 8, bpp, |_, _| vec![128; bpp]);
             assert!(make_observation(&frame, 8, 4).is_ok(), "{enc}");
         }
@@ -207,10 +225,24 @@ mod tests {
     fn bad_frames_are_errors_not_panics() {
         let mut frame = raw("rgb8", 16, 8, 3, |_, _| vec![1; 3]);
         frame.data = frame.data.slice(0..100);
-        assert!(make_observation(&frame, 8, 4).unwrap_err().to_string().contains("offset 42"));
+        assert!(make_observation(&frame, 8, 4)
+            .unwrap_err()
+            .to_string()
+            .contains("offset 42"));
         let frame = raw("yuv422", 4, 4, 2, |_, _| vec![0; 2]);
-        assert!(matches!(make_observation(&frame, 8, 4), Err(ObservationError::Encoding { .. })));
-        let frame = CameraFrame { format: Some("jpeg".into()), encoding: None, data: vec![1, 2, 3].into(), ..raw("rgb8", 1, 2, 3, |_, _| vec![0; 3]) };
-        assert!(matches!(make_observation(&frame, 8, 4), Err(ObservationError::Decode { .. })));
+        assert!(matches!(
+            make_observation(&frame, 8, 4),
+            Err(ObservationError::Encoding { .. })
+        ));
+        let frame = CameraFrame {
+            format: Some("jpeg".into()),
+            encoding: None,
+            data: vec![1, 2, 3].into(),
+            ..raw("rgb8", 1, 2, 3, |_, _| vec![0; 3])
+        };
+        assert!(matches!(
+            make_observation(&frame, 8, 4),
+            Err(ObservationError::Decode { .. })
+        ));
     }
 }

@@ -9,7 +9,9 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use mcrl_schemas::channels::FRAME_STEP_NS;
-use mcrl_schemas::tables::{frames_schema, triplets_schema, META_CHANNELS, META_SYNC, META_TOPIC_MAP, META_VERSION};
+use mcrl_schemas::tables::{
+    frames_schema, triplets_schema, META_CHANNELS, META_SYNC, META_TOPIC_MAP, META_VERSION,
+};
 use mcrl_schemas::{TopicMap, Upsampling, CHANNELS};
 use mcrl_store::catalog::TopicStats;
 use mcrl_store::{CatalogEntry, LogStaging, ParquetSink, Store, TableKind};
@@ -112,7 +114,13 @@ pub fn log_id_of(path: &Path) -> String {
         .map(|s| s.to_string_lossy().to_string())
         .unwrap_or_else(|| "log".into());
     stem.chars()
-        .map(|c| if c.is_ascii_alphanumeric() || "-_.".contains(c) { c } else { '_' })
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || "-_.".contains(c) {
+                c
+            } else {
+                '_'
+            }
+        })
         .collect()
 }
 
@@ -245,7 +253,12 @@ const PENDING_CAMERA_CAP: usize = 64;
 const MISSING_TOPIC_WAIT_NS: i64 = 60_000_000_000;
 
 impl<'a> LogIngest<'a> {
-    fn fail_schema(&self, topic: &str, type_name: &str, source: crate::ros::DecodeError) -> IngestError {
+    fn fail_schema(
+        &self,
+        topic: &str,
+        type_name: &str,
+        source: crate::ros::DecodeError,
+    ) -> IngestError {
         IngestError::Schema {
             path: self.path.clone(),
             topic: topic.to_string(),
@@ -302,7 +315,9 @@ impl<'a> LogIngest<'a> {
                 None => self.seen.contains_key(topic),
             }
         };
-        let waited = self.first_log_ns.map_or(0, |first| now_ns.saturating_sub(first));
+        let waited = self
+            .first_log_ns
+            .map_or(0, |first| now_ns.saturating_sub(first));
         let patient = listed.is_none() && !final_call && waited < self.opts.topic_grace_ns;
         let give_up = final_call || listed.is_some() || waited > MISSING_TOPIC_WAIT_NS;
         let mut chosen = HashMap::new();
@@ -318,18 +333,32 @@ impl<'a> LogIngest<'a> {
                 }
                 None if !give_up => return Ok(false),
                 None => {
-                    let wanted = source.sources.iter().map(|s| s.topic.as_str()).collect::<Vec<_>>();
+                    let wanted = source
+                        .sources
+                        .iter()
+                        .map(|s| s.topic.as_str())
+                        .collect::<Vec<_>>();
                     missing = Some((name.clone(), wanted.join(" or ")));
                     break;
                 }
             }
         }
-        let camera = map.camera.sources.iter().find(|c| known(&c.topic)).map(|c| c.topic.clone());
+        let camera = map
+            .camera
+            .sources
+            .iter()
+            .find(|c| known(&c.topic))
+            .map(|c| c.topic.clone());
         if missing.is_none() && camera.is_none() {
             if !give_up {
                 return Ok(false);
             }
-            let wanted = map.camera.sources.iter().map(|c| c.topic.as_str()).collect::<Vec<_>>();
+            let wanted = map
+                .camera
+                .sources
+                .iter()
+                .map(|c| c.topic.as_str())
+                .collect::<Vec<_>>();
             missing = Some(("camera".into(), wanted.join(" or ")));
         }
         if let Some((channel, wanted)) = missing {
@@ -342,7 +371,11 @@ impl<'a> LogIngest<'a> {
                 path: self.path.clone(),
                 channel,
                 wanted,
-                present: if present.is_empty() { "none".into() } else { present.join(", ") },
+                present: if present.is_empty() {
+                    "none".into()
+                } else {
+                    present.join(", ")
+                },
             });
         }
         let (specs, plans) = build_plans(map, &chosen);
@@ -353,8 +386,10 @@ impl<'a> LogIngest<'a> {
         // Replay what was decoded while waiting, dropping the alternatives not chosen.
         for p in std::mem::take(&mut self.pending_samples) {
             if let Some(slots) = self.candidate_slots(&p.topic) {
-                let values: Vec<f64> =
-                    slots.iter().map(|&i| p.values.get(i).copied().unwrap_or(f64::NAN)).collect();
+                let values: Vec<f64> = slots
+                    .iter()
+                    .map(|&i| p.values.get(i).copied().unwrap_or(f64::NAN))
+                    .collect();
                 self.feed(&p.topic, p.t_ns, p.offset, &values)?;
             }
         }
@@ -377,7 +412,13 @@ impl<'a> LogIngest<'a> {
     }
 
     /// Pushes one decoded sample (values in the topic plan's field order) into the resampler.
-    fn feed(&mut self, topic: &str, t_ns: i64, offset: u64, values: &[f64]) -> Result<(), IngestError> {
+    fn feed(
+        &mut self,
+        topic: &str,
+        t_ns: i64,
+        offset: u64,
+        values: &[f64],
+    ) -> Result<(), IngestError> {
         let Some(plan) = self.plans.get(topic) else {
             return Ok(());
         };
@@ -514,12 +555,22 @@ impl<'a> LogIngest<'a> {
             })
     }
 
-    fn handle(&mut self, msg: RawMessage, listed: Option<&HashSet<String>>) -> Result<(), IngestError> {
+    fn handle(
+        &mut self,
+        msg: RawMessage,
+        listed: Option<&HashSet<String>>,
+    ) -> Result<(), IngestError> {
         let now = msg.log_time_ns as i64;
         self.first_log_ns.get_or_insert(now);
         self.encoding.get_or_insert(msg.encoding);
         let is_channel = self.candidate_extractors.contains_key(&*msg.topic);
-        let is_camera = self.opts.topic_map.camera.sources.iter().any(|c| *c.topic == *msg.topic);
+        let is_camera = self
+            .opts
+            .topic_map
+            .camera
+            .sources
+            .iter()
+            .any(|c| *c.topic == *msg.topic);
         let stamp = if is_channel || is_camera {
             let layout = self.layout_for(&msg)?;
             let stamp = self.stamp_of(&layout, &msg)?;
@@ -534,12 +585,15 @@ impl<'a> LogIngest<'a> {
             // Unmapped topics count towards the rates only, by log time.
             now
         };
-        let counter = self.seen.entry(msg.topic.to_string()).or_insert_with(|| TopicCounter {
-            type_name: msg.schema.name.clone(),
-            messages: 0,
-            first_ns: stamp,
-            last_ns: stamp,
-        });
+        let counter = self
+            .seen
+            .entry(msg.topic.to_string())
+            .or_insert_with(|| TopicCounter {
+                type_name: msg.schema.name.clone(),
+                messages: 0,
+                first_ns: stamp,
+                last_ns: stamp,
+            });
         counter.messages += 1;
         counter.first_ns = counter.first_ns.min(stamp);
         counter.last_ns = counter.last_ns.max(stamp);
@@ -548,11 +602,17 @@ impl<'a> LogIngest<'a> {
     }
 
     /// A camera message: kept undecoded for the window assembler to choose from.
-    fn offer_camera(&mut self, layout: &MessageLayout, msg: &RawMessage, stamp: i64) -> Result<(), IngestError> {
+    fn offer_camera(
+        &mut self,
+        layout: &MessageLayout,
+        msg: &RawMessage,
+        stamp: i64,
+    ) -> Result<(), IngestError> {
         if self.chosen.is_some() && self.camera_topic.as_deref() != Some(&*msg.topic) {
             return Ok(());
         }
-        let view = image_view(layout, &msg.data, msg.encoding).map_err(|source| self.decode_err(msg, source))?;
+        let view = image_view(layout, &msg.data, msg.encoding)
+            .map_err(|source| self.decode_err(msg, source))?;
         let frame = CameraFrame {
             stamp_ns: stamp,
             offset: msg.offset,
@@ -576,7 +636,12 @@ impl<'a> LogIngest<'a> {
 
     /// A message of a channel topic: its candidate fields decoded and fed (or held until the
     /// topic choice is made).
-    fn offer_sample(&mut self, layout: &Arc<MessageLayout>, msg: &RawMessage, stamp: i64) -> Result<(), IngestError> {
+    fn offer_sample(
+        &mut self,
+        layout: &Arc<MessageLayout>,
+        msg: &RawMessage,
+        stamp: i64,
+    ) -> Result<(), IngestError> {
         let topic = &*msg.topic;
         if self.chosen.is_some() && !self.plans.contains_key(topic) {
             return Ok(());
@@ -584,7 +649,10 @@ impl<'a> LogIngest<'a> {
         let Some((fields, extractor)) = self.candidate_extractors.get(topic) else {
             return Ok(());
         };
-        if extractor.as_ref().is_none_or(|ex| !Arc::ptr_eq(ex.layout(), layout)) {
+        if extractor
+            .as_ref()
+            .is_none_or(|ex| !Arc::ptr_eq(ex.layout(), layout))
+        {
             let refs: Vec<&str> = fields.iter().map(String::as_str).collect();
             let compiled = layout
                 .compile_paths(&refs)
@@ -608,8 +676,10 @@ impl<'a> LogIngest<'a> {
             return Ok(());
         }
         if let Some(slots) = self.candidate_slots(topic) {
-            let plan_values: Vec<f64> =
-                slots.iter().map(|&i| values.get(i).copied().unwrap_or(f64::NAN)).collect();
+            let plan_values: Vec<f64> = slots
+                .iter()
+                .map(|&i| values.get(i).copied().unwrap_or(f64::NAN))
+                .collect();
             self.feed(topic, stamp, msg.offset, &plan_values)?;
         }
         Ok(())
@@ -620,8 +690,14 @@ impl<'a> LogIngest<'a> {
 fn parquet_metadata(opts: &IngestOptions) -> Vec<(String, String)> {
     let channels: Vec<&str> = CHANNELS.iter().map(|c| c.name).collect();
     vec![
-        (META_CHANNELS.into(), serde_json::to_string(&channels).unwrap_or_default()),
-        (META_SYNC.into(), serde_json::to_string(&opts.params).unwrap_or_default()),
+        (
+            META_CHANNELS.into(),
+            serde_json::to_string(&channels).unwrap_or_default(),
+        ),
+        (
+            META_SYNC.into(),
+            serde_json::to_string(&opts.params).unwrap_or_default(),
+        ),
         (META_TOPIC_MAP.into(), opts.topic_map.to_toml()),
         (META_VERSION.into(), env!("CARGO_PKG_VERSION").into()),
     ]
@@ -700,19 +776,18 @@ fn ingest_log_inner(
     let format = source::file_kind(path)?;
     let mut src = source::open(path)?;
     let listed_topics: Vec<_> = src.topics();
-    let listed: Option<HashSet<String>> = if !listed_topics.is_empty()
-        && listed_topics.iter().all(|t| t.message_count.is_some())
-    {
-        Some(
-            listed_topics
-                .iter()
-                .filter(|t| t.message_count.unwrap_or(0) > 0)
-                .map(|t| t.topic.clone())
-                .collect(),
-        )
-    } else {
-        None
-    };
+    let listed: Option<HashSet<String>> =
+        if !listed_topics.is_empty() && listed_topics.iter().all(|t| t.message_count.is_some()) {
+            Some(
+                listed_topics
+                    .iter()
+                    .filter(|t| t.message_count.unwrap_or(0) > 0)
+                    .map(|t| t.topic.clone())
+                    .collect(),
+            )
+        } else {
+            None
+        };
 
     let staging = LogStaging::new(store, log_id).map_err(store_err)?;
     let metadata = parquet_metadata(opts);
@@ -789,7 +864,10 @@ fn ingest_log_inner(
     ingest.flush_windows()?;
 
     let resampler = ingest.resampler.as_ref();
-    if let Some(silent) = resampler.map(|r| r.silent_streams()).filter(|s| !s.is_empty()) {
+    if let Some(silent) = resampler
+        .map(|r| r.silent_streams())
+        .filter(|s| !s.is_empty())
+    {
         let mut present: Vec<String> = ingest.seen.keys().cloned().collect();
         present.sort();
         return Err(IngestError::MissingTopic {

@@ -47,7 +47,12 @@ impl SplitRule {
                 .file_stem()
                 .map(|s| s.to_string_lossy().to_string())
                 .filter(|s| !s.is_empty())
-                .ok_or_else(|| format!("split file {} has no name to use as the split", path.display()))?;
+                .ok_or_else(|| {
+                    format!(
+                        "split file {} has no name to use as the split",
+                        path.display()
+                    )
+                })?;
             let text = std::fs::read_to_string(path)
                 .map_err(|e| format!("cannot read split file {}: {e}", path.display()))?;
             for name in text.split([',', '\n', '\r']) {

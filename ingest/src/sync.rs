@@ -315,7 +315,11 @@ impl Stream {
         let Some(a) = self.samples.front() else {
             return false;
         };
-        let b = if a.t_ns >= g { a } else { self.samples.get(1).unwrap_or(a) };
+        let b = if a.t_ns >= g {
+            a
+        } else {
+            self.samples.get(1).unwrap_or(a)
+        };
         let valid = b.t_ns - a.t_ns <= max_gap_ns && a.t_ns <= g && b.t_ns >= g;
         let frac = if b.t_ns > a.t_ns {
             (g - a.t_ns) as f64 / (b.t_ns - a.t_ns) as f64
@@ -397,7 +401,11 @@ mod tests {
         let ramp = |t: f64| vec![2.0 * t, 1.0, 9.81];
         let frames = run(
             vec![
-                spec("/imu", &["accel_x", "accel_y", "accel_z"], Upsampling::Linear),
+                spec(
+                    "/imu",
+                    &["accel_x", "accel_y", "accel_z"],
+                    Upsampling::Linear,
+                ),
                 spec("/cmd", &["throttle_cmd"], Upsampling::ZeroOrderHold),
             ],
             vec![
@@ -414,7 +422,10 @@ mod tests {
         let ax = channel_index("accel_x").unwrap();
         let mid = 0.5 + 4.5 * 0.0025;
         assert!((frames[0].values[ax] as f64 - 2.0 * mid).abs() < 1e-5);
-        assert_eq!(frames[7].values[channel_index("throttle_cmd").unwrap()], 0.5);
+        assert_eq!(
+            frames[7].values[channel_index("throttle_cmd").unwrap()],
+            0.5
+        );
     }
 
     #[test]
@@ -471,7 +482,9 @@ mod tests {
         }
         let invalid: Vec<_> = out.iter().filter(|f| !f.valid).collect();
         assert!(!invalid.is_empty());
-        assert!(invalid.iter().all(|f| f.t_ns >= S - FRAME_STEP_NS && f.t_ns < S + S / 2));
+        assert!(invalid
+            .iter()
+            .all(|f| f.t_ns >= S - FRAME_STEP_NS && f.t_ns < S + S / 2));
         assert_eq!(r.frames_emitted().0, out.len() as u64);
     }
 
@@ -480,7 +493,11 @@ mod tests {
         // Yaw sweeps through 180° while the sign of the stored quaternion flips every sample.
         let quat = |t: f64| {
             let yaw = t * std::f64::consts::PI / 2.0;
-            let sign = if ((t * 50.0).round() as i64) % 2 == 0 { 1.0 } else { -1.0 };
+            let sign = if ((t * 50.0).round() as i64) % 2 == 0 {
+                1.0
+            } else {
+                -1.0
+            };
             vec![0.0, 0.0, sign * (yaw / 2.0).sin(), sign * (yaw / 2.0).cos()]
         };
         let frames = run(
@@ -507,10 +524,22 @@ mod tests {
         let mut pos = spec("/odom", &["pos_x"], Upsampling::Linear);
         pos.relative = true;
         let frames = run(
-            vec![pos, spec("/controls", &["ctrl_throttle", "ctrl_brake"], Upsampling::Linear)],
+            vec![
+                pos,
+                spec(
+                    "/controls",
+                    &["ctrl_throttle", "ctrl_brake"],
+                    Upsampling::Linear,
+                ),
+            ],
             vec![
                 (0, S, S / 50, Box::new(|t| vec![100.0 + t])),
-                (0, S, S / 50, Box::new(|t| vec![if t < 0.5 { 80.0 } else { 10.0 }, 60.0])),
+                (
+                    0,
+                    S,
+                    S / 50,
+                    Box::new(|t| vec![if t < 0.5 { 80.0 } else { 10.0 }, 60.0]),
+                ),
             ],
         );
         assert!(frames[0].values[channel_index("pos_x").unwrap()] < 0.02);
@@ -553,8 +582,14 @@ mod tests {
         );
         let mut out = Vec::new();
         r.push(0, 10, &[1.0], &mut out).unwrap();
-        assert!(matches!(r.push(0, 10, &[1.0], &mut out), Err(SampleError::Duplicate { .. })));
-        assert!(matches!(r.push(0, 5, &[1.0], &mut out), Err(SampleError::OutOfOrder { .. })));
+        assert!(matches!(
+            r.push(0, 10, &[1.0], &mut out),
+            Err(SampleError::Duplicate { .. })
+        ));
+        assert!(matches!(
+            r.push(0, 5, &[1.0], &mut out),
+            Err(SampleError::OutOfOrder { .. })
+        ));
         let err = r.push(0, 20, &[f64::NAN], &mut out).unwrap_err();
         assert!(err.to_string().contains("rpm_fl"), "{err}");
         assert!(r.push(0, 20, &[2.0], &mut out).is_ok());

@@ -7,8 +7,8 @@ use std::collections::{BTreeMap, VecDeque};
 use std::sync::Arc;
 
 use arrow::array::{
-    ArrayRef, BinaryBuilder, FixedSizeListArray, Float32Array, Int32Array, Int64Array,
-    RecordBatch, StringArray,
+    ArrayRef, BinaryBuilder, FixedSizeListArray, Float32Array, Int32Array, Int64Array, RecordBatch,
+    StringArray,
 };
 use arrow::datatypes::{DataType, Field};
 use mcrl_schemas::channels::{
@@ -136,7 +136,8 @@ impl WindowAssembler {
         }
         let end = frame.index + 1;
         self.frames.push_back(frame);
-        if (end as usize) < self.window || !(end as usize - self.window).is_multiple_of(self.stride) {
+        if (end as usize) < self.window || !(end as usize - self.window).is_multiple_of(self.stride)
+        {
             return None;
         }
         let start_frame = end - self.window as u64;
@@ -250,7 +251,10 @@ pub fn triplets_batch(
             action.extend_from_slice(&frame[ACTION_CHANNELS]);
         }
         images.append_value(&row.jpeg);
-        for (k, v) in summarize(&row.window.values, window_frames).iter().enumerate() {
+        for (k, v) in summarize(&row.window.values, window_frames)
+            .iter()
+            .enumerate()
+        {
             summaries[k].push(*v);
         }
     }
@@ -273,10 +277,16 @@ pub fn triplets_batch(
         Arc::new(Int64Array::from_iter_values(
             rows.iter().map(|r| r.window.t_start_ns + window_ns),
         )),
-        Arc::new(Int64Array::from_iter_values(rows.iter().map(|r| r.image_t_ns))),
+        Arc::new(Int64Array::from_iter_values(
+            rows.iter().map(|r| r.image_t_ns),
+        )),
         Arc::new(images.finish()),
-        Arc::new(Int32Array::from_iter_values(rows.iter().map(|r| r.width as i32))),
-        Arc::new(Int32Array::from_iter_values(rows.iter().map(|r| r.height as i32))),
+        Arc::new(Int32Array::from_iter_values(
+            rows.iter().map(|r| r.width as i32),
+        )),
+        Arc::new(Int32Array::from_iter_values(
+            rows.iter().map(|r| r.height as i32),
+        )),
         fixed_list(state, (window_frames * STATE_CHANNELS.len()) as i32)?,
         fixed_list(action, (window_frames * ACTION_CHANNELS.len()) as i32)?,
     ];
@@ -377,7 +387,11 @@ mod tests {
         let batch = triplets_batch("20210910_13", &[row], 240).unwrap();
         assert_eq!(batch.num_rows(), 1);
         assert_eq!(batch.schema(), triplets_schema());
-        let ids = batch.column(0).as_any().downcast_ref::<StringArray>().unwrap();
+        let ids = batch
+            .column(0)
+            .as_any()
+            .downcast_ref::<StringArray>()
+            .unwrap();
         assert_eq!(ids.value(0), "20210910_13:0");
     }
 }

@@ -139,7 +139,8 @@ impl TopicMap {
             }
         }
         for channel in CHANNELS.iter() {
-            if channel.upsampling != Upsampling::Derived && !self.channels.contains_key(channel.name)
+            if channel.upsampling != Upsampling::Derived
+                && !self.channels.contains_key(channel.name)
             {
                 return Err(TopicMapError::MissingChannel {
                     origin: origin.into(),
@@ -203,7 +204,10 @@ mod tests {
         assert_eq!(map.upsampling("throttle_cmd"), Upsampling::ZeroOrderHold);
         assert_eq!(map.upsampling("quat_w"), Upsampling::Nlerp);
         assert!(map.channel("pos_x").unwrap().relative);
-        assert_eq!(map.channel("throttle_cmd").unwrap().sources[1].topic, "/cmd_vel");
+        assert_eq!(
+            map.channel("throttle_cmd").unwrap().sources[1].topic,
+            "/cmd_vel"
+        );
         assert!(map.all_topics().contains(&"/wheel_rpm".to_string()));
         let again = TopicMap::from_toml(&map.to_toml(), "roundtrip").unwrap();
         assert_eq!(again, map);
@@ -212,15 +216,21 @@ mod tests {
     #[test]
     fn errors_name_the_problem() {
         let mut text = TARTANDRIVE_TOML.replace("rpm_rr = ", "rpm_zz = ");
-        let err = TopicMap::from_toml(&text, "m.toml").unwrap_err().to_string();
+        let err = TopicMap::from_toml(&text, "m.toml")
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("rpm_zz"), "{err}");
         text = TARTANDRIVE_TOML.replace(
             "gyro_x = { sources",
             "gyro_x = { upsampling = \"nlerp\", sources",
         );
-        let err = TopicMap::from_toml(&text, "m.toml").unwrap_err().to_string();
+        let err = TopicMap::from_toml(&text, "m.toml")
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("gyro_x"), "{err}");
-        let err = TopicMap::from_toml("camera = 3", "m.toml").unwrap_err().to_string();
+        let err = TopicMap::from_toml("camera = 3", "m.toml")
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("m.toml"), "{err}");
     }
 }

@@ -80,11 +80,15 @@ fn ingest(args: IngestBench) -> anyhow::Result<ExitCode> {
         let dir = tempfile::tempdir().context("temp store")?;
         let store = Store::open(dir.path())?;
         let started = Instant::now();
-        let summary = mcrl_ingest::ingest_paths(&store, &files, &IngestOptions::default(), None, j, &|_| {})
-            .map_err(anyhow::Error::msg)?;
+        let summary =
+            mcrl_ingest::ingest_paths(&store, &files, &IngestOptions::default(), None, j, &|_| {})
+                .map_err(anyhow::Error::msg)?;
         let secs = started.elapsed().as_secs_f64();
         if let Some(failed) = summary.logs.iter().find(|l| l.status == LogStatus::Failed) {
-            bail!("benchmark ingest failed: {}", failed.error.as_deref().unwrap_or("?"));
+            bail!(
+                "benchmark ingest failed: {}",
+                failed.error.as_deref().unwrap_or("?")
+            );
         }
         runs.push(serde_json::json!({
             "jobs": j,
@@ -108,12 +112,18 @@ fn ingest(args: IngestBench) -> anyhow::Result<ExitCode> {
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
-        println!("{} files, {:.1} MB, {} messages", files.len(), bytes as f64 / 1e6, messages);
+        println!(
+            "{} files, {:.1} MB, {} messages",
+            files.len(),
+            bytes as f64 / 1e6,
+            messages
+        );
         println!("floor (mcap crate, read every message, 1 core): {floor_mb_s:.1} MB/s");
         for r in report["ingest"].as_array().into_iter().flatten() {
             println!(
                 "mcrl ingest --jobs {}: {:.1} MB/s, {:.1} triplets/s = {:.2}× the floor",
-                r["jobs"], r["mb_per_s"].as_f64().unwrap_or(0.0),
+                r["jobs"],
+                r["mb_per_s"].as_f64().unwrap_or(0.0),
                 r["triplets_per_s"].as_f64().unwrap_or(0.0),
                 r["ratio_over_floor"].as_f64().unwrap_or(0.0)
             );

@@ -108,26 +108,37 @@ pub fn run(args: IngestArgs) -> anyhow::Result<ExitCode> {
             }
             SplitRule::Fixed(name.clone())
         }
-        (None, false) => match SplitRule::from_files(&args.split_file).map_err(anyhow::Error::msg)? {
-            SplitRule::Files { assignment, .. } => SplitRule::Files {
-                assignment,
-                train_percent: args.train_percent,
-            },
-            other => other,
-        },
+        (None, false) => {
+            match SplitRule::from_files(&args.split_file).map_err(anyhow::Error::msg)? {
+                SplitRule::Files { assignment, .. } => SplitRule::Files {
+                    assignment,
+                    train_percent: args.train_percent,
+                },
+                other => other,
+            }
+        }
         (None, true) => SplitRule::Hash {
             train_percent: args.train_percent,
         },
     };
     let stride_frames = (args.stride_s * 40.0).round();
     if !(1.0..=100_000.0).contains(&stride_frames) {
-        bail!("--stride-s {}: must be at least one frame (0.025 s)", args.stride_s);
+        bail!(
+            "--stride-s {}: must be at least one frame (0.025 s)",
+            args.stride_s
+        );
     }
     if !(args.max_gap_s > 0.0 && args.max_gap_s.is_finite()) {
-        bail!("--max-gap-s {}: must be a positive number of seconds", args.max_gap_s);
+        bail!(
+            "--max-gap-s {}: must be a positive number of seconds",
+            args.max_gap_s
+        );
     }
     if !(args.image_offset_s >= 0.0 && args.image_offset_s < 6.0) {
-        bail!("--image-offset-s {}: must be within the 6 s window", args.image_offset_s);
+        bail!(
+            "--image-offset-s {}: must be within the 6 s window",
+            args.image_offset_s
+        );
     }
     let (image_width, image_height) = parse_size(&args.image_size)?;
     let params = SyncParams {
@@ -163,10 +174,9 @@ pub fn run(args: IngestArgs) -> anyhow::Result<ExitCode> {
             .map(|n| n.get())
             .unwrap_or(1)
     });
-    let summary = mcrl_ingest::ingest_paths(&store, &files, &opts, args.shard, jobs, &|n| {
-        bar.inc(n)
-    })
-    .map_err(anyhow::Error::msg)?;
+    let summary =
+        mcrl_ingest::ingest_paths(&store, &files, &opts, args.shard, jobs, &|n| bar.inc(n))
+            .map_err(anyhow::Error::msg)?;
     bar.finish_and_clear();
     let summary = target.finish(summary);
     if args.json {

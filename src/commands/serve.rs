@@ -92,7 +92,9 @@ pub fn run(args: ServeArgs) -> anyhow::Result<ExitCode> {
         }
         let server = mcrl_api::bind(cfg).await?;
         let addr = server.local_addr()?;
-        eprintln!("mcrl serve: listening on http://{addr}/ (page), http://{addr}/v1/openapi.json (API)");
+        eprintln!(
+            "mcrl serve: listening on http://{addr}/ (page), http://{addr}/v1/openapi.json (API)"
+        );
         server.run(std::future::pending()).await?;
         anyhow::Ok(())
     })?;

@@ -45,7 +45,8 @@ pub fn run(args: SqlArgs) -> anyhow::Result<ExitCode> {
     let (schema, batches) = runtime.block_on(super::remote::query(&args.store, &args.query))?;
     let mut out: Box<dyn std::io::Write> = match &args.output {
         Some(path) => Box::new(
-            std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?,
+            std::fs::File::create(path)
+                .with_context(|| format!("cannot create {}", path.display()))?,
         ),
         None => Box::new(std::io::stdout().lock()),
     };
@@ -55,7 +56,9 @@ pub fn run(args: SqlArgs) -> anyhow::Result<ExitCode> {
             writeln!(out, "{text}")?;
         }
         Format::Csv => {
-            let mut writer = arrow::csv::WriterBuilder::new().with_header(true).build(out);
+            let mut writer = arrow::csv::WriterBuilder::new()
+                .with_header(true)
+                .build(out);
             for batch in &batches {
                 writer.write(batch)?;
             }
@@ -72,7 +75,13 @@ pub fn run(args: SqlArgs) -> anyhow::Result<ExitCode> {
                 anyhow::bail!("--format parquet needs --output FILE");
             };
             drop(out);
-            mcrl_store::writer::write_file(path, schema, mcrl_store::TableKind::Logs, &[], &batches)?;
+            mcrl_store::writer::write_file(
+                path,
+                schema,
+                mcrl_store::TableKind::Logs,
+                &[],
+                &batches,
+            )?;
         }
     }
     Ok(ExitCode::SUCCESS)

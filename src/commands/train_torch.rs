@@ -3,8 +3,8 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use clap::{Args, Subcommand};
 use crate::commands::remote::Mirrored;
+use clap::{Args, Subcommand};
 use mcrl_trainer::{FusionKind, SensorEncoderKind, TrainConfig, VisionPreset};
 
 /// Pretrain the three MCRL4OR encoders on the store's triplets and write embeddings back.

@@ -58,7 +58,11 @@ impl CatalogEntry {
         let f = |v: f64| -> ArrayRef { Arc::new(Float64Array::from(vec![v])) };
         let fields = match topic_stats_type() {
             arrow::datatypes::DataType::Struct(fields) => fields,
-            _ => return Err(StoreError::Invalid("topic stats type is not a struct".into())),
+            _ => {
+                return Err(StoreError::Invalid(
+                    "topic stats type is not a struct".into(),
+                ))
+            }
         };
         let mut topics = ListBuilder::new(StructBuilder::new(
             fields,
@@ -142,9 +146,7 @@ impl CatalogEntry {
             col(name)?
                 .as_primitive_opt::<Float64Type>()
                 .cloned()
-                .ok_or_else(|| {
-                    StoreError::Invalid(format!("catalog column {name} is not Float64"))
-                })
+                .ok_or_else(|| StoreError::Invalid(format!("catalog column {name} is not Float64")))
         };
         let (log_id, source_path, content_hash, format, enc, split, camera, sync, version) = (
             strs("log_id")?,

@@ -79,7 +79,9 @@ impl Store {
     }
 
     pub fn triplets_split_dir(&self, split: &str) -> PathBuf {
-        self.root.join(TRIPLETS).join(format!("{PART_SPLIT}={split}"))
+        self.root
+            .join(TRIPLETS)
+            .join(format!("{PART_SPLIT}={split}"))
     }
 
     pub fn triplets_dir(&self, split: &str, log_id: &str) -> PathBuf {
@@ -195,12 +197,8 @@ mod tests {
         assert!(store
             .triplets_dir("train", "20210910_13")
             .ends_with("triplets/split=train/log=20210910_13"));
-        assert!(store
-            .frames_dir("x")
-            .ends_with("frames/log=x"));
-        assert!(store
-            .embeddings_dir("m1")
-            .ends_with("embeddings/model=m1"));
+        assert!(store.frames_dir("x").ends_with("frames/log=x"));
+        assert!(store.embeddings_dir("m1").ends_with("embeddings/model=m1"));
         std::fs::create_dir_all(store.triplets_dir("test", "b")).unwrap();
         std::fs::create_dir_all(store.triplets_dir("train", "a")).unwrap();
         std::fs::write(store.triplets_dir("train", "a").join("part-0.parquet"), b"").unwrap();

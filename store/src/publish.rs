@@ -28,11 +28,19 @@ impl StagedDir {
             .unwrap_or(0);
         let safe: String = label
             .chars()
-            .map(|c| if c.is_ascii_alphanumeric() || c == '_' || c == '-' { c } else { '_' })
+            .map(|c| {
+                if c.is_ascii_alphanumeric() || c == '_' || c == '-' {
+                    c
+                } else {
+                    '_'
+                }
+            })
             .collect();
-        let path = store
-            .staging_dir()
-            .join(format!("{}.{}.{nanos}.{n}.{safe}", std::process::id(), hostname_tag()));
+        let path = store.staging_dir().join(format!(
+            "{}.{}.{nanos}.{n}.{safe}",
+            std::process::id(),
+            hostname_tag()
+        ));
         std::fs::create_dir_all(&path).map_err(StoreError::io("cannot create", &path))?;
         Ok(StagedDir { path, keep: false })
     }
@@ -77,7 +85,9 @@ pub fn clean_stale_staging(store: &Store) -> Result<usize, StoreError> {
         let (Some(pid), Some(owner)) = (parts.next(), parts.next()) else {
             continue;
         };
-        let Ok(pid) = pid.parse::<u32>() else { continue };
+        let Ok(pid) = pid.parse::<u32>() else {
+            continue;
+        };
         let alive = Path::new(&format!("/proc/{pid}")).exists();
         if owner == host && !alive && std::fs::remove_dir_all(entry.path()).is_ok() {
             removed += 1;
@@ -171,10 +181,18 @@ impl LogStaging {
         for old in store.triplets_dirs_of_log(&self.log_id)? {
             retire_dir(&old, &graveyard)?;
         }
-        replace_dir(&self.frames_dir(), &store.frames_dir(&self.log_id), &graveyard)?;
+        replace_dir(
+            &self.frames_dir(),
+            &store.frames_dir(&self.log_id),
+            &graveyard,
+        )?;
         let triplets = self.triplets_dir();
         if triplets.exists() {
-            replace_dir(&triplets, &store.triplets_dir(split, &self.log_id), &graveyard)?;
+            replace_dir(
+                &triplets,
+                &store.triplets_dir(split, &self.log_id),
+                &graveyard,
+            )?;
         }
         std::fs::rename(self.catalog_file(), &catalog)
             .map_err(StoreError::io("cannot publish", &catalog))?;
@@ -213,7 +231,10 @@ mod tests {
         assert_eq!(frames.unwrap(), "two");
         assert!(!store.triplets_dir("train", "log_a").exists());
         assert!(store.triplets_dir("test", "log_a").exists());
-        assert_eq!(std::fs::read_to_string(store.catalog_file("log_a")).unwrap(), "two");
+        assert_eq!(
+            std::fs::read_to_string(store.catalog_file("log_a")).unwrap(),
+            "two"
+        );
         // Nothing is left in staging once published.
         assert_eq!(std::fs::read_dir(store.staging_dir()).unwrap().count(), 0);
     }

@@ -8,8 +8,8 @@ use arrow::array::RecordBatch;
 use arrow::datatypes::SchemaRef;
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, ZstdLevel};
-use parquet::file::properties::WriterProperties;
 use parquet::file::metadata::KeyValue;
+use parquet::file::properties::WriterProperties;
 
 use crate::error::StoreError;
 
@@ -104,7 +104,8 @@ impl ParquetSink {
                 path: path.clone(),
                 source,
             })?;
-        file.sync_all().map_err(StoreError::io("cannot sync", &path))?;
+        file.sync_all()
+            .map_err(StoreError::io("cannot sync", &path))?;
         Ok(self.rows)
     }
 }

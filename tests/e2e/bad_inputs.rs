@@ -31,31 +31,62 @@ fn fails_cleanly(broken: &Path, needles: &[&str]) -> serde_json::Value {
     let name = broken.file_stem().unwrap().to_string_lossy().to_string();
     let store = scratch(&format!("store-bad-{name}"));
     let first = synth_logs().join(
-        std::fs::read_dir(synth_logs()).unwrap().next().unwrap().unwrap().file_name(),
+        std::fs::read_dir(synth_logs())
+            .unwrap()
+            .next()
+            .unwrap()
+            .unwrap()
+            .file_name(),
     );
     let (s, out) = ingest_json(&[&first], &store, &[]);
     assert!(out.status.success(), "{s}");
-    let before = read_parquet_dir(&store.join("triplets")).iter().map(|b| b.num_rows()).sum::<usize>();
+    let before = read_parquet_dir(&store.join("triplets"))
+        .iter()
+        .map(|b| b.num_rows())
+        .sum::<usize>();
     let (summary, out) = ingest_json(&[broken, &bad("good")], &store, &[]);
-    assert_eq!(out.status.code(), Some(1), "exit code for {name}: {summary}");
+    assert_eq!(
+        out.status.code(),
+        Some(1),
+        "exit code for {name}: {summary}"
+    );
     let logs = summary["logs"].as_array().unwrap();
     let failed: Vec<_> = logs.iter().filter(|l| l["status"] == "failed").collect();
     assert_eq!(failed.len(), 1, "{summary}");
     let error = failed[0]["error"].as_str().unwrap();
-    assert!(error.contains(&broken.display().to_string()), "the error names the file: {error}");
+    assert!(
+        error.contains(&broken.display().to_string()),
+        "the error names the file: {error}"
+    );
     for n in needles {
-        assert!(error.contains(n), "the error for {name} mentions {n:?}: {error}");
+        assert!(
+            error.contains(n),
+            "the error for {name} mentions {n:?}: {error}"
+        );
     }
-    assert!(logs.iter().any(|l| l["log_id"] == "good" && l["status"] == "ingested"), "{summary}");
-    let after = read_parquet_dir(&store.join("triplets")).iter().map(|b| b.num_rows()).sum::<usize>();
+    assert!(
+        logs.iter()
+            .any(|l| l["log_id"] == "good" && l["status"] == "ingested"),
+        "{summary}"
+    );
+    let after = read_parquet_dir(&store.join("triplets"))
+        .iter()
+        .map(|b| b.num_rows())
+        .sum::<usize>();
     assert!(after > before, "the good log landed beside the earlier one");
-    assert!(!store.join(format!("frames/log={name}")).exists(), "nothing of the bad log is published");
+    assert!(
+        !store.join(format!("frames/log={name}")).exists(),
+        "nothing of the bad log is published"
+    );
     summary
 }
 
 #[test]
 fn non_finite_values_name_topic_channel_and_offset() {
-    fails_cleanly(&bad("nan_imu"), &["/multisense/imu/imu_data", "accel_z", "offset", "NaN"]);
+    fails_cleanly(
+        &bad("nan_imu"),
+        &["/multisense/imu/imu_data", "accel_z", "offset", "NaN"],
+    );
 }
 
 #[test]
@@ -67,7 +98,11 @@ fn duplicate_and_out_of_order_stamps_are_refused() {
 #[test]
 fn lenient_mode_drops_bad_samples_with_a_warning() {
     let store = scratch("store-lenient");
-    let (s, out) = ingest_json(&[&bad("nan_imu"), &bad("duplicate_stamp")], &store, &["--lenient"]);
+    let (s, out) = ingest_json(
+        &[&bad("nan_imu"), &bad("duplicate_stamp")],
+        &store,
+        &["--lenient"],
+    );
     assert!(out.status.success(), "{s}");
     for log in s["logs"].as_array().unwrap() {
         assert_eq!(log["status"], "ingested");
@@ -83,12 +118,18 @@ fn a_schema_that_does_not_parse_names_the_type() {
 
 #[test]
 fn a_missing_topic_lists_the_topics_present() {
-    fails_cleanly(&bad("missing_topic"), &["/shock_pos", "/wheel_rpm", "/controls"]);
+    fails_cleanly(
+        &bad("missing_topic"),
+        &["/shock_pos", "/wheel_rpm", "/controls"],
+    );
 }
 
 #[test]
 fn a_type_without_the_mapped_field_names_topic_type_and_field() {
-    fails_cleanly(&bad("missing_field"), &["/controls", "racepak/rp_controls", "brake", "throttle"]);
+    fails_cleanly(
+        &bad("missing_field"),
+        &["/controls", "racepak/rp_controls", "brake", "throttle"],
+    );
 }
 
 #[test]
@@ -108,7 +149,10 @@ fn garbage_and_empty_files_are_refused() {
 }
 
 fn synth_file() -> PathBuf {
-    let mut files: Vec<PathBuf> = std::fs::read_dir(synth_logs()).unwrap().map(|e| e.unwrap().path()).collect();
+    let mut files: Vec<PathBuf> = std::fs::read_dir(synth_logs())
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
     files.sort();
     files[0].clone()
 }
@@ -125,7 +169,10 @@ fn a_truncated_file_is_read_up_to_the_cut_with_a_warning() {
     let log = &s["logs"][0];
     assert_eq!(log["status"], "ingested");
     let warnings = log["warnings"].to_string();
-    assert!(warnings.contains("offset"), "the warning names the offset: {warnings}");
+    assert!(
+        warnings.contains("offset"),
+        "the warning names the offset: {warnings}"
+    );
     assert!(log["triplets"].as_u64().unwrap() >= 1);
 }
 

@@ -63,7 +63,15 @@ pub fn independent_fixtures() -> &'static serde_json::Value {
         let o = Command::new(python())
             .arg(fixture_script("make_fixtures.py"))
             .arg(&out)
-            .args(["--seconds", "8.5", "--rosbag2", "--width", "128", "--height", "64"])
+            .args([
+                "--seconds",
+                "8.5",
+                "--rosbag2",
+                "--width",
+                "128",
+                "--height",
+                "64",
+            ])
             .output()
             .expect("python runs");
         assert!(
@@ -108,11 +116,10 @@ pub fn read_parquet_dir(dir: &Path) -> Vec<RecordBatch> {
     let mut batches = Vec::new();
     for f in files {
         let file = std::fs::File::open(&f).unwrap();
-        let reader =
-            parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
-                .unwrap()
-                .build()
-                .unwrap();
+        let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
+            .unwrap()
+            .build()
+            .unwrap();
         for b in reader {
             batches.push(b.unwrap());
         }
@@ -158,7 +165,9 @@ pub fn f32_column(batches: &[RecordBatch], name: &str) -> Vec<Option<f32>> {
     use arrow::datatypes::Float32Type;
     let mut out = Vec::new();
     for b in batches {
-        let col = b.column_by_name(name).unwrap_or_else(|| panic!("no column {name}"));
+        let col = b
+            .column_by_name(name)
+            .unwrap_or_else(|| panic!("no column {name}"));
         let col = col.as_primitive::<Float32Type>();
         for i in 0..col.len() {
             out.push(col.is_valid(i).then(|| col.value(i)));

@@ -46,13 +46,19 @@ fn check_file(manifest: &serde_json::Value, file: &serde_json::Value) {
     let frames = read_parquet_dir(&store.join("frames"));
     let t_ns = i64_column(&frames, "t_ns");
     assert_eq!(t_ns.len() as i64, n_frames, "{writer}: frame count");
-    assert_eq!(t_ns[0], t0, "{writer}: the grid starts at the latest first sample");
+    assert_eq!(
+        t_ns[0], t0,
+        "{writer}: the grid starts at the latest first sample"
+    );
     assert!(t_ns.windows(2).all(|w| w[1] - w[0] == 25_000_000));
 
     let expected = &manifest["expected"];
     for (name, value) in expected.as_object().unwrap() {
         let column = f32_column(&frames, name);
-        assert!(column.iter().all(|v| v.is_some()), "{writer}: {name} has invalid frames");
+        assert!(
+            column.iter().all(|v| v.is_some()),
+            "{writer}: {name} has invalid frames"
+        );
         if let Some(constant) = value.as_f64() {
             for v in &column {
                 let v = f64::from(v.unwrap());
@@ -71,25 +77,37 @@ fn check_file(manifest: &serde_json::Value, file: &serde_json::Value) {
         .as_i64()
         .unwrap();
     for (j, t) in t_ns.iter().enumerate() {
-        let grid: Vec<f64> = (0..10).map(|k| (t + k * GRID_NS - start) as f64 / 1e9).collect();
+        let grid: Vec<f64> = (0..10)
+            .map(|k| (t + k * GRID_NS - start) as f64 / 1e9)
+            .collect();
         let want_az = grid
             .iter()
             .map(|s| 9.81 + 0.5 * (2.0 * std::f64::consts::PI * s).sin())
             .sum::<f64>()
             / 10.0;
         let got = f64::from(az[j].unwrap());
-        assert!((got - want_az).abs() < 2e-4, "{writer}: accel_z[{j}] = {got}, want {want_az}");
+        assert!(
+            (got - want_az).abs() < 2e-4,
+            "{writer}: accel_z[{j}] = {got}, want {want_az}"
+        );
         let want_x = grid
             .iter()
             .map(|s| 2.0 * (s - (odom_first - start) as f64 / 1e9))
             .sum::<f64>()
             / 10.0;
         let got = f64::from(pos_x[j].unwrap());
-        assert!((got - want_x).abs() < 1e-4, "{writer}: pos_x[{j}] = {got}, want {want_x}");
+        assert!(
+            (got - want_x).abs() < 1e-4,
+            "{writer}: pos_x[{j}] = {got}, want {want_x}"
+        );
     }
 
     let triplets = read_parquet_dir(&store.join("triplets"));
-    let n_windows = if n_frames >= 240 { (n_frames - 240) / 80 + 1 } else { 0 };
+    let n_windows = if n_frames >= 240 {
+        (n_frames - 240) / 80 + 1
+    } else {
+        0
+    };
     let rows: usize = triplets.iter().map(|b| b.num_rows()).sum();
     assert_eq!(rows as i64, n_windows, "{writer}: triplets");
     assert!(n_windows >= 1);
@@ -100,7 +118,11 @@ fn check_file(manifest: &serde_json::Value, file: &serde_json::Value) {
     let cam_first = manifest["topics"]["/multisense/left/image_rect_color"]["first_stamp_ns"]
         .as_i64()
         .unwrap();
-    assert_eq!(i64_column(&triplets, "image_t_ns")[0], cam_first, "{writer}: observation");
+    assert_eq!(
+        i64_column(&triplets, "image_t_ns")[0],
+        cam_first,
+        "{writer}: observation"
+    );
     let action = b.column_by_name("action").unwrap().as_fixed_size_list();
     let action0 = action.value(0);
     let action0 = action0.as_primitive::<Float32Type>();
@@ -116,7 +138,10 @@ fn check_file(manifest: &serde_json::Value, file: &serde_json::Value) {
     let px = img.get_pixel(224, 56);
     for c in 0..3 {
         let want = ground[c].as_i64().unwrap();
-        assert!((i64::from(px[c]) - want).abs() < 20, "{writer}: pixel {px:?} vs ground {ground}");
+        assert!(
+            (i64::from(px[c]) - want).abs() < 20,
+            "{writer}: pixel {px:?} vs ground {ground}"
+        );
     }
     // Measured rates go into the catalog.
     let topics = log["topics"].as_array().unwrap();
@@ -124,14 +149,20 @@ fn check_file(manifest: &serde_json::Value, file: &serde_json::Value) {
         .iter()
         .find(|t| t["topic"] == "/multisense/imu/imu_data")
         .unwrap();
-    assert!((imu["rate_hz"].as_f64().unwrap() - 400.0).abs() < 1.0, "{imu}");
+    assert!(
+        (imu["rate_hz"].as_f64().unwrap() - 400.0).abs() < 1.0,
+        "{imu}"
+    );
 }
 
 #[test]
 fn every_independent_writer_is_ingested_to_the_analytic_values() {
     let manifest = independent_fixtures();
     let files = manifest["files"].as_array().unwrap();
-    let writers: Vec<&str> = files.iter().map(|f| f["writer"].as_str().unwrap()).collect();
+    let writers: Vec<&str> = files
+        .iter()
+        .map(|f| f["writer"].as_str().unwrap())
+        .collect();
     assert!(writers.len() >= 3, "{writers:?}");
     for file in files {
         check_file(manifest, file);
@@ -153,10 +184,9 @@ fn frames_and_triplets_carry_channel_names_and_sync_parameters() {
     }
     assert_eq!(files.len(), 2);
     for f in files {
-        let reader = parquet::file::reader::SerializedFileReader::new(
-            std::fs::File::open(&f).unwrap(),
-        )
-        .unwrap();
+        let reader =
+            parquet::file::reader::SerializedFileReader::new(std::fs::File::open(&f).unwrap())
+                .unwrap();
         use parquet::file::reader::FileReader;
         let meta = reader.metadata().file_metadata();
         let kv = meta.key_value_metadata().unwrap();
@@ -168,7 +198,10 @@ fn frames_and_triplets_carry_channel_names_and_sync_parameters() {
         assert_eq!(sync["grid_hz"], 400.0);
         assert_eq!(sync["max_gap_s"], 0.2);
         let compression = reader.metadata().row_group(0).column(0).compression();
-        assert!(format!("{compression:?}").starts_with("ZSTD"), "{compression:?}");
+        assert!(
+            format!("{compression:?}").starts_with("ZSTD"),
+            "{compression:?}"
+        );
     }
 }
 

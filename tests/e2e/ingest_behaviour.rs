@@ -42,15 +42,24 @@ fn reingest_is_a_noop_and_force_redoes_without_duplicates() {
     assert_eq!(again["ingested"], 0);
     assert_eq!(triplet_ids(&store), ids);
     assert_eq!(
-        std::fs::metadata(store.join("logs")).and_then(|m| m.modified()).unwrap(),
+        std::fs::metadata(store.join("logs"))
+            .and_then(|m| m.modified())
+            .unwrap(),
         catalog_mtime
     );
 
     let (forced, out) = ingest_json(&[logs.as_path()], &store, &["--force"]);
     assert!(out.status.success());
     assert_eq!(forced["ingested"], 3, "{forced}");
-    assert_eq!(triplet_ids(&store), ids, "--force replaces, never duplicates");
-    assert_eq!(std::fs::read_dir(store.join("_staging")).unwrap().count(), 0);
+    assert_eq!(
+        triplet_ids(&store),
+        ids,
+        "--force replaces, never duplicates"
+    );
+    assert_eq!(
+        std::fs::read_dir(store.join("_staging")).unwrap().count(),
+        0
+    );
 }
 
 #[test]
@@ -58,7 +67,14 @@ fn split_files_place_logs_and_a_changed_split_moves_them() {
     let logs = synth_logs();
     let mut names: Vec<String> = std::fs::read_dir(logs)
         .unwrap()
-        .map(|e| e.unwrap().path().file_stem().unwrap().to_string_lossy().to_string())
+        .map(|e| {
+            e.unwrap()
+                .path()
+                .file_stem()
+                .unwrap()
+                .to_string_lossy()
+                .to_string()
+        })
         .collect();
     names.sort();
     let dir = scratch("splitfiles");
@@ -70,14 +86,26 @@ fn split_files_place_logs_and_a_changed_split_moves_them() {
     let (summary, out) = ingest_json(
         &[logs.as_path()],
         &store,
-        &["--split-file", train.to_str().unwrap(), "--split-file", test.to_str().unwrap()],
+        &[
+            "--split-file",
+            train.to_str().unwrap(),
+            "--split-file",
+            test.to_str().unwrap(),
+        ],
     );
     assert!(out.status.success(), "{}", stderr(&out));
     for log in summary["logs"].as_array().unwrap() {
-        let want = if log["log_id"] == names[2].as_str() { "test" } else { "train" };
+        let want = if log["log_id"] == names[2].as_str() {
+            "test"
+        } else {
+            "train"
+        };
         assert_eq!(log["split"], want);
         assert!(store
-            .join(format!("triplets/split={want}/log={}", log["log_id"].as_str().unwrap()))
+            .join(format!(
+                "triplets/split={want}/log={}",
+                log["log_id"].as_str().unwrap()
+            ))
             .is_dir());
     }
     // Moving a log to another split re-publishes it there and removes the old folder.
@@ -86,11 +114,20 @@ fn split_files_place_logs_and_a_changed_split_moves_them() {
     let (_, out) = ingest_json(
         &[logs.as_path()],
         &store,
-        &["--split-file", train.to_str().unwrap(), "--split-file", test.to_str().unwrap()],
+        &[
+            "--split-file",
+            train.to_str().unwrap(),
+            "--split-file",
+            test.to_str().unwrap(),
+        ],
     );
     assert!(out.status.success());
-    assert!(store.join(format!("triplets/split=test/log={}", names[1])).is_dir());
-    assert!(!store.join(format!("triplets/split=train/log={}", names[1])).exists());
+    assert!(store
+        .join(format!("triplets/split=test/log={}", names[1]))
+        .is_dir());
+    assert!(!store
+        .join(format!("triplets/split=train/log={}", names[1]))
+        .exists());
 }
 
 #[test]
@@ -104,9 +141,23 @@ fn shards_take_disjoint_shares_whose_union_is_everything() {
         total += s["ingested"].as_u64().unwrap();
     }
     assert_eq!(total, 3);
-    let out = run_mcrl(&["sql", "SELECT count(*) AS n FROM logs", "--store", store.to_str().unwrap(), "--format", "csv"]);
+    let out = run_mcrl(&[
+        "sql",
+        "SELECT count(*) AS n FROM logs",
+        "--store",
+        store.to_str().unwrap(),
+        "--format",
+        "csv",
+    ]);
     assert!(stdout(&out).contains('3'), "{}", stdout(&out));
-    let bad = run_mcrl(&["ingest", logs.to_str().unwrap(), "--store", store.to_str().unwrap(), "--shard", "2/2"]);
+    let bad = run_mcrl(&[
+        "ingest",
+        logs.to_str().unwrap(),
+        "--store",
+        store.to_str().unwrap(),
+        "--shard",
+        "2/2",
+    ]);
     assert!(!bad.status.success());
     assert!(stderr(&bad).contains("--shard"));
 }
@@ -115,12 +166,35 @@ fn shards_take_disjoint_shares_whose_union_is_everything() {
 fn a_killed_ingest_leaves_nothing_a_rerun_would_duplicate() {
     // A longer log so that the kill lands mid-way.
     let logs = scratch("killed-logs");
-    let o = run_mcrl(&["synth", "--out", logs.to_str().unwrap(), "--logs", "2", "--seconds", "90", "--seed", "11", "--width", "256", "--height", "136"]);
+    let o = run_mcrl(&[
+        "synth",
+        "--out",
+        logs.to_str().unwrap(),
+        "--logs",
+        "2",
+        "--seconds",
+        "90",
+        "--seed",
+        "11",
+        "--width",
+        "256",
+        "--height",
+        "136",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let store = scratch("store-killed");
     for delay_ms in [150u64, 600] {
         let mut child = mcrl()
-            .args(["ingest", logs.to_str().unwrap(), "--store", store.to_str().unwrap(), "--jobs", "1", "--force", "-q"])
+            .args([
+                "ingest",
+                logs.to_str().unwrap(),
+                "--store",
+                store.to_str().unwrap(),
+                "--jobs",
+                "1",
+                "--force",
+                "-q",
+            ])
             .spawn()
             .unwrap();
         std::thread::sleep(Duration::from_millis(delay_ms));
@@ -129,15 +203,24 @@ fn a_killed_ingest_leaves_nothing_a_rerun_would_duplicate() {
     }
     let (summary, out) = ingest_json(&[logs.as_path()], &store, &[]);
     assert!(out.status.success(), "{}", stderr(&out));
-    let ingested_or_skipped = summary["ingested"].as_u64().unwrap() + summary["skipped"].as_u64().unwrap();
+    let ingested_or_skipped =
+        summary["ingested"].as_u64().unwrap() + summary["skipped"].as_u64().unwrap();
     assert_eq!(ingested_or_skipped, 2, "{summary}");
     let ids = triplet_ids(&store);
     let mut dedup = ids.clone();
     dedup.dedup();
     assert_eq!(ids, dedup, "no triplet appears twice");
-    let expected: u64 = summary["logs"].as_array().unwrap().iter().map(|l| l["triplets"].as_u64().unwrap()).sum();
+    let expected: u64 = summary["logs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|l| l["triplets"].as_u64().unwrap())
+        .sum();
     assert_eq!(ids.len() as u64, expected);
-    assert_eq!(std::fs::read_dir(store.join("_staging")).unwrap().count(), 0);
+    assert_eq!(
+        std::fs::read_dir(store.join("_staging")).unwrap().count(),
+        0
+    );
 }
 
 #[test]
@@ -147,21 +230,58 @@ fn sql_answers_the_users_questions_in_every_format() {
     let (_, out) = ingest_json(&[logs.as_path()], &store, &["--split", "train"]);
     assert!(out.status.success());
     let s = store.to_str().unwrap();
-    let table = run_mcrl(&["sql", "SELECT split, avg(accel_z_std) AS roughness FROM triplets GROUP BY split", "--store", s]);
+    let table = run_mcrl(&[
+        "sql",
+        "SELECT split, avg(accel_z_std) AS roughness FROM triplets GROUP BY split",
+        "--store",
+        s,
+    ]);
     assert!(table.status.success(), "{}", stderr(&table));
     assert!(stdout(&table).contains("train") && stdout(&table).contains("roughness"));
-    let json = run_mcrl(&["sql", "SELECT triplet_id, accel_z_std FROM triplets ORDER BY accel_z_std DESC LIMIT 10", "--store", s, "--format", "json"]);
+    let json = run_mcrl(&[
+        "sql",
+        "SELECT triplet_id, accel_z_std FROM triplets ORDER BY accel_z_std DESC LIMIT 10",
+        "--store",
+        s,
+        "--format",
+        "json",
+    ]);
     let rows: serde_json::Value = serde_json::from_slice(&json.stdout).unwrap();
     let rows = rows.as_array().unwrap();
     assert!(!rows.is_empty() && rows.len() <= 10);
-    let roughness: Vec<f64> = rows.iter().map(|r| r["accel_z_std"].as_f64().unwrap()).collect();
+    let roughness: Vec<f64> = rows
+        .iter()
+        .map(|r| r["accel_z_std"].as_f64().unwrap())
+        .collect();
     assert!(roughness.windows(2).all(|w| w[0] >= w[1]));
-    let csv = run_mcrl(&["sql", "SELECT log, count(*) AS n FROM frames GROUP BY log ORDER BY log", "--store", s, "--format", "csv"]);
+    let csv = run_mcrl(&[
+        "sql",
+        "SELECT log, count(*) AS n FROM frames GROUP BY log ORDER BY log",
+        "--store",
+        s,
+        "--format",
+        "csv",
+    ]);
     assert_eq!(stdout(&csv).lines().count(), 4, "{}", stdout(&csv));
     let pq = scratch("sql-out").join("out.parquet");
-    let o = run_mcrl(&["sql", "SELECT * FROM logs", "--store", s, "--format", "parquet", "-o", pq.to_str().unwrap()]);
+    let o = run_mcrl(&[
+        "sql",
+        "SELECT * FROM logs",
+        "--store",
+        s,
+        "--format",
+        "parquet",
+        "-o",
+        pq.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
-    assert_eq!(read_parquet_dir(pq.parent().unwrap()).iter().map(|b| b.num_rows()).sum::<usize>(), 3);
+    assert_eq!(
+        read_parquet_dir(pq.parent().unwrap())
+            .iter()
+            .map(|b| b.num_rows())
+            .sum::<usize>(),
+        3
+    );
     let bad = run_mcrl(&["sql", "SELECT nope FROM triplets", "--store", s]);
     assert!(!bad.status.success());
     assert!(stderr(&bad).contains("nope"), "{}", stderr(&bad));
@@ -173,11 +293,20 @@ fn the_json_summary_reports_counts_rates_and_drops() {
     let store = scratch("store-summary");
     let (s, out) = ingest_json(&[logs.as_path()], &store, &[]);
     assert!(out.status.success());
-    for key in ["ingested", "skipped", "failed", "bytes", "mb_per_s", "triplets", "frames", "logs"] {
+    for key in [
+        "ingested", "skipped", "failed", "bytes", "mb_per_s", "triplets", "frames", "logs",
+    ] {
         assert!(s.get(key).is_some(), "{key} missing in {s}");
     }
     let log = &s["logs"][0];
-    for key in ["dropped_invalid_windows", "dropped_no_image_windows", "topics", "split", "frames", "warnings"] {
+    for key in [
+        "dropped_invalid_windows",
+        "dropped_no_image_windows",
+        "topics",
+        "split",
+        "frames",
+        "warnings",
+    ] {
         assert!(log.get(key).is_some(), "{key} missing in {log}");
     }
     assert_eq!(log["topics"].as_array().unwrap().len(), 7);

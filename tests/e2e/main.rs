@@ -3,9 +3,9 @@
 //! ingested into a real store and checked against the contract (SPEC §2–5). One test binary,
 //! so that the fixtures are written once and the binary is linked once.
 
+mod bad_inputs;
 mod common;
+mod containers;
 mod independent_writers;
 mod ingest_behaviour;
-mod bad_inputs;
-mod containers;
 mod object_store;

@@ -327,9 +327,25 @@ fn train_and_eval_on_an_s3_compatible_server() {
     let o = moto
         .mcrl()
         .args([
-            "train", "--store", &url, "--model-id", "tiny", "--device", "cpu", "--vision",
-            "swin-nano", "--sensor-encoder", "cnn1d", "--epochs", "1", "--batch-size", "8",
-            "--splits", "train,test", "--json", "--work-dir",
+            "train",
+            "--store",
+            &url,
+            "--model-id",
+            "tiny",
+            "--device",
+            "cpu",
+            "--vision",
+            "swin-nano",
+            "--sensor-encoder",
+            "cnn1d",
+            "--epochs",
+            "1",
+            "--batch-size",
+            "8",
+            "--splits",
+            "train,test",
+            "--json",
+            "--work-dir",
         ])
         .arg(scratch("s3-train-work"))
         .output()
@@ -345,7 +361,10 @@ fn train_and_eval_on_an_s3_compatible_server() {
         "store/models/tiny/ckpt/weights.safetensors",
         "store/models/tiny/export/vision_encoder.safetensors",
     ] {
-        assert!(keys.iter().any(|k| k == wanted), "{wanted} not in {keys:#?}");
+        assert!(
+            keys.iter().any(|k| k == wanted),
+            "{wanted} not in {keys:#?}"
+        );
     }
     assert!(
         keys.iter()
@@ -357,8 +376,16 @@ fn train_and_eval_on_an_s3_compatible_server() {
     let o = moto
         .mcrl()
         .args([
-            "eval", "retrieval", "--store", &url, "--model-id", "tiny", "--split", "train",
-            "--json", "--work-dir",
+            "eval",
+            "retrieval",
+            "--store",
+            &url,
+            "--model-id",
+            "tiny",
+            "--split",
+            "train",
+            "--json",
+            "--work-dir",
         ])
         .arg(scratch("s3-eval-work"))
         .output()
