@@ -124,15 +124,33 @@ pub fn log_id_of(path: &Path) -> String {
         .collect()
 }
 
-/// BLAKE3 of the file's bytes, hex.
+/// BLAKE3 of the file's bytes, hex. Read in blocks into one reusable buffer (hashed on the
+/// rayon pool) rather than memory-mapped: a mapped file's pages count in the process's
+/// resident set, which would make peak RSS grow with the length of the log.
 pub fn content_hash(path: &Path) -> Result<String, IngestError> {
+    const BLOCK: usize = 8 << 20;
+    let io_error = |source| IngestError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    let mut file = std::fs::File::open(path).map_err(io_error)?;
     let mut hasher = blake3::Hasher::new();
-    hasher
-        .update_mmap_rayon(path)
-        .map_err(|source| IngestError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
+    let mut block = vec![0u8; BLOCK];
+    loop {
+        let mut filled = 0;
+        while filled < BLOCK {
+            match std::io::Read::read(&mut file, &mut block[filled..]) {
+                Ok(0) => break,
+                Ok(n) => filled += n,
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+                Err(e) => return Err(io_error(e)),
+            }
+        }
+        hasher.update_rayon(&block[..filled]);
+        if filled < BLOCK {
+            break;
+        }
+    }
     Ok(hasher.finalize().to_hex().to_string())
 }
 

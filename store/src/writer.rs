@@ -41,6 +41,9 @@ pub fn writer_properties(kind: TableKind, metadata: &[(String, String)]) -> Writ
     WriterProperties::builder()
         .set_compression(Compression::ZSTD(zstd))
         .set_max_row_group_row_count(Some(kind.row_group_rows()))
+        // Dictionaries do not pay for float columns (nearly every value is distinct), and their
+        // encoders hold up to a page of values per column while a row group is open.
+        .set_dictionary_enabled(kind == TableKind::Logs)
         .set_key_value_metadata(Some(
             metadata
                 .iter()

@@ -6,7 +6,7 @@
 //! chunks before their first message and again in the index after the chunks. Chunks are
 //! decompressed on the rayon pool a few ahead of the reader; index records are skipped.
 
-use std::collections::{HashMap, HashSet, VecDeque};
+use std::collections::{HashMap, HashSet};
 use std::fs::File;
 use std::io::{BufReader, Read, Seek, SeekFrom};
 use std::path::Path;
@@ -15,8 +15,9 @@ use std::sync::Arc;
 use bytes::Bytes;
 
 use super::bytes_reader::FieldReader;
-use super::chunks::{lookahead_chunks, ChunkJob, Compression, PendingChunk, MAX_RECORD_LEN};
+use super::chunks::{ChunkJob, Compression, PendingChunk, MAX_RECORD_LEN};
 use super::mcap::read_up_to;
+use super::read_ahead::{self, Queued, ReadAhead, RecordFormat};
 use super::{
     MessageEncoding, MessageSource, RawMessage, SchemaDef, SourceError, TopicInfo, BAG_MAGIC,
 };
@@ -28,10 +29,9 @@ const OP_CHUNK_INFO: u8 = 0x06;
 const OP_CONNECTION: u8 = 0x07;
 /// The index is read eagerly (for topic counts) only when it is small.
 const MAX_INDEX_LEN: u64 = 64 << 20;
-const MAX_QUEUED_RECORDS: usize = 256;
 
 /// The `name=value` fields of a record header.
-struct HeaderFields(Vec<(Bytes, Bytes)>);
+pub(crate) struct HeaderFields(Vec<(Bytes, Bytes)>);
 
 impl HeaderFields {
     fn parse(header: Bytes) -> Option<HeaderFields> {
@@ -76,30 +76,9 @@ struct Connection {
     schema: Arc<SchemaDef>,
 }
 
-enum Queued {
-    Record {
-        header: HeaderFields,
-        data: Bytes,
-        offset: u64,
-    },
-    Chunk {
-        offset: u64,
-        partial: bool,
-        pending: PendingChunk,
-    },
-    Truncated {
-        offset: u64,
-        description: String,
-    },
-    Error(SourceError),
-}
-
-struct CurrentChunk {
-    offset: u64,
-    records: FieldReader,
-    /// Cut off by the end of the file: a short last record is expected, not corruption.
-    partial: bool,
-}
+/// A bag record: its header fields and data.
+type Record = (HeaderFields, Bytes);
+type Item = Queued<Record>;
 
 /// A streaming reader of one ROS 1 bag v2.0 file.
 pub struct BagSource {
@@ -107,12 +86,7 @@ pub struct BagSource {
     reader: BufReader<File>,
     file_len: u64,
     position: u64,
-    input_done: bool,
-    finished: bool,
-    queue: VecDeque<Queued>,
-    queued_chunks: usize,
-    lookahead: usize,
-    current_chunk: Option<CurrentChunk>,
+    ahead: ReadAhead<Record>,
     connections: HashMap<u32, Connection>,
     connection_order: Vec<u32>,
     index_topics: Option<Vec<TopicInfo>>,
@@ -252,12 +226,7 @@ impl BagSource {
             reader,
             file_len,
             position: magic.len() as u64,
-            input_done: false,
-            finished: false,
-            queue: VecDeque::new(),
-            queued_chunks: 0,
-            lookahead: lookahead_chunks(),
-            current_chunk: None,
+            ahead: ReadAhead::new(),
             connections: HashMap::new(),
             connection_order: Vec::new(),
             index_topics: None,
@@ -267,15 +236,15 @@ impl BagSource {
         };
         // The bag header comes first; reading it now makes `topics()` answer from the index
         // before the first message is requested.
-        if let Some(item) = source.read_top_level() {
-            source.enqueue(item);
+        if let Some(item) = source.next_top_level() {
+            source.ahead.push(item);
         }
         Ok(source)
     }
 
     /// Sets how many chunks may be decompressing ahead of the reader (at least 1).
     pub fn set_lookahead(&mut self, chunks: usize) {
-        self.lookahead = chunks.max(1);
+        self.ahead.set_lookahead(chunks);
     }
 
     fn corrupt(&self, offset: u64, reason: impl Into<String>) -> SourceError {
@@ -286,28 +255,7 @@ impl BagSource {
         }
     }
 
-    fn fill_queue(&mut self) {
-        while !self.input_done
-            && (self.queue.is_empty()
-                || (self.queued_chunks < self.lookahead && self.queue.len() < MAX_QUEUED_RECORDS))
-        {
-            if let Some(item) = self.read_top_level() {
-                self.enqueue(item);
-            }
-        }
-    }
-
-    fn enqueue(&mut self, item: Queued) {
-        if matches!(item, Queued::Chunk { .. }) {
-            self.queued_chunks += 1;
-        }
-        if matches!(item, Queued::Error(_) | Queued::Truncated { .. }) {
-            self.input_done = true;
-        }
-        self.queue.push_back(item);
-    }
-
-    fn read_top_level(&mut self) -> Option<Queued> {
+    fn next_top_level(&mut self) -> Option<Item> {
         let offset = self.position;
         let available = self.file_len.saturating_sub(offset);
         let outcome = match read_record(&mut self.reader, available, &mut self.position) {
@@ -321,7 +269,7 @@ impl BagSource {
         };
         let (header, data) = match outcome {
             ReadRecord::End => {
-                self.input_done = true;
+                self.ahead.input_done = true;
                 return None;
             }
             ReadRecord::TooLarge(reason) => {
@@ -358,8 +306,7 @@ impl BagSource {
                 None
             }
             Some(OP_CONNECTION | OP_MESSAGE_DATA) => Some(Queued::Record {
-                header,
-                data,
+                record: (header, data),
                 offset,
             }),
             Some(_) => None,
@@ -378,10 +325,7 @@ impl BagSource {
             return;
         }
         let chunk = self.start_chunk(&header, partial_data, offset, true);
-        if matches!(chunk, Queued::Chunk { .. }) {
-            self.queued_chunks += 1;
-            self.queue.push_back(chunk);
-        }
+        self.ahead.push_salvaged(chunk);
     }
 
     fn start_chunk(
@@ -390,7 +334,7 @@ impl BagSource {
         compressed: Bytes,
         offset: u64,
         partial: bool,
-    ) -> Queued {
+    ) -> Item {
         let compression_name = header.string("compression").unwrap_or_default();
         let Some(size) = header.u32("size") else {
             return Queued::Error(
@@ -426,7 +370,7 @@ impl BagSource {
         }
     }
 
-    fn handle_record(
+    fn apply_record(
         &mut self,
         header: &HeaderFields,
         data: Bytes,
@@ -497,124 +441,72 @@ impl BagSource {
             _ => None,
         }
     }
+}
 
-    fn next_in_chunk(&mut self) -> Option<Result<RawMessage, SourceError>> {
-        loop {
-            let chunk = self.current_chunk.as_mut()?;
-            if chunk.records.is_empty() {
-                self.current_chunk = None;
-                return None;
-            }
-            let chunk_offset = chunk.offset;
-            let chunk_is_partial = chunk.partial;
-            let inner_offset = chunk.records.position();
-            let record = (|| {
-                let header_len = chunk.records.u32()? as usize;
-                let header = chunk.records.bytes(header_len)?;
-                let data_len = chunk.records.u32()? as usize;
-                let data = chunk.records.bytes(data_len)?;
-                Some((HeaderFields::parse(header)?, data))
-            })();
-            let Some((header, data)) = record else {
-                self.current_chunk = None;
-                if chunk_is_partial {
-                    return None;
-                }
-                return Some(Err(self.corrupt(
-                    chunk_offset,
-                    format!("the record at byte {inner_offset} of the decompressed chunk is malformed or runs past its end"),
-                )));
-            };
-            if let Some(result) = self.handle_record(&header, data, chunk_offset) {
-                return Some(result);
-            }
-        }
+impl RecordFormat for BagSource {
+    type Record = Record;
+    const MALFORMED_CHUNK_RECORD: &'static str = "is malformed or runs past its end";
+
+    fn read_ahead(&mut self) -> &mut ReadAhead<Record> {
+        &mut self.ahead
     }
 
-    fn fail(&mut self, error: SourceError) -> Option<Result<RawMessage, SourceError>> {
-        self.finished = true;
-        self.queue.clear();
-        self.current_chunk = None;
-        Some(Err(error))
+    fn read_top_level(&mut self) -> Option<Item> {
+        self.next_top_level()
+    }
+
+    fn chunk_record(records: &mut FieldReader) -> Option<Record> {
+        let header_len = records.u32()? as usize;
+        let header = records.bytes(header_len)?;
+        let data_len = records.u32()? as usize;
+        let data = records.bytes(data_len)?;
+        Some((HeaderFields::parse(header)?, data))
+    }
+
+    fn handle_record(
+        &mut self,
+        (header, data): Record,
+        offset: u64,
+    ) -> Option<Result<RawMessage, SourceError>> {
+        self.apply_record(&header, data, offset)
+    }
+
+    fn path(&self) -> &Path {
+        &self.path
+    }
+
+    fn messages_yielded(&self) -> u64 {
+        self.messages_yielded
+    }
+
+    fn warn(&mut self, warning: String) {
+        self.warnings.push(warning);
+    }
+
+    fn at_end(&mut self) {
+        let truncated_before_index = self.index_pos.filter(|&pos| pos > self.file_len);
+        if let Some(index_pos) = truncated_before_index {
+            self.warnings.push(format!(
+                "{} ends at byte offset {} but its bag header puts the index at byte offset {index_pos}: \
+                 the file is truncated; read {} messages before the cut",
+                self.path.display(),
+                self.file_len,
+                self.messages_yielded
+            ));
+        } else if self.index_pos == Some(0) {
+            self.warnings.push(format!(
+                "{} has no index (its bag header says index_pos 0): the recorder was probably not \
+                 closed cleanly; read {} messages",
+                self.path.display(),
+                self.messages_yielded
+            ));
+        }
     }
 }
 
 impl MessageSource for BagSource {
     fn next_message(&mut self) -> Option<Result<RawMessage, SourceError>> {
-        loop {
-            if self.finished {
-                return None;
-            }
-            if self.current_chunk.is_some() {
-                match self.next_in_chunk() {
-                    Some(Err(error)) => return self.fail(error),
-                    Some(ok) => return Some(ok),
-                    None => continue,
-                }
-            }
-            self.fill_queue();
-            match self.queue.pop_front() {
-                None => {
-                    self.finished = true;
-                    let truncated_before_index = self.index_pos.filter(|&pos| pos > self.file_len);
-                    if let Some(index_pos) = truncated_before_index {
-                        self.warnings.push(format!(
-                            "{} ends at byte offset {} but its bag header puts the index at byte offset {index_pos}: \
-                             the file is truncated; read {} messages before the cut",
-                            self.path.display(),
-                            self.file_len,
-                            self.messages_yielded
-                        ));
-                    } else if self.index_pos == Some(0) {
-                        self.warnings.push(format!(
-                            "{} has no index (its bag header says index_pos 0): the recorder was probably not \
-                             closed cleanly; read {} messages",
-                            self.path.display(),
-                            self.messages_yielded
-                        ));
-                    }
-                    return None;
-                }
-                Some(Queued::Record {
-                    header,
-                    data,
-                    offset,
-                }) => match self.handle_record(&header, data, offset) {
-                    Some(Err(error)) => return self.fail(error),
-                    Some(ok) => return Some(ok),
-                    None => continue,
-                },
-                Some(Queued::Chunk {
-                    offset,
-                    partial,
-                    pending,
-                }) => {
-                    self.queued_chunks = self.queued_chunks.saturating_sub(1);
-                    match pending.wait() {
-                        Ok(records) => {
-                            self.current_chunk = Some(CurrentChunk {
-                                offset,
-                                records: FieldReader::new(records),
-                                partial,
-                            })
-                        }
-                        Err(error) => return self.fail(error),
-                    }
-                }
-                Some(Queued::Truncated {
-                    offset,
-                    description,
-                }) => {
-                    self.warnings.push(format!(
-                        "{} {description} at byte offset {offset}; the recording was probably interrupted. \
-                         Read {} messages before that point",
-                        self.path.display(),
-                        self.messages_yielded
-                    ));
-                }
-                Some(Queued::Error(error)) => return self.fail(error),
-            }
-        }
+        read_ahead::next_message(self)
     }
 
     fn topics(&self) -> Vec<TopicInfo> {

@@ -7,7 +7,7 @@
 //! so that nothing but the current records is ever in memory and every error can name its
 //! byte offset.
 
-use std::collections::{HashMap, HashSet, VecDeque};
+use std::collections::{HashMap, HashSet};
 use std::fs::File;
 use std::io::{BufReader, Read, Seek, SeekFrom};
 use std::path::Path;
@@ -16,7 +16,8 @@ use std::sync::Arc;
 use bytes::Bytes;
 
 use super::bytes_reader::FieldReader;
-use super::chunks::{lookahead_chunks, ChunkJob, Compression, PendingChunk, MAX_RECORD_LEN};
+use super::chunks::{ChunkJob, Compression, PendingChunk, MAX_RECORD_LEN};
+use super::read_ahead::{self, Queued, ReadAhead, RecordFormat};
 use super::{
     MessageEncoding, MessageSource, RawMessage, SchemaDef, SourceError, TopicInfo, MCAP_MAGIC,
 };
@@ -35,8 +36,6 @@ const RECORD_PREFIX_LEN: u64 = 9;
 const FOOTER_AND_MAGIC_LEN: u64 = RECORD_PREFIX_LEN + 20 + 8;
 /// The summary is read eagerly only when it is small; it is a convenience, not a requirement.
 const MAX_SUMMARY_LEN: u64 = 64 << 20;
-/// Upper bound on top-level records read ahead, so unchunked files do not buffer much.
-const MAX_QUEUED_RECORDS: usize = 256;
 
 struct Channel {
     topic: Arc<str>,
@@ -44,31 +43,9 @@ struct Channel {
     message_encoding: String,
 }
 
-enum Queued {
-    Record {
-        opcode: u8,
-        body: Bytes,
-        offset: u64,
-    },
-    Chunk {
-        offset: u64,
-        partial: bool,
-        pending: PendingChunk,
-    },
-    /// The input ended early; the description is completed when it is reached.
-    Truncated {
-        offset: u64,
-        description: String,
-    },
-    Error(SourceError),
-}
-
-struct CurrentChunk {
-    offset: u64,
-    records: FieldReader,
-    /// Cut off by the end of the file: a short last record is expected, not corruption.
-    partial: bool,
-}
+/// An MCAP record: opcode and body.
+type Record = (u8, Bytes);
+type Item = Queued<Record>;
 
 /// A streaming reader of one MCAP file.
 pub struct McapSource {
@@ -76,12 +53,7 @@ pub struct McapSource {
     reader: BufReader<File>,
     file_len: u64,
     position: u64,
-    input_done: bool,
-    finished: bool,
-    queue: VecDeque<Queued>,
-    queued_chunks: usize,
-    lookahead: usize,
-    current_chunk: Option<CurrentChunk>,
+    ahead: ReadAhead<Record>,
     schemas: HashMap<u16, Arc<SchemaDef>>,
     channels: HashMap<u16, Channel>,
     channel_order: Vec<u16>,
@@ -114,12 +86,7 @@ impl McapSource {
             reader,
             file_len,
             position: magic.len() as u64,
-            input_done: false,
-            finished: false,
-            queue: VecDeque::new(),
-            queued_chunks: 0,
-            lookahead: lookahead_chunks(),
-            current_chunk: None,
+            ahead: ReadAhead::new(),
             schemas: HashMap::new(),
             channels: HashMap::new(),
             channel_order: Vec::new(),
@@ -132,7 +99,7 @@ impl McapSource {
 
     /// Sets how many chunks may be decompressing ahead of the reader (at least 1).
     pub fn set_lookahead(&mut self, chunks: usize) {
-        self.lookahead = chunks.max(1);
+        self.ahead.set_lookahead(chunks);
     }
 
     fn corrupt(&self, offset: u64, reason: impl Into<String>) -> SourceError {
@@ -143,26 +110,8 @@ impl McapSource {
         }
     }
 
-    fn fill_queue(&mut self) {
-        while !self.input_done
-            && (self.queue.is_empty()
-                || (self.queued_chunks < self.lookahead && self.queue.len() < MAX_QUEUED_RECORDS))
-        {
-            let item = self.read_top_level();
-            if let Some(item) = item {
-                if matches!(item, Queued::Chunk { .. }) {
-                    self.queued_chunks += 1;
-                }
-                if matches!(item, Queued::Error(_) | Queued::Truncated { .. }) {
-                    self.input_done = true;
-                }
-                self.queue.push_back(item);
-            }
-        }
-    }
-
     /// Reads the next top-level record. None when a record was skipped or the input ended cleanly.
-    fn read_top_level(&mut self) -> Option<Queued> {
+    fn next_top_level(&mut self) -> Option<Item> {
         let record_offset = self.position;
         let mut prefix = [0u8; RECORD_PREFIX_LEN as usize];
         let got = match read_up_to(&mut self.reader, &mut prefix) {
@@ -207,7 +156,7 @@ impl McapSource {
         match opcode {
             OP_FOOTER | OP_DATA_END => {
                 // Everything after the data section is summary; no messages follow.
-                self.input_done = true;
+                self.ahead.input_done = true;
                 if self.reader.seek_relative(length as i64).is_ok() {
                     self.position += length;
                 }
@@ -231,8 +180,7 @@ impl McapSource {
                     Some(self.start_chunk(body, record_offset, false))
                 } else {
                     Some(Queued::Record {
-                        opcode,
-                        body,
+                        record: (opcode, body),
                         offset: record_offset,
                     })
                 }
@@ -252,7 +200,7 @@ impl McapSource {
         }
     }
 
-    fn read_body(&mut self, length: u64) -> Result<Bytes, Queued> {
+    fn read_body(&mut self, length: u64) -> Result<Bytes, Item> {
         let mut body = vec![0u8; length as usize];
         let got = read_up_to(&mut self.reader, &mut body).map_err(|source| {
             Queued::Error(SourceError::Io {
@@ -277,13 +225,10 @@ impl McapSource {
             return;
         };
         let chunk = self.start_chunk(body, offset, true);
-        if matches!(chunk, Queued::Chunk { .. }) {
-            self.queued_chunks += 1;
-            self.queue.push_back(chunk);
-        }
+        self.ahead.push_salvaged(chunk);
     }
 
-    fn start_chunk(&self, body: Bytes, offset: u64, partial: bool) -> Queued {
+    fn start_chunk(&self, body: Bytes, offset: u64, partial: bool) -> Item {
         let mut fields = FieldReader::new(body);
         let header = (|| {
             let _message_start_time = fields.u64()?;
@@ -359,7 +304,7 @@ impl McapSource {
     }
 
     /// Applies a schema/channel record or turns a message record into a [`RawMessage`].
-    fn handle_record(
+    fn apply_record(
         &mut self,
         opcode: u8,
         body: Bytes,
@@ -480,110 +425,50 @@ impl McapSource {
             _ => None,
         }
     }
+}
 
-    /// Next message from the current chunk; None when the chunk holds no more messages.
-    fn next_in_chunk(&mut self) -> Option<Result<RawMessage, SourceError>> {
-        loop {
-            let chunk = self.current_chunk.as_mut()?;
-            if chunk.records.is_empty() {
-                self.current_chunk = None;
-                return None;
-            }
-            let chunk_offset = chunk.offset;
-            let chunk_is_partial = chunk.partial;
-            let inner_offset = chunk.records.position();
-            let prefix = (|| Some((chunk.records.u8()?, chunk.records.u64()?)))();
-            let record = prefix.and_then(|(opcode, length)| {
-                let body = usize::try_from(length)
-                    .ok()
-                    .and_then(|len| chunk.records.bytes(len))?;
-                Some((opcode, body))
-            });
-            let Some((opcode, body)) = record else {
-                self.current_chunk = None;
-                if chunk_is_partial {
-                    return None;
-                }
-                return Some(Err(self.corrupt(
-                    chunk_offset,
-                    format!(
-                        "the record at byte {inner_offset} of the decompressed chunk runs past the end of the chunk"
-                    ),
-                )));
-            };
-            if let Some(result) = self.handle_record(opcode, body, chunk_offset) {
-                return Some(result);
-            }
-        }
+impl RecordFormat for McapSource {
+    type Record = Record;
+    const MALFORMED_CHUNK_RECORD: &'static str = "runs past the end of the chunk";
+
+    fn read_ahead(&mut self) -> &mut ReadAhead<Record> {
+        &mut self.ahead
     }
 
-    fn fail(&mut self, error: SourceError) -> Option<Result<RawMessage, SourceError>> {
-        self.finished = true;
-        self.queue.clear();
-        self.current_chunk = None;
-        Some(Err(error))
+    fn read_top_level(&mut self) -> Option<Item> {
+        self.next_top_level()
+    }
+
+    fn chunk_record(records: &mut FieldReader) -> Option<Record> {
+        let opcode = records.u8()?;
+        let length = usize::try_from(records.u64()?).ok()?;
+        Some((opcode, records.bytes(length)?))
+    }
+
+    fn handle_record(
+        &mut self,
+        (opcode, body): Record,
+        offset: u64,
+    ) -> Option<Result<RawMessage, SourceError>> {
+        self.apply_record(opcode, body, offset)
+    }
+
+    fn path(&self) -> &Path {
+        &self.path
+    }
+
+    fn messages_yielded(&self) -> u64 {
+        self.messages_yielded
+    }
+
+    fn warn(&mut self, warning: String) {
+        self.warnings.push(warning);
     }
 }
 
 impl MessageSource for McapSource {
     fn next_message(&mut self) -> Option<Result<RawMessage, SourceError>> {
-        loop {
-            if self.finished {
-                return None;
-            }
-            if self.current_chunk.is_some() {
-                match self.next_in_chunk() {
-                    Some(Err(error)) => return self.fail(error),
-                    Some(ok) => return Some(ok),
-                    None => continue,
-                }
-            }
-            self.fill_queue();
-            match self.queue.pop_front() {
-                None => {
-                    self.finished = true;
-                    return None;
-                }
-                Some(Queued::Record {
-                    opcode,
-                    body,
-                    offset,
-                }) => match self.handle_record(opcode, body, offset) {
-                    Some(Err(error)) => return self.fail(error),
-                    Some(ok) => return Some(ok),
-                    None => continue,
-                },
-                Some(Queued::Chunk {
-                    offset,
-                    partial,
-                    pending,
-                }) => {
-                    self.queued_chunks = self.queued_chunks.saturating_sub(1);
-                    match pending.wait() {
-                        Ok(records) => {
-                            self.current_chunk = Some(CurrentChunk {
-                                offset,
-                                records: FieldReader::new(records),
-                                partial,
-                            })
-                        }
-                        Err(error) => return self.fail(error),
-                    }
-                }
-                Some(Queued::Truncated {
-                    offset,
-                    description,
-                }) => {
-                    self.warnings.push(format!(
-                        "{} {description} at byte offset {offset}; the recording was probably interrupted. \
-                         Read {} messages before that point",
-                        self.path.display(),
-                        self.messages_yielded
-                    ));
-                }
-                Some(Queued::Error(error)) => return self.fail(error),
-            }
-        }
+        read_ahead::next_message(self)
     }
 
     fn topics(&self) -> Vec<TopicInfo> {

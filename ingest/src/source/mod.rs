@@ -10,6 +10,7 @@ mod bag;
 mod bytes_reader;
 mod chunks;
 mod mcap;
+mod read_ahead;
 
 #[cfg(test)]
 mod tests;
