@@ -1,6 +1,7 @@
 //! The `mcrl` command line: one binary for every job — `synth` makes logs, `ingest` turns logs
-//! into the store, `sql` explores it, `train`/`embed`/`eval` learn and measure embeddings, and
-//! `serve` answers retrieval and SQL over HTTP.
+//! into the store, `sql` explores it (in process, or on a Ballista cluster that `cluster` runs),
+//! `train`/`embed`/`eval` learn and measure embeddings, and `serve` answers retrieval and SQL
+//! over HTTP.
 
 mod commands;
 
@@ -37,6 +38,7 @@ struct Cli {
 enum Command {
     Ingest(commands::ingest::IngestArgs),
     Sql(commands::sql::SqlArgs),
+    Cluster(commands::cluster::ClusterArgs),
     Synth(commands::synth::SynthArgs),
     Train(commands::train::TrainArgs),
     Embed(commands::train::EmbedArgs),
@@ -57,6 +59,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Ingest(args) => commands::ingest::run(args),
         Command::Sql(args) => commands::sql::run(args),
+        Command::Cluster(args) => commands::cluster::run(args),
         Command::Synth(args) => commands::synth::run(args),
         Command::Train(args) => commands::train::run_train(args),
         Command::Embed(args) => commands::train::run_embed(args),

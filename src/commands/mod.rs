@@ -1,6 +1,7 @@
 //! One module per subcommand: argument parsing (clap) and output; the work lives in the crates.
 
 pub mod bench;
+pub mod cluster;
 pub mod ingest;
 pub mod remote;
 pub mod serve;

@@ -1,4 +1,5 @@
-//! `mcrl sql`: DataFusion over the store's tables.
+//! `mcrl sql`: DataFusion over the store's tables, in process or on a Ballista cluster
+//! (`--cluster`, see [`super::cluster`]).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -24,6 +25,11 @@ enum Format {
 ///   mcrl sql "SELECT triplet_id, accel_z_std FROM triplets ORDER BY accel_z_std DESC LIMIT 10" --store store/
 ///
 ///   mcrl sql "SELECT log_id, n_triplets, duration_s FROM logs" --store store/ --format csv
+///
+/// With --cluster df://HOST:PORT the query runs on an Apache DataFusion Ballista cluster (see
+/// `mcrl cluster --help`; needs mcrl built with `--features ballista`) with the same tables.
+/// The executors read the store's files themselves, by absolute path: run them on the same
+/// machine or on machines that mount the store at the same path.
 #[derive(Args)]
 #[command(verbatim_doc_comment)]
 pub struct SqlArgs {
@@ -38,11 +44,20 @@ pub struct SqlArgs {
     /// Write to this file instead of stdout (required for parquet).
     #[arg(long, short = 'o')]
     output: Option<PathBuf>,
+    /// Run on the Ballista scheduler at this URL, df://HOST:PORT, instead of in this process.
+    /// The store must be a local folder that the executors see at the same absolute path.
+    #[arg(long, value_name = "df://HOST:PORT")]
+    cluster: Option<String>,
 }
 
 pub fn run(args: SqlArgs) -> anyhow::Result<ExitCode> {
-    let runtime = tokio::runtime::Runtime::new()?;
-    let (schema, batches) = runtime.block_on(super::remote::query(&args.store, &args.query))?;
+    let (schema, batches) = match &args.cluster {
+        Some(cluster) => super::cluster::query(cluster, &args.store, &args.query)?,
+        None => {
+            let runtime = tokio::runtime::Runtime::new()?;
+            runtime.block_on(super::remote::query(&args.store, &args.query))?
+        }
+    };
     let mut out: Box<dyn std::io::Write> = match &args.output {
         Some(path) => Box::new(
             std::fs::File::create(path)
