@@ -4,6 +4,7 @@
 //! so that the fixtures are written once and the binary is linked once.
 
 mod bad_inputs;
+mod cluster;
 mod common;
 mod containers;
 mod independent_writers;
