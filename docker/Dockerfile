@@ -8,11 +8,14 @@
 # venv out of it.
 
 FROM rust:1.95-bookworm AS builder
+# Extra cargo features of mcrl: `--build-arg FEATURES=ballista` adds `mcrl cluster` and
+# `mcrl sql --cluster` (Apache DataFusion Ballista).
+ARG FEATURES=""
 WORKDIR /src
 COPY . .
 RUN --mount=type=cache,target=/usr/local/cargo/registry \
     --mount=type=cache,target=/src/target \
-    cargo build --release --locked -p mcrl --bin mcrl \
+    cargo build --release --locked -p mcrl --bin mcrl --features "${FEATURES}" \
     && install -D -m 0755 target/release/mcrl /out/mcrl
 
 FROM debian:bookworm-slim AS runtime
