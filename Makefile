@@ -44,13 +44,14 @@ build: libtorch
 	@echo "built $(MCRL)"
 
 ## The whole test suite: unit tests, end-to-end tests with files from independent writers,
-## the HTTP server, the page in headless Chromium, and tiny training runs on CPU.
+## the HTTP server, the page in headless Chromium, tiny training runs on CPU, and SQL on a
+## Ballista scheduler and executor started on loopback.
 test: deps
-	cargo test --workspace --features mcrl/torch
+	cargo test --workspace --features mcrl/torch,mcrl/ballista
 
 lint:
 	cargo fmt --all -- --check
-	cargo clippy --workspace --all-targets --features mcrl/torch -- -D warnings
+	cargo clippy --workspace --all-targets --features mcrl/torch,mcrl/ballista -- -D warnings
 
 ## The main job end to end on a local store: synthetic logs → ingest → SQL → train → embed →
 ## retrieval report → serve.
