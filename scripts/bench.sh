@@ -26,24 +26,27 @@ fi
 
 echo "== ingest: against the straightforward Python baseline (python mcap + numpy + Pillow + pyarrow), same files"
 rm -rf "$OUT/py-ingest" "$OUT/rs-ingest"
-"$PY" "$ROOT/benches/ingest/python_baseline.py" "$OUT/py-ingest" "$LOGS"/*.mcap > "$OUT/python-ingest.json"
+# Both pinned to one core: Python is single-threaded, and mcrl's --jobs 1 still decompresses
+# chunks and decodes images on its thread pool.
+taskset -c 0 "$PY" "$ROOT/benches/ingest/python_baseline.py" "$OUT/py-ingest" "$LOGS"/*.mcap > "$OUT/python-ingest.json"
 start=$(date +%s.%N)
-"$MCRL" ingest "$LOGS" --store "$OUT/rs-ingest" --jobs 1 -q
+taskset -c 0 "$MCRL" ingest "$LOGS" --store "$OUT/rs-ingest" --jobs 1 -q
 end=$(date +%s.%N)
 "$PY" - "$OUT/python-ingest.json" "$start" "$end" <<'PY'
 import json, sys
 py = json.load(open(sys.argv[1]))
 rs = float(sys.argv[3]) - float(sys.argv[2])
-print(f"python baseline: {py['seconds']:.2f} s; mcrl ingest --jobs 1: {rs:.2f} s; speed-up {py['seconds'] / rs:.1f}x")
+print(f"python baseline: {py['seconds']:.2f} s; mcrl ingest --jobs 1: {rs:.2f} s (both on one core); speed-up {py['seconds'] / rs:.1f}x")
 PY
 
-echo "== ingest: peak RSS at two log lengths (one log each, --jobs 1)"
+echo "== ingest: peak RSS at three log lengths (one log each, --jobs 1)"
 RSS="$OUT/rss-logs"
 if [ ! -d "$RSS/short" ]; then
   "$MCRL" synth --out "$RSS/short" --logs 1 --seconds 60 --seed 5
   "$MCRL" synth --out "$RSS/long" --logs 1 --seconds 480 --seed 5
+  "$MCRL" synth --out "$RSS/longer" --logs 1 --seconds 1920 --seed 5
 fi
-for len in short long; do
+for len in short long longer; do
   rm -rf "$OUT/rss-store-$len"
   mb=$(peak_rss_mb "$MCRL" ingest "$RSS/$len" --store "$OUT/rss-store-$len" --jobs 1 -q)
   size=$(du -m "$RSS/$len" | cut -f1)
