@@ -8,6 +8,7 @@ use std::path::PathBuf;
 use crate::error::ApiError;
 
 /// The message of the 501 answered by builds without libtorch.
+#[cfg(not(feature = "torch"))]
 pub const NO_TORCH: &str = "querying by a raw state window or image+action needs the trained \
      encoders, and this server was built without libtorch: rebuild with `cargo build --features \
      torch` (`make build` does), or query by `triplet_id` or `embedding`";
@@ -38,6 +39,8 @@ impl Encoders {
 
     /// Encodes a 240·25 frame-major locomotion window to the model's locomotion space.
     #[cfg_attr(not(feature = "torch"), allow(unused_variables))]
+    // The `return` ends the torch block early; without the feature the block is not there.
+    #[allow(clippy::needless_return)]
     pub fn encode_state(&self, model: &str, state: &[f32]) -> Result<Vec<f32>, ApiError> {
         #[cfg(feature = "torch")]
         {
@@ -53,6 +56,8 @@ impl Encoders {
 
     /// Encodes a JPEG and a 240·2 action window to the model's scene space.
     #[cfg_attr(not(feature = "torch"), allow(unused_variables))]
+    // The `return` ends the torch block early; without the feature the block is not there.
+    #[allow(clippy::needless_return)]
     pub fn encode_scene(
         &self,
         model: &str,
