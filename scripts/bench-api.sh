@@ -2,7 +2,7 @@
 # API benchmarks (called by scripts/bench.sh): exact top-50 search against FAISS IndexFlatIP on
 # the same data and thread count, HNSW recall@10 and speed-up over exact, and HTTP latency of
 # /v1/search/scenes under a loopback load. Sizes: BENCH_SEARCH_N (default 100000,1000000),
-# BENCH_HNSW_N (default 100000; 1M takes most of an hour to build on 2 cores), BENCH_HTTP_N.
+# BENCH_HNSW_N (default 100000; the 1M index takes about 8 min to build on 2 cores), BENCH_HTTP_N.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 OUT="${BENCH_OUT:-$ROOT/bench-out}"
