@@ -7,6 +7,23 @@ use crate::commands::remote::Mirrored;
 use clap::{Args, Subcommand};
 use mcrl_trainer::{FusionKind, SensorEncoderKind, TrainConfig, VisionPreset};
 
+/// `--store` and `--work-dir`, shared by train, embed and eval.
+#[derive(Args)]
+struct StoreArgs {
+    /// A folder, file:// URL or s3://bucket/prefix (pulled into --work-dir, results pushed back).
+    #[arg(long)]
+    store: String,
+    /// Local copy of an s3:// store (default: a cache folder named after the URL).
+    #[arg(long)]
+    work_dir: Option<PathBuf>,
+}
+
+impl StoreArgs {
+    fn open(&self) -> anyhow::Result<Mirrored> {
+        Mirrored::open(&self.store, self.work_dir.as_deref())
+    }
+}
+
 /// Pretrain the three MCRL4OR encoders on the store's triplets and write embeddings back.
 ///
 /// Defaults follow the paper (SPEC §6): Swin-T vision, IMU2CLIP-style sensor encoders, MLP
@@ -22,12 +39,8 @@ use mcrl_trainer::{FusionKind, SensorEncoderKind, TrainConfig, VisionPreset};
 #[derive(Args)]
 #[command(verbatim_doc_comment)]
 pub struct TrainArgs {
-    /// A folder, file:// URL or s3://bucket/prefix (pulled into --work-dir, results pushed back).
-    #[arg(long)]
-    store: String,
-    /// Local copy of an s3:// store (default: a cache folder named after the URL).
-    #[arg(long)]
-    work_dir: Option<PathBuf>,
+    #[command(flatten)]
+    store: StoreArgs,
     #[arg(long)]
     model_id: String,
     /// auto (CUDA when available), cpu, cuda or cuda:N.
@@ -97,12 +110,8 @@ pub struct TrainArgs {
 /// Write embeddings/model=<id>/ for every triplet with an existing checkpoint.
 #[derive(Args)]
 pub struct EmbedArgs {
-    /// A folder, file:// URL or s3://bucket/prefix (pulled into --work-dir, results pushed back).
-    #[arg(long)]
-    store: String,
-    /// Local copy of an s3:// store (default: a cache folder named after the URL).
-    #[arg(long)]
-    work_dir: Option<PathBuf>,
+    #[command(flatten)]
+    store: StoreArgs,
     #[arg(long)]
     model_id: String,
     #[arg(long, default_value = "auto")]
@@ -124,12 +133,8 @@ enum EvalWhat {
 /// with the random baseline and optionally a "mask a" model, as in the paper's Table 1.
 #[derive(Args)]
 struct RetrievalArgs {
-    /// A folder, file:// URL or s3://bucket/prefix (pulled into --work-dir, results pushed back).
-    #[arg(long)]
-    store: String,
-    /// Local copy of an s3:// store (default: a cache folder named after the URL).
-    #[arg(long)]
-    work_dir: Option<PathBuf>,
+    #[command(flatten)]
+    store: StoreArgs,
     #[arg(long)]
     model_id: String,
     /// A model trained with --mask-action, reported beside.
@@ -142,7 +147,7 @@ struct RetrievalArgs {
 }
 
 pub fn run_train(a: TrainArgs) -> anyhow::Result<ExitCode> {
-    let store = Mirrored::open(&a.store, a.work_dir.as_deref())?;
+    let store = a.store.open()?;
     let mut cfg = TrainConfig::new(store.root(), &a.model_id);
     cfg.device = a.device;
     cfg.vision = a.vision;
@@ -189,7 +194,7 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<ExitCode> {
 }
 
 pub fn run_embed(a: EmbedArgs) -> anyhow::Result<ExitCode> {
-    let store = Mirrored::open(&a.store, a.work_dir.as_deref())?;
+    let store = a.store.open()?;
     let report = mcrl_trainer::embed(store.root(), &a.model_id, &a.device)?;
     store.push_model(&a.model_id)?;
     eprintln!(
@@ -205,7 +210,7 @@ pub fn run_embed(a: EmbedArgs) -> anyhow::Result<ExitCode> {
 pub fn run_eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
     match a.what {
         EvalWhat::Retrieval(r) => {
-            let store = Mirrored::open(&r.store, r.work_dir.as_deref())?;
+            let store = r.store.open()?;
             let report = mcrl_trainer::eval_retrieval(
                 store.root(),
                 &r.model_id,
