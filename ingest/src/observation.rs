@@ -1,8 +1,20 @@
 //! Observations (SPEC §4): a chosen camera frame is decoded — raw `sensor_msgs/Image` in any of
 //! the common pixel encodings, or a JPEG/PNG `CompressedImage` — its lower half kept, resized
 //! to the stored size and encoded as JPEG. Only frames chosen for a triplet come here.
+//!
+//! This is the hot part of an ingest that is not reading, so it works at memory speed: JPEGs
+//! are decoded by `zune-jpeg` into a buffer each thread reuses; raw images are read in place
+//! (only the rows of the lower half are touched, and 3- and 1-channel layouts are resized as
+//! they are, the channel order fixed on the small result); the resize is `fast_image_resize`'s
+//! SIMD convolution with the same triangle filter as before, and the encoder `jpeg-encoder`
+//! (AVX2) at quality 90 with 4:4:4 sampling, like the `image` encoder it replaced. The images
+//! differ from that encoder's only by rounding: the tests hold them to ≥ 40 dB PSNR of it.
 
-use image::{imageops::FilterType, DynamicImage, ImageBuffer, Luma, Rgb, RgbImage};
+use std::cell::RefCell;
+
+use fast_image_resize::images::{Image, ImageRef};
+use fast_image_resize::{FilterType, PixelType, ResizeAlg, ResizeOptions, Resizer};
+use image::{DynamicImage, ImageBuffer, Luma};
 
 /// A camera frame as read from the log, kept undecoded until a window chooses it.
 #[derive(Clone, Debug)]
@@ -39,45 +51,199 @@ pub struct Observation {
     pub height: u32,
 }
 
+/// JPEG quality of the stored observations.
+pub const JPEG_QUALITY: u8 = 90;
+
+/// Buffers one thread reuses from image to image.
+#[derive(Default)]
+struct Scratch {
+    /// A decoded compressed image, or the lower half of a raw image converted to RGB.
+    pixels: Vec<u8>,
+    /// The resized image, before any channel reordering.
+    resized: Vec<u8>,
+    /// The resized image as RGB, when `resized` is not RGB already.
+    rgb: Vec<u8>,
+    resizer: Option<Resizer>,
+}
+
+thread_local! {
+    static SCRATCH: RefCell<Scratch> = RefCell::new(Scratch::default());
+}
+
+/// How the pixels handed to the resizer are laid out.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Layout {
+    Rgb,
+    Bgr,
+    Gray,
+}
+
+impl Layout {
+    fn channels(self) -> usize {
+        match self {
+            Layout::Gray => 1,
+            _ => 3,
+        }
+    }
+}
+
 /// Decodes, crops to the lower half, resizes to `width`×`height` and encodes as JPEG.
 pub fn make_observation(
     frame: &CameraFrame,
     width: u32,
     height: u32,
 ) -> Result<Observation, ObservationError> {
-    let lower = match &frame.encoding {
-        Some(encoding) if frame.format.is_none() => lower_half_raw(frame, encoding)?,
-        _ => lower_half_compressed(frame)?,
-    };
-    let resized = image::imageops::resize(&lower, width, height, FilterType::Triangle);
-    let mut jpeg = Vec::with_capacity((width * height) as usize / 4);
-    let mut encoder = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 90);
-    encoder
-        .encode_image(&resized)
-        .map_err(|e| ObservationError::Encode(e.to_string()))?;
-    Ok(Observation {
-        jpeg,
-        width,
-        height,
+    if width == 0 || height == 0 {
+        return Err(ObservationError::Encode(format!(
+            "the observation size {width}×{height} is empty"
+        )));
+    }
+    SCRATCH.with(|scratch| {
+        let mut scratch = scratch.borrow_mut();
+        let Scratch {
+            pixels,
+            resized,
+            rgb,
+            resizer,
+        } = &mut *scratch;
+        let resizer = resizer.get_or_insert_with(Resizer::new);
+        let raw = frame.encoding.is_some() && frame.format.is_none();
+        let (w, rows, layout, source): (u32, u32, Layout, &[u8]) = if raw {
+            let (w, rows, layout, in_place) = lower_half_raw(frame, pixels)?;
+            let source = match in_place {
+                Some(range) => &frame.data[range],
+                None => &pixels[..],
+            };
+            (w, rows, layout, source)
+        } else {
+            let (w, h) = decode_compressed(frame, pixels)?;
+            let top = (h / 2) as usize * w as usize * 3;
+            (w, h - h / 2, Layout::Rgb, &pixels[top..])
+        };
+        resize(resizer, source, w, rows, layout, width, height, resized)?;
+        let out: &[u8] = match layout {
+            Layout::Rgb => resized,
+            Layout::Bgr => {
+                rgb.clear();
+                rgb.extend(resized.chunks_exact(3).flat_map(|p| [p[2], p[1], p[0]]));
+                rgb
+            }
+            Layout::Gray => {
+                rgb.clear();
+                rgb.extend(resized.iter().flat_map(|&v| [v, v, v]));
+                rgb
+            }
+        };
+        let jpeg = encode_jpeg(out, width, height)?;
+        Ok(Observation {
+            jpeg,
+            width,
+            height,
+        })
     })
 }
 
-fn lower_half_compressed(frame: &CameraFrame) -> Result<RgbImage, ObservationError> {
-    let decoded = image::load_from_memory(&frame.data).map_err(|e| ObservationError::Decode {
+#[allow(clippy::too_many_arguments)]
+fn resize(
+    resizer: &mut Resizer,
+    source: &[u8],
+    width: u32,
+    rows: u32,
+    layout: Layout,
+    out_width: u32,
+    out_height: u32,
+    out: &mut Vec<u8>,
+) -> Result<(), ObservationError> {
+    let pixel_type = match layout {
+        Layout::Gray => PixelType::U8,
+        _ => PixelType::U8x3,
+    };
+    let channels = layout.channels();
+    let needed = width as usize * rows as usize * channels;
+    let src = ImageRef::new(width, rows, &source[..needed.min(source.len())], pixel_type)
+        .map_err(|e| ObservationError::Encode(format!("cannot resize the lower half: {e}")))?;
+    out.clear();
+    out.resize(out_width as usize * out_height as usize * channels, 0);
+    let mut dst = Image::from_slice_u8(out_width, out_height, out, pixel_type)
+        .map_err(|e| ObservationError::Encode(format!("cannot resize the lower half: {e}")))?;
+    let options =
+        ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::Bilinear));
+    resizer
+        .resize(&src, &mut dst, &options)
+        .map_err(|e| ObservationError::Encode(format!("cannot resize the lower half: {e}")))
+}
+
+fn encode_jpeg(rgb: &[u8], width: u32, height: u32) -> Result<Vec<u8>, ObservationError> {
+    let (Ok(w), Ok(h)) = (u16::try_from(width), u16::try_from(height)) else {
+        return Err(ObservationError::Encode(format!(
+            "{width}×{height} is larger than a JPEG can hold"
+        )));
+    };
+    let mut jpeg = Vec::with_capacity(rgb.len() / 4);
+    let mut encoder = jpeg_encoder::Encoder::new(&mut jpeg, JPEG_QUALITY);
+    encoder.set_sampling_factor(jpeg_encoder::SamplingFactor::F_1_1);
+    encoder
+        .encode(rgb, w, h, jpeg_encoder::ColorType::Rgb)
+        .map_err(|e| ObservationError::Encode(e.to_string()))?;
+    Ok(jpeg)
+}
+
+/// Decodes a compressed image into `pixels` as RGB; returns its width and height.
+fn decode_compressed(
+    frame: &CameraFrame,
+    pixels: &mut Vec<u8>,
+) -> Result<(u32, u32), ObservationError> {
+    let decode_err = |reason: String| ObservationError::Decode {
         offset: frame.offset,
-        reason: e.to_string(),
-    })?;
-    let (w, h) = (decoded.width(), decoded.height());
-    if h < 2 {
+        reason,
+    };
+    let (w, h) = if frame.data.starts_with(&[0xFF, 0xD8]) {
+        let options = zune_jpeg::zune_core::options::DecoderOptions::default()
+            .jpeg_set_out_colorspace(zune_jpeg::zune_core::colorspace::ColorSpace::RGB);
+        let mut decoder = zune_jpeg::JpegDecoder::new_with_options(
+            zune_jpeg::zune_core::bytestream::ZCursor::new(&frame.data[..]),
+            options,
+        );
+        decoder
+            .decode_headers()
+            .map_err(|e| decode_err(e.to_string()))?;
+        let (w, h) = decoder
+            .dimensions()
+            .ok_or_else(|| decode_err("the JPEG has no frame header".into()))?;
+        let size = decoder
+            .output_buffer_size()
+            .ok_or_else(|| decode_err("the JPEG has no frame header".into()))?;
+        pixels.clear();
+        pixels.resize(size, 0);
+        decoder
+            .decode_into(pixels)
+            .map_err(|e| decode_err(e.to_string()))?;
+        (w as u32, h as u32)
+    } else {
+        // PNG and anything else the `image` crate knows: rare, so not tuned.
+        let decoded = image::load_from_memory(&frame.data)
+            .map_err(|e| decode_err(e.to_string()))?
+            .into_rgb8();
+        let (w, h) = decoded.dimensions();
+        *pixels = decoded.into_raw();
+        (w, h)
+    };
+    if w == 0 || h < 2 || pixels.len() < w as usize * h as usize * 3 {
         return Err(ObservationError::Shape {
             offset: frame.offset,
             reason: format!("image of {w}×{h} pixels is too small"),
         });
     }
-    Ok(decoded.crop_imm(0, h / 2, w, h - h / 2).to_rgb8())
+    Ok((w, h))
 }
 
-fn lower_half_raw(frame: &CameraFrame, encoding: &str) -> Result<RgbImage, ObservationError> {
+/// The lower half of a raw image: either a byte range of the message that the resizer reads in
+/// place (rgb8, bgr8, mono8 with rows packed), or converted into `pixels`.
+fn lower_half_raw(
+    frame: &CameraFrame,
+    pixels: &mut Vec<u8>,
+) -> Result<(u32, u32, Layout, Option<std::ops::Range<usize>>), ObservationError> {
+    let encoding = frame.encoding.as_deref().unwrap_or_default();
     let shape_err = |reason: String| ObservationError::Shape {
         offset: frame.offset,
         reason,
@@ -100,8 +266,9 @@ fn lower_half_raw(frame: &CameraFrame, encoding: &str) -> Result<RgbImage, Obser
     if w == 0 || h < 2 {
         return Err(shape_err(format!("image of {w}×{h} pixels is too small")));
     }
-    let step = frame.step.unwrap_or(w * bytes_per_pixel) as usize;
-    if step < (w * bytes_per_pixel) as usize {
+    let row_len = w as usize * bytes_per_pixel as usize;
+    let step = frame.step.map_or(row_len, |s| s as usize);
+    if step < row_len {
         return Err(shape_err(format!(
             "row step {step} is shorter than {w} pixels of {encoding}"
         )));
@@ -115,27 +282,44 @@ fn lower_half_raw(frame: &CameraFrame, encoding: &str) -> Result<RgbImage, Obser
             frame.data.len()
         )));
     }
-    let top = h / 2;
-    let rows = h - top;
-    let mut out: RgbImage = ImageBuffer::new(w, rows);
-    for (y, out_row) in out.rows_mut().enumerate() {
-        let start = (top as usize + y) * step;
-        let row = &frame.data[start..start + (w * bytes_per_pixel) as usize];
-        for (x, px) in out_row.enumerate() {
-            let p = &row[x * bytes_per_pixel as usize..][..bytes_per_pixel as usize];
-            *px = match encoding {
-                "rgb8" | "8UC3" | "rgba8" | "8UC4" => Rgb([p[0], p[1], p[2]]),
-                "bgr8" | "bgra8" => Rgb([p[2], p[1], p[0]]),
-                "mono8" | "8UC1" => Rgb([p[0]; 3]),
-                _ => {
-                    // mono16, little-endian as ROS writes it on x86; keep the high byte.
-                    let v = (u16::from_le_bytes([p[0], p[1]]) >> 8) as u8;
-                    Rgb([v; 3])
-                }
-            };
+    let top = (h / 2) as usize;
+    let rows = h - h / 2;
+    let lower = &frame.data[top * step..needed];
+    let direct = match encoding {
+        "rgb8" | "8UC3" => Some(Layout::Rgb),
+        "bgr8" => Some(Layout::Bgr),
+        "mono8" | "8UC1" => Some(Layout::Gray),
+        _ => None,
+    };
+    if let Some(layout) = direct {
+        if step == row_len {
+            return Ok((w, rows, layout, Some(top * step..needed)));
+        }
+        // Padded rows: pack them.
+        pixels.clear();
+        for row in lower.chunks(step) {
+            pixels.extend_from_slice(&row[..row_len]);
+        }
+        return Ok((w, rows, layout, None));
+    }
+    pixels.clear();
+    pixels.reserve(w as usize * rows as usize * 3);
+    for row in lower.chunks(step) {
+        let row = &row[..row_len];
+        match encoding {
+            "rgba8" | "8UC4" => {
+                pixels.extend(row.chunks_exact(4).flat_map(|p| [p[0], p[1], p[2]]));
+            }
+            "bgra8" => {
+                pixels.extend(row.chunks_exact(4).flat_map(|p| [p[2], p[1], p[0]]));
+            }
+            _ => {
+                // mono16, little-endian as ROS writes it on x86; keep the high byte.
+                pixels.extend(row.chunks_exact(2).flat_map(|p| [p[1]; 3]));
+            }
         }
     }
-    Ok(out)
+    Ok((w, rows, Layout::Rgb, None))
 }
 
 /// A grey test image of the given size (for tests and examples).
@@ -244,5 +428,146 @@ mod tests {
             make_observation(&frame, 8, 4),
             Err(ObservationError::Decode { .. })
         ));
+    }
+    /// The observation path as it was before the SIMD one (the `image` crate's triangle resize
+    /// and baseline JPEG encoder at quality 90), for the PSNR bound.
+    fn reference_observation(frame: &CameraFrame, width: u32, height: u32) -> image::RgbImage {
+        let lower: image::RgbImage = if frame.format.is_none() {
+            let (w, h) = (frame.width.unwrap(), frame.height.unwrap());
+            let encoding = frame.encoding.as_deref().unwrap();
+            let bpp = match encoding {
+                "rgb8" | "bgr8" => 3,
+                "mono8" => 1,
+                "rgba8" | "bgra8" => 4,
+                _ => 2,
+            };
+            let step = frame.step.unwrap() as usize;
+            ImageBuffer::from_fn(w, h - h / 2, |x, y| {
+                let p = &frame.data[(h / 2 + y) as usize * step + x as usize * bpp..][..bpp];
+                image::Rgb(match encoding {
+                    "rgb8" | "rgba8" => [p[0], p[1], p[2]],
+                    "bgr8" | "bgra8" => [p[2], p[1], p[0]],
+                    "mono8" => [p[0]; 3],
+                    _ => [p[1]; 3],
+                })
+            })
+        } else {
+            let decoded = image::load_from_memory(&frame.data).unwrap();
+            let (w, h) = (decoded.width(), decoded.height());
+            decoded.crop_imm(0, h / 2, w, h - h / 2).to_rgb8()
+        };
+        let resized =
+            image::imageops::resize(&lower, width, height, image::imageops::FilterType::Triangle);
+        let mut jpeg = Vec::new();
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 90)
+            .encode_image(&resized)
+            .unwrap();
+        image::load_from_memory(&jpeg).unwrap().to_rgb8()
+    }
+
+    fn psnr(a: &image::RgbImage, b: &image::RgbImage) -> f64 {
+        assert_eq!(a.dimensions(), b.dimensions());
+        let se: f64 = a
+            .as_raw()
+            .iter()
+            .zip(b.as_raw())
+            .map(|(&x, &y)| (f64::from(x) - f64::from(y)).powi(2))
+            .sum();
+        let mse = se / a.as_raw().len() as f64;
+        if mse == 0.0 {
+            f64::INFINITY
+        } else {
+            10.0 * (255.0f64 * 255.0 / mse).log10()
+        }
+    }
+
+    /// A camera frame as `mcrl synth` renders it (terrain, sky, texture), in bgr8.
+    fn rendered_bgr(seed: u64, width: u32, height: u32) -> Vec<u8> {
+        let map = mcrl_synth::terrain::TerrainMap::new(seed);
+        let pose = mcrl_synth::render::Pose {
+            x: 20.0 + seed as f64,
+            y: -5.0,
+            roll: 0.02,
+            pitch: 0.01,
+            yaw: 0.3 * seed as f64,
+        };
+        let mut out = Vec::new();
+        mcrl_synth::render::render(&map, &pose, width, height, true, &mut out);
+        out
+    }
+
+    fn jpeg_of(rgb: &[u8], w: u32, h: u32) -> Vec<u8> {
+        let img = image::RgbImage::from_raw(w, h, rgb.to_vec()).unwrap();
+        let mut jpeg = Vec::new();
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 90)
+            .encode_image(&img)
+            .unwrap();
+        jpeg
+    }
+
+    #[test]
+    fn images_stay_within_40_db_psnr_of_the_previous_encoder() {
+        // Camera-like content at the TartanDrive and synth sizes, plus a noise pattern (the
+        // hardest case for two encoders to agree on), raw and JPEG-compressed.
+        let mut frames = Vec::new();
+        for (seed, w, h) in [(1u64, 512u32, 272u32), (2, 1024, 544), (3, 640, 480)] {
+            let bgr = rendered_bgr(seed, w, h);
+            let rgb: Vec<u8> = bgr.chunks_exact(3).flat_map(|p| [p[2], p[1], p[0]]).collect();
+            frames.push(raw("bgr8", w, h, 3, |x, y| {
+                let i = (y * w + x) as usize * 3;
+                bgr[i..i + 3].to_vec()
+            }));
+            frames.push(CameraFrame {
+                encoding: None,
+                format: Some("jpeg".into()),
+                data: jpeg_of(&rgb, w, h).into(),
+                ..raw("rgb8", 1, 2, 3, |_, _| vec![0; 3])
+            });
+        }
+        let mut state = 0x2545F4914F6CDD1Du64;
+        let mut noise = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 56) as u8
+        };
+        let pixels: Vec<u8> = (0..512 * 272 * 3).map(|_| noise()).collect();
+        frames.push(raw("rgb8", 512, 272, 3, |x, y| {
+            let i = (y * 512 + x) as usize * 3;
+            pixels[i..i + 3].to_vec()
+        }));
+        frames.push(raw("mono8", 512, 272, 1, |x, y| vec![(x ^ y) as u8]));
+        for frame in &frames {
+            let ours = make_observation(frame, 448, 112).unwrap();
+            let ours = image::load_from_memory(&ours.jpeg).unwrap().to_rgb8();
+            let reference = reference_observation(frame, 448, 112);
+            let db = psnr(&ours, &reference);
+            assert!(
+                db >= 40.0,
+                "{:?}/{:?} {}×{}: {db:.1} dB",
+                frame.encoding,
+                frame.format,
+                frame.width.unwrap_or(0),
+                frame.height.unwrap_or(0)
+            );
+        }
+    }
+
+    #[test]
+    fn raw_rows_with_padding_and_in_place_rows_agree() {
+        let packed = raw("bgr8", 64, 32, 3, |x, y| vec![x as u8 * 4, y as u8 * 8, 7]);
+        let mut padded_data = Vec::new();
+        for row in packed.data.chunks(64 * 3) {
+            padded_data.extend_from_slice(row);
+            padded_data.extend_from_slice(&[0xEE; 16]);
+        }
+        let padded = CameraFrame {
+            step: Some(64 * 3 + 16),
+            data: padded_data.into(),
+            ..packed.clone()
+        };
+        let a = make_observation(&packed, 32, 8).unwrap();
+        let b = make_observation(&padded, 32, 8).unwrap();
+        assert_eq!(a.jpeg, b.jpeg);
     }
 }
