@@ -38,10 +38,13 @@ libtorch:
 
 deps: apt venv libtorch
 
-## Release binary with training (libtorch) at target/release/mcrl.
+## Release binaries: target/release/mcrl, and target/release/mcrl-train (libtorch), which mcrl
+## runs for train/embed/eval/serve. `make build FEATURES=torch,ballista` adds `mcrl cluster` and
+## `mcrl sql --cluster` (Ballista and its gRPC stack, which nearly double the build).
+FEATURES ?= torch
 build: libtorch
-	cargo build --release --features torch,ballista
-	@echo "built $(MCRL)"
+	cargo build --release --features $(FEATURES)
+	@echo "built $(MCRL) and $(MCRL)-train"
 
 ## The whole test suite: unit tests, end-to-end tests with files from independent writers,
 ## the HTTP server, the page in headless Chromium, tiny training runs on CPU, and SQL on a

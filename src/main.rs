@@ -1,13 +1,17 @@
-//! The `mcrl` command line: one binary for every job — `synth` makes logs, `ingest` turns logs
+//! The `mcrl` command line: one command for every job — `synth` makes logs, `ingest` turns logs
 //! into the store, `sql` explores it (in process, or on a Ballista cluster that `cluster` runs),
 //! `train`/`embed`/`eval` learn and measure embeddings, and `serve` answers retrieval and SQL
 //! over HTTP.
+//!
+//! This binary does not link libtorch, so it starts at once; the commands that need it run in
+//! `mcrl-train`, which this binary execs transparently (`route.rs`, `commands/torch.rs`).
 
 mod commands;
+mod route;
 
 use std::process::ExitCode;
 
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, FromArgMatches, Parser};
 
 /// Streaming dataset preparation and feature store for multimodal off-road driving logs.
 ///
@@ -24,54 +28,39 @@ use clap::{Parser, Subcommand};
 ///   mcrl eval retrieval --store store/ --model-id m1
 ///
 ///   mcrl serve --store store/
+///
+/// `mcrl COMMAND --help` explains each command.
 #[derive(Parser)]
 #[command(name = "mcrl", version, about, long_about, verbatim_doc_comment)]
 struct Cli {
     #[command(subcommand)]
-    command: Command,
+    command: commands::Command,
     /// Log level for diagnostics on stderr (error, warn, info, debug, trace); RUST_LOG also works.
     #[arg(long, global = true, default_value = "warn")]
     log: String,
 }
 
-#[derive(Subcommand)]
-enum Command {
-    Ingest(commands::ingest::IngestArgs),
-    Sql(commands::sql::SqlArgs),
-    Cluster(commands::cluster::ClusterArgs),
-    Synth(commands::synth::SynthArgs),
-    Train(commands::train::TrainArgs),
-    Embed(commands::train::EmbedArgs),
-    Eval(commands::train::EvalArgs),
-    Serve(commands::serve::ServeArgs),
-    /// Benchmarks that print a ratio against a baseline measured in the same run.
-    Bench(commands::bench::BenchArgs),
+fn main() -> ExitCode {
+    let args: Vec<std::ffi::OsString> = std::env::args_os().collect();
+    if let Some(command) = route::routed(&args) {
+        return route::exec(&args, command);
+    }
+    let matches = route::with_torch_commands(Cli::command()).get_matches_from(&args);
+    let cli = match Cli::from_arg_matches(&matches) {
+        Ok(cli) => cli,
+        Err(e) => e.exit(),
+    };
+    commands::init_logging(&cli.log);
+    commands::exit_code(cli.command.run(serve))
 }
 
-fn main() -> ExitCode {
-    let cli = Cli::parse();
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(&cli.log));
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .init();
-    let result = match cli.command {
-        Command::Ingest(args) => commands::ingest::run(args),
-        Command::Sql(args) => commands::sql::run(args),
-        Command::Cluster(args) => commands::cluster::run(args),
-        Command::Synth(args) => commands::synth::run(args),
-        Command::Train(args) => commands::train::run_train(args),
-        Command::Embed(args) => commands::train::run_embed(args),
-        Command::Eval(args) => commands::train::run_eval(args),
-        Command::Serve(args) => commands::serve::run(args),
-        Command::Bench(args) => commands::bench::run(args),
-    };
-    match result {
-        Ok(code) => code,
-        Err(e) => {
-            eprintln!("error: {e:#}");
-            ExitCode::FAILURE
-        }
-    }
+#[cfg(not(feature = "torch"))]
+fn serve(args: commands::serve::ServeArgs) -> anyhow::Result<ExitCode> {
+    commands::serve::run(args)
+}
+
+/// With libtorch, `serve` is routed to `mcrl-train` before the arguments are parsed.
+#[cfg(feature = "torch")]
+fn serve(_: commands::serve::ServeArgs) -> anyhow::Result<ExitCode> {
+    anyhow::bail!("serve runs in {}", route::TRAIN_BINARY)
 }

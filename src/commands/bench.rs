@@ -1,5 +1,6 @@
 //! `mcrl bench ingest`: ingest throughput as a ratio over the floor of reading the same files
-//! with the `mcap` crate, on one core and on all cores, measured in one run.
+//! with the `mcap` crate (and over two other read-only floors), on one core and on all cores,
+//! measured in one run.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -19,6 +20,24 @@ pub struct BenchArgs {
 #[derive(Subcommand)]
 enum BenchWhat {
     Ingest(IngestBench),
+    Hash(HashBench),
+}
+
+/// Reading and hashing logs from a cold page cache: the content hash as its own pass before
+/// the decoding read (how ingest worked before) against the hash computed by the decoding read.
+///
+///   mcrl bench hash bench-logs/
+///
+/// Each file's pages are dropped from the page cache (posix_fadvise DONTNEED) before each pass.
+#[derive(Args)]
+#[command(verbatim_doc_comment)]
+struct HashBench {
+    /// MCAP or bag files or folders.
+    #[arg(required = true)]
+    inputs: Vec<PathBuf>,
+    /// Print JSON on stdout.
+    #[arg(long)]
+    json: bool,
 }
 
 /// Ingest MB/s and triplets/s over the mcap-crate read floor, at 1 job and at N jobs.
@@ -44,7 +63,67 @@ struct IngestBench {
 pub fn run(args: BenchArgs) -> anyhow::Result<ExitCode> {
     match args.what {
         BenchWhat::Ingest(b) => ingest(b),
+        BenchWhat::Hash(b) => hash(b),
     }
+}
+
+/// Drops the file's pages from the page cache; false when the kernel refused.
+fn evict(path: &std::path::Path) -> bool {
+    use std::os::fd::AsRawFd;
+    let Ok(file) = std::fs::File::open(path) else {
+        return false;
+    };
+    // SAFETY: a plain system call on a file descriptor this function owns.
+    unsafe { libc::posix_fadvise(file.as_raw_fd(), 0, 0, libc::POSIX_FADV_DONTNEED) == 0 }
+}
+
+fn hash(args: HashBench) -> anyhow::Result<ExitCode> {
+    let files = mcrl_ingest::expand_inputs(&args.inputs).map_err(anyhow::Error::msg)?;
+    let bytes: u64 = files
+        .iter()
+        .filter_map(|f| std::fs::metadata(f).ok())
+        .map(|m| m.len())
+        .sum();
+    let one_core = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .context("one worker thread")?;
+    let (mut two_pass, mut one_pass) = (0.0, 0.0);
+    let mut evicted = true;
+    for f in &files {
+        evicted &= evict(f);
+        let started = Instant::now();
+        one_core
+            .install(|| {
+                mcrl_ingest::pipeline::content_hash(f).map_err(|e| e.to_string())?;
+                mcrl_ingest::bench::source_floor(f)
+            })
+            .map_err(anyhow::Error::msg)?;
+        two_pass += started.elapsed().as_secs_f64();
+        evicted &= evict(f);
+        let started = Instant::now();
+        one_core
+            .install(|| mcrl_ingest::bench::source_floor(f))
+            .map_err(anyhow::Error::msg)?;
+        one_pass += started.elapsed().as_secs_f64();
+    }
+    let report = serde_json::json!({
+        "files": files.len(), "bytes": bytes, "page_cache_evicted": evicted,
+        "hash_then_read_s": two_pass, "read_with_hash_s": one_pass,
+        "saving": 1.0 - one_pass / two_pass,
+    });
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!(
+            "{} files, {:.1} MB, cold page cache{}: hash pass + read {two_pass:.3} s, read with the hash {one_pass:.3} s ({:.2}× faster)",
+            files.len(),
+            bytes as f64 / 1e6,
+            if evicted { "" } else { " (eviction refused: numbers are warm)" },
+            two_pass / one_pass
+        );
+    }
+    Ok(ExitCode::SUCCESS)
 }
 
 fn ingest(args: IngestBench) -> anyhow::Result<ExitCode> {
@@ -65,15 +144,51 @@ fn ingest(args: IngestBench) -> anyhow::Result<ExitCode> {
     for f in &files {
         let _ = std::fs::read(f);
     }
-    let mut floor_s = 0.0;
-    let mut bytes = 0u64;
-    let mut messages = 0u64;
-    for f in &files {
-        let r = mcrl_ingest::bench::mcap_read_floor(f).map_err(anyhow::Error::msg)?;
-        floor_s += r.seconds;
-        bytes += r.file_bytes;
-        messages += r.messages;
+    // Each floor reads every message of every file on one core.
+    type Floor = fn(&std::path::Path) -> Result<mcrl_ingest::bench::ReadFloor, String>;
+    let floors: [(&str, &str, Floor); 3] = [
+        (
+            "mcap_stream",
+            "mcap::MessageStream over the file read into memory",
+            mcrl_ingest::bench::mcap_read_floor,
+        ),
+        (
+            "mcap_linear",
+            "mcap::sans_io::LinearReader, streaming",
+            mcrl_ingest::bench::mcap_linear_floor,
+        ),
+        (
+            "mcrl_reader",
+            "mcrl's reader (what ingest reads with), with the BLAKE3 it computes on the way",
+            mcrl_ingest::bench::source_floor,
+        ),
+    ];
+    let one_core = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .context("one worker thread")?;
+    let mut floor_rows = Vec::new();
+    let (mut bytes, mut messages) = (0u64, 0u64);
+    for (key, what, floor) in floors {
+        let mut seconds = 0.0;
+        let (mut b, mut m) = (0u64, 0u64);
+        for f in &files {
+            let r = one_core.install(|| floor(f)).map_err(anyhow::Error::msg)?;
+            seconds += r.seconds;
+            b += std::fs::metadata(f).map(|m| m.len()).unwrap_or(r.file_bytes);
+            m += r.messages;
+        }
+        if key == "mcap_stream" {
+            (bytes, messages) = (b, m);
+        } else if m != messages {
+            bail!("{what} read {m} messages, the mcap crate {messages}");
+        }
+        floor_rows.push(serde_json::json!({
+            "reader": key, "what": what, "seconds": seconds,
+            "mb_per_s": b as f64 / 1e6 / seconds, "messages_per_s": m as f64 / seconds,
+        }));
     }
+    let floor_s = floor_rows[0]["seconds"].as_f64().unwrap_or(f64::NAN);
     let floor_mb_s = bytes as f64 / 1e6 / floor_s;
     let mut runs = Vec::new();
     for j in [1, jobs] {
@@ -94,20 +209,27 @@ fn ingest(args: IngestBench) -> anyhow::Result<ExitCode> {
             "jobs": j,
             "seconds": secs,
             "mb_per_s": bytes as f64 / 1e6 / secs,
+            "messages_per_s": messages as f64 / secs,
             "triplets_per_s": summary.triplets as f64 / secs,
             "triplets": summary.triplets,
-            "ratio_over_floor": (bytes as f64 / 1e6 / secs) / floor_mb_s,
+            "ratio_over_floor": floor_s / secs,
         }));
         if j == jobs {
             break;
         }
     }
+    let speedup = match runs.as_slice() {
+        [one, many] => one["seconds"].as_f64().unwrap_or(0.0) / many["seconds"].as_f64().unwrap_or(1.0),
+        _ => 1.0,
+    };
     let report = serde_json::json!({
         "files": files.len(),
         "bytes": bytes,
         "messages": messages,
         "floor": {"what": "mcap::MessageStream over every message, one core", "seconds": floor_s, "mb_per_s": floor_mb_s},
+        "floors": floor_rows,
         "ingest": runs,
+        "jobs_speedup": speedup,
     });
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -118,15 +240,27 @@ fn ingest(args: IngestBench) -> anyhow::Result<ExitCode> {
             bytes as f64 / 1e6,
             messages
         );
-        println!("floor (mcap crate, read every message, 1 core): {floor_mb_s:.1} MB/s");
+        for r in report["floors"].as_array().into_iter().flatten() {
+            println!(
+                "floor, 1 core, {}: {:.1} MB/s, {:.0} msgs/s = {:.2}× the mcap crate's",
+                r["what"].as_str().unwrap_or("?"),
+                r["mb_per_s"].as_f64().unwrap_or(0.0),
+                r["messages_per_s"].as_f64().unwrap_or(0.0),
+                floor_s / r["seconds"].as_f64().unwrap_or(f64::NAN)
+            );
+        }
         for r in report["ingest"].as_array().into_iter().flatten() {
             println!(
-                "mcrl ingest --jobs {}: {:.1} MB/s, {:.1} triplets/s = {:.2}× the floor",
+                "mcrl ingest --jobs {}: {:.1} MB/s, {:.0} msgs/s, {:.1} triplets/s = {:.2}× the mcap floor",
                 r["jobs"],
                 r["mb_per_s"].as_f64().unwrap_or(0.0),
+                r["messages_per_s"].as_f64().unwrap_or(0.0),
                 r["triplets_per_s"].as_f64().unwrap_or(0.0),
                 r["ratio_over_floor"].as_f64().unwrap_or(0.0)
             );
+        }
+        if runs.len() == 2 {
+            println!("--jobs {jobs} over --jobs 1: {speedup:.2}×");
         }
     }
     Ok(ExitCode::SUCCESS)

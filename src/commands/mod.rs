@@ -1,13 +1,73 @@
 //! One module per subcommand: argument parsing (clap) and output; the work lives in the crates.
+//! This tree is compiled into both binaries: `mcrl` (no libtorch) and `mcrl-train`, which adds
+//! the libtorch subcommands of [`torch`] (see `src/bin/mcrl-train.rs`).
+
+use std::process::ExitCode;
+
+use clap::Subcommand;
 
 pub mod bench;
 pub mod cluster;
 pub mod ingest;
 pub mod remote;
+// In a build with libtorch, `mcrl serve` runs in `mcrl-train` (query encoders), so the `mcrl`
+// binary never calls into it.
+#[cfg_attr(feature = "torch", allow(dead_code))]
 pub mod serve;
 pub mod sql;
 pub mod synth;
-pub mod train;
+pub mod torch;
+
+/// The subcommands that do not need libtorch.
+#[derive(Subcommand)]
+pub enum Command {
+    Ingest(ingest::IngestArgs),
+    Sql(sql::SqlArgs),
+    Cluster(cluster::ClusterArgs),
+    Synth(synth::SynthArgs),
+    Serve(serve::ServeArgs),
+    /// Benchmarks that print a ratio against a baseline measured in the same run.
+    Bench(bench::BenchArgs),
+}
+
+impl Command {
+    /// Runs the command in this process; `serve` is the caller's choice, since only `mcrl-train`
+    /// may link the query encoders.
+    pub fn run(
+        self,
+        serve: impl FnOnce(serve::ServeArgs) -> anyhow::Result<ExitCode>,
+    ) -> anyhow::Result<ExitCode> {
+        match self {
+            Command::Ingest(args) => ingest::run(args),
+            Command::Sql(args) => sql::run(args),
+            Command::Cluster(args) => cluster::run(args),
+            Command::Synth(args) => synth::run(args),
+            Command::Serve(args) => serve(args),
+            Command::Bench(args) => bench::run(args),
+        }
+    }
+}
+
+/// Logs on stderr at `level` (RUST_LOG wins when set).
+pub fn init_logging(level: &str) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(level));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
+}
+
+/// Prints an error the way every command does and turns it into the exit code.
+pub fn exit_code(result: anyhow::Result<ExitCode>) -> ExitCode {
+    match result {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
 
 /// A byte progress bar on stderr, hidden when stderr is not a terminal or when `quiet`.
 pub fn byte_progress(total: u64, quiet: bool, what: &str) -> indicatif::ProgressBar {

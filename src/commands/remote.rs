@@ -132,13 +132,15 @@ pub async fn query(url: &str, sql: &str) -> anyhow::Result<(SchemaRef, Vec<Recor
 /// synchronous: for an `s3://` store every table is pulled into the work folder on open, and
 /// [`Mirrored::push_model`] sends a trained model folder and its embeddings back.
 ///
-#[cfg_attr(not(feature = "torch"), allow(dead_code))]
+// Used by train/embed/eval, which only the mcrl-train binary has.
+#[allow(dead_code)]
 pub struct Mirrored {
     root: PathBuf,
     remote: Option<(Store, Remote, tokio::runtime::Runtime)>,
 }
 
-#[cfg_attr(not(feature = "torch"), allow(dead_code))]
+// Used by train/embed/eval, which only the mcrl-train binary has.
+#[allow(dead_code)]
 impl Mirrored {
     /// Opens a local store as it is, or pulls an `s3://` store into its work folder. Call it
     /// outside any tokio runtime.

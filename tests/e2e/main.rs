@@ -4,9 +4,11 @@
 //! so that the fixtures are written once and the binary is linked once.
 
 mod bad_inputs;
+mod cli;
 mod cluster;
 mod common;
 mod containers;
+mod golden;
 mod independent_writers;
 mod ingest_behaviour;
 mod object_store;
