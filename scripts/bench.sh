@@ -1,12 +1,14 @@
 #!/usr/bin/env bash
 # `make bench`: every performance claim of the README, each as a ratio against a baseline
 # measured in this same run on this machine. Results go to bench-out/ (JSON) and stdout.
+# BENCH_ONLY=ingest skips the API and trainer benchmarks.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 MCRL="$ROOT/target/release/mcrl"
 PY="$ROOT/.venv/bin/python"
 OUT="${BENCH_OUT:-$ROOT/bench-out}"
 mkdir -p "$OUT"
+echo "load average before: $(cut -d' ' -f1-3 /proc/loadavg) on $(nproc) cores"
 
 peak_rss_mb() { # command... → peak RSS of the command in MB (via getrusage of the child)
   "$PY" - "$@" <<'PY'
@@ -16,27 +18,61 @@ print(f"{resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024:.1f}")
 PY
 }
 
-echo "== ingest: throughput over the mcap-crate read floor (1 core and all cores)"
-LOGS="$OUT/ingest-logs"
-if [ ! -d "$LOGS" ]; then
-  "$MCRL" synth --out "$LOGS" --logs 4 --seconds 120 --seed 21
-fi
-"$MCRL" bench ingest "$LOGS" --json > "$OUT/ingest.json"
-"$MCRL" bench ingest "$LOGS"
+# Two kinds of log (TartanDrive topics and rates, 760 messages per second of log):
+# message-heavy — the default 512×272 JPEG camera at 10 Hz, where decoding messages is the job;
+# image-heavy — a 1024×544 JPEG camera at 30 Hz, where most bytes are images.
+MSG="$OUT/logs-message-heavy"
+IMG="$OUT/logs-image-heavy"
+[ -d "$MSG" ] || "$MCRL" synth --out "$MSG" --logs 4 --seconds 60 --seed 21
+[ -d "$IMG" ] || "$MCRL" synth --out "$IMG" --logs 1 --seconds 60 --seed 22 --width 1024 --height 544 --camera-hz 30
+
+for kind in message-heavy image-heavy; do
+  echo "== ingest ($kind logs): throughput over the mcap-crate read floor, --jobs 1 and --jobs 2"
+  "$MCRL" bench ingest "$OUT/logs-$kind" --jobs 2 --json > "$OUT/ingest-$kind.json"
+  "$MCRL" bench ingest "$OUT/logs-$kind" --jobs 2
+done
 
 echo "== ingest: against the straightforward Python baseline (python mcap + numpy + Pillow + pyarrow), same files"
-rm -rf "$OUT/py-ingest" "$OUT/rs-ingest"
-# Both pinned to one core: Python is single-threaded, and mcrl's --jobs 1 still decompresses
-# chunks and decodes images on its thread pool.
-taskset -c 0 "$PY" "$ROOT/benches/ingest/python_baseline.py" "$OUT/py-ingest" "$LOGS"/*.mcap > "$OUT/python-ingest.json"
-start=$(date +%s.%N)
-taskset -c 0 "$MCRL" ingest "$LOGS" --store "$OUT/rs-ingest" --jobs 1 -q
-end=$(date +%s.%N)
-"$PY" - "$OUT/python-ingest.json" "$start" "$end" <<'PY'
+# Both pinned to one core: Python is single-threaded.
+for kind in message-heavy image-heavy; do
+  rm -rf "$OUT/py-ingest" "$OUT/rs-ingest"
+  taskset -c 0 "$PY" "$ROOT/benches/ingest/python_baseline.py" "$OUT/py-ingest" "$OUT/logs-$kind"/*.mcap > "$OUT/python-ingest-$kind.json"
+  start=$(date +%s.%N)
+  taskset -c 0 "$MCRL" ingest "$OUT/logs-$kind" --store "$OUT/rs-ingest" --jobs 1 -q
+  end=$(date +%s.%N)
+  "$PY" - "$OUT/python-ingest-$kind.json" "$start" "$end" "$kind" <<'PY'
 import json, sys
 py = json.load(open(sys.argv[1]))
 rs = float(sys.argv[3]) - float(sys.argv[2])
-print(f"python baseline: {py['seconds']:.2f} s; mcrl ingest --jobs 1: {rs:.2f} s (both on one core); speed-up {py['seconds'] / rs:.1f}x")
+print(f"{sys.argv[4]}: python baseline {py['seconds']:.2f} s; mcrl ingest --jobs 1 {rs:.2f} s (whole process, both on one core); speed-up {py['seconds'] / rs:.1f}x")
+PY
+done
+
+echo "== ingest: the content hash as its own pass vs computed by the decoding read (cold page cache)"
+"$MCRL" bench hash "$MSG" "$IMG"
+
+echo "== start-up: mcrl (no libtorch) against mcrl-train (links libtorch), same run"
+SMALL="$OUT/small-store"
+rm -rf "$SMALL"
+"$MCRL" ingest "$MSG" --store "$SMALL" -q
+"$PY" - "$MCRL" "$SMALL" <<'PY'
+import statistics, subprocess, sys, time, os
+mcrl, store = sys.argv[1], sys.argv[2]
+train = mcrl + "-train"
+def median_ms(cmd, n=15):
+    times = []
+    for _ in range(n):
+        t = time.perf_counter()
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        times.append((time.perf_counter() - t) * 1000)
+    return statistics.median(times)
+sql = ["sql", "SELECT count(*) FROM triplets", "--store", store]
+v, s = median_ms([mcrl, "--version"]), median_ms([mcrl] + sql)
+line = f"mcrl --version {v:.1f} ms (target < 20); mcrl sql on a 4-log store {s:.1f} ms (target < 150)"
+if os.path.exists(train):
+    tv, ts = median_ms([train, "--version"]), median_ms([train] + sql)
+    line += f"; with libtorch linked (mcrl-train): {tv:.1f} ms and {ts:.1f} ms = {tv / v:.1f}x and {ts / s:.1f}x slower"
+print(line)
 PY
 
 echo "== ingest: peak RSS at three log lengths (one log each, --jobs 1)"
@@ -52,6 +88,8 @@ for len in short long longer; do
   size=$(du -m "$RSS/$len" | cut -f1)
   echo "$len log (${size} MB): peak RSS ${mb} MB"
 done
+echo "load average after: $(cut -d' ' -f1-3 /proc/loadavg)"
 
+[ "${BENCH_ONLY:-}" = ingest ] && exit 0
 if [ -x "$ROOT/scripts/bench-api.sh" ]; then bash "$ROOT/scripts/bench-api.sh"; fi
 if [ -x "$ROOT/scripts/bench-trainer.sh" ]; then bash "$ROOT/scripts/bench-trainer.sh"; fi

@@ -34,3 +34,61 @@ pub fn mcap_read_floor(path: &Path) -> Result<ReadFloor, String> {
         seconds: started.elapsed().as_secs_f64(),
     })
 }
+
+/// The same floor through the `mcap` crate's streaming reader (`sans_io::LinearReader`, chunks
+/// decompressed as they stream, 1 MiB reads, no CRC checks): the reader the ingest would use if
+/// it read MCAP through the crate (see the README for why it does not).
+pub fn mcap_linear_floor(path: &Path) -> Result<ReadFloor, String> {
+    use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
+    use std::io::Read;
+    let started = Instant::now();
+    let mut file =
+        std::fs::File::open(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+    let mut reader = LinearReader::new_with_options(
+        LinearReaderOptions::default().with_record_length_limit(1 << 30),
+    );
+    let (mut messages, mut payload_bytes, mut file_bytes) = (0u64, 0u64, 0u64);
+    while let Some(event) = reader.next_event() {
+        match event.map_err(|e| format!("{}: {e}", path.display()))? {
+            LinearReadEvent::ReadRequest(need) => {
+                let n = file
+                    .read(reader.insert(need.max(1 << 20)))
+                    .map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+                file_bytes += n as u64;
+                reader.notify_read(n);
+            }
+            LinearReadEvent::Record { opcode, data } => {
+                if opcode == mcap::records::op::MESSAGE {
+                    messages += 1;
+                    // channel u16, sequence u32, log and publish time u64 each.
+                    payload_bytes += data.len().saturating_sub(22) as u64;
+                }
+            }
+        }
+    }
+    Ok(ReadFloor {
+        messages,
+        payload_bytes,
+        file_bytes,
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// The hand-written streaming reader that the ingest uses (`source::open`), reading every
+/// message and doing nothing with it, on the calling thread's rayon pool.
+pub fn source_floor(path: &Path) -> Result<ReadFloor, String> {
+    let started = Instant::now();
+    let mut source = crate::source::open(path).map_err(|e| e.to_string())?;
+    let (mut messages, mut payload_bytes) = (0u64, 0u64);
+    while let Some(message) = source.next_message() {
+        let message = message.map_err(|e| e.to_string())?;
+        messages += 1;
+        payload_bytes += message.data.len() as u64;
+    }
+    Ok(ReadFloor {
+        messages,
+        payload_bytes,
+        file_bytes: source.bytes_read(),
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}

@@ -258,6 +258,13 @@ struct LogIngest<'a> {
     seen: HashMap<String, TopicCounter>,
     first_log_ns: Option<i64>,
     frame_buf: Vec<Frame>,
+    /// Per topic, the positions of its plan's fields in its candidate field list (set once the
+    /// topics are resolved, so no message looks them up by name).
+    slots: HashMap<String, Vec<usize>>,
+    /// Buffers reused from message to message.
+    values_buf: Vec<f64>,
+    plan_values_buf: Vec<f64>,
+    feed_buf: Vec<f64>,
     report: LogReport,
     triplets_written: u64,
     staging_t0: Option<i64>,
@@ -399,6 +406,11 @@ impl<'a> LogIngest<'a> {
         let (specs, plans) = build_plans(map, &chosen);
         self.resampler = Some(Resampler::new(specs, &self.opts.params));
         self.plans = plans;
+        self.slots = self
+            .plans
+            .keys()
+            .filter_map(|topic| Some((topic.clone(), self.candidate_slots(topic)?)))
+            .collect();
         self.chosen = Some(chosen);
         self.camera_topic = camera;
         // Replay what was decoded while waiting, dropping the alternatives not chosen.
@@ -444,10 +456,13 @@ impl<'a> LogIngest<'a> {
             return Ok(());
         };
         // Check every stream first, so that a refused sample leaves no stream half-updated.
-        let mut scratch: Vec<Vec<f64>> = Vec::with_capacity(plan.feeds.len());
+        // The streams' values lie one after another in `scratch`, in feed order.
+        let mut scratch = std::mem::take(&mut self.feed_buf);
+        scratch.clear();
         for feed in &plan.feeds {
-            let v: Vec<f64> = feed.slots.iter().map(|&s| values[s]).collect();
-            if let Err(source) = resampler.check(feed.stream, t_ns, &v) {
+            let start = scratch.len();
+            scratch.extend(feed.slots.iter().map(|&s| values[s]));
+            if let Err(source) = resampler.check(feed.stream, t_ns, &scratch[start..]) {
                 if self.opts.lenient {
                     self.report.dropped_samples += 1;
                     if self.report.dropped_samples <= 10 {
@@ -456,6 +471,7 @@ impl<'a> LogIngest<'a> {
                             self.path.display()
                         ));
                     }
+                    self.feed_buf = scratch;
                     return Ok(());
                 }
                 return Err(IngestError::BadSample {
@@ -465,10 +481,12 @@ impl<'a> LogIngest<'a> {
                     source,
                 });
             }
-            scratch.push(v);
         }
         let mut frames = std::mem::take(&mut self.frame_buf);
-        for (feed, v) in plan.feeds.iter().zip(&scratch) {
+        let mut start = 0;
+        for feed in &plan.feeds {
+            let v = &scratch[start..start + feed.slots.len()];
+            start += feed.slots.len();
             // Checked above; a failure here cannot happen, but is reported rather than unwrapped.
             resampler
                 .push(feed.stream, t_ns, v, &mut frames)
@@ -479,6 +497,7 @@ impl<'a> LogIngest<'a> {
                     source,
                 })?;
         }
+        self.feed_buf = scratch;
         if let Some(t0) = resampler.t0() {
             if self.staging_t0.is_none() {
                 self.staging_t0 = Some(t0);
@@ -603,15 +622,19 @@ impl<'a> LogIngest<'a> {
             // Unmapped topics count towards the rates only, by log time.
             now
         };
-        let counter = self
-            .seen
-            .entry(msg.topic.to_string())
-            .or_insert_with(|| TopicCounter {
-                type_name: msg.schema.name.clone(),
-                messages: 0,
-                first_ns: stamp,
-                last_ns: stamp,
-            });
+        // Looked up by &str first: an entry (and its String) is made once per topic.
+        let counter = match self.seen.get_mut(&*msg.topic) {
+            Some(counter) => counter,
+            None => self
+                .seen
+                .entry(msg.topic.to_string())
+                .or_insert_with(|| TopicCounter {
+                    type_name: msg.schema.name.clone(),
+                    messages: 0,
+                    first_ns: stamp,
+                    last_ns: stamp,
+                }),
+        };
         counter.messages += 1;
         counter.first_ns = counter.first_ns.min(stamp);
         counter.last_ns = counter.last_ns.max(stamp);
@@ -679,7 +702,7 @@ impl<'a> LogIngest<'a> {
                 entry.1 = Some(compiled);
             }
         }
-        let mut values = Vec::new();
+        let mut values = std::mem::take(&mut self.values_buf);
         if let Some((_, Some(ex))) = self.candidate_extractors.get(topic) {
             ex.extract(&msg.data, msg.encoding, &mut values)
                 .map_err(|source| self.decode_err(msg, source))?;
@@ -693,14 +716,22 @@ impl<'a> LogIngest<'a> {
             });
             return Ok(());
         }
-        if let Some(slots) = self.candidate_slots(topic) {
-            let plan_values: Vec<f64> = slots
-                .iter()
-                .map(|&i| values.get(i).copied().unwrap_or(f64::NAN))
-                .collect();
-            self.feed(topic, stamp, msg.offset, &plan_values)?;
-        }
-        Ok(())
+        let mut plan_values = std::mem::take(&mut self.plan_values_buf);
+        let result = match self.slots.get(topic) {
+            Some(slots) => {
+                plan_values.clear();
+                plan_values.extend(
+                    slots
+                        .iter()
+                        .map(|&i| values.get(i).copied().unwrap_or(f64::NAN)),
+                );
+                self.feed(topic, stamp, msg.offset, &plan_values)
+            }
+            None => Ok(()),
+        };
+        self.values_buf = values;
+        self.plan_values_buf = plan_values;
+        result
     }
 }
 
@@ -778,16 +809,23 @@ fn ingest_log_inner(
     report.bytes = meta.len();
     let split = opts.split.split_of(log_id);
     report.split = split.clone();
-    let hash = content_hash(path)?;
+    // The skip decision: only a log in the catalog with the same split and size can be
+    // unchanged, and only then is the file hashed before it is read. Otherwise the hash is
+    // computed by the one read that decodes the file.
+    let mut known_hash = None;
     if !opts.force {
         if let Some(entry) = store.catalog_entry(log_id).map_err(store_err)? {
-            if entry.content_hash == hash && entry.split == split {
-                progress(meta.len());
-                report.frames = entry.n_frames as u64;
-                report.valid_frames = entry.n_valid_frames as u64;
-                report.triplets = entry.n_triplets as u64;
-                report.topics = entry.topics;
-                return Ok(LogStatus::Skipped);
+            if entry.split == split && entry.size_bytes == meta.len() as i64 {
+                let hash = content_hash(path)?;
+                if entry.content_hash == hash {
+                    progress(meta.len());
+                    report.frames = entry.n_frames as u64;
+                    report.valid_frames = entry.n_valid_frames as u64;
+                    report.triplets = entry.n_triplets as u64;
+                    report.topics = entry.topics;
+                    return Ok(LogStatus::Skipped);
+                }
+                known_hash = Some(hash);
             }
         }
     }
@@ -856,6 +894,10 @@ fn ingest_log_inner(
         seen: HashMap::new(),
         first_log_ns: None,
         frame_buf: Vec::new(),
+        slots: HashMap::new(),
+        values_buf: Vec::new(),
+        plan_values_buf: Vec::new(),
+        feed_buf: Vec::new(),
         report: LogReport::new(path, log_id),
         triplets_written: 0,
         staging_t0: None,
@@ -876,6 +918,10 @@ fn ingest_log_inner(
         }
     }
     progress(meta.len().saturating_sub(reported));
+    let hash = match known_hash {
+        Some(hash) => hash,
+        None => src.content_hash()?,
+    };
     let mut warnings = src.take_warnings();
     ingest.try_resolve(i64::MAX, true, listed.as_ref())?;
     ingest.flush_frames()?;

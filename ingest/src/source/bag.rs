@@ -19,7 +19,8 @@ use super::chunks::{ChunkJob, Compression, PendingChunk, MAX_RECORD_LEN};
 use super::mcap::read_up_to;
 use super::read_ahead::{self, Queued, ReadAhead, RecordFormat};
 use super::{
-    MessageEncoding, MessageSource, RawMessage, SchemaDef, SourceError, TopicInfo, BAG_MAGIC,
+    finish_hash, HashingFile, MessageEncoding, MessageSource, RawMessage, SchemaDef, SourceError,
+    TopicInfo, BAG_MAGIC,
 };
 
 const OP_MESSAGE_DATA: u8 = 0x02;
@@ -83,7 +84,7 @@ type Item = Queued<Record>;
 /// A streaming reader of one ROS 1 bag v2.0 file.
 pub struct BagSource {
     path: Arc<Path>,
-    reader: BufReader<File>,
+    reader: BufReader<HashingFile>,
     file_len: u64,
     position: u64,
     ahead: ReadAhead<Record>,
@@ -212,7 +213,7 @@ impl BagSource {
         };
         let file = File::open(path).map_err(io_error)?;
         let file_len = file.metadata().map_err(io_error)?.len();
-        let mut reader = BufReader::with_capacity(1 << 20, file);
+        let mut reader = BufReader::with_capacity(1 << 20, HashingFile::new(file));
         let mut magic = [0u8; BAG_MAGIC.len()];
         let got = read_up_to(&mut reader, &mut magic).map_err(io_error)?;
         if got < magic.len() || &magic != BAG_MAGIC {
@@ -532,6 +533,10 @@ impl MessageSource for BagSource {
 
     fn take_warnings(&mut self) -> Vec<String> {
         std::mem::take(&mut self.warnings)
+    }
+
+    fn content_hash(&mut self) -> Result<String, SourceError> {
+        finish_hash(&mut self.reader, &self.path)
     }
 }
 

@@ -68,32 +68,17 @@ pub(crate) fn decompress(job: &ChunkJob) -> Result<Bytes, SourceError> {
     }
     let data = match job.compression {
         Compression::None => job.compressed.clone(),
-        compressed_kind => {
-            let input: &[u8] = &job.compressed;
-            let mut decoder: Box<dyn Read + '_> = match compressed_kind {
-                Compression::Zstd => Box::new(
-                    zstd::stream::read::Decoder::new(input)
-                        .map_err(|e| decompress_error(e.to_string()))?,
-                ),
-                Compression::Lz4Frame => Box::new(lz4_flex::frame::FrameDecoder::new(input)),
-                Compression::Bz2 => Box::new(bzip2::read::BzDecoder::new(input)),
-                Compression::None => Box::new(input),
-            };
-            // Read one byte more than promised so an over-long stream is noticed.
-            let mut output =
-                Vec::with_capacity(job.uncompressed_size.min(MAX_UPFRONT_RESERVATION) as usize);
-            let outcome = decoder
-                .by_ref()
-                .take(job.uncompressed_size.saturating_add(1))
-                .read_to_end(&mut output);
-            match outcome {
-                Ok(_) => {}
-                // A cut-off stream ends in an error; what decoded before it is still good.
-                Err(_) if job.partial => {}
-                Err(e) => return Err(decompress_error(e.to_string())),
+        // The fast path; anything unusual takes the streaming path below, which also says
+        // precisely what is wrong.
+        Compression::Zstd
+            if !job.partial && job.uncompressed_size <= MAX_UPFRONT_RESERVATION =>
+        {
+            match zstd_whole(job) {
+                Some(output) => Bytes::from(output),
+                None => stream_decompress(job)?,
             }
-            Bytes::from(output)
         }
+        _ => stream_decompress(job)?,
     };
     if job.partial {
         return Ok(data);
@@ -123,6 +108,74 @@ pub(crate) fn decompress(job: &ChunkJob) -> Result<Bytes, SourceError> {
         }
     }
     Ok(data)
+}
+
+/// Decompresses through a `Read` stream, reading one byte more than promised so that an
+/// over-long stream is noticed; a partial chunk keeps what decoded before the cut.
+fn stream_decompress(job: &ChunkJob) -> Result<Bytes, SourceError> {
+    let decompress_error = |reason: String| SourceError::Decompress {
+        path: job.path.to_path_buf(),
+        offset: job.offset,
+        compression: job.compression.name().to_string(),
+        reason,
+    };
+    let data = match job.compression {
+        Compression::None => job.compressed.clone(),
+        compressed_kind => {
+            let input: &[u8] = &job.compressed;
+            let mut decoder: Box<dyn Read + '_> = match compressed_kind {
+                Compression::Zstd => Box::new(
+                    zstd::stream::read::Decoder::new(input)
+                        .map_err(|e| decompress_error(e.to_string()))?,
+                ),
+                Compression::Lz4Frame => Box::new(lz4_flex::frame::FrameDecoder::new(input)),
+                Compression::Bz2 => Box::new(bzip2::read::BzDecoder::new(input)),
+                Compression::None => Box::new(input),
+            };
+            // Read one byte more than promised so an over-long stream is noticed.
+            let mut output =
+                Vec::with_capacity(job.uncompressed_size.min(MAX_UPFRONT_RESERVATION) as usize);
+            let outcome = decoder
+                .by_ref()
+                .take(job.uncompressed_size.saturating_add(1))
+                .read_to_end(&mut output);
+            match outcome {
+                Ok(_) => {}
+                // A cut-off stream ends in an error; what decoded before it is still good.
+                Err(_) if job.partial => {}
+                Err(e) => return Err(decompress_error(e.to_string())),
+            }
+            Bytes::from(output)
+        }
+    };
+    Ok(data)
+}
+
+thread_local! {
+    /// One zstd context per thread, reused for every chunk (creating one per chunk was 6 % of
+    /// an ingest's profile, with its allocations).
+    static ZSTD: std::cell::RefCell<Option<zstd::bulk::Decompressor<'static>>> =
+        const { std::cell::RefCell::new(None) };
+}
+
+/// Decompresses a whole zstd chunk in one call into a buffer of exactly the promised size; a
+/// stream that needs more room is "longer than its header promises".
+/// None when it fails for any reason (the caller retries on the streaming path).
+fn zstd_whole(job: &ChunkJob) -> Option<Vec<u8>> {
+    ZSTD.with(|cell| {
+        let mut cell = cell.borrow_mut();
+        let decompressor = match &mut *cell {
+            Some(d) => d,
+            None => cell.insert(zstd::bulk::Decompressor::new().ok()?),
+        };
+        // Room for one byte beyond the promise, so that an over-long stream is noticed rather
+        // than cut to fit.
+        let mut output = Vec::with_capacity(job.uncompressed_size as usize + 1);
+        decompressor
+            .decompress_to_buffer(&job.compressed[..], &mut output)
+            .ok()?;
+        Some(output)
+    })
 }
 
 /// A chunk queued for decompression on the pool.

@@ -19,7 +19,8 @@ use super::bytes_reader::FieldReader;
 use super::chunks::{ChunkJob, Compression, PendingChunk, MAX_RECORD_LEN};
 use super::read_ahead::{self, Queued, ReadAhead, RecordFormat};
 use super::{
-    MessageEncoding, MessageSource, RawMessage, SchemaDef, SourceError, TopicInfo, MCAP_MAGIC,
+    finish_hash, skip_bytes, HashingFile, MessageEncoding, MessageSource, RawMessage, SchemaDef,
+    SourceError, TopicInfo, MCAP_MAGIC,
 };
 
 const OP_SCHEMA: u8 = 0x03;
@@ -50,7 +51,7 @@ type Item = Queued<Record>;
 /// A streaming reader of one MCAP file.
 pub struct McapSource {
     path: Arc<Path>,
-    reader: BufReader<File>,
+    reader: BufReader<HashingFile>,
     file_len: u64,
     position: u64,
     ahead: ReadAhead<Record>,
@@ -71,7 +72,7 @@ impl McapSource {
         };
         let file = File::open(path).map_err(io_error)?;
         let file_len = file.metadata().map_err(io_error)?.len();
-        let mut reader = BufReader::with_capacity(1 << 20, file);
+        let mut reader = BufReader::with_capacity(1 << 20, HashingFile::new(file));
         let mut magic = [0u8; 8];
         let got = read_up_to(&mut reader, &mut magic).map_err(io_error)?;
         if got < magic.len() || &magic != MCAP_MAGIC {
@@ -157,8 +158,8 @@ impl McapSource {
             OP_FOOTER | OP_DATA_END => {
                 // Everything after the data section is summary; no messages follow.
                 self.ahead.input_done = true;
-                if self.reader.seek_relative(length as i64).is_ok() {
-                    self.position += length;
+                if let Ok(skipped) = skip_bytes(&mut self.reader, length) {
+                    self.position += skipped;
                 }
                 None
             }
@@ -186,15 +187,17 @@ impl McapSource {
                 }
             }
             _ => {
-                // Indexes, attachments, metadata, statistics: not needed for streaming messages.
-                // `length <= available` was checked above, so it fits in i64.
-                if let Err(source) = self.reader.seek_relative(length as i64) {
-                    return Some(Queued::Error(SourceError::Io {
-                        path: self.path.to_path_buf(),
-                        source,
-                    }));
+                // Indexes, attachments, metadata, statistics: not needed for streaming messages,
+                // but read rather than sought past, for the content hash.
+                match skip_bytes(&mut self.reader, length) {
+                    Ok(skipped) => self.position += skipped,
+                    Err(source) => {
+                        return Some(Queued::Error(SourceError::Io {
+                            path: self.path.to_path_buf(),
+                            source,
+                        }))
+                    }
                 }
-                self.position += length;
                 None
             }
         }
@@ -498,6 +501,10 @@ impl MessageSource for McapSource {
 
     fn take_warnings(&mut self) -> Vec<String> {
         std::mem::take(&mut self.warnings)
+    }
+
+    fn content_hash(&mut self) -> Result<String, SourceError> {
+        finish_hash(&mut self.reader, &self.path)
     }
 }
 

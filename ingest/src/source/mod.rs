@@ -77,6 +77,53 @@ pub trait MessageSource: Send {
     fn bytes_read(&self) -> u64;
     /// Warnings recorded since the last call (truncation, skipped channels, ...).
     fn take_warnings(&mut self) -> Vec<String>;
+    /// BLAKE3 of the whole file (hex): every byte the reader read went through the hash, so
+    /// this reads only what is left after the messages (the summary section, usually).
+    fn content_hash(&mut self) -> Result<String, SourceError>;
+}
+
+/// A log file read through BLAKE3: the content hash comes with the one read that decodes it,
+/// instead of a second pass over the file. Readers must read (not seek) past what they skip.
+pub(crate) struct HashingFile {
+    file: std::fs::File,
+    hasher: blake3::Hasher,
+}
+
+impl HashingFile {
+    pub fn new(file: std::fs::File) -> HashingFile {
+        HashingFile {
+            file,
+            hasher: blake3::Hasher::new(),
+        }
+    }
+}
+
+impl Read for HashingFile {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        let n = self.file.read(buf)?;
+        self.hasher.update(&buf[..n]);
+        Ok(n)
+    }
+}
+
+/// Reads `reader` to its end (hashing the rest) and returns the hash of everything read.
+pub(crate) fn finish_hash(
+    reader: &mut std::io::BufReader<HashingFile>,
+    path: &Path,
+) -> Result<String, SourceError> {
+    std::io::copy(reader, &mut std::io::sink()).map_err(|source| SourceError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    Ok(reader.get_ref().hasher.finalize().to_hex().to_string())
+}
+
+/// Skips `count` bytes by reading them, so that they are hashed.
+pub(crate) fn skip_bytes(
+    reader: &mut std::io::BufReader<HashingFile>,
+    count: u64,
+) -> std::io::Result<u64> {
+    std::io::copy(&mut reader.by_ref().take(count), &mut std::io::sink())
 }
 
 /// The container format of a log file.
