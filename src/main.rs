@@ -51,16 +51,5 @@ fn main() -> ExitCode {
         Err(e) => e.exit(),
     };
     commands::init_logging(&cli.log);
-    commands::exit_code(cli.command.run(serve))
-}
-
-#[cfg(not(feature = "torch"))]
-fn serve(args: commands::serve::ServeArgs) -> anyhow::Result<ExitCode> {
-    commands::serve::run(args)
-}
-
-/// With libtorch, `serve` is routed to `mcrl-train` before the arguments are parsed.
-#[cfg(feature = "torch")]
-fn serve(_: commands::serve::ServeArgs) -> anyhow::Result<ExitCode> {
-    anyhow::bail!("serve runs in {}", route::TRAIN_BINARY)
+    commands::exit_code(cli.command.run())
 }

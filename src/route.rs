@@ -123,7 +123,10 @@ pub fn with_torch_commands(mut cli: clap::Command) -> clap::Command {
         let about = if BUILT_WITH_TORCH {
             about(command.name).to_string()
         } else {
-            format!("{} (needs a build with libtorch: make build)", about(command.name))
+            format!(
+                "{} (needs a build with libtorch: make build)",
+                about(command.name)
+            )
         };
         cli = cli.subcommand(
             clap::Command::new(command.name)
@@ -150,12 +153,18 @@ mod tests {
 
     #[test]
     fn finds_the_subcommand_after_global_options() {
-        assert_eq!(subcommand_of(&args("mcrl train --store s")), Some((1, "train")));
+        assert_eq!(
+            subcommand_of(&args("mcrl train --store s")),
+            Some((1, "train"))
+        );
         assert_eq!(
             subcommand_of(&args("mcrl --log debug embed")),
             Some((3, "embed"))
         );
-        assert_eq!(subcommand_of(&args("mcrl --log=info eval")), Some((2, "eval")));
+        assert_eq!(
+            subcommand_of(&args("mcrl --log=info eval")),
+            Some((2, "eval"))
+        );
         assert_eq!(subcommand_of(&args("mcrl help train")), Some((2, "train")));
         assert_eq!(subcommand_of(&args("mcrl --version")), None);
         assert_eq!(subcommand_of(&args("mcrl")), None);
@@ -163,7 +172,10 @@ mod tests {
 
     #[test]
     fn training_commands_are_routed_and_the_rest_are_not() {
-        assert_eq!(routed(&args("mcrl train --store s")).map(|c| c.name), Some("train"));
+        assert_eq!(
+            routed(&args("mcrl train --store s")).map(|c| c.name),
+            Some("train")
+        );
         assert!(routed(&args("mcrl ingest logs --store s")).is_none());
         assert!(routed(&args("mcrl sql q --store s")).is_none());
         assert_eq!(

@@ -5,6 +5,9 @@
 
 #[path = "../commands/mod.rs"]
 mod commands;
+/// `serve` with query encoders (`mcrl` leaves it out when built with libtorch).
+#[path = "../commands/serve.rs"]
+mod serve;
 #[path = "../commands/train_torch.rs"]
 mod train;
 
@@ -34,6 +37,8 @@ enum Command {
     Embed(train::EmbedArgs),
     #[command(about = about("eval"))]
     Eval(train::EvalArgs),
+    #[command(about = about("serve"))]
+    Serve(serve::ServeArgs),
     #[command(flatten)]
     Other(commands::Command),
 }
@@ -45,7 +50,8 @@ fn main() -> ExitCode {
         Command::Train(args) => train::run_train(args),
         Command::Embed(args) => train::run_embed(args),
         Command::Eval(args) => train::run_eval(args),
-        Command::Other(command) => command.run(commands::serve::run),
+        Command::Serve(args) => serve::run(args),
+        Command::Other(command) => command.run(),
     })
 }
 
@@ -60,7 +66,10 @@ mod tests {
         let cli = Cli::command();
         for command in commands::torch::TORCH_COMMANDS {
             let sub = cli.find_subcommand(command.name).unwrap_or_else(|| {
-                panic!("TORCH_COMMANDS lists {}, which mcrl-train lacks", command.name)
+                panic!(
+                    "TORCH_COMMANDS lists {}, which mcrl-train lacks",
+                    command.name
+                )
             });
             assert_eq!(
                 sub.get_about().map(|a| a.to_string()).as_deref(),
@@ -72,7 +81,9 @@ mod tests {
         let light = <commands::Command as Subcommand>::augment_subcommands(clap::Command::new("x"));
         for sub in cli.get_subcommands() {
             let name = sub.get_name();
-            let in_table = commands::torch::TORCH_COMMANDS.iter().any(|c| c.name == name);
+            let in_table = commands::torch::TORCH_COMMANDS
+                .iter()
+                .any(|c| c.name == name);
             let in_mcrl = light.find_subcommand(name).is_some();
             assert!(
                 in_table || in_mcrl,

@@ -175,7 +175,9 @@ fn ingest(args: IngestBench) -> anyhow::Result<ExitCode> {
         for f in &files {
             let r = one_core.install(|| floor(f)).map_err(anyhow::Error::msg)?;
             seconds += r.seconds;
-            b += std::fs::metadata(f).map(|m| m.len()).unwrap_or(r.file_bytes);
+            b += std::fs::metadata(f)
+                .map(|m| m.len())
+                .unwrap_or(r.file_bytes);
             m += r.messages;
         }
         if key == "mcap_stream" {
@@ -219,7 +221,9 @@ fn ingest(args: IngestBench) -> anyhow::Result<ExitCode> {
         }
     }
     let speedup = match runs.as_slice() {
-        [one, many] => one["seconds"].as_f64().unwrap_or(0.0) / many["seconds"].as_f64().unwrap_or(1.0),
+        [one, many] => {
+            one["seconds"].as_f64().unwrap_or(0.0) / many["seconds"].as_f64().unwrap_or(1.0)
+        }
         _ => 1.0,
     };
     let report = serde_json::json!({

@@ -10,9 +10,9 @@ pub mod bench;
 pub mod cluster;
 pub mod ingest;
 pub mod remote;
-// In a build with libtorch, `mcrl serve` runs in `mcrl-train` (query encoders), so the `mcrl`
-// binary never calls into it.
-#[cfg_attr(feature = "torch", allow(dead_code))]
+// In a build with libtorch, `serve` is `mcrl-train`'s (query encoders need libtorch), and the
+// `mcrl` binary must not even name the API crate, which then links libtorch.
+#[cfg(not(feature = "torch"))]
 pub mod serve;
 pub mod sql;
 pub mod synth;
@@ -25,24 +25,22 @@ pub enum Command {
     Sql(sql::SqlArgs),
     Cluster(cluster::ClusterArgs),
     Synth(synth::SynthArgs),
+    #[cfg(not(feature = "torch"))]
     Serve(serve::ServeArgs),
     /// Benchmarks that print a ratio against a baseline measured in the same run.
     Bench(bench::BenchArgs),
 }
 
 impl Command {
-    /// Runs the command in this process; `serve` is the caller's choice, since only `mcrl-train`
-    /// may link the query encoders.
-    pub fn run(
-        self,
-        serve: impl FnOnce(serve::ServeArgs) -> anyhow::Result<ExitCode>,
-    ) -> anyhow::Result<ExitCode> {
+    /// Runs the command in this process.
+    pub fn run(self) -> anyhow::Result<ExitCode> {
         match self {
             Command::Ingest(args) => ingest::run(args),
             Command::Sql(args) => sql::run(args),
             Command::Cluster(args) => cluster::run(args),
             Command::Synth(args) => synth::run(args),
-            Command::Serve(args) => serve(args),
+            #[cfg(not(feature = "torch"))]
+            Command::Serve(args) => serve::run(args),
             Command::Bench(args) => bench::run(args),
         }
     }

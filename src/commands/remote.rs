@@ -109,6 +109,8 @@ pub async fn pull_for_reading(
 }
 
 /// Pulls again every `every` (new embeddings, new logs) until the process ends.
+// serve's; in a build with libtorch only mcrl-train has serve.
+#[cfg_attr(feature = "torch", allow(dead_code))]
 pub fn keep_pulling(store: Store, remote: Remote, every: Duration) {
     tokio::spawn(async move {
         loop {

@@ -69,7 +69,7 @@ pub struct ServeArgs {
 
 pub fn run(args: ServeArgs) -> anyhow::Result<ExitCode> {
     let runtime = tokio::runtime::Runtime::new()?;
-    let (root, remote) = runtime.block_on(super::remote::pull_for_reading(
+    let (root, remote) = runtime.block_on(crate::commands::remote::pull_for_reading(
         &args.store,
         args.work_dir.as_deref(),
     ))?;
@@ -88,7 +88,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<ExitCode> {
     cfg.reload_interval = (args.reload_s > 0).then(|| Duration::from_secs(args.reload_s));
     runtime.block_on(async move {
         if let (Some((store, remote)), true) = (remote, args.pull_s > 0) {
-            super::remote::keep_pulling(store, remote, Duration::from_secs(args.pull_s));
+            crate::commands::remote::keep_pulling(store, remote, Duration::from_secs(args.pull_s));
         }
         let server = mcrl_api::bind(cfg).await?;
         let addr = server.local_addr()?;

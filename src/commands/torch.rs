@@ -24,7 +24,8 @@ pub struct TorchCommand {
 pub const TORCH_COMMANDS: &[TorchCommand] = &[
     TorchCommand {
         name: "train",
-        about: "Pretrain the three MCRL4OR encoders on the store's triplets and write embeddings back",
+        about:
+            "Pretrain the three MCRL4OR encoders on the store's triplets and write embeddings back",
         optional: false,
     },
     TorchCommand {
@@ -51,4 +52,3 @@ pub fn about(name: &str) -> &'static str {
         .find(|c| c.name == name)
         .map_or("", |c| c.about)
 }
-

@@ -26,7 +26,10 @@ fn help_lists_every_command_including_the_libtorch_ones() {
             "mcrl --help does not list {command}:\n{help}"
         );
     }
-    assert!(help.contains("Pretrain the three MCRL4OR encoders"), "{help}");
+    assert!(
+        help.contains("Pretrain the three MCRL4OR encoders"),
+        "{help}"
+    );
 }
 
 #[test]

@@ -96,15 +96,16 @@ fn frames_and_triplets_are_bit_identical_to_before_the_speed_ups() {
         Some(other) if write => std::process::Command::new(other),
         _ => mcrl(),
     };
-    let out = mcrl.args([
-        "ingest",
-        log.to_str().unwrap(),
-        "--store",
-        store.to_str().unwrap(),
-        "-q",
-    ])
-    .output()
-    .unwrap();
+    let out = mcrl
+        .args([
+            "ingest",
+            log.to_str().unwrap(),
+            "--store",
+            store.to_str().unwrap(),
+            "-q",
+        ])
+        .output()
+        .unwrap();
     assert!(out.status.success(), "{}", stderr(&out));
     let frames = rows(&read_parquet_dir(&store.join("frames")), "t_ns", &[]);
     let triplets = rows(

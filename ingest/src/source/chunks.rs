@@ -70,9 +70,7 @@ pub(crate) fn decompress(job: &ChunkJob) -> Result<Bytes, SourceError> {
         Compression::None => job.compressed.clone(),
         // The fast path; anything unusual takes the streaming path below, which also says
         // precisely what is wrong.
-        Compression::Zstd
-            if !job.partial && job.uncompressed_size <= MAX_UPFRONT_RESERVATION =>
-        {
+        Compression::Zstd if !job.partial && job.uncompressed_size <= MAX_UPFRONT_RESERVATION => {
             match zstd_whole(job) {
                 Some(output) => Bytes::from(output),
                 None => stream_decompress(job)?,
