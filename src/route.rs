@@ -101,6 +101,9 @@ pub fn exec(args: &[OsString], command: &TorchCommand) -> ExitCode {
         use std::os::unix::process::CommandExt;
         let error = child.exec();
         eprintln!("error: cannot run {}: {error}", binary.display());
+        if !BUILT_WITH_TORCH {
+            eprintln!("error: {MISSING}");
+        }
         ExitCode::FAILURE
     }
     #[cfg(not(unix))]

@@ -71,8 +71,7 @@ fn libtorch_commands_run_in_mcrl_train_with_their_full_help() {
 fn without_libtorch_the_training_commands_say_how_to_get_it() {
     let out = crate::common::mcrl()
         .args(["train", "--store", "s", "--model-id", "m"])
-        .env_remove("MCRL_TRAIN")
-        .env("PATH", "/nonexistent")
+        .env("MCRL_TRAIN", "/nonexistent/mcrl-train")
         .output()
         .unwrap();
     assert!(!out.status.success());

@@ -1100,3 +1100,51 @@ fn topics_come_from_the_summary_or_index_before_any_message_is_read() {
         ("pkg/msg/Blob", Some(10))
     );
 }
+
+/// The hash the reader computes on the way equals a separate pass over the file: whole files
+/// with and without summaries, bags, files cut anywhere, and a source dropped half-way.
+#[test]
+fn the_hash_from_the_decoding_read_equals_the_hash_of_the_file() {
+    let dir = temp_dir();
+    let mut files = Vec::new();
+    for (name, compression, summary) in [
+        ("zstd", Some(::mcap::Compression::Zstd), true),
+        ("lz4-no-summary", Some(::mcap::Compression::Lz4), false),
+        ("plain", None, true),
+    ] {
+        let path = dir.path().join(format!("{name}.mcap"));
+        write_mcap(
+            &path,
+            &McapSpec {
+                compression,
+                use_chunks: compression.is_some(),
+                summary,
+                messages: 120,
+            },
+        );
+        let bytes = std::fs::read(&path).unwrap();
+        let cut = dir.path().join(format!("{name}-cut.mcap"));
+        std::fs::write(&cut, &bytes[..bytes.len() * 2 / 3]).unwrap();
+        files.push(path);
+        files.push(cut);
+    }
+    for compression in ["none", "bz2", "lz4"] {
+        let path = dir.path().join(format!("{compression}.bag"));
+        write_test_bag(&path, compression, true, 100);
+        files.push(path);
+    }
+    for path in &files {
+        let expected = crate::pipeline::content_hash(path).unwrap();
+        let mut source = open(path).unwrap();
+        while let Some(message) = source.next_message() {
+            if message.is_err() {
+                break;
+            }
+        }
+        assert_eq!(source.content_hash().unwrap(), expected, "{}", path.display());
+        // Stopping early (a failed log) still hashes the whole file.
+        let mut source = open(path).unwrap();
+        let _ = source.next_message();
+        assert_eq!(source.content_hash().unwrap(), expected, "{}", path.display());
+    }
+}
