@@ -1141,10 +1141,20 @@ fn the_hash_from_the_decoding_read_equals_the_hash_of_the_file() {
                 break;
             }
         }
-        assert_eq!(source.content_hash().unwrap(), expected, "{}", path.display());
+        assert_eq!(
+            source.content_hash().unwrap(),
+            expected,
+            "{}",
+            path.display()
+        );
         // Stopping early (a failed log) still hashes the whole file.
         let mut source = open(path).unwrap();
         let _ = source.next_message();
-        assert_eq!(source.content_hash().unwrap(), expected, "{}", path.display());
+        assert_eq!(
+            source.content_hash().unwrap(),
+            expected,
+            "{}",
+            path.display()
+        );
     }
 }
