@@ -37,6 +37,22 @@ impl Encoders {
         cfg!(feature = "torch")
     }
 
+    /// Whether raw windows can be encoded for `model`: a build with libtorch and a trained
+    /// checkpoint of the model in the store.
+    #[cfg_attr(not(feature = "torch"), allow(unused_variables))]
+    pub fn can_encode(&self, model: &str) -> bool {
+        #[cfg(feature = "torch")]
+        {
+            mcrl_trainer::checkpoint::find_checkpoint(&mcrl_trainer::checkpoint::model_dir(
+                &self.store,
+                model,
+            ))
+            .is_some()
+        }
+        #[cfg(not(feature = "torch"))]
+        false
+    }
+
     /// Encodes a 240·25 frame-major locomotion window to the model's locomotion space.
     #[cfg_attr(not(feature = "torch"), allow(unused_variables))]
     // The `return` ends the torch block early; without the feature the block is not there.
@@ -112,10 +128,16 @@ mod torch {
         pub fn load(store: &Path, model: &str) -> Result<Self, ApiError> {
             QueryEncoder::load(store, model, "cpu")
                 .map(Self)
-                .map_err(|e| {
-                    ApiError::Unavailable(format!(
+                .map_err(|e| match e {
+                    // Embeddings without the model that made them: nothing to encode with.
+                    mcrl_trainer::TrainError::NoCheckpoint { .. } => ApiError::NotFound(format!(
+                        "model '{model}' has embeddings but no trained checkpoint in the \
+                         store, so raw windows cannot be encoded: query by `triplet_id` or \
+                         `embedding` ({e})"
+                    )),
+                    e => ApiError::Unavailable(format!(
                         "cannot load the encoders of model '{model}': {e}"
-                    ))
+                    )),
                 })
         }
 

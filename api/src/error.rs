@@ -30,8 +30,23 @@ pub enum ApiError {
     Sql(String),
     #[error("the result has more than {0} rows; add a LIMIT or aggregate")]
     RowLimit(usize),
-    #[error("the query ran longer than {0:?} and was cancelled")]
+    #[error("the query ran longer than {0:?} (--sql-timeout-s) and was cancelled; narrow it with a WHERE on split/log, select fewer columns or add a LIMIT")]
     SqlTimeout(std::time::Duration),
+    /// The query was cancelled (its client went away, or it timed out meanwhile).
+    #[error("the query was cancelled")]
+    Cancelled,
+    /// The query needs more working memory than one query may have.
+    #[error("the query needs more than {} MiB of working memory (--sql-memory-mb); filter earlier (WHERE on split/log), select fewer columns, aggregate, or add a LIMIT ({detail})", limit >> 20)]
+    SqlMemory { limit: usize, detail: String },
+    /// A function, aggregate or literal would build a value over the per-value cap.
+    #[error("{0}")]
+    ValueTooLarge(String),
+    /// The encoded result would be larger than the byte cap.
+    #[error("the result is larger than {} MiB (--sql-max-bytes) after {rows} rows; select fewer columns (image and state are large), add a WHERE or a LIMIT, or aggregate", cap >> 20)]
+    ResultTooLarge { cap: usize, rows: usize },
+    /// Too many requests of one kind at once: try again after `retry_after_s`.
+    #[error("{message}")]
+    Busy { message: String, retry_after_s: u64 },
     #[error("{0}")]
     NotAcceptable(String),
     /// A feature this build lacks (querying by raw windows without `--features torch`).
@@ -60,7 +75,11 @@ impl ApiError {
             ApiError::ForbiddenSql(_) => StatusCode::FORBIDDEN,
             ApiError::Sql(_) => StatusCode::BAD_REQUEST,
             ApiError::RowLimit(_) => StatusCode::UNPROCESSABLE_ENTITY,
-            ApiError::SqlTimeout(_) => StatusCode::REQUEST_TIMEOUT,
+            ApiError::SqlTimeout(_) | ApiError::Cancelled => StatusCode::REQUEST_TIMEOUT,
+            ApiError::SqlMemory { .. }
+            | ApiError::ValueTooLarge(_)
+            | ApiError::ResultTooLarge { .. } => StatusCode::UNPROCESSABLE_ENTITY,
+            ApiError::Busy { .. } => StatusCode::TOO_MANY_REQUESTS,
             ApiError::NotAcceptable(_) => StatusCode::NOT_ACCEPTABLE,
             ApiError::NotImplemented(_) => StatusCode::NOT_IMPLEMENTED,
             ApiError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
@@ -86,6 +105,11 @@ impl ApiError {
             ApiError::Sql(_) => "sql_error",
             ApiError::RowLimit(_) => "row_limit_exceeded",
             ApiError::SqlTimeout(_) => "sql_timeout",
+            ApiError::Cancelled => "cancelled",
+            ApiError::SqlMemory { .. } => "sql_memory_limit",
+            ApiError::ValueTooLarge(_) => "value_too_large",
+            ApiError::ResultTooLarge { .. } => "result_too_large",
+            ApiError::Busy { .. } => "busy",
             ApiError::NotAcceptable(_) => "not_acceptable",
             ApiError::NotImplemented(_) => "not_implemented",
             ApiError::Unavailable(_) => "unavailable",
@@ -122,11 +146,20 @@ impl IntoResponse for ApiError {
             Json(serde_json::json!({ "error": self.to_string(), "code": self.code() })),
         )
             .into_response();
-        if matches!(self, ApiError::Unauthorized) {
-            resp.headers_mut().insert(
-                axum::http::header::WWW_AUTHENTICATE,
-                axum::http::HeaderValue::from_static("Bearer"),
-            );
+        match self {
+            ApiError::Unauthorized => {
+                resp.headers_mut().insert(
+                    axum::http::header::WWW_AUTHENTICATE,
+                    axum::http::HeaderValue::from_static("Bearer"),
+                );
+            }
+            ApiError::Busy { retry_after_s, .. } => {
+                resp.headers_mut().insert(
+                    axum::http::header::RETRY_AFTER,
+                    axum::http::HeaderValue::from(retry_after_s),
+                );
+            }
+            _ => {}
         }
         resp
     }

@@ -25,16 +25,128 @@ use crate::util::{base64_decode, path_segment, ApiJson, ApiQuery};
 
 pub const MAX_K: i64 = 1000;
 pub const DEFAULT_K: i64 = 10;
+/// Most ids one `GET /v1/triplets` page returns.
+pub const MAX_LIST_LIMIT: usize = 1000;
+/// Largest `offset` of `GET /v1/triplets`.
+pub const MAX_OFFSET: usize = 1_000_000_000;
 
 const INDEX_HTML: &str = include_str!("../static/index.html");
-const OPENAPI_JSON: &str = include_str!("../static/openapi.json");
 
 /// A window given either flat (frame-major) or as one array per frame.
-#[derive(Deserialize)]
-#[serde(untagged)]
 pub enum Window {
     Flat(Vec<f64>),
     Nested(Vec<Vec<f64>>),
+}
+
+/// Most numbers a window may have (240 frames × 25 state channels); a longer array is refused
+/// while it is parsed, so that a large body cannot become a much larger parsed value.
+const MAX_WINDOW_NUMBERS: usize = WINDOW_FRAMES * N_STATE;
+
+impl<'de> Deserialize<'de> for Window {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        use serde::de::{Error, SeqAccess, Visitor};
+
+        /// One element: a number (flat window) or a frame (nested window).
+        enum Elem {
+            Num(f64),
+            Row(Vec<f64>),
+        }
+        impl<'de> Deserialize<'de> for Elem {
+            fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+                struct V;
+                impl<'de> Visitor<'de> for V {
+                    type Value = Elem;
+                    fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                        f.write_str("a number or an array of numbers")
+                    }
+                    fn visit_f64<E: Error>(self, v: f64) -> Result<Elem, E> {
+                        Ok(Elem::Num(v))
+                    }
+                    fn visit_i64<E: Error>(self, v: i64) -> Result<Elem, E> {
+                        Ok(Elem::Num(v as f64))
+                    }
+                    fn visit_u64<E: Error>(self, v: u64) -> Result<Elem, E> {
+                        Ok(Elem::Num(v as f64))
+                    }
+                    fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Elem, A::Error> {
+                        let mut row = Vec::new();
+                        while let Some(x) = seq.next_element::<f64>()? {
+                            if row.len() == N_STATE {
+                                return Err(A::Error::custom(format!(
+                                    "a frame has at most {N_STATE} numbers"
+                                )));
+                            }
+                            row.push(x);
+                        }
+                        Ok(Elem::Row(row))
+                    }
+                }
+                d.deserialize_any(V)
+            }
+        }
+
+        struct W;
+        impl<'de> Visitor<'de> for W {
+            type Value = Window;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("an array of numbers or an array of arrays of numbers")
+            }
+            fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Window, A::Error> {
+                let (mut flat, mut rows) = (Vec::new(), Vec::new());
+                while let Some(e) = seq.next_element::<Elem>()? {
+                    match e {
+                        Elem::Num(x) if rows.is_empty() => flat.push(x),
+                        Elem::Row(r) if flat.is_empty() => rows.push(r),
+                        _ => {
+                            return Err(A::Error::custom(
+                                "a window is all numbers or all arrays, not a mix",
+                            ))
+                        }
+                    }
+                    if flat.len() > MAX_WINDOW_NUMBERS || rows.len() > WINDOW_FRAMES {
+                        return Err(A::Error::custom(format!(
+                            "a window has at most {WINDOW_FRAMES} frames \
+                             ({MAX_WINDOW_NUMBERS} numbers)"
+                        )));
+                    }
+                }
+                Ok(if rows.is_empty() {
+                    Window::Flat(flat)
+                } else {
+                    Window::Nested(rows)
+                })
+            }
+        }
+        d.deserialize_seq(W)
+    }
+}
+
+/// Longest raw embedding accepted while parsing (far above any model's dimension).
+const MAX_EMBEDDING_NUMBERS: usize = 4096;
+
+/// `embedding`: an array of numbers, refused while parsed past [`MAX_EMBEDDING_NUMBERS`].
+fn bounded_numbers<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<Vec<f64>>, D::Error> {
+    use serde::de::{Error, SeqAccess, Visitor};
+    struct V;
+    impl<'de> Visitor<'de> for V {
+        type Value = Option<Vec<f64>>;
+        fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+            f.write_str("an array of numbers")
+        }
+        fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Self::Value, A::Error> {
+            let mut v = Vec::new();
+            while let Some(x) = seq.next_element::<f64>()? {
+                if v.len() == MAX_EMBEDDING_NUMBERS {
+                    return Err(A::Error::custom(format!(
+                        "an embedding has at most {MAX_EMBEDDING_NUMBERS} numbers"
+                    )));
+                }
+                v.push(x);
+            }
+            Ok(Some(v))
+        }
+    }
+    d.deserialize_seq(V)
 }
 
 #[derive(Deserialize)]
@@ -53,18 +165,36 @@ impl OneOrMany {
     }
 }
 
+/// A search body. A field that is there must have a value: `null` is refused like any other
+/// wrong type (the OpenAPI description declares none of them nullable).
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SearchRequest {
+    #[serde(default, deserialize_with = "present")]
     triplet_id: Option<String>,
+    #[serde(default, deserialize_with = "bounded_numbers")]
     embedding: Option<Vec<f64>>,
+    #[serde(default, deserialize_with = "present")]
     state: Option<Window>,
+    #[serde(default, deserialize_with = "present")]
     image: Option<String>,
+    #[serde(default, deserialize_with = "present")]
     action: Option<Window>,
+    #[serde(default, deserialize_with = "present")]
     k: Option<i64>,
+    #[serde(default, deserialize_with = "present")]
     model: Option<String>,
+    #[serde(default, deserialize_with = "present")]
     split: Option<OneOrMany>,
+    #[serde(default, deserialize_with = "present")]
     log: Option<OneOrMany>,
+}
+
+/// An optional field that, when given, must not be `null`.
+fn present<'de, D: serde::Deserializer<'de>, T: Deserialize<'de>>(
+    d: D,
+) -> Result<Option<T>, D::Error> {
+    T::deserialize(d).map(Some)
 }
 
 /// Checks a window's shape (`frames × channels`) and that every number is a finite f32.
@@ -121,6 +251,12 @@ pub async fn search(
         )));
     }
     let k = k as usize;
+    // Large answers cost memory and JSON time: only a few at once.
+    let _permit = if k > crate::limits::LARGE_K {
+        Some(st.limits.large_search.enter()?)
+    } else {
+        None
+    };
     let query_space = match ranked {
         Space::Scene => Space::Locomotion,
         Space::Locomotion => Space::Scene,
@@ -335,9 +471,15 @@ pub async fn list_triplets(
     ApiQuery(p): ApiQuery<ListParams>,
 ) -> Result<Json<Value>, ApiError> {
     let limit = p.limit.unwrap_or(100);
-    if !(1..=1000).contains(&limit) {
+    if !(1..=MAX_LIST_LIMIT).contains(&limit) {
         return Err(ApiError::bad(format!(
-            "limit must be between 1 and 1000, got {limit}"
+            "limit must be between 1 and {MAX_LIST_LIMIT}, got {limit}"
+        )));
+    }
+    let offset = p.offset.unwrap_or(0);
+    if offset > MAX_OFFSET {
+        return Err(ApiError::bad(format!(
+            "offset must be at most {MAX_OFFSET}, got {offset}"
         )));
     }
     let catalog = st.catalog();
@@ -355,7 +497,7 @@ pub async fn list_triplets(
         .collect();
     let items: Vec<Value> = matching
         .iter()
-        .skip(p.offset.unwrap_or(0))
+        .skip(offset)
         .take(limit)
         .map(|m| {
             json!({
@@ -380,6 +522,7 @@ pub async fn get_triplet(
         .clone();
     let path = catalog.triplets.file(&meta).to_path_buf();
     let row = meta.row;
+    let _permit = st.limits.download.enter()?;
     let store::WindowData { state, action } =
         tokio::task::spawn_blocking(move || store::read_window(&path, row))
             .await
@@ -432,6 +575,7 @@ pub async fn get_image(
         .ok_or_else(|| ApiError::NotFound(format!("unknown triplet_id '{id}'")))?;
     let path = catalog.triplets.file(meta).to_path_buf();
     let row = meta.row;
+    let _permit = st.limits.download.enter()?;
     let bytes = tokio::task::spawn_blocking(move || store::read_image(&path, row))
         .await
         .map_err(|e| ApiError::Internal(format!("read task: {e}")))??
@@ -514,7 +658,29 @@ pub async fn healthz(State(st): State<AppState>) -> Json<Value> {
 
 /// `GET /metrics`: Prometheus text.
 pub async fn metrics(State(st): State<AppState>) -> impl IntoResponse {
-    let body = st.metrics.render(&st.catalog());
+    use std::fmt::Write;
+    let mut body = st.metrics.render(&st.catalog());
+    let l = &st.limits;
+    body.push_str("# HELP mcrl_admitted Expensive requests running now, by gate.\n");
+    body.push_str("# TYPE mcrl_admitted gauge\n");
+    for (gate, g) in [
+        ("sql", &l.sql),
+        ("large_search", &l.large_search),
+        ("download", &l.download),
+    ] {
+        let _ = writeln!(body, "mcrl_admitted{{gate=\"{gate}\"}} {}", g.in_use());
+        let _ = writeln!(body, "mcrl_admitted_max{{gate=\"{gate}\"}} {}", g.size());
+    }
+    body.push_str("# HELP mcrl_memory_bound_bytes What resident memory stays under (README).\n");
+    body.push_str("# TYPE mcrl_memory_bound_bytes gauge\n");
+    let _ = writeln!(body, "mcrl_memory_bound_bytes {}", st.memory_bound());
+    body.push_str("# HELP mcrl_resident_bytes Resident memory now.\n");
+    body.push_str("# TYPE mcrl_resident_bytes gauge\n");
+    let _ = writeln!(
+        body,
+        "mcrl_resident_bytes {}",
+        crate::limits::rss_bytes().unwrap_or(0)
+    );
     (
         [(
             header::CONTENT_TYPE,
@@ -524,14 +690,41 @@ pub async fn metrics(State(st): State<AppState>) -> impl IntoResponse {
     )
 }
 
+/// `format` of a SQL request (`arrow-ipc` and `ipc` are other names for `arrow`).
+#[derive(Deserialize, Clone, Copy)]
+#[serde(rename_all = "kebab-case")]
+pub enum SqlFormat {
+    Json,
+    Arrow,
+    ArrowIpc,
+    Ipc,
+}
+
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SqlRequest {
-    query: String,
-    format: Option<String>,
+    pub(crate) query: String,
+    #[serde(default, deserialize_with = "present")]
+    pub(crate) format: Option<SqlFormat>,
+}
+
+/// Cancels a query's job when the request ends early (timeout, or the client went away): the
+/// task is aborted at its next await and every capped function refuses to run on.
+struct CancelOnDrop {
+    caps: std::sync::Arc<sql::Caps>,
+    abort: tokio::task::AbortHandle,
+}
+
+impl Drop for CancelOnDrop {
+    fn drop(&mut self) {
+        self.caps.cancel();
+        self.abort.abort();
+    }
 }
 
 /// `POST /v1/sql`: one read-only query; JSON or Arrow IPC by `format` or the Accept header.
+/// Runs on the SQL runtime under the SQL gate (429 when full); the time limit covers parse,
+/// plan, execution and encoding.
 pub async fn sql(
     State(st): State<AppState>,
     headers: HeaderMap,
@@ -541,32 +734,56 @@ pub async fn sql(
         .get(header::ACCEPT)
         .and_then(|v| v.to_str().ok())
         .unwrap_or("");
-    let format = match req.format.as_deref() {
-        Some("json") => sql::Format::Json,
-        Some("arrow") | Some("arrow-ipc") | Some("ipc") => sql::Format::Arrow,
-        Some(other) => {
-            return Err(ApiError::bad(format!(
-                "format must be \"json\" or \"arrow\", got \"{other}\""
-            )))
-        }
+    let format = match req.format {
+        Some(SqlFormat::Json) => sql::Format::Json,
+        Some(SqlFormat::Arrow | SqlFormat::ArrowIpc | SqlFormat::Ipc) => sql::Format::Arrow,
         None if accept.contains(sql::ARROW_STREAM_MIME) => sql::Format::Arrow,
         None => sql::Format::Json,
     };
+    if req.query.trim().is_empty() {
+        return Err(ApiError::bad("the query is empty"));
+    }
+    let permit = st.limits.sql.enter()?;
     let cfg = &st.cfg;
-    let result = sql::run(&cfg.store, &req.query, cfg.sql_row_limit, cfg.sql_timeout).await?;
-    let (mime, body) = match format {
-        sql::Format::Json => ("application/json", sql::to_json(&result)?),
-        sql::Format::Arrow => (sql::ARROW_STREAM_MIME, sql::to_arrow(&result)?),
+    let caps = sql::Caps::new(
+        cfg.sql_value_bytes,
+        cfg.sql_value_bytes.saturating_mul(sql::CALL_VALUES),
+    );
+    let limits = sql::SqlLimits {
+        row_limit: cfg.sql_row_limit,
+        memory_bytes: cfg.sql_memory_bytes,
+        spill_bytes: cfg.sql_spill_bytes,
+        spill_dir: cfg.sql_spill_dir.clone(),
+        max_bytes: cfg.sql_max_bytes,
+        batch_rows: cfg.sql_batch_rows,
+        partitions: cfg.sql_threads,
+    };
+    let job = st.sql_runtime.spawn({
+        let (root, query, caps) = (cfg.store.clone(), req.query, caps.clone());
+        async move {
+            let _permit = permit;
+            sql::execute(root, query, format, limits, caps).await
+        }
+    })?;
+    let _cancel = CancelOnDrop {
+        caps,
+        abort: job.abort_handle(),
+    };
+    let encoded = match tokio::time::timeout(cfg.sql_timeout, job).await {
+        Ok(Ok(r)) => r?,
+        Ok(Err(e)) if e.is_cancelled() => return Err(ApiError::Cancelled),
+        Ok(Err(e)) => return Err(ApiError::Internal(format!("SQL task failed: {e}"))),
+        Err(_) => return Err(ApiError::SqlTimeout(cfg.sql_timeout)),
     };
     Ok((
         [
-            (header::CONTENT_TYPE, HeaderValue::from_static(mime)),
+            (header::CONTENT_TYPE, HeaderValue::from_static(encoded.mime)),
             (
                 header::HeaderName::from_static("x-row-count"),
-                HeaderValue::from(result.rows),
+                HeaderValue::from(encoded.rows),
             ),
         ],
-        Body::from(body),
+        Body::from(encoded.body),
     )
         .into_response())
 }
@@ -585,14 +802,9 @@ pub async fn index_page() -> Html<&'static str> {
     Html(INDEX_HTML)
 }
 
-pub async fn openapi() -> impl IntoResponse {
-    (
-        [(
-            header::CONTENT_TYPE,
-            HeaderValue::from_static("application/json"),
-        )],
-        OPENAPI_JSON,
-    )
+/// `GET /v1/openapi.json`: generated for this server (see [`crate::openapi`]).
+pub async fn openapi(State(st): State<AppState>) -> Json<Value> {
+    Json(crate::openapi::document(&st))
 }
 
 pub async fn not_found() -> ApiError {

@@ -10,7 +10,9 @@ mod catalog;
 mod encoder;
 mod error;
 mod handlers;
+mod limits;
 mod metrics;
+mod openapi;
 pub mod search;
 mod sql;
 mod state;
@@ -49,7 +51,28 @@ pub struct ServeConfig {
     /// Requests served at once; more wait in line (and time out after `request_timeout`).
     pub concurrency: usize,
     pub sql_row_limit: usize,
+    /// Covers parse, plan, execution and encoding of one query.
     pub sql_timeout: Duration,
+    /// SQL queries run at once; more get 429.
+    pub sql_concurrency: usize,
+    /// Threads of the SQL runtime (= partitions of a query).
+    pub sql_threads: usize,
+    /// Working memory (DataFusion memory pool) of one query.
+    pub sql_memory_bytes: usize,
+    /// Spill files of one query (0: operators that cannot stay in memory fail instead).
+    pub sql_spill_bytes: u64,
+    /// Where spill files go (`None`: the system's temporary folder).
+    pub sql_spill_dir: Option<PathBuf>,
+    /// Largest encoded SQL result.
+    pub sql_max_bytes: usize,
+    /// Largest value a SQL function or aggregate may build.
+    pub sql_value_bytes: usize,
+    /// Rows per batch inside DataFusion.
+    pub sql_batch_rows: usize,
+    /// Searches with k > 100 served at once; more get 429.
+    pub large_search_concurrency: usize,
+    /// Image and window downloads served at once; more get 429.
+    pub download_concurrency: usize,
     pub index: IndexKind,
     /// How often the store is polled for new embeddings (`None`: only `/v1/admin/reload`).
     pub reload_interval: Option<Duration>,
@@ -65,11 +88,21 @@ impl ServeConfig {
             addr: SocketAddr::from(([127, 0, 0, 1], 8080)),
             default_model: None,
             token: None,
-            max_body_bytes: 4 << 20,
+            max_body_bytes: 2 << 20,
             request_timeout: Duration::from_secs(30),
-            concurrency: 64,
+            concurrency: 32,
             sql_row_limit: 10_000,
             sql_timeout: Duration::from_secs(10),
+            sql_concurrency: 2,
+            sql_threads: std::thread::available_parallelism().map_or(2, |n| n.get()),
+            sql_memory_bytes: 512 << 20,
+            sql_spill_bytes: 2 << 30,
+            sql_spill_dir: None,
+            sql_max_bytes: 64 << 20,
+            sql_value_bytes: 256 << 10,
+            sql_batch_rows: 256,
+            large_search_concurrency: 4,
+            download_concurrency: 8,
             index: IndexKind::Exact,
             reload_interval: Some(Duration::from_secs(3)),
         }
@@ -77,11 +110,14 @@ impl ServeConfig {
 }
 
 /// The application's routes, with auth, metrics, body limit, timeout and concurrency limit.
+/// `/healthz` stays outside the concurrency limit, so that it answers however busy the rest is.
 pub fn router(state: AppState) -> Router {
     let cfg = &state.cfg;
+    let health = Router::new()
+        .route("/healthz", get(handlers::healthz))
+        .route_layer(middleware::from_fn_with_state(state.clone(), track));
     let api = Router::new()
         .route("/", get(handlers::index_page))
-        .route("/healthz", get(handlers::healthz))
         .route("/metrics", get(handlers::metrics))
         .route("/v1/openapi.json", get(handlers::openapi))
         .route("/v1/models", get(handlers::models))
@@ -105,6 +141,7 @@ pub fn router(state: AppState) -> Router {
                 )),
         )
         .layer(DefaultBodyLimit::max(cfg.max_body_bytes))
+        .merge(health)
         .with_state(state)
 }
 

@@ -1,5 +1,6 @@
 //! The server's shared state (one struct behind an `Arc`): configuration, the current catalog
-//! (swapped whole on reload), metrics and encoders; plus the background reload poller.
+//! (swapped whole on reload), metrics, encoders, admission gates and the SQL runtime; plus the
+//! background reload poller.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, RwLock};
@@ -7,6 +8,7 @@ use std::sync::{Arc, RwLock};
 use crate::catalog::Catalog;
 use crate::encoder::Encoders;
 use crate::error::ApiError;
+use crate::limits::{Limits, SqlRuntime};
 use crate::metrics::Metrics;
 use crate::ServeConfig;
 
@@ -19,6 +21,12 @@ pub struct Inner {
     catalog: RwLock<Arc<Catalog>>,
     pub metrics: Metrics,
     pub encoders: Encoders,
+    pub limits: Limits,
+    /// Resident memory right after the first load (code, libraries, the index): the base of
+    /// the memory bound.
+    pub base_rss: usize,
+    /// DataFusion's own threads (see [`SqlRuntime`]).
+    pub sql_runtime: SqlRuntime,
     generation: AtomicU64,
     reload_lock: tokio::sync::Mutex<()>,
 }
@@ -40,14 +48,26 @@ impl AppState {
             )));
         }
         let catalog = Catalog::load(&cfg.store, cfg.index, cfg.default_model.as_deref(), 1)?;
+        let base_rss = crate::limits::rss_bytes().unwrap_or(0);
         Ok(Self(Arc::new(Inner {
+            base_rss,
             encoders: Encoders::new(cfg.store.clone()),
+            limits: Limits::new(&cfg),
+            sql_runtime: SqlRuntime::new(cfg.sql_threads)?,
             cfg,
             catalog: RwLock::new(Arc::new(catalog)),
             metrics: Metrics::default(),
             generation: AtomicU64::new(1),
             reload_lock: tokio::sync::Mutex::new(()),
         })))
+    }
+
+    /// What this process's resident memory stays under: the base (with the index), a second
+    /// index while a reload builds it, and what the request limits allow.
+    pub fn memory_bound(&self) -> usize {
+        self.base_rss
+            + crate::limits::index_bytes(&self.catalog())
+            + crate::limits::request_memory_bound(&self.cfg)
     }
 
     /// The current catalog; a request keeps using the one it got even if a reload swaps in a

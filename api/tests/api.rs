@@ -424,7 +424,7 @@ fn sql_reads_and_refuses_writes() {
         Some("application/vnd.apache.arrow.stream")
     );
     let r = srv.post_json("/v1/sql", &json!({ "query": "SELECT 1", "format": "xml" }));
-    r.error(400);
+    assert_eq!(r.error(422), "invalid_body");
 
     // Refused statements.
     for q in [
