@@ -748,9 +748,11 @@ pub async fn sql(
     let caps = sql::Caps::new(
         cfg.sql_value_bytes,
         cfg.sql_value_bytes.saturating_mul(sql::CALL_VALUES),
+        std::time::Instant::now() + cfg.sql_timeout,
     );
     let limits = sql::SqlLimits {
         row_limit: cfg.sql_row_limit,
+        timeout: cfg.sql_timeout,
         memory_bytes: cfg.sql_memory_bytes,
         spill_bytes: cfg.sql_spill_bytes,
         spill_dir: cfg.sql_spill_dir.clone(),

@@ -16,6 +16,7 @@ use std::fmt;
 use std::hash::{Hash, Hasher};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
+use std::time::Instant;
 
 use arrow::array::{Array, ArrayRef, AsArray, BooleanArray};
 use arrow::compute::cast;
@@ -46,14 +47,17 @@ pub struct Caps {
     pub call_bytes: usize,
     /// Set when the query was cancelled (timed out, or its client went away).
     pub cancelled: AtomicBool,
+    /// When the query's time is up: it stops itself then, even before the caller notices.
+    pub deadline: Instant,
 }
 
 impl Caps {
-    pub fn new(value_bytes: usize, call_bytes: usize) -> Arc<Self> {
+    pub fn new(value_bytes: usize, call_bytes: usize, deadline: Instant) -> Arc<Self> {
         Arc::new(Self {
             value_bytes,
             call_bytes,
             cancelled: AtomicBool::new(false),
+            deadline,
         })
     }
 
@@ -61,8 +65,8 @@ impl Caps {
         self.cancelled.store(true, Ordering::SeqCst);
     }
 
-    fn check_cancelled(&self) -> Result<()> {
-        if self.cancelled.load(Ordering::Relaxed) {
+    pub(crate) fn check_cancelled(&self) -> Result<()> {
+        if self.cancelled.load(Ordering::Relaxed) || Instant::now() >= self.deadline {
             return Err(DataFusionError::External(Box::new(CapError::Cancelled)));
         }
         Ok(())

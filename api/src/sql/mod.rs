@@ -10,6 +10,7 @@
 //! ([`encode`]). The caller runs [`execute`] on the SQL runtime (its own threads) inside the time
 //! limit, which therefore covers parse, plan, execution and encoding.
 
+mod cancel;
 mod caps;
 mod encode;
 
@@ -219,6 +220,8 @@ pub fn check_read_only(sql: &str, tables: &[String]) -> Result<(), ApiError> {
 #[derive(Clone, Debug)]
 pub struct SqlLimits {
     pub row_limit: usize,
+    /// For the message of a query that stopped itself at its deadline.
+    pub timeout: std::time::Duration,
     /// Working memory of one query (DataFusion's memory pool).
     pub memory_bytes: usize,
     /// Spill files of one query (0: no spilling).
@@ -242,7 +245,7 @@ pub const CALL_VALUES: usize = 256;
 fn df_err(e: DataFusionError, lim: &SqlLimits) -> ApiError {
     if let Some(c) = caps::cap_error(&e) {
         return match c {
-            caps::CapError::Cancelled => ApiError::Cancelled,
+            caps::CapError::Cancelled => ApiError::SqlTimeout(lim.timeout),
             other => ApiError::ValueTooLarge(other.to_string()),
         };
     }
@@ -419,6 +422,7 @@ pub async fn execute(
         .await
         .map_err(|e| df_err(e, &lim))?;
     check_windows(&plan)?;
+    let plan = cancel::guard(plan, &caps).map_err(|e| df_err(e, &lim))?;
     let mut stream =
         datafusion::physical_plan::execute_stream(plan, task).map_err(|e| df_err(e, &lim))?;
     let mut enc = Encoder::new(format, &schema, lim.max_bytes)?;
