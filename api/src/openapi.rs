@@ -150,16 +150,20 @@ fn embedding(dims: (usize, usize)) -> Value {
     })
 }
 
-/// The forms of one search direction.
-fn search_request(scenes: bool, dims: (usize, usize), encoders: bool) -> Value {
+/// The forms of one search direction (`example`: a stored triplet id, so that clients such
+/// as Schemathesis can make a request that finds something).
+fn search_request(
+    scenes: bool,
+    dims: (usize, usize),
+    encoders: bool,
+    example: Option<&str>,
+) -> Value {
+    let mut id = json!({"type": "string", "description": "a stored triplet: its own embedding is the query"});
+    if let Some(e) = example {
+        id["example"] = json!(e);
+    }
     let mut forms = vec![
-        form(
-            "by triplet_id",
-            &[(
-                "triplet_id",
-                json!({"type": "string", "description": "a stored triplet: its own embedding is the query"}),
-            )],
-        ),
+        form("by triplet_id", &[("triplet_id", id)]),
         form("by embedding", &[("embedding", embedding(dims))]),
     ];
     if encoders {
@@ -229,45 +233,31 @@ fn search_response() -> Value {
 
 fn triplet() -> Value {
     let mut t = search_result();
-    let o = t.as_object_mut().expect("object");
-    o.insert(
-        "required".into(),
-        json!([
-            "triplet_id",
-            "log_id",
-            "split",
-            "models",
-            "window",
-            "url",
-            "image_url",
-            "summary"
-        ]),
-    );
-    let props = o
-        .get_mut("properties")
-        .and_then(Value::as_object_mut)
-        .expect("properties");
-    for k in ["rank", "score", "is_query"] {
-        props.remove(k);
+    t["required"] =
+        json!(["triplet_id", "log_id", "split", "models", "window", "url", "image_url", "summary"]);
+    if let Some(props) = t["properties"].as_object_mut() {
+        for k in ["rank", "score", "is_query"] {
+            props.remove(k);
+        }
+        props.insert(
+            "models".into(),
+            json!({"type": "array", "items": {"type": "string"}}),
+        );
+        props.insert(
+            "window".into(),
+            nullable(json!({
+                "type": "object",
+                "required": ["hz", "frames", "t_ns", "channels"],
+                "properties": {
+                    "hz": {"type": "integer"},
+                    "frames": {"type": "integer"},
+                    "t_ns": nullable(json!({"type": "array", "items": {"type": "integer"}})),
+                    "channels": {"type": "object", "additionalProperties": {
+                        "type": "array", "items": {"type": "number"}}}
+                }
+            })),
+        );
     }
-    props.insert(
-        "models".into(),
-        json!({"type": "array", "items": {"type": "string"}}),
-    );
-    props.insert(
-        "window".into(),
-        nullable(json!({
-            "type": "object",
-            "required": ["hz", "frames", "t_ns", "channels"],
-            "properties": {
-                "hz": {"type": "integer"},
-                "frames": {"type": "integer"},
-                "t_ns": nullable(json!({"type": "array", "items": {"type": "integer"}})),
-                "channels": {"type": "object", "additionalProperties": {
-                    "type": "array", "items": {"type": "number"}}}
-            }
-        })),
-    );
     t
 }
 
@@ -287,6 +277,17 @@ pub fn document(st: &AppState) -> Value {
             mcrl_schemas::channels::EMBED_DIM,
             mcrl_schemas::channels::EMBED_DIM,
         ));
+    // A triplet that has embeddings in the default model, as an example id.
+    let example_id = catalog
+        .default_model
+        .as_deref()
+        .and_then(|m| catalog.models.get(m))
+        .and_then(|m| {
+            m.meta
+                .iter()
+                .position(Option::is_some)
+                .map(|row| m.ids[row].clone())
+        });
     let encoders = catalog
         .default_model
         .as_deref()
@@ -363,8 +364,11 @@ pub fn document(st: &AppState) -> Value {
                 }})), &[400], token)
         }}),
     );
-    let id_param = json!({"name": "id", "in": "path", "required": true,
-                          "schema": {"type": "string", "minLength": 1}});
+    let mut id_param = json!({"name": "id", "in": "path", "required": true,
+                              "schema": {"type": "string", "minLength": 1}});
+    if let Some(e) = &example_id {
+        id_param["example"] = json!(e);
+    }
     paths.insert(
         "/v1/triplets/{id}".into(),
         json!({"get": {
@@ -516,15 +520,16 @@ pub fn document(st: &AppState) -> Value {
                     "properties": {"error": {"type": "string"}, "code": {"type": "string"}}
                 },
                 "StringOrList": {"oneOf": [{"type": "string"}, {"type": "array", "items": {"type": "string"}}]},
-                "SceneSearchRequest": search_request(true, dims, encoders),
-                "LocomotionSearchRequest": search_request(false, dims, encoders),
+                "SceneSearchRequest": search_request(true, dims, encoders, example_id.as_deref()),
+                "LocomotionSearchRequest": search_request(false, dims, encoders, example_id.as_deref()),
                 "SearchResult": search_result(),
                 "SearchResponse": search_response(),
                 "Triplet": triplet(),
                 "SqlRequest": {
                     "type": "object", "additionalProperties": false, "required": ["query"],
                     "properties": {
-                        "query": {"type": "string", "pattern": "\\S", "description": "one SELECT or WITH query"},
+                        "query": {"type": "string", "pattern": "\\S", "description": "one SELECT or WITH query",
+                                  "example": "SELECT split, count(*) AS n FROM triplets GROUP BY split"},
                         "format": {"type": "string", "enum": ["json", "arrow", "arrow-ipc", "ipc"], "default": "json"}
                     }
                 }
@@ -615,7 +620,7 @@ mod tests {
         );
         let mut described = BTreeSet::new();
         for scenes in [true, false] {
-            let forms = search_request(scenes, (128, 128), true);
+            let forms = search_request(scenes, (128, 128), true, None);
             for f in forms["oneOf"].as_array().expect("forms") {
                 assert_eq!(f["additionalProperties"], json!(false));
                 let props = keys(&f["properties"]);
@@ -650,8 +655,8 @@ mod tests {
     #[test]
     fn bounds_are_the_handlers_constants() {
         let d = json!({
-            "scenes": search_request(true, (128, 128), true),
-            "locomotion": search_request(false, (128, 128), true),
+            "scenes": search_request(true, (128, 128), true, None),
+            "locomotion": search_request(false, (128, 128), true, None),
         });
         let k = &d["scenes"]["oneOf"][0]["properties"]["k"];
         assert_eq!(k["minimum"], json!(1));
