@@ -115,7 +115,8 @@ pub fn router(state: AppState) -> Router {
     let cfg = &state.cfg;
     let health = Router::new()
         .route("/healthz", get(handlers::healthz))
-        .route_layer(middleware::from_fn_with_state(state.clone(), track));
+        .route_layer(middleware::from_fn_with_state(state.clone(), track))
+        .method_not_allowed_fallback(handlers::method_not_allowed);
     let api = Router::new()
         .route("/", get(handlers::index_page))
         .route("/metrics", get(handlers::metrics))

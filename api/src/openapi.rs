@@ -233,8 +233,16 @@ fn search_response() -> Value {
 
 fn triplet() -> Value {
     let mut t = search_result();
-    t["required"] =
-        json!(["triplet_id", "log_id", "split", "models", "window", "url", "image_url", "summary"]);
+    t["required"] = json!([
+        "triplet_id",
+        "log_id",
+        "split",
+        "models",
+        "window",
+        "url",
+        "image_url",
+        "summary"
+    ]);
     if let Some(props) = t["properties"].as_object_mut() {
         for k in ["rank", "score", "is_query"] {
             props.remove(k);

@@ -361,6 +361,9 @@ fn triplets_images_models_health_metrics_openapi() {
         srv.get("/v1/search/scenes").error(405),
         "method_not_allowed"
     );
+    let r = srv.post_json("/healthz", &json!({}));
+    assert_eq!(r.error(405), "method_not_allowed");
+    assert!(r.header("allow").is_some_and(|a| a.contains("GET")));
 }
 
 #[test]

@@ -259,6 +259,55 @@ fn main() {
         pct(0.9),
         pct(0.99)
     );
+    // Where the tail is: the server's own latency histogram (handler entry to response,
+    // /metrics) against what the clients saw, and the slowest client requests.
+    if let Some(text) = get(addr, "/metrics") {
+        let buckets: Vec<(f64, f64)> = text
+            .lines()
+            .filter_map(|l| {
+                let rest = l.strip_prefix(
+                    "mcrl_http_request_duration_seconds_bucket{route=\"/v1/search/scenes\",le=\"",
+                )?;
+                let (le, count) = rest.split_once("\"} ")?;
+                Some((
+                    le.parse().unwrap_or(f64::INFINITY),
+                    count.trim().parse().ok()?,
+                ))
+            })
+            .collect();
+        let total = buckets.last().map_or(0.0, |b| b.1);
+        let within = |p: f64| {
+            buckets
+                .iter()
+                .find(|(_, c)| *c >= p * total)
+                .map_or(f64::INFINITY, |(le, _)| *le * 1e3)
+        };
+        println!(
+            "server-side (handler) latency: p50 <= {} ms, p90 <= {} ms, p99 <= {} ms \
+             ({total} requests incl. warm-up; bucket bounds)",
+            within(0.5),
+            within(0.9),
+            within(0.99)
+        );
+    }
+    println!(
+        "client latency: p99.9 {:.2} ms, max {:.2} ms",
+        pct(0.999),
+        lat.last().copied().unwrap_or(0) as f64 / 1e3
+    );
     let _ = stop_tx.send(());
     let _ = server.join();
+}
+
+/// One GET on a fresh connection; the body as text.
+fn get(addr: SocketAddr, path: &str) -> Option<String> {
+    let mut c = TcpStream::connect(addr).ok()?;
+    write!(
+        c,
+        "GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"
+    )
+    .ok()?;
+    let mut out = String::new();
+    c.read_to_string(&mut out).ok()?;
+    out.split_once("\r\n\r\n").map(|(_, b)| b.to_string())
 }

@@ -118,6 +118,10 @@ pub fn run(args: ServeArgs) -> anyhow::Result<ExitCode> {
     cfg.request_timeout = Duration::from_secs(args.timeout_s.max(1));
     cfg.sql_row_limit = args.sql_row_limit;
     cfg.sql_timeout = Duration::from_secs(args.sql_timeout_s.max(1));
+    // A query must be able to answer its own 408 before the request's limit answers 503.
+    cfg.request_timeout = cfg
+        .request_timeout
+        .max(cfg.sql_timeout + Duration::from_secs(5));
     cfg.sql_concurrency = args.sql_concurrency.max(1);
     if let Some(t) = args.sql_threads {
         cfg.sql_threads = t.max(1);

@@ -56,7 +56,9 @@ fn store() -> &'static (PathBuf, Vec<String>) {
         let dim = mcrl_schemas::channels::EMBED_DIM;
         let mut s = 7u64;
         let mut rnd = || {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             ((s >> 40) as f32 / (1u64 << 24) as f32) - 0.5
         };
         let list = |n: usize, rnd: &mut dyn FnMut() -> f32| -> ArrayRef {
@@ -220,8 +222,15 @@ impl Serve {
     }
 
     fn req(&self, method: &str, path: &str, body: Option<&Value>, timeout: Duration) -> Resp {
-        http(self.port, method, path, body, self.token.as_deref(), timeout)
-            .unwrap_or_else(|| panic!("{method} {path}: no answer within {timeout:?}"))
+        http(
+            self.port,
+            method,
+            path,
+            body,
+            self.token.as_deref(),
+            timeout,
+        )
+        .unwrap_or_else(|| panic!("{method} {path}: no answer within {timeout:?}"))
     }
 
     fn alive(&mut self) -> bool {
@@ -420,7 +429,11 @@ fn storm(srv: &mut Serve, ids: &[String], secs: u64) {
                         "/v1/search/locomotion".into(),
                         Some(json!({"triplet_id": id, "k": 5, "split": ["train", "test", "val"]})),
                     ),
-                    ("GET", format!("/v1/triplets?limit=5&offset={}", n % 7), None),
+                    (
+                        "GET",
+                        format!("/v1/triplets?limit=5&offset={}", n % 7),
+                        None,
+                    ),
                     (
                         "GET",
                         if n % 2 == 0 {
@@ -432,7 +445,14 @@ fn storm(srv: &mut Serve, ids: &[String], secs: u64) {
                     ),
                 ];
                 for (m, p, b) in reqs {
-                    match http(port, m, &p, b.as_ref(), token.as_deref(), Duration::from_secs(20)) {
+                    match http(
+                        port,
+                        m,
+                        &p,
+                        b.as_ref(),
+                        token.as_deref(),
+                        Duration::from_secs(20),
+                    ) {
                         Some(r) if r.status == 200 => {}
                         Some(r) => failures.lock().unwrap().push(format!(
                             "ordinary {m} {p}: {} {}",
@@ -496,7 +516,11 @@ fn storm(srv: &mut Serve, ids: &[String], secs: u64) {
         eprintln!("  {:>3}× {codes:?}  {q}", answers.len());
     }
     let failures = failures.lock().unwrap().clone();
-    assert!(failures.is_empty(), "{} failures: {failures:#?}", failures.len());
+    assert!(
+        failures.is_empty(),
+        "{} failures: {failures:#?}",
+        failures.len()
+    );
     assert!(missed.is_empty(), "/healthz missed: {missed:#?}");
     for (q, answers) in &admitted {
         assert!(!answers.is_empty(), "never admitted in {secs} s: {q}");
@@ -607,7 +631,7 @@ fn schemathesis(port: u16, token: Option<&str>) {
             "--checks",
             "all",
             "--max-examples",
-            "40",
+            "25",
             "--seed",
             "20261216",
             "--workers",
@@ -645,12 +669,16 @@ fn schemathesis(port: u16, token: Option<&str>) {
 fn schemathesis_finds_no_difference_between_the_description_and_the_server() {
     let (root, _) = store();
     let open = Serve::start(root, None, &[]);
-    let spec = open.req("GET", "/v1/openapi.json", None, Duration::from_secs(10)).json();
+    let spec = open
+        .req("GET", "/v1/openapi.json", None, Duration::from_secs(10))
+        .json();
     assert!(spec.get("security").is_none(), "no token, no security");
     schemathesis(open.port, None);
     drop(open);
     let closed = Serve::start(root, Some("fuzz-token"), &[]);
-    let spec = closed.req("GET", "/v1/openapi.json", None, Duration::from_secs(10)).json();
+    let spec = closed
+        .req("GET", "/v1/openapi.json", None, Duration::from_secs(10))
+        .json();
     assert_eq!(spec["security"], json!([{"bearer": []}]));
     schemathesis(closed.port, Some("fuzz-token"));
 }

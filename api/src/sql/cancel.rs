@@ -110,7 +110,8 @@ pub fn guard(plan: Arc<dyn ExecutionPlan>, caps: &Arc<Caps>) -> Result<Arc<dyn E
                 Ok(Transformed::yes(Arc::new(CancelExec {
                     input: p,
                     caps: caps.clone(),
-                }) as Arc<dyn ExecutionPlan>))
+                })
+                    as Arc<dyn ExecutionPlan>))
             } else {
                 Ok(Transformed::no(p))
             }
