@@ -460,12 +460,12 @@ fn steps(v: &ColumnarValue, rows: usize) -> Vec<Option<f64>> {
 fn flag(v: Option<&ColumnarValue>, c: char) -> bool {
     match v {
         None => false,
-        Some(ColumnarValue::Scalar(s)) => match s {
+        Some(ColumnarValue::Scalar(
             ScalarValue::Utf8(Some(f))
             | ScalarValue::LargeUtf8(Some(f))
-            | ScalarValue::Utf8View(Some(f)) => f.contains(c),
-            _ => false,
-        },
+            | ScalarValue::Utf8View(Some(f)),
+        )) => f.contains(c),
+        Some(ColumnarValue::Scalar(_)) => false,
         Some(ColumnarValue::Array(_)) => true,
     }
 }
@@ -474,12 +474,12 @@ fn flag(v: Option<&ColumnarValue>, c: char) -> bool {
 fn ascii(v: Option<&ColumnarValue>) -> bool {
     match v {
         None => true,
-        Some(ColumnarValue::Scalar(s)) => match s {
+        Some(ColumnarValue::Scalar(
             ScalarValue::Utf8(Some(f))
             | ScalarValue::LargeUtf8(Some(f))
-            | ScalarValue::Utf8View(Some(f)) => f.is_ascii(),
-            _ => true,
-        },
+            | ScalarValue::Utf8View(Some(f)),
+        )) => f.is_ascii(),
+        Some(ColumnarValue::Scalar(_)) => true,
         Some(ColumnarValue::Array(_)) => false,
     }
 }
@@ -509,7 +509,9 @@ fn estimate(g: Growth, args: &[ColumnarValue], rows: usize) -> Option<Vec<u128>>
         Growth::ArrayRepeat => zip(bytes(0), count(1), &|e, n| (e + 8).saturating_mul(n)),
         Growth::ArrayResize => {
             let lens = at(0).map_or(vec![0; rows], |a| list_lens(a, rows));
-            let per: Vec<u128> = zip(bytes(0), lens, &|b, l| if l == 0 { 16 } else { b / l + 8 });
+            let per: Vec<u128> = zip(bytes(0), lens, &|b, l| {
+                b.checked_div(l).map_or(16, |p| p + 8)
+            });
             let per = zip(per, bytes(2), &|p, f| p.max(f + 8));
             zip(per, count(1), &|p, n| p.saturating_mul(n))
         }
@@ -554,7 +556,7 @@ fn estimate(g: Growth, args: &[ColumnarValue], rows: usize) -> Option<Vec<u128>>
                 .map(|((s, f), t)| {
                     // Offsets are counted in the row sizes; take them out of `from`.
                     let f = f.saturating_sub(4);
-                    let hits = if f == 0 { s + 1 } else { s / f };
+                    let hits = s.checked_div(f).unwrap_or(s + 1);
                     s + hits.saturating_mul(t)
                 })
                 .collect()
@@ -913,7 +915,7 @@ impl ExprPlanner for CapPlanner {
 /// versions, and returns the `||` planner to put first.
 pub fn install(
     functions: &mut Vec<Arc<ScalarUDF>>,
-    aggregates: &mut Vec<Arc<AggregateUDF>>,
+    aggregates: &mut [Arc<AggregateUDF>],
     caps: &Arc<Caps>,
 ) -> Arc<CapPlanner> {
     for f in functions.iter_mut() {
