@@ -436,7 +436,7 @@ fn storm(srv: &mut Serve, ids: &[String], secs: u64) {
                     ),
                     (
                         "GET",
-                        if n % 2 == 0 {
+                        if n.is_multiple_of(2) {
                             format!("/v1/triplets/{seg}")
                         } else {
                             format!("/v1/triplets/{seg}/image")
