@@ -361,6 +361,9 @@ fn triplets_images_models_health_metrics_openapi() {
         srv.get("/v1/search/scenes").error(405),
         "method_not_allowed"
     );
+    let r = srv.post_json("/healthz", &json!({}));
+    assert_eq!(r.error(405), "method_not_allowed");
+    assert!(r.header("allow").is_some_and(|a| a.contains("GET")));
 }
 
 #[test]
@@ -424,7 +427,7 @@ fn sql_reads_and_refuses_writes() {
         Some("application/vnd.apache.arrow.stream")
     );
     let r = srv.post_json("/v1/sql", &json!({ "query": "SELECT 1", "format": "xml" }));
-    r.error(400);
+    assert_eq!(r.error(422), "invalid_body");
 
     // Refused statements.
     for q in [

@@ -12,3 +12,4 @@ mod golden;
 mod independent_writers;
 mod ingest_behaviour;
 mod object_store;
+mod serve_limits;
