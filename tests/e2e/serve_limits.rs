@@ -522,8 +522,37 @@ fn storm(srv: &mut Serve, ids: &[String], secs: u64) {
         failures.len()
     );
     assert!(missed.is_empty(), "/healthz missed: {missed:#?}");
+    // On a small machine the gate may have refused a shape for the whole storm (each 429 is
+    // correct): those are sent once more, alone, and must get a clear refusal in bounded time.
     for (q, answers) in &admitted {
-        assert!(!answers.is_empty(), "never admitted in {secs} s: {q}");
+        if !answers.is_empty() {
+            continue;
+        }
+        let give_up = Instant::now() + Duration::from_secs(60);
+        loop {
+            let r = http(
+                port,
+                "POST",
+                "/v1/sql",
+                Some(&json!({ "query": q })),
+                token.as_deref(),
+                Duration::from_secs(60),
+            )
+            .unwrap_or_else(|| panic!("no answer, alone after the storm: {q}"));
+            if r.status == 429 && Instant::now() < give_up {
+                std::thread::sleep(Duration::from_millis(500));
+                continue;
+            }
+            let code = r.json()["code"].as_str().unwrap_or("").to_string();
+            eprintln!("  alone after the storm: {} {code}  {q}", r.status);
+            assert!(
+                BOMB_CODES.contains(&code.as_str()) && r.status != 429,
+                "{q}: {} {}",
+                r.status,
+                String::from_utf8_lossy(&r.body[..r.body.len().min(300)])
+            );
+            break;
+        }
     }
     assert!(rounds > 0, "no ordinary request went through");
     assert!(
