@@ -2,14 +2,25 @@
 //! model, the locomotion and scene matrices with their id maps (and HNSW graphs when asked).
 //! A new `Catalog` is built off to the side on reload and swapped in whole, so a search never
 //! sees a half-loaded index.
+//!
+//! A reload reads only what changed: every triplet shard and every log's embeddings file is
+//! decoded once and kept (by path, size and modification time) in the catalog's
+//! [`LoadCache`], so a reload after one new log decodes that log's files and reuses the rest;
+//! a model none of whose files changed keeps its matrices (and HNSW graphs) as they are.
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::SystemTime;
+
+use mcrl_store::embeddings::{read_embedding_files, EmbeddingRows};
+use mcrl_store::fingerprint::FileStamp;
+use mcrl_store::triplets::read_triplet_meta_file;
+use mcrl_store::Store;
 
 use crate::error::ApiError;
 use crate::search::{self, Hit, HnswIndex, HnswParams, Matrix};
-use crate::store::{self, TripletMeta};
+use crate::store::{self, store_err, TripletMeta};
 
 /// Which search structure serves queries.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -72,18 +83,20 @@ impl SpaceIndex {
 /// One model's embeddings.
 pub struct ModelIndex {
     pub id: String,
-    pub ids: Vec<String>,
-    pub by_id: HashMap<String, u32>,
+    pub ids: Arc<Vec<String>>,
+    pub by_id: Arc<HashMap<String, u32>>,
     /// Index into [`TripletTable::metas`] per row, when the triplet is in the store.
     pub meta: Vec<Option<u32>>,
     /// Rows whose vector is unusable (null or not finite) in each space.
-    pub locomotion_valid: Vec<bool>,
-    pub scene_valid: Vec<bool>,
+    pub locomotion_valid: Arc<Vec<bool>>,
+    pub scene_valid: Arc<Vec<bool>>,
     pub dim: usize,
     pub has_vision: bool,
-    pub locomotion: SpaceIndex,
-    pub scene: SpaceIndex,
+    pub locomotion: Arc<SpaceIndex>,
+    pub scene: Arc<SpaceIndex>,
+    /// Its files, one or more per log, with their stamps when loaded.
     pub files: Vec<PathBuf>,
+    stamps: Vec<Option<FileStamp>>,
 }
 
 impl ModelIndex {
@@ -139,6 +152,20 @@ impl Filters {
     }
 }
 
+/// What a catalog decoded from each file, kept for the next reload.
+#[derive(Default)]
+pub struct LoadCache {
+    triplets: HashMap<PathBuf, (FileStamp, Arc<Vec<TripletMeta>>)>,
+    embeddings: HashMap<PathBuf, (FileStamp, Arc<EmbeddingRows>)>,
+}
+
+impl LoadCache {
+    /// How many files the cache holds (triplet shards, embedding files).
+    pub fn files(&self) -> (usize, usize) {
+        (self.triplets.len(), self.embeddings.len())
+    }
+}
+
 /// Everything the server answers from, built in one go.
 pub struct Catalog {
     pub triplets: TripletTable,
@@ -148,6 +175,10 @@ pub struct Catalog {
     pub loaded_at: SystemTime,
     pub fingerprint: u64,
     pub generation: u64,
+    /// Decoded files, reused by [`Catalog::reload`].
+    pub cache: LoadCache,
+    /// Files decoded by the load that built this catalog (the rest came from the cache).
+    pub decoded_files: usize,
 }
 
 impl Catalog {
@@ -161,6 +192,8 @@ impl Catalog {
             loaded_at: SystemTime::now(),
             fingerprint: 0,
             generation: 0,
+            cache: LoadCache::default(),
+            decoded_files: 0,
         }
     }
 
@@ -171,8 +204,57 @@ impl Catalog {
         default_model: Option<&str>,
         generation: u64,
     ) -> Result<Self, ApiError> {
+        Self::build(root, kind, default_model, generation, None)
+    }
+
+    /// Reads the store again, decoding only the files that changed since `prev` was built.
+    pub fn reload(
+        prev: &Catalog,
+        root: &Path,
+        kind: IndexKind,
+        default_model: Option<&str>,
+        generation: u64,
+    ) -> Result<Self, ApiError> {
+        Self::build(root, kind, default_model, generation, Some(prev))
+    }
+
+    fn build(
+        root: &Path,
+        kind: IndexKind,
+        default_model: Option<&str>,
+        generation: u64,
+        prev: Option<&Catalog>,
+    ) -> Result<Self, ApiError> {
         let fingerprint = store::fingerprint(root);
-        let (mut metas, files) = store::read_triplet_meta(root)?;
+        let st = Store::at(root);
+        let empty_cache = LoadCache::default();
+        let old = prev.map(|p| &p.cache).unwrap_or(&empty_cache);
+        // A model index can be kept only if it was built the same way.
+        let prev_models = prev.filter(|p| p.kind == kind).map(|p| &p.models);
+        let mut cache = LoadCache::default();
+        let mut decoded = 0usize;
+
+        let mut metas = Vec::new();
+        let mut files = Vec::new();
+        for shard in st.triplet_shards(&[]).map_err(store_err)? {
+            let file = files.len() as u32;
+            let stamp = FileStamp::of(&shard.path);
+            let rows = match (stamp, old.triplets.get(&shard.path)) {
+                (Some(s), Some((was, rows))) if *was == s => rows.clone(),
+                _ => {
+                    decoded += 1;
+                    Arc::new(
+                        read_triplet_meta_file(&shard.path, &shard.split, &shard.log, 0)
+                            .map_err(store_err)?,
+                    )
+                }
+            };
+            metas.extend(rows.iter().map(|m| TripletMeta { file, ..m.clone() }));
+            if let Some(s) = stamp {
+                cache.triplets.insert(shard.path.clone(), (s, rows));
+            }
+            files.push(shard.path);
+        }
         metas.sort_by(|a, b| {
             (
                 a.split.as_str(),
@@ -197,56 +279,78 @@ impl Catalog {
             by_id,
             files,
         };
+
         let mut models = BTreeMap::new();
-        for (id, files) in store::model_dirs(root) {
-            let mut rows = store::read_embeddings(&files)?;
-            let dim = rows.dim;
-            let by_id = rows
-                .ids
-                .iter()
-                .enumerate()
-                .map(|(i, s)| (s.clone(), i as u32))
-                .collect::<HashMap<_, _>>();
-            let meta = rows
-                .ids
-                .iter()
-                .map(|s| triplets.by_id.get(s).copied())
+        for id in st.embedding_models().map_err(store_err)? {
+            let files: Vec<PathBuf> = st
+                .embedding_files(&id)
+                .map_err(store_err)?
+                .into_iter()
+                .flat_map(|(_, f)| f)
                 .collect();
-            let (locomotion, scene) = if dim == 0 {
-                let empty = || SpaceIndex {
-                    exact: Matrix::from_rows(&[], 1),
-                    hnsw: None,
-                };
-                (empty(), empty())
-            } else {
-                (
-                    SpaceIndex::build(&mut rows.locomotion, dim, kind),
-                    SpaceIndex::build(&mut rows.scene, dim, kind),
-                )
-            };
-            models.insert(
-                id.clone(),
-                ModelIndex {
-                    id,
-                    ids: rows.ids,
-                    by_id,
-                    meta,
-                    locomotion_valid: rows.locomotion_valid,
-                    scene_valid: rows.scene_valid,
-                    dim,
-                    has_vision: rows.has_vision,
-                    locomotion,
-                    scene,
+            if files.is_empty() {
+                continue;
+            }
+            let stamps: Vec<Option<FileStamp>> = files.iter().map(|f| FileStamp::of(f)).collect();
+            let unchanged = prev_models.and_then(|m| m.get(&id)).filter(|m| {
+                m.files == files && m.stamps == stamps && stamps.iter().all(Option::is_some)
+            });
+            for (f, s) in files.iter().zip(&stamps) {
+                if let (Some(s), Some((was, rows))) = (s, old.embeddings.get(f)) {
+                    if was == s {
+                        cache.embeddings.insert(f.clone(), (*s, rows.clone()));
+                    }
+                }
+            }
+            let index = match unchanged {
+                Some(m) => ModelIndex {
+                    id: id.clone(),
+                    ids: m.ids.clone(),
+                    by_id: m.by_id.clone(),
+                    meta: m
+                        .ids
+                        .iter()
+                        .map(|s| triplets.by_id.get(s).copied())
+                        .collect(),
+                    locomotion_valid: m.locomotion_valid.clone(),
+                    scene_valid: m.scene_valid.clone(),
+                    dim: m.dim,
+                    has_vision: m.has_vision,
+                    locomotion: m.locomotion.clone(),
+                    scene: m.scene.clone(),
                     files,
+                    stamps,
                 },
-            );
+                None => {
+                    let mut parts = Vec::with_capacity(files.len());
+                    for (f, s) in files.iter().zip(&stamps) {
+                        let rows = match cache.embeddings.get(f) {
+                            Some((_, rows)) => rows.clone(),
+                            None => {
+                                decoded += 1;
+                                let rows = Arc::new(
+                                    read_embedding_files(std::slice::from_ref(f), false)
+                                        .map_err(store_err)?,
+                                );
+                                if let Some(s) = s {
+                                    cache.embeddings.insert(f.clone(), (*s, rows.clone()));
+                                }
+                                rows
+                            }
+                        };
+                        parts.push(rows);
+                    }
+                    build_model(&id, &parts, files, stamps, kind, &triplets)?
+                }
+            };
+            models.insert(id, index);
         }
         // Default: the model named in the config, else the newest (latest file mtime; ties
         // go to the larger id).
         let newest = |m: &ModelIndex| {
-            m.files
+            m.stamps
                 .iter()
-                .filter_map(|f| f.metadata().and_then(|md| md.modified()).ok())
+                .filter_map(|s| s.and_then(|s| s.modified))
                 .max()
         };
         let default_model = match default_model {
@@ -264,6 +368,8 @@ impl Catalog {
             loaded_at: SystemTime::now(),
             fingerprint,
             generation,
+            cache,
+            decoded_files: decoded,
         })
     }
 
@@ -273,7 +379,7 @@ impl Catalog {
             Some(n) => n,
             None => {
                 return Err(ApiError::NotFound(
-                    "no embeddings in the store yet (embeddings/model=<id>/ is empty)".into(),
+                    "no embeddings in the store yet; compute them with `mcrl embed`".into(),
                 ))
             }
         };
@@ -319,4 +425,71 @@ impl Catalog {
     pub fn vectors(&self) -> usize {
         self.models.values().map(|m| 2 * m.ids.len()).sum()
     }
+}
+
+/// Builds one model's index from its files' rows (in file order).
+fn build_model(
+    id: &str,
+    parts: &[Arc<EmbeddingRows>],
+    files: Vec<PathBuf>,
+    stamps: Vec<Option<FileStamp>>,
+    kind: IndexKind,
+    triplets: &TripletTable,
+) -> Result<ModelIndex, ApiError> {
+    let dim = parts.iter().map(|p| p.dim).find(|d| *d > 0).unwrap_or(0);
+    if let Some(p) = parts.iter().find(|p| !p.ids.is_empty() && p.dim != dim) {
+        return Err(ApiError::Store(format!(
+            "model {id}: embedding files disagree on the dimension ({} and {dim}; first: {})",
+            p.dim,
+            files
+                .first()
+                .map(|f| f.display().to_string())
+                .unwrap_or_default()
+        )));
+    }
+    let n: usize = parts.iter().map(|p| p.ids.len()).sum();
+    let mut ids = Vec::with_capacity(n);
+    let (mut loco, mut scene) = (Vec::with_capacity(n * dim), Vec::with_capacity(n * dim));
+    let (mut loco_ok, mut scene_ok) = (Vec::with_capacity(n), Vec::with_capacity(n));
+    let mut has_vision = false;
+    for p in parts {
+        ids.extend(p.ids.iter().cloned());
+        loco.extend_from_slice(&p.locomotion);
+        scene.extend_from_slice(&p.scene);
+        loco_ok.extend_from_slice(&p.locomotion_valid);
+        scene_ok.extend_from_slice(&p.scene_valid);
+        has_vision |= p.has_vision;
+    }
+    let by_id = ids
+        .iter()
+        .enumerate()
+        .map(|(i, s)| (s.clone(), i as u32))
+        .collect::<HashMap<_, _>>();
+    let meta = ids.iter().map(|s| triplets.by_id.get(s).copied()).collect();
+    let (locomotion, scene) = if dim == 0 {
+        let empty = || SpaceIndex {
+            exact: Matrix::from_rows(&[], 1),
+            hnsw: None,
+        };
+        (empty(), empty())
+    } else {
+        (
+            SpaceIndex::build(&mut loco, dim, kind),
+            SpaceIndex::build(&mut scene, dim, kind),
+        )
+    };
+    Ok(ModelIndex {
+        id: id.to_string(),
+        ids: Arc::new(ids),
+        by_id: Arc::new(by_id),
+        meta,
+        locomotion_valid: Arc::new(loco_ok),
+        scene_valid: Arc::new(scene_ok),
+        dim,
+        has_vision,
+        locomotion: Arc::new(locomotion),
+        scene: Arc::new(scene),
+        files,
+        stamps,
+    })
 }

@@ -65,7 +65,8 @@ impl AppState {
         let generation = self.generation.load(Ordering::SeqCst) + 1;
         let this = self.clone();
         let built = tokio::task::spawn_blocking(move || {
-            Catalog::load(
+            Catalog::reload(
+                &this.catalog(),
                 &this.cfg.store,
                 this.cfg.index,
                 this.cfg.default_model.as_deref(),

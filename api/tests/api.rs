@@ -607,7 +607,9 @@ fn reload_on_change_and_by_admin_endpoint() {
     }
     // A broken file: the reload fails, the current index stays in service.
     std::fs::write(
-        dir.path().join("embeddings/model=m3/part-1.parquet"),
+        mcrl_store::Store::at(dir.path())
+            .embeddings_log_dir("m3", LOGS[0].0)
+            .join(mcrl_store::layout::part_file_name(1)),
         b"not parquet",
     )
     .expect("write");

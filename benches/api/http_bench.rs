@@ -84,9 +84,9 @@ fn make_store(root: &Path, n: usize) -> Vec<String> {
         .expect("batch");
         let split = if l < 8 { "train" } else { "test" };
         write(
-            &root.join(format!(
-                "triplets/split={split}/log=log{l:02}/part-0.parquet"
-            )),
+            &mcrl_store::Store::at(root)
+                .triplets_dir(split, &format!("log{l:02}"))
+                .join(mcrl_store::layout::part_file_name(0)),
             &batch,
         );
     }
@@ -120,7 +120,29 @@ fn make_store(root: &Path, n: usize) -> Vec<String> {
         ],
     )
     .expect("batch");
-    write(&root.join("embeddings/model=bench/part-0.parquet"), &batch);
+    // Per-log embeddings (SPEC §5): the rows of log NN go to its own folder.
+    for l in 0..logs {
+        let log = format!("log{l:02}");
+        let rows: Vec<u32> = (0..ids.len() as u32)
+            .filter(|&i| ids[i as usize].starts_with(&format!("{log}:")))
+            .collect();
+        if rows.is_empty() {
+            continue;
+        }
+        let take = arrow::array::UInt32Array::from(rows);
+        let cols = batch
+            .columns()
+            .iter()
+            .map(|c| arrow::compute::take(c, &take, None).expect("take"))
+            .collect();
+        let part = RecordBatch::try_new(batch.schema(), cols).expect("batch");
+        write(
+            &mcrl_store::Store::at(root)
+                .embeddings_log_dir("bench", &log)
+                .join(mcrl_store::layout::part_file_name(0)),
+            &part,
+        );
+    }
     ids
 }
 

@@ -810,14 +810,14 @@ fn ingest_log_inner(
     let staging = LogStaging::new(store, log_id).map_err(store_err)?;
     let metadata = parquet_metadata(opts);
     let frames_sink = ParquetSink::create(
-        &staging.frames_dir().join("part-0.parquet"),
+        &staging.frames_file(),
         frames_schema(),
         TableKind::Frames,
         &metadata,
     )
     .map_err(store_err)?;
     let triplets_sink = ParquetSink::create(
-        &staging.triplets_dir().join("part-0.parquet"),
+        &staging.triplets_file(),
         triplets_schema(),
         TableKind::Triplets,
         &metadata,

@@ -15,7 +15,8 @@ pub const EMBEDDINGS: &str = "embeddings";
 pub const MODELS: &str = "models";
 pub const TABLES: [&str; 4] = [LOGS, FRAMES, TRIPLETS, EMBEDDINGS];
 
-/// Hive partition keys (folder names `split=…`, `log=…`, `model=…`).
+/// Hive partition keys (folder names `split=…`, `log=…`, `model=…`); `log` partitions the
+/// frames, triplets and embeddings tables.
 pub const PART_SPLIT: &str = "split";
 pub const PART_LOG: &str = "log";
 pub const PART_MODEL: &str = "model";
@@ -151,8 +152,8 @@ pub fn logs_schema() -> SchemaRef {
     ]))
 }
 
-/// `embeddings/model=<id>/part-*.parquet`. `vision` is null when a model has no separate
-/// vision embedding.
+/// `embeddings/model=<id>/log=<log_id>/part-*.parquet` (one folder per log, SPEC §5).
+/// `vision` is null when a model has no separate vision embedding.
 pub fn embeddings_schema() -> SchemaRef {
     Arc::new(Schema::new(vec![
         Field::new(COL_TRIPLET_ID, DataType::Utf8, false),

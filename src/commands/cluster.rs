@@ -14,9 +14,11 @@ use clap::{Args, Subcommand};
 
 /// The Ballista cluster that `mcrl sql --cluster` talks to.
 ///
-/// Start a scheduler, then one or more executors, on machines that see the store at the same
-/// absolute path (one machine, or a shared filesystem): executors read the Parquet files
-/// themselves. Example on one machine:
+/// Start a scheduler, then one or more executors. Executors read the Parquet files themselves:
+/// for a local store, run them on machines that see it at the same absolute path (one machine,
+/// or a shared filesystem); for an s3://bucket/prefix store, give the scheduler and every
+/// executor the same AWS_* variables (AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY, AWS_REGION,
+/// AWS_ENDPOINT_URL for S3-compatible servers). Example on one machine:
 ///
 ///   mcrl cluster scheduler --bind 127.0.0.1:50050 &
 ///
@@ -118,7 +120,10 @@ mod with_ballista {
     use ballista_executor::executor_process::{start_executor_process, ExecutorProcessConfig};
     use ballista_scheduler::cluster::BallistaCluster;
     use ballista_scheduler::config::SchedulerConfig;
+    use datafusion::execution::runtime_env::RuntimeEnvBuilder;
+    use datafusion::execution::session_state::SessionStateBuilder;
     use datafusion::prelude::SessionContext;
+    use mcrl_store::object_stores::EnvObjectStores;
     use mcrl_store::{Store, StoreUrl};
 
     use super::{ClusterArgs, ClusterCommand, ExecutorArgs, SchedulerArgs};
@@ -150,10 +155,23 @@ mod with_ballista {
 
     async fn scheduler(args: SchedulerArgs) -> anyhow::Result<()> {
         let host = advertised(&args.bind, &args.external_host).unwrap_or("localhost".into());
+        // Plans list the store's files: an s3:// store is reached with this process's AWS_*
+        // variables, through the same object-store registry as the executors'.
+        let registry = Arc::new(EnvObjectStores::default());
+        let session_builder: ballista_scheduler::SessionBuilder = Arc::new(move |config| {
+            let state = ballista_core::utils::default_session_builder(config)?;
+            let runtime = RuntimeEnvBuilder::new()
+                .with_object_store_registry(registry.clone())
+                .build_arc()?;
+            Ok(SessionStateBuilder::new_from_existing(state)
+                .with_runtime_env(runtime)
+                .build())
+        });
         let config = SchedulerConfig::default()
             .with_hostname(host)
             .with_port(args.bind.port())
-            .with_scheduler_policy(TaskSchedulingPolicy::PullStaged);
+            .with_scheduler_policy(TaskSchedulingPolicy::PullStaged)
+            .with_override_session_builder(session_builder);
         let cluster = BallistaCluster::new_from_config(&config)
             .await
             .context("cannot set up the Ballista scheduler state")?;
@@ -238,6 +256,7 @@ mod with_ballista {
             vcores: args.concurrent_tasks.unwrap_or(0),
             task_scheduling_policy: TaskSchedulingPolicy::PullStaged,
             work_dir: Some(work_dir.clone()),
+            override_runtime_producer: Some(runtime_producer(&work_dir)),
             ..ExecutorProcessConfig::default()
         };
         eprintln!(
@@ -252,6 +271,20 @@ mod with_ballista {
                     args.bind
                 )
             })
+    }
+
+    /// Task runtimes of an executor: spill files in its work folder, and object stores from
+    /// the environment (an s3:// store with this process's AWS_* variables; one client per
+    /// bucket for the life of the executor).
+    fn runtime_producer(work_dir: &str) -> ballista_core::RuntimeProducer {
+        let registry = Arc::new(EnvObjectStores::default());
+        let work_dir = work_dir.to_string();
+        Arc::new(move |_config| {
+            RuntimeEnvBuilder::new()
+                .with_temp_file_path(work_dir.clone())
+                .with_object_store_registry(registry.clone())
+                .build_arc()
+        })
     }
 
     /// `HOST:PORT` or `df://HOST:PORT`.
@@ -310,9 +343,10 @@ mod with_ballista {
             .flatten()
     }
 
-    /// Runs one query on the cluster at `cluster` (`df://HOST:PORT`) over the local store at
-    /// `store`, whose tables are registered by absolute path so that executors on the same
-    /// machine or a shared filesystem read the same files.
+    /// Runs one query on the cluster at `cluster` (`df://HOST:PORT`) over the store `store`:
+    /// a local folder, whose tables are registered by absolute path so that executors on the
+    /// same machine or a shared filesystem read the same files, or an `s3://` prefix, which
+    /// the scheduler and executors reach with their own `AWS_*` variables.
     pub fn query(
         cluster: &str,
         store: &str,
@@ -322,14 +356,9 @@ mod with_ballista {
             cluster.starts_with("df://"),
             "--cluster {cluster} is not a Ballista scheduler URL; give it as df://HOST:PORT"
         );
-        let root = match StoreUrl::parse(store)? {
-            StoreUrl::Local(path) => path,
-            _ => anyhow::bail!(
-                "--cluster needs a local store folder that the executors can read at the same \
-                 path; {store} is an object-store URL"
-            ),
-        };
-        let store = Store::open_existing(&root)?;
+        if let StoreUrl::Local(root) = StoreUrl::parse(store)? {
+            Store::open_existing(&root)?;
+        }
         let (host, port) = host_port(cluster)?;
         let runtime = tokio::runtime::Builder::new_multi_thread()
             .enable_all()
@@ -352,7 +381,7 @@ mod with_ballista {
             let ctx = SessionContext::remote(cluster)
                 .await
                 .with_context(|| format!("cannot open a Ballista session on {cluster}"))?;
-            store.register_tables(&ctx)?;
+            mcrl_store::register_store_tables(&ctx, store)?;
             let df = ctx.sql(sql).await?;
             let schema: SchemaRef = Arc::new(df.schema().as_arrow().clone());
             let batches = df.collect().await.with_context(|| {

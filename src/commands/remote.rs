@@ -4,7 +4,8 @@
 //! (`--work-dir`, else a cache folder named after the URL): ingest pulls the remote catalog
 //! into it first (so unchanged logs are skipped) and pushes every log it ingested; readers
 //! (serve, train, embed, eval) pull every table first, and train/embed/eval push the model's
-//! folder and embeddings back when they finish. `mcrl sql` queries the bucket directly.
+//! folder and the embeddings of the logs they wrote back when they finish. `mcrl sql` queries
+//! the bucket directly.
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -120,12 +121,15 @@ pub fn keep_pulling(store: Store, remote: Remote, every: Duration) {
     });
 }
 
-/// Runs one query: on the local folder, or directly on the bucket of an `s3://` store.
+/// Runs one query: on the local folder, or directly on the bucket of an `s3://` store, with
+/// the tables registered by [`mcrl_store::register_store_tables`] (as `/v1/sql` and the
+/// Ballista client do).
 pub async fn query(url: &str, sql: &str) -> anyhow::Result<(SchemaRef, Vec<RecordBatch>)> {
-    match StoreUrl::parse(url)? {
-        StoreUrl::Local(path) => Ok(Store::open_existing(path)?.query(sql).await?),
-        parsed => Ok(Remote::from_url(&parsed)?.query(sql).await?),
+    if let StoreUrl::Local(path) = StoreUrl::parse(url)? {
+        // A typo in --store is an error here, not an empty store.
+        Store::open_existing(path)?;
     }
+    Ok(mcrl_store::sql::query_store(url, sql).await?)
 }
 
 /// A local copy of the store for the training commands (train, embed, eval), which are
@@ -156,8 +160,8 @@ impl Mirrored {
         &self.root
     }
 
-    /// Pushes `models/<model_id>/` and, if written, `embeddings/model=<model_id>/` to the bucket
-    /// (each through a temporary prefix; old keys of the model go last). A no-op for a local store.
+    /// Pushes `models/<model_id>/` to the bucket (through a temporary prefix; old keys of the
+    /// model go last). A no-op for a local store.
     pub fn push_model(&self, model_id: &str) -> anyhow::Result<()> {
         let Some((store, remote, runtime)) = &self.remote else {
             return Ok(());
@@ -167,11 +171,25 @@ impl Mirrored {
                 if store.model_dir(model_id).is_dir() {
                     remote.push_model(store, model_id).await?;
                 }
-                if store.embeddings_dir(model_id).is_dir() {
-                    remote.push_embeddings(store, model_id).await?;
-                }
                 anyhow::Ok(())
             })
             .with_context(|| format!("cannot upload model {model_id} to {}", remote.url()))
+    }
+
+    /// Pushes the embeddings of `model_id` for `logs` (each log's folder replaced whole; a log
+    /// without local embeddings loses its remote ones). A no-op for a local store.
+    pub fn push_embeddings(&self, model_id: &str, logs: &[String]) -> anyhow::Result<()> {
+        let Some((store, remote, runtime)) = &self.remote else {
+            return Ok(());
+        };
+        runtime
+            .block_on(remote.push_embeddings(store, model_id, logs))
+            .with_context(|| {
+                format!(
+                    "cannot upload the embeddings of {model_id} to {}",
+                    remote.url()
+                )
+            })?;
+        Ok(())
     }
 }

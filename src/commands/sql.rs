@@ -28,8 +28,9 @@ enum Format {
 ///
 /// With --cluster df://HOST:PORT the query runs on an Apache DataFusion Ballista cluster (see
 /// `mcrl cluster --help`; needs mcrl built with `--features ballista`) with the same tables.
-/// The executors read the store's files themselves, by absolute path: run them on the same
-/// machine or on machines that mount the store at the same path.
+/// The executors read the store's files themselves: a local store by absolute path (run them
+/// on the same machine or on machines that mount it at the same path), an s3:// store with
+/// their own AWS_* variables.
 #[derive(Args)]
 #[command(verbatim_doc_comment)]
 pub struct SqlArgs {
@@ -45,7 +46,8 @@ pub struct SqlArgs {
     #[arg(long, short = 'o')]
     output: Option<PathBuf>,
     /// Run on the Ballista scheduler at this URL, df://HOST:PORT, instead of in this process.
-    /// The store must be a local folder that the executors see at the same absolute path.
+    /// The executors must see the store: a local folder at the same absolute path, or the
+    /// same s3:// bucket.
     #[arg(long, value_name = "df://HOST:PORT")]
     cluster: Option<String>,
 }
@@ -79,11 +81,17 @@ pub fn run(args: SqlArgs) -> anyhow::Result<ExitCode> {
             }
         }
         Format::Json => {
-            let mut writer = arrow::json::ArrayWriter::new(out);
-            let refs: Vec<&arrow::array::RecordBatch> = batches.iter().collect();
-            writer.write_batches(&refs)?;
-            writer.finish()?;
-            println!();
+            if batches.iter().all(|b| b.num_rows() == 0) {
+                // The writer prints nothing for no rows; an empty result is still JSON.
+                writeln!(out, "[]")?;
+            } else {
+                let mut writer = arrow::json::ArrayWriter::new(&mut out);
+                let refs: Vec<&arrow::array::RecordBatch> = batches.iter().collect();
+                writer.write_batches(&refs)?;
+                writer.finish()?;
+                drop(writer);
+                writeln!(out)?;
+            }
         }
         Format::Parquet => {
             let Some(path) = &args.output else {

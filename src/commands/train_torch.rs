@@ -107,8 +107,19 @@ pub struct TrainArgs {
     quiet: bool,
 }
 
-/// Write embeddings/model=<id>/ for every triplet with an existing checkpoint.
+/// Embed the store's triplets with a trained model, one log at a time.
+///
+/// Incremental: only logs that have no embeddings of the model yet, or whose triplets or
+/// checkpoint changed since, are embedded (each log is published whole); embeddings of logs
+/// that are gone are removed. A store still in the single-folder layout is migrated first.
+///
+///   mcrl embed --store store/ --model-id m1                  # the new and changed logs
+///
+///   mcrl embed --store store/ --model-id m1 --all            # every log again
+///
+///   mcrl embed --store store/ --model-id m1 --shard $RANK/4  # one of four GPUs' share
 #[derive(Args)]
+#[command(verbatim_doc_comment)]
 pub struct EmbedArgs {
     #[command(flatten)]
     store: StoreArgs,
@@ -116,6 +127,19 @@ pub struct EmbedArgs {
     model_id: String,
     #[arg(long, default_value = "auto")]
     device: String,
+    /// Embed every log again, even those whose embeddings are up to date.
+    #[arg(long)]
+    all: bool,
+    /// Take only this worker's share of the logs: I/N by a stable hash of the log id (the
+    /// same hash as `mcrl ingest --shard`).
+    #[arg(long, value_name = "I/N")]
+    shard: Option<mcrl_ingest::Shard>,
+    /// Only this log (repeat for several).
+    #[arg(long = "log-id", value_name = "LOG_ID")]
+    logs: Vec<String>,
+    /// Print the report as JSON on stdout.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Args)]
@@ -173,6 +197,11 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<ExitCode> {
     cfg.embed_after = !a.no_embed;
     let report = mcrl_trainer::train(&cfg)?;
     store.push_model(&a.model_id)?;
+    if let Some(e) = &report.embed {
+        let mut changed = e.logs.clone();
+        changed.extend(e.removed.iter().cloned());
+        store.push_embeddings(&a.model_id, &changed)?;
+    }
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
@@ -195,16 +224,57 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<ExitCode> {
 
 pub fn run_embed(a: EmbedArgs) -> anyhow::Result<ExitCode> {
     let store = a.store.open()?;
-    let report = mcrl_trainer::embed(store.root(), &a.model_id, &a.device)?;
-    store.push_model(&a.model_id)?;
-    eprintln!(
-        "wrote {} embeddings of {} to {} in {:.1} s",
-        report.rows,
-        report.model_id,
-        report.path.display(),
-        report.seconds
-    );
+    let opts = mcrl_trainer::EmbedOptions {
+        device: a.device.clone(),
+        all: a.all,
+        shard: a.shard.map(|s| (s.index, s.count)),
+        logs: a.logs.clone(),
+    };
+    let report = mcrl_trainer::embed_with(store.root(), &a.model_id, &opts)?;
+    let mut changed = report.logs.clone();
+    changed.extend(report.removed.iter().cloned());
+    if report.migrated > 0 {
+        // A migration rewrote every log's folder.
+        changed = mcrl_store::Store::at(store.root()).embedded_logs(&a.model_id)?;
+        changed.extend(report.removed.iter().cloned());
+    }
+    store.push_embeddings(&a.model_id, &changed)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else if report.logs.is_empty() && report.removed.is_empty() && report.migrated == 0 {
+        eprintln!(
+            "nothing to embed: the embeddings of {} are up to date for all {} logs{} (--all redoes them)",
+            report.model_id,
+            report.up_to_date,
+            shard_note(report.not_in_shard)
+        );
+    } else {
+        if report.migrated > 0 {
+            eprintln!(
+                "migrated the embeddings of {} logs to the per-log layout",
+                report.migrated
+            );
+        }
+        eprintln!(
+            "embedded {} logs ({} triplets) with {} in {:.1} s; {} up to date, {} removed{}",
+            report.logs.len(),
+            report.rows,
+            report.model_id,
+            report.seconds,
+            report.up_to_date,
+            report.removed.len(),
+            shard_note(report.not_in_shard)
+        );
+    }
     Ok(ExitCode::SUCCESS)
+}
+
+fn shard_note(others: usize) -> String {
+    if others == 0 {
+        String::new()
+    } else {
+        format!("; {others} left to other shards")
+    }
 }
 
 pub fn run_eval(a: EvalArgs) -> anyhow::Result<ExitCode> {

@@ -31,6 +31,12 @@ pub enum StoreError {
         // Boxed: object_store's error is large, and every Result of the ingest carries this type.
         source: Box<object_store::Error>,
     },
+    #[error("triplet {triplet_id} in {path} is malformed: {reason}")]
+    BadRow {
+        path: PathBuf,
+        triplet_id: String,
+        reason: String,
+    },
     #[error("{0}")]
     Invalid(String),
 }

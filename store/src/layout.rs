@@ -1,5 +1,7 @@
 //! Where things live under a store root: table folders, partition folders, model folders and
-//! the staging area that makes publication atomic.
+//! the staging area that makes publication atomic. This file (with `mcrl-schemas` for the
+//! names) is the only place that spells the layout of SPEC §5; every other crate asks a
+//! [`Store`] for a path, locally, or [`rel`] for the same path relative to a bucket prefix.
 
 use std::path::{Path, PathBuf};
 
@@ -42,6 +44,14 @@ impl Store {
         Ok(Store { root })
     }
 
+    /// A store rooted at `root`, without touching the disk (readers that must not create
+    /// folders, and stores that tests or other tools wrote).
+    pub fn at(root: impl AsRef<Path>) -> Store {
+        Store {
+            root: root.as_ref().to_path_buf(),
+        }
+    }
+
     /// Opens an existing store without creating anything (for readers).
     pub fn open_existing(root: impl AsRef<Path>) -> Result<Store, StoreError> {
         let root = root.as_ref();
@@ -69,34 +79,40 @@ impl Store {
         self.root.join(STAGING)
     }
 
+    /// The local path of a path relative to the root (`/`-separated, as [`rel`] makes them).
+    fn local(&self, rel: String) -> PathBuf {
+        self.root.join(rel)
+    }
+
     /// `logs/part-<log_id>.parquet`: the catalog row of one log.
     pub fn catalog_file(&self, log_id: &str) -> PathBuf {
-        self.root.join(LOGS).join(format!("part-{log_id}.parquet"))
+        self.local(rel::catalog_file(log_id))
     }
 
     pub fn frames_dir(&self, log_id: &str) -> PathBuf {
-        self.root.join(FRAMES).join(format!("{PART_LOG}={log_id}"))
+        self.local(rel::frames_dir(log_id))
     }
 
     pub fn triplets_split_dir(&self, split: &str) -> PathBuf {
-        self.root
-            .join(TRIPLETS)
-            .join(format!("{PART_SPLIT}={split}"))
+        self.local(rel::triplets_split_dir(split))
     }
 
     pub fn triplets_dir(&self, split: &str, log_id: &str) -> PathBuf {
-        self.triplets_split_dir(split)
-            .join(format!("{PART_LOG}={log_id}"))
+        self.local(rel::triplets_dir(split, log_id))
     }
 
+    /// `embeddings/model=<model_id>`: one folder per log below it (SPEC §5).
     pub fn embeddings_dir(&self, model_id: &str) -> PathBuf {
-        self.root
-            .join(EMBEDDINGS)
-            .join(format!("{PART_MODEL}={model_id}"))
+        self.local(rel::embeddings_dir(model_id))
+    }
+
+    /// `embeddings/model=<model_id>/log=<log_id>`: one log's embeddings, published whole.
+    pub fn embeddings_log_dir(&self, model_id: &str, log_id: &str) -> PathBuf {
+        self.local(rel::embeddings_log_dir(model_id, log_id))
     }
 
     pub fn model_dir(&self, model_id: &str) -> PathBuf {
-        self.root.join(MODELS).join(model_id)
+        self.local(rel::model_dir(model_id))
     }
 
     /// The splits present in the triplets table.
@@ -141,6 +157,85 @@ impl Store {
     /// Models that have embeddings in the store.
     pub fn embedding_models(&self) -> Result<Vec<String>, StoreError> {
         partition_values(&self.table_dir(EMBEDDINGS), PART_MODEL)
+    }
+
+    /// Logs that have embeddings of `model_id`.
+    pub fn embedded_logs(&self, model_id: &str) -> Result<Vec<String>, StoreError> {
+        partition_values(&self.embeddings_dir(model_id), PART_LOG)
+    }
+
+    /// Every log with triplets, with its split(s) and shards, sorted by log id. (A log is in
+    /// one split; two only when a publish that moved it was cut short.)
+    pub fn triplet_logs(&self) -> Result<Vec<TripletLog>, StoreError> {
+        let mut logs: std::collections::BTreeMap<String, TripletLog> = Default::default();
+        for split in self.splits()? {
+            for log_id in partition_values(&self.triplets_split_dir(&split), PART_LOG)? {
+                let files = parquet_files(&self.triplets_dir(&split, &log_id))?;
+                if files.is_empty() {
+                    continue;
+                }
+                let log = logs.entry(log_id.clone()).or_insert_with(|| TripletLog {
+                    log_id,
+                    splits: Vec::new(),
+                    files: Vec::new(),
+                });
+                log.splits.push(split.clone());
+                log.files.extend(files);
+            }
+        }
+        Ok(logs.into_values().collect())
+    }
+}
+
+/// The triplet shards of one log.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct TripletLog {
+    pub log_id: String,
+    pub splits: Vec<String>,
+    pub files: Vec<PathBuf>,
+}
+
+/// The name of the `n`-th Parquet part file of a partition folder.
+pub fn part_file_name(n: usize) -> String {
+    format!("part-{n}.parquet")
+}
+
+/// Paths relative to the store root, `/`-separated: the keys under an object-store prefix and,
+/// joined to a local root, the local paths.
+pub mod rel {
+    use super::*;
+
+    pub fn catalog_file(log_id: &str) -> String {
+        format!("{LOGS}/part-{log_id}.parquet")
+    }
+
+    pub fn frames_dir(log_id: &str) -> String {
+        format!("{FRAMES}/{PART_LOG}={log_id}")
+    }
+
+    pub fn triplets_split_dir(split: &str) -> String {
+        format!("{TRIPLETS}/{PART_SPLIT}={split}")
+    }
+
+    pub fn triplets_dir(split: &str, log_id: &str) -> String {
+        format!("{TRIPLETS}/{PART_SPLIT}={split}/{PART_LOG}={log_id}")
+    }
+
+    pub fn embeddings_dir(model_id: &str) -> String {
+        format!("{EMBEDDINGS}/{PART_MODEL}={model_id}")
+    }
+
+    pub fn embeddings_log_dir(model_id: &str, log_id: &str) -> String {
+        format!("{EMBEDDINGS}/{PART_MODEL}={model_id}/{PART_LOG}={log_id}")
+    }
+
+    pub fn model_dir(model_id: &str) -> String {
+        format!("{MODELS}/{model_id}")
+    }
+
+    /// The value of a `key=value` path segment, if `segment` is one.
+    pub fn partition_value<'a>(segment: &'a str, key: &str) -> Option<&'a str> {
+        segment.strip_prefix(key)?.strip_prefix('=')
     }
 }
 

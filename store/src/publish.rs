@@ -1,8 +1,11 @@
-//! Atomic publication. Everything a log produces is written under `_staging/<unique>/` and then
-//! renamed into place: frames, then triplets, then the catalog row last. A reader therefore
-//! sees a log's frames or triplets whole or not at all, and a killed ingest leaves only a
-//! staging folder (removed by the next run) or a log without catalog row (redone by the next
-//! run, which replaces its folders instead of adding to them).
+//! Atomic publication, the one way anything enters the store: a folder is written under
+//! `_staging/<unique>/`, its files and the folder itself synced, and it is renamed into place
+//! ([`replace_dir`]; an older folder is renamed aside first and removed after), then the parent
+//! folder is synced so the rename survives a power cut. A log's frames, then its triplets, then
+//! its catalog row last go in this way ([`LogStaging`]), and so do a log's embeddings and a
+//! model's checkpoint. A reader therefore sees a folder whole or not at all, and a killed
+//! writer leaves only a staging folder (removed by the next run) or a log without catalog row
+//! (redone by the next run, which replaces its folders instead of adding to them).
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -19,34 +22,48 @@ pub struct StagedDir {
     keep: bool,
 }
 
+/// `<pid>.<host>.<nanos>.<n>.<label>`: unique, and tells [`clean_stale_staging`] its owner.
+fn staging_name(label: &str) -> String {
+    let n = STAGING_COUNTER.fetch_add(1, Ordering::Relaxed);
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos())
+        .unwrap_or(0);
+    let safe: String = label
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '_' || c == '-' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    format!(
+        "{}.{}.{nanos}.{n}.{safe}",
+        std::process::id(),
+        hostname_tag()
+    )
+}
+
 impl StagedDir {
     pub fn new(store: &Store, label: &str) -> Result<StagedDir, StoreError> {
-        let n = STAGING_COUNTER.fetch_add(1, Ordering::Relaxed);
-        let nanos = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_nanos())
-            .unwrap_or(0);
-        let safe: String = label
-            .chars()
-            .map(|c| {
-                if c.is_ascii_alphanumeric() || c == '_' || c == '-' {
-                    c
-                } else {
-                    '_'
-                }
-            })
-            .collect();
-        let path = store.staging_dir().join(format!(
-            "{}.{}.{nanos}.{n}.{safe}",
-            std::process::id(),
-            hostname_tag()
-        ));
+        let path = store.staging_dir().join(staging_name(label));
         std::fs::create_dir_all(&path).map_err(StoreError::io("cannot create", &path))?;
         Ok(StagedDir { path, keep: false })
     }
 
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// Publishes the staged folder as `target` (replacing a folder there) with [`replace_dir`].
+    pub fn publish(mut self, store: &Store, target: &Path) -> Result<(), StoreError> {
+        let aside = store.staging_dir().join(staging_name("replaced"));
+        replace_dir_via(&self.path, target, &aside)?;
+        // The folder has become `target`; there is nothing left to remove.
+        self.keep = true;
+        Ok(())
     }
 
     /// Leave the folder on drop (for debugging).
@@ -99,24 +116,38 @@ pub fn clean_stale_staging(store: &Store) -> Result<usize, StoreError> {
 /// Replaces `target` by `staged` with renames only: an existing target is first moved into the
 /// staging area (`graveyard`) and deleted after the new one is in place.
 pub fn replace_dir(staged: &Path, target: &Path, graveyard: &Path) -> Result<(), StoreError> {
+    std::fs::create_dir_all(graveyard).map_err(StoreError::io("cannot create", graveyard))?;
+    let grave = graveyard.join(format!(
+        "old-{}",
+        STAGING_COUNTER.fetch_add(1, Ordering::Relaxed)
+    ));
+    replace_dir_via(staged, target, &grave)
+}
+
+/// The atomic publish: syncs `staged` (its files must be synced already, as
+/// [`crate::ParquetSink::finish`] does), moves an existing `target` to `aside` (a path that must
+/// not exist; a leftover there is removed), renames `staged` to `target`, syncs the parent, and
+/// removes `aside`. A crash between the two renames leaves the old folder at `aside`, which is
+/// how a checkpoint keeps a fallback (see [`crate::models::ModelFolder::checkpoint`]).
+pub fn replace_dir_via(staged: &Path, target: &Path, aside: &Path) -> Result<(), StoreError> {
+    sync_dir(Some(staged));
     if let Some(parent) = target.parent() {
         std::fs::create_dir_all(parent).map_err(StoreError::io("cannot create", parent))?;
     }
-    let mut buried = None;
-    if target.exists() {
-        std::fs::create_dir_all(graveyard).map_err(StoreError::io("cannot create", graveyard))?;
-        let grave = graveyard.join(format!(
-            "old-{}",
-            STAGING_COUNTER.fetch_add(1, Ordering::Relaxed)
-        ));
-        std::fs::rename(target, &grave).map_err(StoreError::io("cannot move aside", target))?;
-        buried = Some(grave);
+    if aside.exists() {
+        std::fs::remove_dir_all(aside).map_err(StoreError::io("cannot remove", aside))?;
     }
+    let moved = if target.exists() {
+        std::fs::rename(target, aside).map_err(StoreError::io("cannot move aside", target))?;
+        true
+    } else {
+        false
+    };
     std::fs::rename(staged, target).map_err(StoreError::io("cannot publish", target))?;
-    if let Some(grave) = buried {
-        let _ = std::fs::remove_dir_all(&grave).or_else(|_| std::fs::remove_file(&grave));
-    }
     sync_dir(target.parent());
+    if moved {
+        let _ = std::fs::remove_dir_all(aside).or_else(|_| std::fs::remove_file(aside));
+    }
     Ok(())
 }
 
@@ -131,11 +162,14 @@ pub fn retire_dir(target: &Path, graveyard: &Path) -> Result<(), StoreError> {
         STAGING_COUNTER.fetch_add(1, Ordering::Relaxed)
     ));
     std::fs::rename(target, &grave).map_err(StoreError::io("cannot move aside", target))?;
+    sync_dir(target.parent());
     let _ = std::fs::remove_dir_all(&grave).or_else(|_| std::fs::remove_file(&grave));
     Ok(())
 }
 
-fn sync_dir(dir: Option<&Path>) {
+/// Syncs a folder's entries (so renames into or out of it are durable); best effort, since not
+/// every file system can sync a directory.
+pub fn sync_dir(dir: Option<&Path>) {
     if let Some(dir) = dir {
         if let Ok(f) = std::fs::File::open(dir) {
             let _ = f.sync_all();
@@ -164,6 +198,16 @@ impl LogStaging {
 
     pub fn triplets_dir(&self) -> PathBuf {
         self.dir.path().join("triplets")
+    }
+
+    /// The frames file an ingest writes (one per log).
+    pub fn frames_file(&self) -> PathBuf {
+        self.frames_dir().join(crate::layout::part_file_name(0))
+    }
+
+    /// The triplets file an ingest writes (one per log).
+    pub fn triplets_file(&self) -> PathBuf {
+        self.triplets_dir().join(crate::layout::part_file_name(0))
     }
 
     pub fn catalog_file(&self) -> PathBuf {

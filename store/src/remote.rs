@@ -11,7 +11,7 @@
 //!   dies leaves a log without catalog row, which the next ingest redoes.
 //! - [`Remote::pull`] mirrors tables into a local cache, skipping files whose size and ETag
 //!   match what was downloaded before (serve, train, embed, eval read the cache).
-//! - [`Remote::push_dir`] replaces a remote folder (embeddings of a model, a model folder) by a
+//! - [`Remote::push_dir`] replaces a remote folder (a log's embeddings, a model folder) by a
 //!   local one the same way: temporary prefix, final keys, then the old keys go.
 //! - [`Remote::session`] opens the tables for SQL directly on the bucket, with no download.
 //!
@@ -28,20 +28,20 @@ use std::time::Duration;
 use ::url::Url;
 use arrow::array::RecordBatch;
 use arrow::datatypes::SchemaRef;
-use datafusion::datasource::listing::ListingTableUrl;
-use datafusion::prelude::{SessionConfig, SessionContext};
+use datafusion::prelude::SessionContext;
 use futures::{StreamExt, TryStreamExt};
-use mcrl_schemas::tables::{EMBEDDINGS, FRAMES, LOGS, MODELS, PART_LOG, PART_MODEL, TRIPLETS};
+use mcrl_schemas::tables::{EMBEDDINGS, FRAMES, LOGS, MODELS, PART_LOG, TRIPLETS};
 use object_store::aws::AmazonS3Builder;
 use object_store::buffered::BufWriter;
 use object_store::path::Path as ObjectPath;
-use object_store::{ObjectMeta, ObjectStore, ObjectStoreExt, PutPayload};
+/// An object as listed by [`Remote::list`].
+pub use object_store::ObjectMeta;
+use object_store::{ObjectStore, ObjectStoreExt, PutPayload};
 use serde::{Deserialize, Serialize};
 use tokio::io::AsyncWriteExt;
 
 use crate::error::StoreError;
-use crate::layout::{Store, STAGING};
-use crate::sql::{register_table, table_definitions};
+use crate::layout::{rel, Store, STAGING};
 use crate::url::StoreUrl;
 
 /// Every table of the store, in the order a pull fetches them (the catalog last).
@@ -252,7 +252,9 @@ impl Remote {
         Ok(len)
     }
 
-    async fn download(&self, meta: &ObjectMeta, dest: &Path) -> Result<u64, StoreError> {
+    /// Downloads one object (as listed by [`Remote::list`]) to `dest`, through a temporary file
+    /// beside it, so `dest` appears whole. Returns the bytes read.
+    pub async fn download(&self, meta: &ObjectMeta, dest: &Path) -> Result<u64, StoreError> {
         let parent = dest.parent().ok_or_else(|| {
             StoreError::Invalid(format!("{} has no parent folder", dest.display()))
         })?;
@@ -403,14 +405,14 @@ impl Remote {
                 files.push((relative(local.root(), &file)?, file));
             }
         }
-        let mut old = self.list(&format!("{FRAMES}/{PART_LOG}={log_id}")).await?;
+        let mut old = self.list(&rel::frames_dir(log_id)).await?;
         for split_dir in self.list_dirs(TRIPLETS).await? {
             old.extend(
                 self.list(&format!("{split_dir}/{PART_LOG}={log_id}"))
                     .await?,
             );
         }
-        let catalog_rel = format!("{LOGS}/part-{log_id}.parquet");
+        let catalog_rel = rel::catalog_file(log_id);
         let catalog_key = self.key(&catalog_rel);
         // The old catalog row goes before any final key changes, so that a push that dies from
         // there on leaves a log that readers skip and the next ingest redoes.
@@ -453,17 +455,51 @@ impl Remote {
             .await
     }
 
-    /// Pushes the embeddings of `model_id` from the local store.
+    /// Pushes the embeddings of `model_id` for `logs` from the local store, one log folder at
+    /// a time (each replaced whole, as locally). A log without local embeddings has its remote
+    /// ones deleted (its triplets are gone).
     pub async fn push_embeddings(
         &self,
         local: &Store,
         model_id: &str,
+        logs: &[String],
     ) -> Result<PushReport, StoreError> {
-        self.push_dir(
-            &local.embeddings_dir(model_id),
-            &format!("{EMBEDDINGS}/{PART_MODEL}={model_id}"),
-        )
-        .await
+        let mut report = PushReport::default();
+        for log in logs {
+            let dir = local.embeddings_log_dir(model_id, log);
+            let dest = rel::embeddings_log_dir(model_id, log);
+            let one = if walk_files(&dir)?.is_empty() {
+                let old: Vec<ObjectPath> = self
+                    .list(&dest)
+                    .await?
+                    .into_values()
+                    .map(|m| m.location)
+                    .collect();
+                PushReport {
+                    removed: self.delete_keys(old).await?,
+                    ..PushReport::default()
+                }
+            } else {
+                self.push_dir(&dir, &dest).await?
+            };
+            report.files += one.files;
+            report.bytes += one.bytes;
+            report.removed += one.removed;
+        }
+        // Files directly under the model's folder are the single-folder layout that a local
+        // embed migrated; they would come back with the next pull.
+        let model_key = self.key(&rel::embeddings_dir(model_id));
+        let legacy: Vec<ObjectPath> = self
+            .store
+            .list_with_delimiter(Some(&model_key))
+            .await
+            .map_err(self.err("cannot list", &model_key))?
+            .objects
+            .into_iter()
+            .map(|m| m.location)
+            .collect();
+        report.removed += self.delete_keys(legacy).await?;
+        Ok(report)
     }
 
     /// Pushes the model folder of `model_id` from the local store.
@@ -472,7 +508,7 @@ impl Remote {
         local: &Store,
         model_id: &str,
     ) -> Result<PushReport, StoreError> {
-        self.push_dir(&local.model_dir(model_id), &format!("{MODELS}/{model_id}"))
+        self.push_dir(&local.model_dir(model_id), &rel::model_dir(model_id))
             .await
     }
 
@@ -540,14 +576,16 @@ impl Remote {
 
     /// A DataFusion session with the store's tables registered on the bucket itself.
     pub fn session(&self) -> Result<SessionContext, StoreError> {
-        let config = SessionConfig::new().with_information_schema(true);
-        let ctx = SessionContext::new_with_config(config);
-        ctx.register_object_store(&self.base, self.store.clone());
-        for (name, schema, partitions) in table_definitions() {
-            let url = ListingTableUrl::parse(format!("{}/", self.url_of(name)))?;
-            register_table(&ctx, name, schema, &partitions, url)?;
-        }
+        let ctx = SessionContext::new_with_config(crate::sql::session_config());
+        self.register_tables(&ctx)?;
         Ok(ctx)
+    }
+
+    /// Registers the bucket's object store and the store's tables on it in `ctx` (see
+    /// [`crate::sql::register_store_tables`]).
+    pub fn register_tables(&self, ctx: &SessionContext) -> Result<Vec<String>, StoreError> {
+        ctx.register_object_store(&self.base, self.store.clone());
+        crate::sql::register_tables_at(ctx, &self.url())
     }
 
     /// Runs one query on the bucket and collects its result.

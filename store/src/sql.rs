@@ -1,6 +1,11 @@
 //! SQL over the store with DataFusion: `logs`, `frames`, `triplets` and `embeddings` are
 //! registered as Hive-partitioned listing tables with the contract's schemas, so a query works
 //! on an empty store and partition keys (`split`, `log`, `model`) are ordinary columns.
+//!
+//! [`register_store_tables`] is the one registration: `mcrl sql` (in process and on a
+//! Ballista cluster), the server's `/v1/sql` and anything else that queries the store call it,
+//! so every entry point sees the same tables with the same schemas, whether the store is a
+//! local folder or an `s3://` prefix.
 
 use std::sync::Arc;
 
@@ -18,6 +23,8 @@ use mcrl_schemas::tables::{
 
 use crate::error::StoreError;
 use crate::layout::Store;
+use crate::remote::Remote;
+use crate::url::StoreUrl;
 
 /// `(table, file schema, partition keys)` of every table.
 pub fn table_definitions() -> Vec<(&'static str, SchemaRef, Vec<&'static str>)> {
@@ -25,7 +32,7 @@ pub fn table_definitions() -> Vec<(&'static str, SchemaRef, Vec<&'static str>)> 
         (LOGS, logs_schema(), vec![]),
         (FRAMES, frames_schema(), vec![PART_LOG]),
         (TRIPLETS, triplets_schema(), vec![PART_SPLIT, PART_LOG]),
-        (EMBEDDINGS, embeddings_schema(), vec![PART_MODEL]),
+        (EMBEDDINGS, embeddings_schema(), vec![PART_MODEL, PART_LOG]),
     ]
 }
 
@@ -54,27 +61,66 @@ pub(crate) fn register_table(
     Ok(())
 }
 
+/// Registers every table under `root`, a URL (`s3://bucket/prefix`, whose object store the
+/// session must know) or an absolute local folder. Returns the table names.
+pub(crate) fn register_tables_at(
+    ctx: &SessionContext,
+    root: &str,
+) -> Result<Vec<String>, StoreError> {
+    let root = root.trim_end_matches('/');
+    let mut names = Vec::new();
+    for (name, schema, partitions) in table_definitions() {
+        let url = ListingTableUrl::parse(format!("{root}/{name}/"))?;
+        register_table(ctx, name, schema, &partitions, url)?;
+        names.push(name.to_string());
+    }
+    Ok(names)
+}
+
+/// Registers the tables of the store named by `store` (a `--store` argument: a local folder, a
+/// `file://` URL or `s3://bucket/prefix`, the bucket reached with the `AWS_*` variables) in
+/// `ctx`, with the contract schemas; nothing is created or read. Returns the table names.
+pub fn register_store_tables(ctx: &SessionContext, store: &str) -> Result<Vec<String>, StoreError> {
+    match StoreUrl::parse(store)? {
+        StoreUrl::Local(path) => Store::at(path).register_tables(ctx),
+        remote => Remote::from_url(&remote)?.register_tables(ctx),
+    }
+}
+
+/// Runs one query on the store named by `store` (see [`register_store_tables`]).
+pub async fn query_store(
+    store: &str,
+    sql: &str,
+) -> Result<(SchemaRef, Vec<RecordBatch>), StoreError> {
+    let ctx = SessionContext::new_with_config(session_config());
+    register_store_tables(&ctx, store)?;
+    let df = ctx.sql(sql).await?;
+    let schema: SchemaRef = Arc::new(df.schema().as_arrow().clone());
+    Ok((schema, df.collect().await?))
+}
+
+/// A session for store queries (information schema on, for `SHOW TABLES`).
+pub fn session_config() -> SessionConfig {
+    SessionConfig::new().with_information_schema(true)
+}
+
 impl Store {
     /// A DataFusion session with the store's tables registered.
     pub fn session(&self) -> Result<SessionContext, StoreError> {
-        let config = SessionConfig::new().with_information_schema(true);
-        let ctx = SessionContext::new_with_config(config);
+        let ctx = SessionContext::new_with_config(session_config());
         self.register_tables(&ctx)?;
         Ok(ctx)
     }
 
-    /// Registers the store's tables in an existing session.
-    pub fn register_tables(&self, ctx: &SessionContext) -> Result<(), StoreError> {
-        for (name, schema, partitions) in table_definitions() {
-            let dir = self.table_dir(name);
-            std::fs::create_dir_all(&dir).map_err(StoreError::io("cannot create", &dir))?;
-            let dir = dir
-                .canonicalize()
-                .map_err(StoreError::io("cannot resolve", &dir))?;
-            let url = ListingTableUrl::parse(format!("{}/", dir.display()))?;
-            register_table(ctx, name, schema, &partitions, url)?;
-        }
-        Ok(())
+    /// Registers the store's tables in an existing session (see [`register_store_tables`]). A
+    /// missing table folder reads as an empty table; nothing is created.
+    pub fn register_tables(&self, ctx: &SessionContext) -> Result<Vec<String>, StoreError> {
+        let root = std::path::absolute(self.root())
+            .map_err(StoreError::io("cannot resolve", self.root()))?;
+        let root = root.to_str().ok_or_else(|| {
+            StoreError::Invalid(format!("store {} is not a UTF-8 path", root.display()))
+        })?;
+        register_tables_at(ctx, root)
     }
 
     /// Runs one query and collects its result.
@@ -94,13 +140,26 @@ mod tests {
 
     #[tokio::test]
     async fn empty_store_answers_and_catalog_is_queryable() {
+        // Not even the table folders exist: every table reads as empty.
         let dir = tempfile::tempdir().unwrap();
+        for table in ["triplets", "frames", "embeddings", "logs"] {
+            let (_, batches) = Store::at(dir.path())
+                .query(&format!("SELECT count(*) AS n FROM {table}"))
+                .await
+                .unwrap();
+            let text = arrow::util::pretty::pretty_format_batches(&batches)
+                .unwrap()
+                .to_string();
+            assert!(text.contains("| 0 |"), "{table}: {text}");
+        }
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
         let store = Store::open(dir.path()).unwrap();
-        let (_, batches) = store
-            .query("SELECT count(*) AS n FROM triplets")
-            .await
-            .unwrap();
-        assert_eq!(batches[0].num_rows(), 1);
+        let ctx = SessionContext::new();
+        let names = register_store_tables(&ctx, dir.path().to_str().unwrap()).unwrap();
+        assert_eq!(names, vec!["logs", "frames", "triplets", "embeddings"]);
+        let cols = ctx.table("embeddings").await.unwrap().schema().clone();
+        assert!(cols.field_with_unqualified_name("model").is_ok());
+        assert!(cols.field_with_unqualified_name("log").is_ok());
         let mut entry = CatalogEntry {
             log_id: "a".into(),
             source_path: "x".into(),

@@ -75,7 +75,7 @@ fn fails_cleanly(broken: &Path, needles: &[&str]) -> serde_json::Value {
         .sum::<usize>();
     assert!(after > before, "the good log landed beside the earlier one");
     assert!(
-        !store.join(format!("frames/log={name}")).exists(),
+        !mcrl_store::Store::at(store).frames_dir(&name).exists(),
         "nothing of the bad log is published"
     );
     summary

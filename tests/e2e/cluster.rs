@@ -12,6 +12,7 @@ use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
 
 use crate::common::*;
+use crate::object_store::{ingest_s3, Moto};
 
 /// A process started by the test, killed on drop.
 struct Killed(Child);
@@ -55,14 +56,22 @@ fn http_status(port: u16, path: &str) -> Option<u16> {
 }
 
 impl Cluster {
-    fn start() -> Cluster {
+    /// A cluster whose processes reach object storage through `moto` when given.
+    fn start(moto: Option<&Moto>) -> Cluster {
         let logs = scratch("ballista");
         let port = free_port();
         let log = |name: &str| {
             std::fs::File::create(logs.join(format!("{name}-{port}.log"))).expect("a log file")
         };
+        let cmd = || {
+            let mut c = mcrl();
+            if let Some(m) = moto {
+                m.apply(&mut c);
+            }
+            c
+        };
         let scheduler = Killed(
-            mcrl()
+            cmd()
                 .args(["--log", "info", "cluster", "scheduler", "--bind"])
                 .arg(format!("127.0.0.1:{port}"))
                 .stdout(Stdio::null())
@@ -72,7 +81,7 @@ impl Cluster {
         );
         let flight = free_port();
         let executor = Killed(
-            mcrl()
+            cmd()
                 .args(["--log", "info", "cluster", "executor", "--scheduler"])
                 .arg(format!("127.0.0.1:{port}"))
                 .arg("--bind")
@@ -111,7 +120,21 @@ impl Cluster {
 
 /// CSV lines of a query (header first, rows sorted), in process or on `cluster`.
 fn sql_lines(query: &str, store: &Path, cluster: Option<&str>) -> Vec<String> {
-    let mut cmd = mcrl();
+    sql_lines_with(
+        mcrl(),
+        query,
+        store.to_str().expect("a UTF-8 path"),
+        cluster,
+    )
+}
+
+/// [`sql_lines`] with a prepared command (environment) and any `--store`.
+fn sql_lines_with(
+    mut cmd: std::process::Command,
+    query: &str,
+    store: &str,
+    cluster: Option<&str>,
+) -> Vec<String> {
     cmd.args(["sql", query, "--format", "csv", "--store"])
         .arg(store);
     if let Some(url) = cluster {
@@ -160,27 +183,12 @@ fn sql_on_a_ballista_cluster_matches_local_sql() {
     let (summary, out) = ingest_json(&[synth_logs().as_path()], &store, &[]);
     assert!(out.status.success(), "{}", stderr(&out));
     assert_eq!(summary["ingested"], 3, "{summary}");
-    let cluster = Cluster::start();
+    let cluster = Cluster::start(None);
     let url = cluster.url();
 
     let first_log = sql_lines("SELECT min(log_id) AS id FROM logs", &store, None);
     let first_log = first_log[1].clone();
-    let queries = [
-        "SELECT split, count(*) AS n FROM triplets GROUP BY split".to_string(),
-        // Rounded: partial aggregates may be summed in another order across executor tasks.
-        "SELECT split, log, round(avg(accel_z_std), 9) AS a, round(max(speed_max), 9) AS m, \
-         count(*) AS n FROM triplets GROUP BY split, log"
-            .to_string(),
-        format!(
-            "SELECT triplet_id, window_index, log FROM triplets WHERE log = '{first_log}' \
-             AND window_index < 5"
-        ),
-        "SELECT l.log_id, l.split, l.n_triplets, count(t.triplet_id) AS n \
-         FROM logs l JOIN triplets t ON t.log_id = l.log_id \
-         GROUP BY l.log_id, l.split, l.n_triplets"
-            .to_string(),
-        "SELECT log, count(*) AS n FROM frames GROUP BY log".to_string(),
-    ];
+    let queries = cluster_queries(&first_log);
     for q in &queries {
         let local = sql_lines(q, &store, None);
         assert!(local.len() > 1, "{q} found no rows locally: {local:?}");
@@ -243,4 +251,57 @@ fn sql_on_a_ballista_cluster_matches_local_sql() {
         .expect("mcrl runs");
     assert!(!o.status.success());
     assert!(stderr(&o).contains(&gone), "{}", stderr(&o));
+}
+
+/// The queries both cluster tests compare with in-process SQL.
+#[cfg(feature = "ballista")]
+fn cluster_queries(first_log: &str) -> Vec<String> {
+    vec![
+        "SELECT split, count(*) AS n FROM triplets GROUP BY split".to_string(),
+        // Rounded: partial aggregates may be summed in another order across executor tasks.
+        "SELECT split, log, round(avg(accel_z_std), 9) AS a, round(max(speed_max), 9) AS m, \
+         count(*) AS n FROM triplets GROUP BY split, log"
+            .to_string(),
+        format!(
+            "SELECT triplet_id, window_index, log FROM triplets WHERE log = '{first_log}' \
+             AND window_index < 5"
+        ),
+        "SELECT l.log_id, l.split, l.n_triplets, count(t.triplet_id) AS n \
+         FROM logs l JOIN triplets t ON t.log_id = l.log_id \
+         GROUP BY l.log_id, l.split, l.n_triplets"
+            .to_string(),
+        "SELECT log, count(*) AS n FROM frames GROUP BY log".to_string(),
+    ]
+}
+
+/// Ballista on object storage: the scheduler and the executor get the same AWS_* variables
+/// (pointing at moto) and read an s3:// store themselves; every query answers what the
+/// in-process SQL answers on the same bucket, and what it answers on a local ingest of the
+/// same logs.
+#[cfg(feature = "ballista")]
+#[test]
+fn sql_on_a_ballista_cluster_reads_an_s3_store() {
+    let moto = Moto::start();
+    moto.create_bucket("mcrl-ballista");
+    let url = "s3://mcrl-ballista/fleet";
+    let first = ingest_s3(&moto, synth_logs(), url, &scratch("ballista-s3-work"));
+    assert_eq!(first["ingested"], 3, "{first}");
+    let local = scratch("ballista-s3-local");
+    let (_, out) = ingest_json(&[synth_logs().as_path()], &local, &[]);
+    assert!(out.status.success(), "{}", stderr(&out));
+
+    let cluster = Cluster::start(Some(&moto));
+    let first_log = sql_lines_with(moto.mcrl(), "SELECT min(log_id) AS id FROM logs", url, None);
+    for q in cluster_queries(&first_log[1]) {
+        let in_process = sql_lines_with(moto.mcrl(), &q, url, None);
+        assert!(in_process.len() > 1, "{q} found no rows: {in_process:?}");
+        let on_cluster = sql_lines_with(moto.mcrl(), &q, url, Some(&cluster.url()));
+        assert_eq!(on_cluster, in_process, "{q}");
+        assert_eq!(sql_lines(&q, &local, None), in_process, "{q} (local store)");
+    }
+    let log = std::fs::read_to_string(&cluster.executor_log).unwrap_or_default();
+    assert!(
+        log.matches("Finished task").count() >= 5,
+        "the executor log shows too few tasks:\n{log}"
+    );
 }

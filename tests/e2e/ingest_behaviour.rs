@@ -101,11 +101,8 @@ fn split_files_place_logs_and_a_changed_split_moves_them() {
             "train"
         };
         assert_eq!(log["split"], want);
-        assert!(store
-            .join(format!(
-                "triplets/split={want}/log={}",
-                log["log_id"].as_str().unwrap()
-            ))
+        assert!(mcrl_store::Store::at(&store)
+            .triplets_dir(want, log["log_id"].as_str().unwrap())
             .is_dir());
     }
     // Moving a log to another split re-publishes it there and removes the old folder.
@@ -122,12 +119,9 @@ fn split_files_place_logs_and_a_changed_split_moves_them() {
         ],
     );
     assert!(out.status.success());
-    assert!(store
-        .join(format!("triplets/split=test/log={}", names[1]))
-        .is_dir());
-    assert!(!store
-        .join(format!("triplets/split=train/log={}", names[1]))
-        .exists());
+    let s = mcrl_store::Store::at(&store);
+    assert!(s.triplets_dir("test", &names[1]).is_dir());
+    assert!(!s.triplets_dir("train", &names[1]).exists());
 }
 
 #[test]

@@ -11,13 +11,13 @@ use std::time::{Duration, Instant};
 use crate::common::*;
 
 /// A moto S3 server on a free loopback port, killed on drop.
-struct Moto {
+pub(crate) struct Moto {
     child: Child,
     port: u16,
 }
 
 impl Moto {
-    fn start() -> Moto {
+    pub(crate) fn start() -> Moto {
         let bin = python()
             .parent()
             .map(|d| d.join("moto_server"))
@@ -55,14 +55,14 @@ impl Moto {
         format!("http://127.0.0.1:{}", self.port)
     }
 
-    fn create_bucket(&self, bucket: &str) {
+    pub(crate) fn create_bucket(&self, bucket: &str) {
         let (status, body) =
             http(self.port, "PUT", &format!("/{bucket}"), b"").expect("PUT bucket");
         assert_eq!(status, 200, "cannot create bucket {bucket}: {body}");
     }
 
     /// Every key of the bucket (moto answers unsigned requests).
-    fn keys(&self, bucket: &str) -> Vec<String> {
+    pub(crate) fn keys(&self, bucket: &str) -> Vec<String> {
         let (status, body) = http(
             self.port,
             "GET",
@@ -86,8 +86,14 @@ impl Moto {
     }
 
     /// `mcrl` with the AWS variables pointing at this server.
-    fn mcrl(&self) -> Command {
+    pub(crate) fn mcrl(&self) -> Command {
         let mut cmd = mcrl();
+        self.apply(&mut cmd);
+        cmd
+    }
+
+    /// Points `cmd` at this server with the usual AWS variables (and no proxy).
+    pub(crate) fn apply(&self, cmd: &mut Command) {
         for var in [
             "HTTP_PROXY",
             "HTTPS_PROXY",
@@ -104,7 +110,6 @@ impl Moto {
             .env("AWS_ENDPOINT_URL", self.endpoint())
             .env("AWS_ALLOW_HTTP", "true")
             .env("MCRL_CACHE_DIR", scratch("s3-default-cache"));
-        cmd
     }
 }
 
@@ -116,7 +121,7 @@ impl Drop for Moto {
 }
 
 /// One HTTP/1.1 request on loopback; `(status, body)` or None when nothing answers.
-fn http(port: u16, method: &str, path: &str, body: &[u8]) -> Option<(u16, String)> {
+pub(crate) fn http(port: u16, method: &str, path: &str, body: &[u8]) -> Option<(u16, String)> {
     let mut stream = TcpStream::connect(("127.0.0.1", port)).ok()?;
     stream
         .set_read_timeout(Some(Duration::from_secs(30)))
@@ -139,7 +144,7 @@ fn http(port: u16, method: &str, path: &str, body: &[u8]) -> Option<(u16, String
     Some((status, body))
 }
 
-fn ingest_s3(moto: &Moto, logs: &Path, url: &str, work: &Path) -> serde_json::Value {
+pub(crate) fn ingest_s3(moto: &Moto, logs: &Path, url: &str, work: &Path) -> serde_json::Value {
     let o = moto
         .mcrl()
         .arg("ingest")
@@ -226,13 +231,7 @@ fn ingest_sql_and_serve_on_an_s3_compatible_server() {
         .filter(|f| !f.starts_with("_staging/"))
         .collect();
     assert_eq!(remote, expected);
-    assert_eq!(
-        remote
-            .iter()
-            .filter(|k| k.starts_with("logs/part-"))
-            .count(),
-        3
-    );
+    assert_eq!(remote.iter().filter(|k| k.starts_with("logs/")).count(), 3);
 
     // SQL on the bucket, in place, agrees with SQL on the local store.
     let q = "SELECT count(*) AS n FROM triplets";
@@ -302,7 +301,7 @@ fn ingest_sql_and_serve_on_an_s3_compatible_server() {
     assert_eq!(pulled, expected);
 }
 
-struct KillOnDrop(Child);
+pub(crate) struct KillOnDrop(pub(crate) Child);
 
 impl Drop for KillOnDrop {
     fn drop(&mut self) {
@@ -367,8 +366,10 @@ fn train_and_eval_on_an_s3_compatible_server() {
         );
     }
     assert!(
-        keys.iter()
-            .any(|k| k.starts_with("store/embeddings/model=tiny/") && k.ends_with(".parquet")),
+        keys.iter().any(|k| k.starts_with(&format!(
+            "store/{}/",
+            mcrl_store::layout::rel::embeddings_dir("tiny")
+        )) && k.ends_with(".parquet")),
         "no embeddings in {keys:#?}"
     );
     assert!(keys.iter().all(|k| !k.contains("_staging")), "{keys:#?}");
@@ -399,4 +400,116 @@ fn train_and_eval_on_an_s3_compatible_server() {
         &url,
     );
     assert_eq!(eval["n"], train_triplets, "{eval}");
+}
+
+/// A `mcrl serve` on a free loopback port (killed on drop), answering once `/healthz` does.
+pub(crate) struct Served {
+    _child: KillOnDrop,
+    pub(crate) port: u16,
+}
+
+pub(crate) fn serve(mut cmd: Command, store: &str, extra: &[&str]) -> Served {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map(|a| a.port())
+        .expect("a free port");
+    let child = cmd
+        .args([
+            "serve",
+            "--store",
+            store,
+            "--addr",
+            &format!("127.0.0.1:{port}"),
+        ])
+        .args(extra)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("serve starts");
+    let served = Served {
+        _child: KillOnDrop(child),
+        port,
+    };
+    let started = Instant::now();
+    while http(port, "GET", "/healthz", b"").map(|r| r.0) != Some(200) {
+        assert!(
+            started.elapsed() < Duration::from_secs(60),
+            "serve --store {store} did not start"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    served
+}
+
+/// The rows of `query` from `mcrl sql --format json` (an empty result is `[]`).
+fn cli_rows(mut cmd: Command, store: &str, query: &str) -> serde_json::Value {
+    let o = cmd
+        .args(["sql", query, "--store", store, "--format", "json"])
+        .output()
+        .expect("mcrl runs");
+    assert!(o.status.success(), "{query} on {store}: {}", stderr(&o));
+    serde_json::from_str(stdout(&o).trim())
+        .unwrap_or_else(|e| panic!("{query}: mcrl sql printed no JSON ({e}): {}", stdout(&o)))
+}
+
+/// The rows of `query` from `POST /v1/sql`.
+fn http_rows(port: u16, query: &str) -> serde_json::Value {
+    let body = serde_json::to_vec(&serde_json::json!({ "query": query })).unwrap();
+    let (status, text) = http(port, "POST", "/v1/sql", &body).expect("serve answers");
+    assert_eq!(status, 200, "{query}: {text}");
+    let mut v: serde_json::Value = serde_json::from_str(&text).expect("JSON");
+    v["rows"].take()
+}
+
+/// `mcrl sql` and `/v1/sql` register the tables the same way (one function in the store
+/// crate): the same queries give the same rows on an empty store, a populated one and an S3
+/// one, including the tables that have no files yet.
+#[test]
+fn mcrl_sql_and_http_sql_answer_alike_on_empty_local_and_s3_stores() {
+    let queries = [
+        "SELECT count(*) AS n FROM triplets",
+        "SELECT count(*) AS n FROM embeddings",
+        "SELECT count(*) AS n, count(DISTINCT log) AS logs FROM frames",
+        "SELECT split, count(*) AS n, round(avg(speed_mean), 6) AS v FROM triplets GROUP BY split ORDER BY split",
+        "SELECT log_id, split, n_triplets, n_frames FROM logs ORDER BY log_id",
+        "SELECT l.log_id, count(t.triplet_id) AS n FROM logs l JOIN triplets t ON t.log = l.log_id GROUP BY l.log_id ORDER BY 1",
+        "SELECT triplet_id, window_index, log FROM triplets ORDER BY triplet_id LIMIT 5",
+        "SELECT model, log, count(*) AS n FROM embeddings GROUP BY model, log ORDER BY 1, 2",
+    ];
+    let empty = scratch("sql-eq-empty");
+    mcrl_store::Store::open(&empty).expect("an empty store");
+    let local = scratch("sql-eq-local");
+    let (summary, out) = ingest_json(&[synth_logs().as_path()], &local, &[]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert_eq!(summary["ingested"], 3, "{summary}");
+
+    let moto = Moto::start();
+    moto.create_bucket("mcrl-sql-eq");
+    let url = "s3://mcrl-sql-eq/store";
+    let first = ingest_s3(&moto, synth_logs(), url, &scratch("sql-eq-s3-work"));
+    assert_eq!(first["ingested"], 3, "{first}");
+
+    let mut answers = Vec::new();
+    for (name, store, on_s3) in [
+        ("empty", empty.to_str().unwrap().to_string(), false),
+        ("local", local.to_str().unwrap().to_string(), false),
+        ("s3", url.to_string(), true),
+    ] {
+        let cmd = || if on_s3 { moto.mcrl() } else { mcrl() };
+        let work = scratch(&format!("sql-eq-serve-{name}"));
+        let served = serve(cmd(), &store, &["--work-dir", work.to_str().unwrap()]);
+        let mut rows = Vec::new();
+        for q in queries {
+            let from_cli = cli_rows(cmd(), &store, q);
+            let from_http = http_rows(served.port, q);
+            assert_eq!(from_cli, from_http, "{name} store, {q}");
+            rows.push(from_cli);
+        }
+        answers.push(rows);
+    }
+    // The empty store answers with zeros and no rows; the local and S3 stores alike.
+    assert_eq!(answers[0][0], serde_json::json!([{"n": 0}]));
+    assert_eq!(answers[0][3], serde_json::json!([]));
+    assert_eq!(answers[1], answers[2]);
+    assert!(answers[1][0][0]["n"].as_i64().unwrap_or(0) > 0);
 }

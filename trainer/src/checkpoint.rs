@@ -9,8 +9,10 @@
 //! export/*.safetensors        the encoders for PyTorch users (see `export_encoders`)
 //! ```
 //!
-//! A checkpoint is written to `.ckpt-tmp/` and renamed into place (the previous one renamed
-//! aside first and removed after), so a killed run leaves either the old or the new one.
+//! The folder names are the store's ([`mcrl_store::ModelFolder`]). A checkpoint is written to
+//! the folder's staging place and published by the store (the previous one renamed aside
+//! first and removed after, with directory syncs), so a killed run leaves either the old or
+//! the new one.
 
 use std::path::{Path, PathBuf};
 
@@ -18,7 +20,7 @@ use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
 use tch::{Device, Tensor};
 
-use mcrl_schemas::tables::MODELS;
+use mcrl_store::{ModelFolder, Store};
 
 use crate::error::TrainError;
 use crate::model::{Mcrl, ModelConfig};
@@ -50,18 +52,18 @@ pub struct TrainerState {
 }
 
 pub fn model_dir(store: &Path, model_id: &str) -> PathBuf {
-    store.join(MODELS).join(model_id)
+    Store::at(store).model_dir(model_id)
 }
 
-pub(crate) fn ckpt_dir(dir: &Path) -> PathBuf {
-    dir.join("ckpt")
+/// The store's view of the model folder `dir` (`<store>/models/<id>`).
+fn folder(dir: &Path) -> ModelFolder {
+    ModelFolder::at(dir)
 }
 
 /// The live checkpoint folder, falling back to the one renamed aside by an interrupted swap.
 pub fn find_checkpoint(dir: &Path) -> Option<PathBuf> {
-    [dir.join("ckpt"), dir.join(".ckpt-old")]
-        .into_iter()
-        .find(|d| d.join("state.json").is_file() && d.join("weights.safetensors").is_file())
+    folder(dir)
+        .checkpoint(|d| d.join("state.json").is_file() && d.join("weights.safetensors").is_file())
 }
 
 pub(crate) fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), TrainError> {
@@ -99,7 +101,8 @@ pub(crate) fn save_checkpoint(
     opt: &crate::optim::Adam,
     state: &TrainerState,
 ) -> Result<(), TrainError> {
-    let tmp = dir.join(".ckpt-tmp");
+    let folder = folder(dir);
+    let tmp = folder.checkpoint_staging();
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp).map_err(TrainError::io("remove", &tmp))?;
     }
@@ -108,19 +111,13 @@ pub(crate) fn save_checkpoint(
         .map_err(TrainError::torch("saving the weights"))?;
     opt.save(&tmp.join("optimizer.safetensors"))?;
     write_json(&tmp.join("state.json"), state)?;
-    let live = ckpt_dir(dir);
-    let old = dir.join(".ckpt-old");
-    if old.exists() {
-        std::fs::remove_dir_all(&old).map_err(TrainError::io("remove", &old))?;
+    for f in ["weights.safetensors", "optimizer.safetensors", "state.json"] {
+        let path = tmp.join(f);
+        std::fs::File::open(&path)
+            .and_then(|f| f.sync_all())
+            .map_err(TrainError::io("sync", &path))?;
     }
-    if live.exists() {
-        std::fs::rename(&live, &old).map_err(TrainError::io("rename aside", &live))?;
-    }
-    std::fs::rename(&tmp, &live).map_err(TrainError::io("rename into place", &tmp))?;
-    if old.exists() {
-        std::fs::remove_dir_all(&old).map_err(TrainError::io("remove", &old))?;
-    }
-    Ok(())
+    Ok(folder.publish_checkpoint()?)
 }
 
 /// Copies the saved weights into `vs` (every variable must be present).
@@ -158,7 +155,7 @@ pub fn load_model(store: &Path, model_id: &str, device: Device) -> Result<Loaded
         model_id: model_id.to_string(),
         dir: dir.clone(),
     })?;
-    let file: ModelFile = read_json(&dir.join("config.json"))?;
+    let file: ModelFile = read_json(&folder(&dir).config_file())?;
     let state: TrainerState = read_json(&ckpt.join("state.json"))?;
     let mut vs = VarStore::new(device);
     let model = Mcrl::new(&vs.root(), &file.model);
@@ -176,7 +173,7 @@ pub fn load_model(store: &Path, model_id: &str, device: Device) -> Result<Loaded
 /// backbone), `state_encoder.safetensors`, `action_encoder.safetensors` (names as in
 /// `model::sensor`) and `heads.safetensors` (fusion, projectors, `logit_scale`, full names).
 pub fn export_encoders(dir: &Path, vs: &VarStore) -> Result<PathBuf, TrainError> {
-    let out = dir.join("export");
+    let out = folder(dir).export_dir();
     std::fs::create_dir_all(&out).map_err(TrainError::io("create", &out))?;
     let all = named_cpu(vs);
     let mut heads = Vec::new();

@@ -4,14 +4,10 @@
 //! bounded channel by a background thread so the training step never waits on I/O when the
 //! loader keeps up. The order of samples is a pure function of (seed, epoch).
 
-use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::sync::mpsc::{sync_channel, Receiver};
 use std::thread::JoinHandle;
 
-use arrow::array::{Array, AsArray, BinaryArray, FixedSizeListArray, Float32Array, StringArray};
-use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
-use parquet::arrow::ProjectionMask;
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -19,168 +15,37 @@ use rayon::prelude::*;
 use tch::Tensor;
 
 use mcrl_schemas::channels::{N_ACTION, N_STATE, WINDOW_FRAMES};
-use mcrl_schemas::tables::{
-    COL_ACTION, COL_IMAGE, COL_STATE, COL_TRIPLET_ID, PART_LOG, PART_SPLIT, TRIPLETS,
-};
+use mcrl_store::Store;
 
 use crate::error::TrainError;
 
-/// One triplet shard: `triplets/split=<split>/log=<log>/<file>`.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct TripletFile {
-    pub split: String,
-    pub log: String,
-    pub path: PathBuf,
-}
-
-fn sorted_dir(dir: &Path) -> Result<Vec<PathBuf>, TrainError> {
-    let mut out = Vec::new();
-    for entry in std::fs::read_dir(dir).map_err(TrainError::io("list", dir))? {
-        out.push(entry.map_err(TrainError::io("list", dir))?.path());
-    }
-    out.sort();
-    Ok(out)
-}
+/// One triplet shard of the store (its split, log and file), as the store lists it.
+pub use mcrl_store::TripletFile;
 
 /// The Parquet shards of `splits` in a stable order (split, log, file name). Hidden and
 /// underscore-prefixed names (staging, `_SUCCESS`) are skipped.
 pub fn triplet_files(root: &Path, splits: &[String]) -> Result<Vec<TripletFile>, TrainError> {
-    let mut files = Vec::new();
-    for split in splits {
-        let sdir = root.join(TRIPLETS).join(format!("{PART_SPLIT}={split}"));
-        if !sdir.is_dir() {
-            continue;
-        }
-        for ldir in sorted_dir(&sdir)? {
-            let Some(log) = ldir
-                .file_name()
-                .and_then(|n| n.to_str())
-                .and_then(|n| n.strip_prefix(&format!("{PART_LOG}=")))
-                .map(str::to_owned)
-            else {
-                continue;
-            };
-            if !ldir.is_dir() {
-                continue;
-            }
-            for f in sorted_dir(&ldir)? {
-                let name = f.file_name().and_then(|n| n.to_str()).unwrap_or("");
-                if name.ends_with(".parquet") && !name.starts_with('.') && !name.starts_with('_') {
-                    files.push(TripletFile {
-                        split: split.clone(),
-                        log: log.clone(),
-                        path: f,
-                    });
-                }
-            }
-        }
+    if splits.is_empty() {
+        return Ok(Vec::new());
     }
-    Ok(files)
+    Ok(Store::at(root).triplet_shards(splits)?)
 }
 
 /// A triplet as stored: JPEG bytes and the raw state/action windows.
-#[derive(Clone, Debug)]
-pub struct RawTriplet {
-    pub id: String,
-    pub jpeg: Vec<u8>,
-    pub state: Vec<f32>,
-    pub action: Vec<f32>,
-}
+pub type RawTriplet = mcrl_store::TrainingRow;
 
 const STATE_LEN: usize = WINDOW_FRAMES * N_STATE;
 const ACTION_LEN: usize = WINDOW_FRAMES * N_ACTION;
 
-fn f32_row(list: &FixedSizeListArray, row: usize, want: usize) -> Result<Vec<f32>, String> {
-    if list.value_length() as usize != want {
-        return Err(format!(
-            "it has {} values per window where {want} are expected",
-            list.value_length()
-        ));
-    }
-    if list.is_null(row) {
-        return Err("its window is null".into());
-    }
-    let v = list.value(row);
-    let v = v
-        .as_any()
-        .downcast_ref::<Float32Array>()
-        .ok_or("its window is not Float32")?;
-    Ok(v.values().to_vec())
-}
-
-/// Reads every triplet of one shard, `batch_rows` rows at a time, calling `f` on each chunk.
+/// Reads every triplet of one shard, `batch_rows` rows at a time (the store streams it row
+/// group by row group), calling `f` on each chunk.
 pub fn read_triplets(
     path: &Path,
     batch_rows: usize,
     mut f: impl FnMut(Vec<RawTriplet>) -> Result<(), TrainError>,
 ) -> Result<(), TrainError> {
-    let perr = |e: &dyn std::fmt::Display| TrainError::Parquet {
-        path: path.to_path_buf(),
-        reason: e.to_string(),
-    };
-    let file = File::open(path).map_err(TrainError::io("open", path))?;
-    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| perr(&e))?;
-    let schema = builder.schema().clone();
-    let mut roots = Vec::new();
-    for col in [COL_TRIPLET_ID, COL_IMAGE, COL_STATE, COL_ACTION] {
-        let (i, _) = schema
-            .column_with_name(col)
-            .ok_or_else(|| perr(&format!("it has no `{col}` column")))?;
-        roots.push(i);
-    }
-    let mask = ProjectionMask::roots(builder.parquet_schema(), roots);
-    let reader = builder
-        .with_projection(mask)
-        .with_batch_size(batch_rows.max(1))
-        .build()
-        .map_err(|e| perr(&e))?;
-    for batch in reader {
-        let batch = batch.map_err(|e| perr(&e))?;
-        let col = |name: &str| {
-            batch
-                .column_by_name(name)
-                .ok_or_else(|| perr(&format!("it has no `{name}` column")))
-        };
-        let ids = col(COL_TRIPLET_ID)?
-            .as_any()
-            .downcast_ref::<StringArray>()
-            .ok_or_else(|| perr(&"`triplet_id` is not Utf8"))?
-            .clone();
-        let images = col(COL_IMAGE)?
-            .as_any()
-            .downcast_ref::<BinaryArray>()
-            .ok_or_else(|| perr(&"`image` is not Binary"))?
-            .clone();
-        let states = col(COL_STATE)?
-            .as_fixed_size_list_opt()
-            .ok_or_else(|| perr(&"`state` is not a FixedSizeList"))?
-            .clone();
-        let actions = col(COL_ACTION)?
-            .as_fixed_size_list_opt()
-            .ok_or_else(|| perr(&"`action` is not a FixedSizeList"))?
-            .clone();
-        let mut rows = Vec::with_capacity(batch.num_rows());
-        for r in 0..batch.num_rows() {
-            let id = ids.value(r).to_string();
-            let bad = |reason: String| TrainError::BadTriplet {
-                path: path.to_path_buf(),
-                triplet_id: id.clone(),
-                reason,
-            };
-            let state = f32_row(&states, r, STATE_LEN).map_err(|e| bad(format!("state: {e}")))?;
-            let action =
-                f32_row(&actions, r, ACTION_LEN).map_err(|e| bad(format!("action: {e}")))?;
-            if images.is_null(r) {
-                return Err(bad("its image is null".into()));
-            }
-            rows.push(RawTriplet {
-                id: id.clone(),
-                jpeg: images.value(r).to_vec(),
-                state,
-                action,
-            });
-        }
-        f(rows)?;
+    for rows in mcrl_store::triplets::training_rows(path, batch_rows.max(1))? {
+        f(rows?)?;
     }
     Ok(())
 }

@@ -1,53 +1,97 @@
-//! Writes `embeddings/model=<id>/part-*.parquet` (SPEC §5, `embeddings_schema()`) for every
-//! triplet of every split, and reads it back. The table is written under
-//! `<store>/_staging/<unique>/` and renamed into place; an older table is renamed aside first
-//! and removed after, so readers see either the old or the new table, never a mix.
+//! Embeds the store's triplets with a trained model, one log at a time, into the per-log
+//! embeddings table (SPEC §5, written and published by `mcrl-store`), and reads a model's
+//! embeddings back.
+//!
+//! An embed is incremental: each log's embeddings carry a stamp (the digest of the triplets
+//! they came from and of the checkpoint that computed them), and only logs whose stamp is
+//! missing or differs are embedded again; a log is published whole, so a killed embed leaves
+//! every log either as it was or done. Embeddings of logs whose triplets are gone are removed.
+//! `all` redoes every log; `shard` takes a stable share of the logs so several workers (GPUs)
+//! split one embed; a model still in the old single-folder layout is migrated first, without
+//! running the model.
 
 use std::collections::HashMap;
-use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
-use arrow::array::{
-    Array, ArrayRef, AsArray, FixedSizeListArray, Float32Array, RecordBatch, StringArray,
-};
+use arrow::array::{ArrayRef, FixedSizeListArray, Float32Array, RecordBatch, StringArray};
 use arrow::datatypes::{DataType, Field};
-use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
-use parquet::arrow::ArrowWriter;
-use parquet::file::properties::WriterProperties;
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor};
 
 use mcrl_schemas::channels::EMBED_DIM;
-use mcrl_schemas::tables::{
-    embeddings_schema, COL_LOCOMOTION, COL_SCENE, COL_TRIPLET_ID, COL_VISION, EMBEDDINGS,
-    META_MODEL, PART_MODEL,
-};
+use mcrl_schemas::tables::embeddings_schema;
+use mcrl_store::embeddings::{migrate_legacy, read_embedding_files};
+use mcrl_store::{EmbeddingStamp, EmbeddingsWriter, Store, TripletFile};
 
-use crate::checkpoint::load_model;
-use crate::data::{triplet_files, Loader, LoaderConfig};
+use crate::checkpoint::{find_checkpoint, load_model, model_dir};
+use crate::data::{Loader, LoaderConfig};
 use crate::error::TrainError;
 use crate::train::{device_name, parse_device};
 
-/// Rows per embeddings part file.
-const ROWS_PER_PART: usize = 65_536;
-
+/// What an embed run did.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct EmbedReport {
     pub model_id: String,
+    /// `embeddings/model=<id>` under the store.
     pub path: PathBuf,
+    /// Rows written by this run.
     pub rows: usize,
+    /// Log folders published by this run.
     pub files: usize,
     pub seconds: f64,
     pub device: String,
+    /// The logs embedded by this run.
+    #[serde(default)]
+    pub logs: Vec<String>,
+    /// Logs whose embeddings were already up to date.
+    #[serde(default)]
+    pub up_to_date: usize,
+    /// Logs whose embeddings were removed because their triplets are gone.
+    #[serde(default)]
+    pub removed: Vec<String>,
+    /// Logs rewritten from the old single-folder layout (no model run).
+    #[serde(default)]
+    pub migrated: usize,
+    /// Logs left to other shards.
+    #[serde(default)]
+    pub not_in_shard: usize,
 }
 
-/// `<store>/embeddings/model=<id>`.
-pub fn embeddings_dir(store: &Path, model_id: &str) -> PathBuf {
-    store
-        .join(EMBEDDINGS)
-        .join(format!("{PART_MODEL}={model_id}"))
+/// How an embed run chooses its logs.
+#[derive(Clone, Debug)]
+pub struct EmbedOptions {
+    /// auto, cpu, cuda or cuda:N.
+    pub device: String,
+    /// Embed every log again, up to date or not.
+    pub all: bool,
+    /// This worker's share `(index, count)` of the logs, by a stable hash of the log id.
+    pub shard: Option<(u64, u64)>,
+    /// Only these logs (all when empty).
+    pub logs: Vec<String>,
+}
+
+impl EmbedOptions {
+    pub fn new(device: &str) -> EmbedOptions {
+        EmbedOptions {
+            device: device.to_string(),
+            all: false,
+            shard: None,
+            logs: Vec::new(),
+        }
+    }
+}
+
+/// The bucket of a log for `--shard i/n` (the same stable FNV-1a hash as ingest's shards, so
+/// one worker embeds the logs it ingested).
+pub fn shard_of(log_id: &str, count: u64) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in log_id.as_bytes() {
+        h ^= u64::from(*b);
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h % count.max(1)
 }
 
 fn to_rows(t: &Tensor) -> Result<Vec<f32>, TrainError> {
@@ -70,108 +114,143 @@ fn list_array(values: Vec<f32>) -> Result<FixedSizeListArray, TrainError> {
     .map_err(|e| TrainError::Input(format!("embedding rows do not form 128-d lists ({e})")))
 }
 
-struct PartWriter {
-    dir: PathBuf,
-    model_id: String,
-    writer: Option<ArrowWriter<File>>,
-    rows_in_part: usize,
-    parts: usize,
+/// A digest of what the model computes with: its checkpoint weights and its configuration.
+pub fn model_digest(store: &Path, model_id: &str) -> Result<String, TrainError> {
+    let dir = model_dir(store, model_id);
+    let ckpt = find_checkpoint(&dir).ok_or_else(|| TrainError::NoCheckpoint {
+        model_id: model_id.to_string(),
+        dir: dir.clone(),
+    })?;
+    let mut hasher = blake3::Hasher::new();
+    for file in [
+        ckpt.join("weights.safetensors"),
+        mcrl_store::ModelFolder::at(&dir).config_file(),
+    ] {
+        let mut f = std::fs::File::open(&file).map_err(TrainError::io("open", &file))?;
+        std::io::copy(&mut f, &mut hasher).map_err(TrainError::io("read", &file))?;
+    }
+    Ok(hasher.finalize().to_hex().to_string())
 }
 
-impl PartWriter {
-    fn write(&mut self, batch: RecordBatch) -> Result<(), TrainError> {
-        let perr = |path: &Path, e: &dyn std::fmt::Display| TrainError::Parquet {
-            path: path.to_path_buf(),
-            reason: e.to_string(),
-        };
-        if self.writer.is_none() {
-            let path = self.dir.join(format!("part-{:05}.parquet", self.parts));
-            let file = File::create(&path).map_err(TrainError::io("create", &path))?;
-            let props = WriterProperties::builder()
-                .set_key_value_metadata(Some(vec![parquet::file::metadata::KeyValue::new(
-                    META_MODEL.to_string(),
-                    self.model_id.clone(),
-                )]))
-                .build();
-            let w = ArrowWriter::try_new(file, embeddings_schema(), Some(props))
-                .map_err(|e| perr(&path, &e))?;
-            self.writer = Some(w);
-            self.parts += 1;
-            self.rows_in_part = 0;
-        }
-        let n = batch.num_rows();
-        if let Some(w) = self.writer.as_mut() {
-            w.write(&batch).map_err(|e| perr(&self.dir, &e))?;
-        }
-        self.rows_in_part += n;
-        if self.rows_in_part >= ROWS_PER_PART {
-            self.close()?;
-        }
-        Ok(())
-    }
-
-    fn close(&mut self) -> Result<(), TrainError> {
-        if let Some(w) = self.writer.take() {
-            w.close().map_err(|e| TrainError::Parquet {
-                path: self.dir.clone(),
-                reason: e.to_string(),
-            })?;
-        }
-        Ok(())
-    }
-}
-
-/// Replaces `target` by the folder `staged` with two renames.
-pub(crate) fn swap_into_place(staged: &Path, target: &Path) -> Result<(), TrainError> {
-    if let Some(parent) = target.parent() {
-        std::fs::create_dir_all(parent).map_err(TrainError::io("create", parent))?;
-    }
-    let aside = target.with_file_name(format!(
-        ".{}.old-{}",
-        target
-            .file_name()
-            .and_then(|n| n.to_str())
-            .unwrap_or("table"),
-        unique()
-    ));
-    let had_old = target.exists();
-    if had_old {
-        std::fs::rename(target, &aside).map_err(TrainError::io("rename aside", target))?;
-    }
-    std::fs::rename(staged, target).map_err(TrainError::io("rename into place", staged))?;
-    if had_old {
-        std::fs::remove_dir_all(&aside).map_err(TrainError::io("remove", &aside))?;
-    }
-    Ok(())
-}
-
-fn unique() -> String {
-    let nanos = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_nanos())
-        .unwrap_or(0);
-    format!("{}-{nanos}", std::process::id())
-}
-
-/// Embeds every triplet of the store with `model_id`'s last checkpoint.
+/// Embeds every log of the store whose embeddings of `model_id` are missing or stale.
 pub fn embed(store: &Path, model_id: &str, device: &str) -> Result<EmbedReport, TrainError> {
+    embed_with(store, model_id, &EmbedOptions::new(device))
+}
+
+/// Embeds the logs chosen by `opts` (see the module documentation).
+pub fn embed_with(
+    store: &Path,
+    model_id: &str,
+    opts: &EmbedOptions,
+) -> Result<EmbedReport, TrainError> {
     let t0 = Instant::now();
-    let dev = parse_device(device)?;
-    let loaded = load_model(store, model_id, dev)?;
-    let splits: Vec<String> = list_splits(store)?;
-    let files = triplet_files(store, &splits)?;
-    if files.is_empty() {
+    let dev = parse_device(&opts.device)?;
+    let st = Store::at(store);
+    let digest = model_digest(store, model_id)?;
+    let catalog: HashMap<String, mcrl_store::CatalogEntry> = st
+        .catalog()?
+        .into_iter()
+        .map(|e| (e.log_id.clone(), e))
+        .collect();
+    let logs = st.triplet_logs()?;
+    if logs.is_empty() {
         return Err(TrainError::NoTriplets {
             root: store.to_path_buf(),
-            splits,
+            splits: st.splits()?,
         });
     }
-    let staging = store
-        .join("_staging")
-        .join(format!("embeddings-{model_id}-{}", unique()));
-    std::fs::create_dir_all(&staging).map_err(TrainError::io("create", &staging))?;
-    let result = (|| {
-        let cfg = &loaded.config;
+    let mine = |log_id: &str| opts.shard.is_none_or(|(i, n)| shard_of(log_id, n) == i);
+    let stamp_of =
+        |log: &mcrl_store::TripletLog| -> Result<EmbeddingStamp, mcrl_store::StoreError> {
+            Ok(EmbeddingStamp {
+                triplets: st.triplets_digest(log, catalog.get(&log.log_id))?,
+                model: digest.clone(),
+            })
+        };
+    let mut report = EmbedReport {
+        model_id: model_id.to_string(),
+        path: st.embeddings_dir(model_id),
+        rows: 0,
+        files: 0,
+        seconds: 0.0,
+        device: device_name(dev),
+        logs: Vec::new(),
+        up_to_date: 0,
+        removed: Vec::new(),
+        migrated: 0,
+        not_in_shard: 0,
+    };
+
+    // The old single-folder layout: taken as computed from the store as it is (recomputed
+    // anyway with `all`).
+    let legacy = st.legacy_embedding_files(model_id)?;
+    if !legacy.is_empty() {
+        if opts.all {
+            for f in &legacy {
+                std::fs::remove_file(f).map_err(TrainError::io("remove", f))?;
+            }
+        } else {
+            let by_id: HashMap<&str, &mcrl_store::TripletLog> =
+                logs.iter().map(|l| (l.log_id.as_str(), l)).collect();
+            let migration = migrate_legacy(&st, model_id, &|log_id| match by_id.get(log_id) {
+                Some(log) => stamp_of(log),
+                // Rows of a log that has no triplets any more: stamped so they never match.
+                None => Ok(EmbeddingStamp {
+                    triplets: String::new(),
+                    model: digest.clone(),
+                }),
+            })?;
+            report.migrated = migration.logs;
+            tracing::info!(
+                model_id,
+                logs = migration.logs,
+                rows = migration.rows,
+                "migrated embeddings from the single-folder layout"
+            );
+        }
+    }
+
+    let mut todo = Vec::new();
+    for log in &logs {
+        if !mine(&log.log_id) {
+            report.not_in_shard += 1;
+            continue;
+        }
+        if !opts.logs.is_empty() && !opts.logs.contains(&log.log_id) {
+            continue;
+        }
+        let stamp = stamp_of(log)?;
+        if !opts.all && st.embedding_stamp(model_id, &log.log_id)?.as_ref() == Some(&stamp) {
+            report.up_to_date += 1;
+        } else {
+            todo.push((log, stamp));
+        }
+    }
+    for log_id in st.embedded_logs(model_id)? {
+        let selected = opts.logs.is_empty() || opts.logs.contains(&log_id);
+        if selected && mine(&log_id) && !logs.iter().any(|l| l.log_id == log_id) {
+            st.retire_embeddings(model_id, &log_id)?;
+            report.removed.push(log_id);
+        }
+    }
+    if todo.is_empty() {
+        report.seconds = t0.elapsed().as_secs_f64();
+        return Ok(report);
+    }
+
+    let loaded = load_model(store, model_id, dev)?;
+    let cfg = &loaded.config;
+    let _g = tch::no_grad_guard();
+    for (log, stamp) in todo {
+        let files = log
+            .files
+            .iter()
+            .map(|path| TripletFile {
+                split: log.splits.first().cloned().unwrap_or_default(),
+                log: log.log_id.clone(),
+                path: path.clone(),
+            })
+            .collect();
         let loader = Loader::start(
             files,
             LoaderConfig {
@@ -186,15 +265,7 @@ pub fn embed(store: &Path, model_id: &str, device: &str) -> Result<EmbedReport, 
                 image_width: cfg.vision.image_width as u32,
             },
         )?;
-        let mut out = PartWriter {
-            dir: staging.clone(),
-            model_id: model_id.to_string(),
-            writer: None,
-            rows_in_part: 0,
-            parts: 0,
-        };
-        let mut rows = 0usize;
-        let _g = tch::no_grad_guard();
+        let mut out = EmbeddingsWriter::create(&st, model_id, &log.log_id, &stamp)?;
         for batch in loader {
             let batch = batch?;
             let e = loaded.model.forward(
@@ -211,50 +282,20 @@ pub fn embed(store: &Path, model_id: &str, device: &str) -> Result<EmbedReport, 
             ];
             let rb = RecordBatch::try_new(embeddings_schema(), cols)
                 .map_err(|e| TrainError::Input(format!("embedding batch: {e}")))?;
-            rows += rb.num_rows();
-            out.write(rb)?;
+            out.write(&rb)?;
         }
-        out.close()?;
-        Ok::<_, TrainError>((rows, out.parts))
-    })();
-    let (rows, parts) = match result {
-        Ok(v) => v,
-        Err(e) => {
-            let _ = std::fs::remove_dir_all(&staging);
-            return Err(e);
-        }
-    };
-    let target = embeddings_dir(store, model_id);
-    swap_into_place(&staging, &target)?;
-    Ok(EmbedReport {
-        model_id: model_id.to_string(),
-        path: target,
-        rows,
-        files: parts,
-        seconds: t0.elapsed().as_secs_f64(),
-        device: device_name(dev),
-    })
+        report.rows += out.publish(&st)?;
+        report.files += 1;
+        tracing::info!(model_id, log = log.log_id, "embedded");
+        report.logs.push(log.log_id.clone());
+    }
+    report.seconds = t0.elapsed().as_secs_f64();
+    Ok(report)
 }
 
 /// The `split=<s>` folders under `triplets/`, sorted.
 pub fn list_splits(store: &Path) -> Result<Vec<String>, TrainError> {
-    let dir = store.join(mcrl_schemas::tables::TRIPLETS);
-    let mut out = Vec::new();
-    if !dir.is_dir() {
-        return Ok(out);
-    }
-    for e in std::fs::read_dir(&dir).map_err(TrainError::io("list", &dir))? {
-        let e = e.map_err(TrainError::io("list", &dir))?;
-        if let Some(s) = e
-            .file_name()
-            .to_str()
-            .and_then(|n| n.strip_prefix("split="))
-        {
-            out.push(s.to_string());
-        }
-    }
-    out.sort();
-    Ok(out)
+    Ok(Store::at(store).splits()?)
 }
 
 /// A model's stored embeddings: triplet id → (locomotion, scene, vision?).
@@ -266,91 +307,44 @@ pub struct StoredEmbeddings {
     pub index: HashMap<String, usize>,
 }
 
-fn f32_list_values(col: &ArrayRef, name: &str, path: &Path) -> Result<Vec<f32>, TrainError> {
-    let perr = |reason: String| TrainError::Parquet {
-        path: path.to_path_buf(),
-        reason,
-    };
-    let list = col
-        .as_fixed_size_list_opt()
-        .ok_or_else(|| perr(format!("`{name}` is not a FixedSizeList")))?;
-    if list.value_length() as usize != EMBED_DIM {
-        return Err(perr(format!("`{name}` is not {EMBED_DIM}-d")));
-    }
-    let mut out = Vec::with_capacity(list.len() * EMBED_DIM);
-    for i in 0..list.len() {
-        if list.is_null(i) {
-            return Err(perr(format!("`{name}` has a null row")));
-        }
-        let v = list.value(i);
-        let v = v
-            .as_any()
-            .downcast_ref::<Float32Array>()
-            .ok_or_else(|| perr(format!("`{name}` is not Float32")))?;
-        out.extend_from_slice(v.values());
-    }
-    Ok(out)
-}
-
-/// Reads `embeddings/model=<id>/part-*.parquet`.
+/// Reads every log's embeddings of `model_id` (an empty set when it has none; an error for the
+/// old single-folder layout, saying how to migrate). Null or malformed vectors are an error.
 pub fn read_embeddings(store: &Path, model_id: &str) -> Result<StoredEmbeddings, TrainError> {
-    let dir = embeddings_dir(store, model_id);
-    let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
-        .map_err(TrainError::io("list", &dir))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| {
-            p.file_name()
-                .and_then(|n| n.to_str())
-                .is_some_and(|n| n.ends_with(".parquet") && !n.starts_with(['.', '_']))
-        })
+    let st = Store::at(store);
+    let files: Vec<PathBuf> = st
+        .embedding_files(model_id)?
+        .into_iter()
+        .flat_map(|(_, f)| f)
         .collect();
-    files.sort();
-    let mut out = StoredEmbeddings {
-        ids: Vec::new(),
-        locomotion: Vec::new(),
-        scene: Vec::new(),
-        vision: Some(Vec::new()),
-        index: HashMap::new(),
-    };
-    for path in &files {
-        let perr = |e: &dyn std::fmt::Display| TrainError::Parquet {
-            path: path.clone(),
-            reason: e.to_string(),
-        };
-        let file = File::open(path).map_err(TrainError::io("open", path))?;
-        let reader = ParquetRecordBatchReaderBuilder::try_new(file)
-            .and_then(|b| b.build())
-            .map_err(|e| perr(&e))?;
-        for batch in reader {
-            let batch = batch.map_err(|e| perr(&e))?;
-            let col = |n: &str| {
-                batch
-                    .column_by_name(n)
-                    .cloned()
-                    .ok_or_else(|| perr(&format!("it has no `{n}` column")))
-            };
-            let ids = col(COL_TRIPLET_ID)?;
-            let ids = ids
-                .as_any()
-                .downcast_ref::<StringArray>()
-                .ok_or_else(|| perr(&"`triplet_id` is not Utf8"))?;
-            for i in 0..ids.len() {
-                out.index.insert(ids.value(i).to_string(), out.ids.len());
-                out.ids.push(ids.value(i).to_string());
-            }
-            out.locomotion.extend(f32_list_values(
-                &col(COL_LOCOMOTION)?,
-                COL_LOCOMOTION,
-                path,
-            )?);
-            out.scene
-                .extend(f32_list_values(&col(COL_SCENE)?, COL_SCENE, path)?);
-            let vision = col(COL_VISION)?;
-            match (&mut out.vision, vision.null_count() == vision.len()) {
-                (Some(v), false) => v.extend(f32_list_values(&vision, COL_VISION, path)?),
-                (slot, _) => *slot = None,
-            }
-        }
+    let rows = read_embedding_files(&files, true)?;
+    if !rows.ids.is_empty() && rows.dim != EMBED_DIM {
+        return Err(TrainError::Input(format!(
+            "model {model_id}'s embeddings are {}-d, not {EMBED_DIM}-d",
+            rows.dim
+        )));
     }
-    Ok(out)
+    if let Some(bad) = rows
+        .locomotion_valid
+        .iter()
+        .zip(&rows.scene_valid)
+        .position(|(l, s)| !(*l && *s))
+    {
+        return Err(TrainError::Input(format!(
+            "model {model_id}'s embedding of triplet {} is null or not finite",
+            rows.ids[bad]
+        )));
+    }
+    let index = rows
+        .ids
+        .iter()
+        .enumerate()
+        .map(|(i, id)| (id.clone(), i))
+        .collect();
+    Ok(StoredEmbeddings {
+        ids: rows.ids,
+        locomotion: rows.locomotion,
+        scene: rows.scene,
+        vision: rows.vision,
+        index,
+    })
 }

@@ -13,7 +13,7 @@ pub enum TrainError {
         #[source]
         source: std::io::Error,
     },
-    #[error("the store at {root} has no triplet shards for split(s) {splits:?} (expected triplets/split=<split>/log=<id>/part-*.parquet)")]
+    #[error("the store at {root} has no triplet shards for split(s) {splits:?}; ingest logs into it first (`mcrl ingest LOGS --store {root}`)")]
     NoTriplets { root: PathBuf, splits: Vec<String> },
     #[error("cannot read Parquet file {path}: {reason}")]
     Parquet { path: PathBuf, reason: String },
@@ -61,12 +61,36 @@ pub enum TrainError {
     Input(String),
     #[error("the data loader stopped unexpectedly")]
     LoaderGone,
+    #[error(transparent)]
+    Store(mcrl_store::StoreError),
     #[error("cannot (de)serialise {what}: {source}")]
     Json {
         what: String,
         #[source]
         source: serde_json::Error,
     },
+}
+
+impl From<mcrl_store::StoreError> for TrainError {
+    /// The store's read errors keep their own variants (the loader matches on them).
+    fn from(e: mcrl_store::StoreError) -> Self {
+        match e {
+            mcrl_store::StoreError::BadRow {
+                path,
+                triplet_id,
+                reason,
+            } => TrainError::BadTriplet {
+                path,
+                triplet_id,
+                reason,
+            },
+            mcrl_store::StoreError::ReadParquet { path, message } => TrainError::Parquet {
+                path,
+                reason: message,
+            },
+            other => TrainError::Store(other),
+        }
+    }
 }
 
 impl TrainError {

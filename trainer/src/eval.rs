@@ -8,7 +8,6 @@
 use std::fmt;
 use std::path::Path;
 
-use arrow::array::Array;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
@@ -100,30 +99,9 @@ pub fn rank_accuracy(ranks: &[usize], ks: &[usize]) -> Vec<f64> {
 }
 
 fn split_ids(store: &Path, split: &str) -> Result<Vec<String>, TrainError> {
-    let files = triplet_files(store, &[split.to_string()])?;
     let mut ids = Vec::new();
-    for f in files {
-        let file = std::fs::File::open(&f.path).map_err(TrainError::io("open", &f.path))?;
-        let perr = |e: &dyn fmt::Display| TrainError::Parquet {
-            path: f.path.clone(),
-            reason: e.to_string(),
-        };
-        let b = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
-            .map_err(|e| perr(&e))?;
-        let idx = b
-            .schema()
-            .index_of(mcrl_schemas::tables::COL_TRIPLET_ID)
-            .map_err(|e| perr(&e))?;
-        let mask = parquet::arrow::ProjectionMask::roots(b.parquet_schema(), [idx]);
-        for batch in b.with_projection(mask).build().map_err(|e| perr(&e))? {
-            let batch = batch.map_err(|e| perr(&e))?;
-            let col = batch
-                .column(0)
-                .as_any()
-                .downcast_ref::<arrow::array::StringArray>()
-                .ok_or_else(|| perr(&"`triplet_id` is not Utf8"))?;
-            ids.extend((0..col.len()).map(|i| col.value(i).to_string()));
-        }
+    for f in triplet_files(store, &[split.to_string()])? {
+        ids.extend(mcrl_store::triplets::read_triplet_ids(&f.path)?);
     }
     Ok(ids)
 }

@@ -1,10 +1,11 @@
 //! mcrl-trainer: MCRL4OR contrastive pretraining with tch (libtorch) on the store's triplet
-//! shards (SPEC §5–7).
+//! shards (SPEC §5–7). Every path and Parquet file goes through `mcrl-store`.
 //!
 //! - [`train`]: stream `triplets/split=…` shards, pretrain the vision (Swin), state and action
 //!   encoders with symmetric InfoNCE, checkpoint every epoch under `models/<id>/`, export the
 //!   encoders as safetensors, and (by default) write the embeddings.
-//! - [`embed`]: write `embeddings/model=<id>/` for every triplet, atomically.
+//! - [`embed`]: embed the logs whose embeddings are missing or stale, one log at a time, each
+//!   published atomically by the store (per-log layout, SPEC §5).
 //! - [`eval_retrieval`]: rank-1/5/10/50 retrieval in both directions from the stored
 //!   embeddings, with the random and "mask a" baselines (paper Table 1).
 //! - [`QueryEncoder`]: the API's query path.
@@ -23,7 +24,7 @@ pub mod synthetic;
 pub mod train;
 
 pub use checkpoint::{EpochMetrics, TrainerState};
-pub use embed::{embed, read_embeddings, EmbedReport, StoredEmbeddings};
+pub use embed::{embed, embed_with, read_embeddings, EmbedOptions, EmbedReport, StoredEmbeddings};
 pub use error::TrainError;
 pub use eval::{eval_retrieval, RetrievalReport};
 pub use model::{FusionKind, ModelConfig, SensorEncoderKind, VisionPreset};

@@ -54,8 +54,7 @@ fn jpeg(rgb: [f32; 3], rng: &mut ChaCha8Rng) -> Result<Vec<u8>, TrainError> {
     Ok(out)
 }
 
-/// Writes `triplets/split=<split>/log=<log>/part-00000.parquet` with `n` synthetic triplets.
-/// Writes `triplets/split=<split>/log=<log>/part-00000.parquet` with `n` triplets; `nan_state`
+/// Writes the triplets of `log` in `split` (one shard, small row groups) with `n` triplets; `nan_state`
 /// puts a NaN in every state (to test the NaN guard).
 pub fn write_log(
     root: &Path,
@@ -136,9 +135,9 @@ pub fn write_log(
         cols.push(Arc::new(Float32Array::from(vec![0f32; n])));
     }
     let batch = RecordBatch::try_new(triplets_schema(), cols).map_err(synth_err)?;
-    let dir = root.join(format!("triplets/split={split}/log={log}"));
+    let dir = mcrl_store::Store::at(root).triplets_dir(split, log);
     std::fs::create_dir_all(&dir).map_err(TrainError::io("create", &dir))?;
-    let path = dir.join("part-00000.parquet");
+    let path = dir.join(mcrl_store::layout::part_file_name(0));
     let file = File::create(&path).map_err(TrainError::io("create", &path))?;
     let props = parquet::file::properties::WriterProperties::builder()
         .set_max_row_group_row_count(Some(16))

@@ -15,11 +15,19 @@ use arrow::array::{ArrayRef, RecordBatch, StringArray};
 use parquet::arrow::ArrowWriter;
 
 use mcrl_schemas::tables::embeddings_schema;
+use mcrl_store::Store;
 use mcrl_trainer::synthetic;
 use mcrl_trainer::{
-    embed, eval_retrieval, read_embeddings, train, FusionKind, QueryEncoder, SensorEncoderKind,
-    TrainConfig, TrainError, VisionPreset,
+    embed, embed_with, eval_retrieval, read_embeddings, train, EmbedOptions, FusionKind,
+    QueryEncoder, SensorEncoderKind, TrainConfig, TrainError, VisionPreset,
 };
+
+/// The one shard of the first test log of a synthetic store.
+fn test_shard(root: &Path) -> std::path::PathBuf {
+    Store::at(root)
+        .triplets_dir("test", "20211010_00")
+        .join(mcrl_store::layout::part_file_name(0))
+}
 
 fn make_store(root: &Path, train_logs: usize, test_logs: usize, per_log: usize) {
     synthetic::make_store(root, train_logs, test_logs, per_log).expect("write a synthetic store");
@@ -115,16 +123,12 @@ fn training_beats_random_mask_a_and_an_untrained_model() {
     assert!(stored.vision.is_some());
     let q = QueryEncoder::load(root, "ours", "cpu").expect("load the query encoder");
     let mut first_test = None;
-    mcrl_trainer::data::read_triplets(
-        &root.join("triplets/split=test/log=20211010_00/part-00000.parquet"),
-        4,
-        |rows| {
-            if first_test.is_none() {
-                first_test = rows.into_iter().next();
-            }
-            Ok(())
-        },
-    )
+    mcrl_trainer::data::read_triplets(&test_shard(root), 4, |rows| {
+        if first_test.is_none() {
+            first_test = rows.into_iter().next();
+        }
+        Ok(())
+    })
     .expect("read a test shard");
     let t = first_test.expect("a test triplet");
     let i = stored.index[&t.id];
@@ -205,7 +209,13 @@ fn resume_continues_exactly_and_the_nan_guard_keeps_the_last_checkpoint() {
         other => panic!("expected the NaN guard, got {other:?}"),
     }
     let state: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(root.join("models/resumed/ckpt/state.json")).expect("state"),
+        &std::fs::read_to_string(
+            Store::at(root)
+                .model_folder("resumed")
+                .checkpoint_dir()
+                .join("state.json"),
+        )
+        .expect("state"),
     )
     .expect("json");
     assert_eq!(state["epochs_done"], 2);
@@ -225,16 +235,52 @@ fn embeddings_replace_atomically_and_eval_matches_a_hand_computation() {
     cfg.max_steps = Some(1);
     let rep = train(&cfg).expect("one step");
     assert_eq!(rep.global_step, 1);
+    // Training embedded both logs; embedding again finds nothing to do, --all redoes both.
     let again = embed(root, "m", "cpu").expect("re-embed");
+    assert_eq!((again.rows, again.up_to_date), (0, 2), "{again:?}");
+    let mut all = EmbedOptions::new("cpu");
+    all.all = true;
+    let again = embed_with(root, "m", &all).expect("re-embed all");
     assert_eq!(again.rows, 40);
+    assert_eq!(again.logs, vec!["20210910_00", "20211010_00"]);
+    assert_eq!(
+        Store::at(root).embedded_logs("m").expect("logs"),
+        vec!["20210910_00", "20211010_00"]
+    );
+    // One more log: exactly that one is embedded.
+    synthetic::write_log(root, "train", "20210910_01", 8, 77, false).expect("write a log");
+    let more = embed(root, "m", "cpu").expect("embed the new log");
+    assert_eq!(
+        (more.logs.clone(), more.rows),
+        (vec!["20210910_01".to_string()], 8)
+    );
+    // Its triplets change: it is embedded again; its triplets go: its embeddings go too.
+    synthetic::write_log(root, "train", "20210910_01", 4, 78, false).expect("rewrite a log");
+    assert_eq!(embed(root, "m", "cpu").expect("embed").rows, 4);
+    std::fs::remove_dir_all(Store::at(root).triplets_dir("train", "20210910_01")).expect("rm");
+    let gone = embed(root, "m", "cpu").expect("embed");
+    assert_eq!(
+        (gone.rows, gone.removed.clone()),
+        (0, vec!["20210910_01".to_string()])
+    );
+    // Shards split the logs between workers.
+    let mut shard = all.clone();
+    let counts: Vec<usize> = (0..2)
+        .map(|i| {
+            shard.shard = Some((i, 2));
+            embed_with(root, "m", &shard).expect("shard").logs.len()
+        })
+        .collect();
+    assert_eq!(counts.iter().sum::<usize>(), 2);
     let emb_root = root.join("embeddings");
     let names: Vec<String> = std::fs::read_dir(&emb_root)
         .expect("list")
         .filter_map(|e| e.ok().map(|e| e.file_name().to_string_lossy().into_owned()))
         .collect();
+    let table = Store::at(root).embeddings_dir("m");
     assert_eq!(
         names,
-        vec!["model=m".to_string()],
+        vec![table.file_name().unwrap().to_string_lossy().to_string()],
         "no leftovers beside the table"
     );
     let staging: Vec<_> = std::fs::read_dir(root.join("_staging"))
@@ -245,14 +291,10 @@ fn embeddings_replace_atomically_and_eval_matches_a_hand_computation() {
     // Hand case: overwrite model=hand with 3 test triplets in 2-d (padded to 128).
     let ids: Vec<String> = {
         let mut v = Vec::new();
-        mcrl_trainer::data::read_triplets(
-            &root.join("triplets/split=test/log=20211010_00/part-00000.parquet"),
-            64,
-            |rows| {
-                v.extend(rows.into_iter().map(|r| r.id));
-                Ok(())
-            },
-        )
+        mcrl_trainer::data::read_triplets(&test_shard(root), 64, |rows| {
+            v.extend(rows.into_iter().map(|r| r.id));
+            Ok(())
+        })
         .expect("ids");
         v
     };
@@ -273,7 +315,7 @@ fn embeddings_replace_atomically_and_eval_matches_a_hand_computation() {
         v
     };
     let scene: Vec<f32> = scene_rows.concat();
-    let out = root.join("embeddings/model=hand");
+    let out = Store::at(root).embeddings_log_dir("hand", "20211010_00");
     std::fs::create_dir_all(&out).expect("mkdir");
     let cols: Vec<ArrayRef> = vec![
         Arc::new(StringArray::from(ids.clone())),
@@ -286,7 +328,7 @@ fn embeddings_replace_atomically_and_eval_matches_a_hand_computation() {
     ];
     let batch = RecordBatch::try_new(embeddings_schema(), cols).expect("batch");
     let mut w = ArrowWriter::try_new(
-        File::create(out.join("part-00000.parquet")).expect("file"),
+        File::create(out.join(mcrl_store::layout::part_file_name(0))).expect("file"),
         embeddings_schema(),
         None,
     )
@@ -306,7 +348,7 @@ fn embeddings_replace_atomically_and_eval_matches_a_hand_computation() {
     // Missing embeddings are reported, not skipped.
     assert!(matches!(
         eval_retrieval(root, "nope", None, "test"),
-        Err(TrainError::Io { .. })
+        Err(TrainError::MissingEmbeddings { missing: 20, .. })
     ));
     assert!(matches!(
         train(&nano(&root.join("empty"), "x")),

@@ -21,6 +21,7 @@ use arrow::datatypes::{DataType, Field, Schema};
 use mcrl_api::{ServeConfig, Server};
 use mcrl_schemas::channels::{channel_index, EMBED_DIM, N_ACTION, N_STATE, WINDOW_FRAMES};
 use mcrl_schemas::tables::{embeddings_schema, triplets_schema, SUMMARY_COLUMNS};
+use mcrl_store::layout::part_file_name;
 use parquet::arrow::ArrowWriter;
 
 pub const DIM: usize = EMBED_DIM;
@@ -157,7 +158,9 @@ pub fn write_store(root: &Path) -> Fixture {
         }
         let batch = RecordBatch::try_new(schema, cols).expect("triplets batch");
         write_parquet(
-            &root.join(format!("triplets/split={split}/log={log}/part-0.parquet")),
+            &mcrl_store::Store::at(root)
+                .triplets_dir(split, log)
+                .join(part_file_name(0)),
             &batch,
         );
         for id in ids {
@@ -178,9 +181,26 @@ pub fn write_store(root: &Path) -> Fixture {
     fx
 }
 
-/// `embeddings/model=<model>/part-0.parquet` with the contract schema (`full`) or just
-/// triplet_id + List<Float32> locomotion/scene (what other writers may produce).
+/// The embeddings of `model`, one file per log (SPEC §5), with the contract schema (`full`) or
+/// just triplet_id + List<Float32> locomotion/scene (what other writers may produce).
 pub fn write_embeddings(root: &Path, model: &str, fx: &Fixture, full: bool) {
+    let mut logs: Vec<&str> = fx.triplets.iter().map(|t| t.1.as_str()).collect();
+    logs.sort();
+    logs.dedup();
+    for log in logs {
+        let rows: Vec<usize> = (0..fx.triplets.len())
+            .filter(|&i| fx.triplets[i].1 == log)
+            .collect();
+        let part = Fixture {
+            triplets: rows.iter().map(|&i| fx.triplets[i].clone()).collect(),
+            locomotion: rows.iter().map(|&i| fx.locomotion[i].clone()).collect(),
+            scene: rows.iter().map(|&i| fx.scene[i].clone()).collect(),
+        };
+        write_log_embeddings(root, model, log, &part, full);
+    }
+}
+
+fn write_log_embeddings(root: &Path, model: &str, log: &str, fx: &Fixture, full: bool) {
     let ids: Vec<&str> = fx.triplets.iter().map(|t| t.0.as_str()).collect();
     let rows = ids.len();
     let flat = |v: &[Vec<f32>]| v.iter().flatten().copied().collect::<Vec<f32>>();
@@ -237,7 +257,9 @@ pub fn write_embeddings(root: &Path, model: &str, fx: &Fixture, full: bool) {
         .expect("embeddings batch")
     };
     write_parquet(
-        &root.join(format!("embeddings/model={model}/part-0.parquet")),
+        &mcrl_store::Store::at(root)
+            .embeddings_log_dir(model, log)
+            .join(part_file_name(0)),
         &batch,
     );
 }

@@ -261,21 +261,30 @@ async fn push_dir_replaces_a_folder_and_large_files_go_in_parts() {
     let local = Store::open(dir.path()).unwrap();
     let (remote, _) = remote();
     let remote = remote.with_multipart_threshold(1024);
-    let emb = local.embeddings_dir("m1");
+    let emb = local.embeddings_log_dir("m1", "a");
     std::fs::create_dir_all(&emb).unwrap();
     std::fs::write(emb.join("part-0.parquet"), vec![7u8; 8 * 1024 * 1024]).unwrap();
     std::fs::write(emb.join("part-1.parquet"), b"old").unwrap();
-    remote.push_embeddings(&local, "m1").await.unwrap();
+    let logs = ["a".to_string(), "b".to_string()];
+    std::fs::create_dir_all(local.embeddings_log_dir("m1", "b")).unwrap();
+    std::fs::write(
+        local.embeddings_log_dir("m1", "b").join("part-0.parquet"),
+        b"b",
+    )
+    .unwrap();
+    remote.push_embeddings(&local, "m1", &logs).await.unwrap();
     std::fs::remove_file(emb.join("part-1.parquet")).unwrap();
-    let report = remote.push_embeddings(&local, "m1").await.unwrap();
-    assert_eq!(report.removed, 1);
+    // Log b's triplets went, and its embeddings with them.
+    std::fs::remove_dir_all(local.embeddings_log_dir("m1", "b")).unwrap();
+    let report = remote.push_embeddings(&local, "m1", &logs).await.unwrap();
+    assert_eq!(report.removed, 2);
     assert_eq!(
         keys(&remote).await,
-        vec!["embeddings/model=m1/part-0.parquet"]
+        vec!["embeddings/model=m1/log=a/part-0.parquet"]
     );
     let got = remote
         .object_store()
-        .get(&remote.key("embeddings/model=m1/part-0.parquet"))
+        .get(&remote.key("embeddings/model=m1/log=a/part-0.parquet"))
         .await
         .unwrap()
         .bytes()
