@@ -1,4 +1,7 @@
-//! `mcrl ingest`: drive logs → synchronised frames and triplets in the store.
+//! `mcrl ingest`: drive logs → synchronised frames and triplets in the store, once over the
+//! given files, or for as long as it runs over a watched folder or bucket ([`watch`]).
+
+mod watch;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -26,13 +29,39 @@ use mcrl_store::Store;
 ///
 ///   mcrl ingest logs/ --store store/ --shard $JOB_COMPLETION_INDEX/8 --json > summary.json
 ///
+///   mcrl ingest --watch incoming/ --store store/ --embed-with m1
+///
+///   mcrl ingest --watch s3://fleet/incoming --store s3://fleet/store --embed-with m1
+///
 /// The exit code is 1 when any log failed; the other logs still land.
+///
+/// With --watch the ingest keeps running: complete logs that appear in the folder or bucket
+/// (an MCAP once its footer is written, a bag once its size stops changing, an object once it
+/// exists) are ingested once each, restarts included (the catalog is the state), and with
+/// --embed-with their triplets are embedded right after they land. SIGTERM or Ctrl-C stops it
+/// after the logs in progress.
 #[derive(Args)]
 #[command(verbatim_doc_comment)]
 pub struct IngestArgs {
     /// Log files (.mcap, .bag) or folders to walk for them.
-    #[arg(required = true)]
+    #[arg(required_unless_present = "watch", conflicts_with = "watch")]
     inputs: Vec<PathBuf>,
+    /// Keep watching this folder or s3://bucket/prefix for new logs (see above).
+    #[arg(long, value_name = "DIR|s3://bucket/prefix")]
+    watch: Option<String>,
+    /// Seconds between two looks at the watched folder or bucket.
+    #[arg(long, default_value_t = 2.0, requires = "watch")]
+    poll_s: f64,
+    /// Seconds a bag's size must stay the same before it is taken as complete.
+    #[arg(long, default_value_t = 5.0, requires = "watch")]
+    settle_s: f64,
+    /// Embed each new log's triplets with this model right after it lands (runs `mcrl embed`,
+    /// which needs libtorch).
+    #[arg(long, value_name = "MODEL_ID", requires = "watch")]
+    embed_with: Option<String>,
+    /// Device for --embed-with: auto, cpu, cuda or cuda:N.
+    #[arg(long, default_value = "auto", requires = "embed_with")]
+    embed_device: String,
     /// Store root: a local folder, a file:// URL or s3://bucket/prefix (credentials and
     /// endpoint from AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY, AWS_REGION, AWS_ENDPOINT_URL).
     #[arg(long)]
@@ -157,6 +186,35 @@ pub fn run(args: IngestArgs) -> anyhow::Result<ExitCode> {
         lenient: args.lenient,
         ..IngestOptions::default()
     };
+    let jobs = args.jobs.unwrap_or_else(|| {
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+    });
+    if let Some(source) = &args.watch {
+        let seconds = |flag: &str, v: f64| -> anyhow::Result<std::time::Duration> {
+            anyhow::ensure!(
+                (0.0..86_400.0).contains(&v),
+                "{flag} {v}: must be between 0 and 86400 seconds"
+            );
+            Ok(std::time::Duration::from_secs_f64(v))
+        };
+        let watch_opts = watch::WatchOptions {
+            source: source.clone(),
+            store: args.store.clone(),
+            work_dir: args.work_dir.clone(),
+            poll: seconds("--poll-s", args.poll_s)?.max(std::time::Duration::from_millis(50)),
+            settle: seconds("--settle-s", args.settle_s)?,
+            embed_with: args.embed_with.clone(),
+            embed_device: args.embed_device.clone(),
+            jobs,
+            shard: args.shard,
+            json: args.json,
+            quiet: args.quiet,
+        };
+        watch::run(watch_opts, opts)?;
+        return Ok(ExitCode::SUCCESS);
+    }
     let target = super::remote::Ingesting::open(&args.store, args.work_dir.as_deref())?;
     let store: Store = target.store.clone();
     let files = mcrl_ingest::expand_inputs(&args.inputs).map_err(anyhow::Error::msg)?;
@@ -169,11 +227,6 @@ pub fn run(args: IngestArgs) -> anyhow::Result<ExitCode> {
         .map(|m| m.len())
         .sum();
     let bar = super::byte_progress(total, args.quiet || args.json, "ingest");
-    let jobs = args.jobs.unwrap_or_else(|| {
-        std::thread::available_parallelism()
-            .map(|n| n.get())
-            .unwrap_or(1)
-    });
     let summary =
         mcrl_ingest::ingest_paths(&store, &files, &opts, args.shard, jobs, &|n| bar.inc(n))
             .map_err(anyhow::Error::msg)?;

@@ -57,6 +57,9 @@ pub struct EmbedReport {
     /// Logs left to other shards.
     #[serde(default)]
     pub not_in_shard: usize,
+    /// When the last log was published (Unix seconds): from then on readers see it.
+    #[serde(default)]
+    pub published_unix_s: Option<f64>,
 }
 
 /// How an embed run chooses its logs.
@@ -179,6 +182,7 @@ pub fn embed_with(
         removed: Vec::new(),
         migrated: 0,
         not_in_shard: 0,
+        published_unix_s: None,
     };
 
     // The old single-folder layout: taken as computed from the store as it is (recomputed
@@ -285,6 +289,10 @@ pub fn embed_with(
             out.write(&rb)?;
         }
         report.rows += out.publish(&st)?;
+        report.published_unix_s = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .ok()
+            .map(|d| d.as_secs_f64());
         report.files += 1;
         tracing::info!(model_id, log = log.log_id, "embedded");
         report.logs.push(log.log_id.clone());
