@@ -493,3 +493,112 @@ fn build_model(
         stamps,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use arrow::array::{ArrayRef, FixedSizeListArray, Float32Array, RecordBatch, StringArray};
+    use arrow::datatypes::{DataType, Field, Schema};
+    use mcrl_schemas::channels::EMBED_DIM;
+    use mcrl_schemas::tables::embeddings_schema;
+    use mcrl_store::{EmbeddingStamp, EmbeddingsWriter};
+
+    /// Publishes `n` triplets (ids and log only) and their embeddings for `log`.
+    fn add_log(store: &Store, log: &str, n: usize) {
+        let ids: Vec<String> = (0..n).map(|i| format!("{log}:{}", i * 80)).collect();
+        let schema = Arc::new(Schema::new(vec![
+            Field::new("triplet_id", DataType::Utf8, false),
+            Field::new("log_id", DataType::Utf8, false),
+        ]));
+        let meta = RecordBatch::try_new(
+            schema,
+            vec![
+                Arc::new(StringArray::from(ids.clone())),
+                Arc::new(StringArray::from(vec![log; n])),
+            ],
+        )
+        .unwrap();
+        mcrl_store::triplets::write_triplets(store, "train", log, &[meta]).unwrap();
+        let vectors = |v: f32| -> ArrayRef {
+            let mut values = vec![0f32; n * EMBED_DIM];
+            for (i, row) in values.chunks_mut(EMBED_DIM).enumerate() {
+                row[i % EMBED_DIM] = v;
+            }
+            Arc::new(
+                FixedSizeListArray::try_new(
+                    Arc::new(Field::new("item", DataType::Float32, false)),
+                    EMBED_DIM as i32,
+                    Arc::new(Float32Array::from(values)),
+                    None,
+                )
+                .unwrap(),
+            )
+        };
+        let batch = RecordBatch::try_new(
+            embeddings_schema(),
+            vec![
+                Arc::new(StringArray::from(ids)),
+                vectors(1.0),
+                vectors(2.0),
+                mcrl_store::embeddings::null_vectors(n).unwrap(),
+            ],
+        )
+        .unwrap();
+        let stamp = EmbeddingStamp {
+            triplets: "t".into(),
+            model: "m".into(),
+        };
+        let mut w = EmbeddingsWriter::create(store, "m1", log, &stamp).unwrap();
+        w.write(&batch).unwrap();
+        w.publish(store).unwrap();
+    }
+
+    #[test]
+    fn a_reload_decodes_only_the_new_logs_files() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).unwrap();
+        add_log(&store, "a", 3);
+        add_log(&store, "b", 2);
+        let first = Catalog::load(dir.path(), IndexKind::Exact, None, 1).unwrap();
+        assert_eq!(
+            first.decoded_files, 4,
+            "two triplet shards, two embedding files"
+        );
+        assert_eq!(first.models["m1"].ids.len(), 5);
+
+        // Nothing changed: nothing is decoded and the model's matrices are kept as they are.
+        let same = Catalog::reload(&first, dir.path(), IndexKind::Exact, None, 2).unwrap();
+        assert_eq!(same.decoded_files, 0);
+        assert!(Arc::ptr_eq(
+            &same.models["m1"].scene,
+            &first.models["m1"].scene
+        ));
+
+        // One more log: only its two files are read; every row is searchable.
+        add_log(&store, "c", 4);
+        let more = Catalog::reload(&same, dir.path(), IndexKind::Exact, None, 3).unwrap();
+        assert_eq!(more.decoded_files, 2);
+        let m = &more.models["m1"];
+        assert_eq!(m.ids.len(), 9);
+        assert_eq!(more.cache.files(), (3, 3));
+        let id = "c:80";
+        let row = m.by_id[id] as usize;
+        assert_eq!(
+            m.meta[row].map(|i| more.triplets.metas[i as usize].log_id.as_str()),
+            Some("c")
+        );
+        let hits = m
+            .scene
+            .search(&m.vector(id, Space::Locomotion).unwrap(), 1, None);
+        assert_eq!(
+            m.ids[hits[0].index as usize], "a:80",
+            "rows of several logs share one index"
+        );
+
+        // A rewritten log is decoded again (its file stamp changed).
+        add_log(&store, "a", 1);
+        let again = Catalog::reload(&more, dir.path(), IndexKind::Exact, None, 4).unwrap();
+        assert_eq!(again.decoded_files, 2);
+        assert_eq!(again.models["m1"].ids.len(), 7);
+    }
+}

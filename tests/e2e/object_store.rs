@@ -51,6 +51,10 @@ impl Moto {
         moto
     }
 
+    pub(crate) fn port(&self) -> u16 {
+        self.port
+    }
+
     fn endpoint(&self) -> String {
         format!("http://127.0.0.1:{}", self.port)
     }

@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 use serde_json::{json, Value};
 
 use crate::common::*;
-use crate::object_store::{http, serve};
+use crate::object_store::{http, serve, Moto};
 
 /// How long a test waits for something that should happen in seconds before calling it a bug.
 const PATIENCE: Duration = Duration::from_secs(240);
@@ -248,11 +248,16 @@ struct Watcher {
 }
 
 impl Watcher {
-    fn start(mut cmd: Command, dir: &Path, store: &Path, extra: &[&str]) -> Watcher {
+    fn start(
+        mut cmd: Command,
+        source: impl AsRef<std::ffi::OsStr>,
+        store: impl AsRef<std::ffi::OsStr>,
+        extra: &[&str],
+    ) -> Watcher {
         let mut child = cmd
             .arg("ingest")
             .arg("--watch")
-            .arg(dir)
+            .arg(source)
             .arg("--store")
             .arg(store)
             .args([
@@ -553,4 +558,107 @@ fn a_new_log_becomes_searchable_through_the_watcher() {
         "{ingested}"
     );
     assert!(w.stop().success());
+}
+
+/// Uploads a local file to `bucket/key` on moto (which takes unsigned requests).
+fn put_object(moto: &Moto, bucket: &str, key: &str, file: &Path) {
+    let body = std::fs::read(file).unwrap();
+    let (status, text) =
+        http(moto.port(), "PUT", &format!("/{bucket}/{key}"), &body).expect("moto answers");
+    assert_eq!(status, 200, "PUT {key}: {text}");
+}
+
+/// A bucket prefix watched into an s3:// store: objects are ingested as soon as they are
+/// listed, each once (a restart with a fresh work folder ingests nothing: the bucket's catalog
+/// says they are done), and with libtorch the new logs' embeddings land in the bucket, one
+/// folder per log.
+#[test]
+fn watch_a_bucket_prefix_into_an_s3_store() {
+    let moto = Moto::start();
+    let bucket = "mcrl-watch";
+    moto.create_bucket(bucket);
+    let files = logs("watch-s3-logs", 2, 20, 74);
+    let store = format!("s3://{bucket}/store");
+    let source = format!("s3://{bucket}/incoming");
+    #[cfg(feature = "torch")]
+    let extra: &[&str] = &["--embed-with", "tiny", "--embed-device", "cpu"];
+    #[cfg(not(feature = "torch"))]
+    let extra: &[&str] = &[];
+    #[cfg(feature = "torch")]
+    {
+        // The model, as `mcrl train --store s3://…` would have left it.
+        let model = mcrl_store::Store::at(tiny_model()).model_dir("tiny");
+        let mut stack = vec![model.clone()];
+        while let Some(d) = stack.pop() {
+            for e in std::fs::read_dir(&d).unwrap().flatten() {
+                let p = e.path();
+                if p.is_dir() {
+                    stack.push(p);
+                } else {
+                    let rel = p
+                        .strip_prefix(&model)
+                        .unwrap()
+                        .to_string_lossy()
+                        .to_string();
+                    let key = format!("store/{}/{rel}", mcrl_store::layout::rel::model_dir("tiny"));
+                    put_object(&moto, bucket, &key, &p);
+                }
+            }
+        }
+    }
+    let work = scratch("watch-s3-work");
+    let mut work_arg = vec!["--work-dir", work.to_str().unwrap()];
+    work_arg.extend(extra);
+    let mut w = Watcher::start(moto.mcrl(), &source, &store, &work_arg);
+    w.wait_for("watching", |e| e["event"] == "watching");
+    for f in &files {
+        let name = f.file_name().unwrap().to_string_lossy().to_string();
+        put_object(&moto, bucket, &format!("incoming/{name}"), f);
+        w.wait_for("ingested", is("ingested", log_id(f)));
+    }
+    #[cfg(feature = "torch")]
+    for f in &files {
+        w.wait_for("embedded", is("embedded", log_id(f)));
+    }
+    assert!(w.stop().success());
+    assert_eq!(w.count("ingested"), 2, "{:#?}", w.seen);
+    let keys = moto.keys(bucket);
+    for f in &files {
+        assert!(
+            keys.contains(&format!(
+                "store/{}",
+                mcrl_store::layout::rel::catalog_file(&log_id(f))
+            )),
+            "{keys:#?}"
+        );
+        #[cfg(feature = "torch")]
+        assert!(
+            keys.iter().any(|k| k.starts_with(&format!(
+                "store/{}/",
+                mcrl_store::layout::rel::embeddings_log_dir("tiny", &log_id(f))
+            ))),
+            "no embeddings of {} in {keys:#?}",
+            log_id(f)
+        );
+    }
+    assert!(keys.iter().all(|k| !k.contains("_staging")), "{keys:#?}");
+
+    // A restart from a fresh work folder: the bucket's catalog says both are done.
+    let fresh = scratch("watch-s3-work-2");
+    let mut again = Watcher::start(
+        moto.mcrl(),
+        &source,
+        &store,
+        &["--work-dir", fresh.to_str().unwrap()],
+    );
+    again.wait_for("caught up", |e| e["event"] == "caught_up");
+    assert!(again.stop().success());
+    for event in ["ingesting", "ingested", "failed"] {
+        assert_eq!(
+            again.count(event),
+            0,
+            "{event} after a restart: {:#?}",
+            again.seen
+        );
+    }
 }
