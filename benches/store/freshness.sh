@@ -9,12 +9,13 @@
 # watched folder (written beside, renamed in) and /v1/search/scenes is polled by its first
 # triplet id (read from /v1/sql as soon as its triplets land) every 50 ms until it answers 200.
 #
-# Baseline, measured in the same run on the same store: `mcrl embed --all`, what making the
-# new log searchable cost when every embed rewrote the whole table. The ratio printed is
-# freshness / baseline (the per-log embed makes the new log's cost independent of the store's
-# size; the baseline grows with it).
+# Baseline, measured in the same run on the same store: `mcrl embed --all`, what the embed step
+# cost when every embed rewrote the whole table. The ratio printed is the watcher's per-log
+# embed step (from the log landing to its embeddings being published) over that baseline: the
+# per-log step costs the new log only, the baseline grows with the store.
 #
-# Needs a release build with libtorch: `cargo build --release --features torch` (LIBTORCH set).
+# Needs a build with libtorch: `cargo build --release --features torch` (LIBTORCH set); MCRL_BIN
+# picks another binary (e.g. target/debug/mcrl).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
 MCRL="${MCRL_BIN:-$ROOT/target/release/mcrl}"
@@ -102,5 +103,6 @@ embed_inner=$(jq -r '.embed_seconds' <<<"$embedded")
   echo "  server reload (poll 1 s) until answered: $(secs "$t_published" "$answered") s"
   echo "  (the embed process took ${embed_all} s in all, exit included)"
   echo "baseline embed --all (store of $LOGS logs): ${baseline} s"
-  awk -v t="$total" -v b="$baseline" 'BEGIN { printf "ratio freshness / full re-embed: %.2f\n", t / b }'
+  embed_step=$(secs "$t_ingested" "$t_published")
+  awk -v e="$embed_step" -v b="$baseline" 'BEGIN { printf "ratio per-log embed step / full re-embed: %.2f\n", e / b }'
 } | tee "$OUT/freshness.txt"
