@@ -189,6 +189,14 @@ pub fn embed_with(
     // anyway with `all`).
     let legacy = st.legacy_embedding_files(model_id)?;
     if !legacy.is_empty() {
+        if opts.shard.is_some() {
+            // Workers would race on the same folders; one unsharded run migrates.
+            return Err(TrainError::Store(mcrl_store::StoreError::Invalid(format!(
+                "{} (without --shard: the workers of a sharded run would race on the same \
+                 folders)",
+                st.legacy_layout_error(model_id)
+            ))));
+        }
         if opts.all {
             for f in &legacy {
                 std::fs::remove_file(f).map_err(TrainError::io("remove", f))?;
