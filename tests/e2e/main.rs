@@ -13,3 +13,4 @@ mod independent_writers;
 mod ingest_behaviour;
 mod object_store;
 mod serve_limits;
+mod watch;
