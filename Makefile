@@ -9,12 +9,13 @@ PY := $(VENV)/bin/python
 export LIBTORCH := $(ROOT)/.cache/libtorch-2.11/torch
 export LD_LIBRARY_PATH := $(LIBTORCH)/lib:$(LD_LIBRARY_PATH)
 export MCRL_PYTHON := $(PY)
+export MCRL_TORCH_PYTHONPATH := $(ROOT)/.cache/torch-py-2.11
 export CARGO_TERM_COLOR ?= never
 DEMO := $(ROOT)/demo
 MCRL := $(ROOT)/target/release/mcrl
 APT_PACKAGES := chromium
 
-.PHONY: demo test build bench deps apt venv libtorch lint clean-demo
+.PHONY: demo test build bench deps apt venv libtorch lint clean-demo parity-deps parity-fixtures
 
 ## Debian packages (headless Chromium for the page test).
 apt:
@@ -38,6 +39,15 @@ libtorch:
 
 deps: apt venv libtorch
 
+## PyPI's torch 2.11.0 + torchvision 0.26.0 (full wheels, ~4.6 GB) into .cache/ for the
+## parity fixtures, the PyTorch export check in `make test` and the trainer benchmark.
+parity-deps: venv
+	@bash scripts/torch-py.sh >/dev/null
+
+## Regenerates tests/parity/fixtures/ (golden outputs of PyTorch, read by the Rust tests).
+parity-fixtures: parity-deps
+	PYTHONPATH=$(MCRL_TORCH_PYTHONPATH) $(PY) tests/parity/make_golden.py
+
 ## Release binary with training (libtorch) at target/release/mcrl.
 build: libtorch
 	cargo build --release --features torch,ballista
@@ -46,7 +56,7 @@ build: libtorch
 ## The whole test suite: unit tests, end-to-end tests with files from independent writers,
 ## the HTTP server, the page in headless Chromium, tiny training runs on CPU, and SQL on a
 ## Ballista scheduler and executor started on loopback.
-test: deps
+test: deps parity-deps
 	cargo test --workspace --features mcrl/torch,mcrl/ballista
 
 lint:

@@ -5,7 +5,7 @@ use std::process::ExitCode;
 
 use crate::commands::remote::Mirrored;
 use clap::{Args, Subcommand};
-use mcrl_trainer::{FusionKind, SensorEncoderKind, TrainConfig, VisionPreset};
+use mcrl_trainer::{Arch, Shuffle, TrainConfig, VisionPreset};
 
 /// `--store` and `--work-dir`, shared by train, embed and eval.
 #[derive(Args)]
@@ -26,16 +26,20 @@ impl StoreArgs {
 
 /// Pretrain the three MCRL4OR encoders on the store's triplets and write embeddings back.
 ///
-/// Defaults follow the paper (SPEC §6): Swin-T vision, IMU2CLIP-style sensor encoders, MLP
-/// fusion, symmetric InfoNCE with a learnable temperature, Adam with lr 1e-4 → 1e-3 over 10
-/// epochs then constant, 20 epochs, batch 64. Checkpoints every epoch under models/<id>/;
-/// --resume continues a killed run where it stopped.
+/// --arch paper (default) follows the paper's text (SPEC §6): Swin-T with a 2-layer MLP head,
+/// IMU2CLIP's sensor encoder with instance normalisation of the input, 2-layer MLP projectors
+/// and fusion, symmetric InfoNCE with a learnable temperature, Adam with lr 1e-4 → 1e-3 over
+/// 10 epochs then constant, 20 epochs, batch 64. --arch reference is the authors' CLIP4OR module
+/// and preprocessing (swin-t only; what their code ran: constant lr 1e-4, 10 epochs) and also
+/// exports models/<id>/export/clip4or.safetensors for their PyTorch module. Both shuffle fully
+/// every epoch and do not clip gradients unless asked. Checkpoints every epoch under
+/// models/<id>/; --resume continues a killed run where it stopped.
 ///
 ///   mcrl train --store store/ --model-id m1 --vision swin-micro --epochs 8
 ///
 ///   mcrl train --store store/ --model-id m1-mask-a --mask-action      # the "mask a" baseline
 ///
-///   mcrl train --store store/ --model-id ref --sensor-encoder cnn1d --fusion linear   # reference code
+///   mcrl train --store store/ --model-id ref --arch reference --protocol table1  # Table 1 setup
 #[derive(Args)]
 #[command(verbatim_doc_comment)]
 pub struct TrainArgs {
@@ -46,33 +50,34 @@ pub struct TrainArgs {
     /// auto (CUDA when available), cpu, cuda or cuda:N.
     #[arg(long, default_value = "auto")]
     device: String,
-    /// swin-t (the paper), swin-micro (CPU-sized), swin-nano (tests).
+    /// paper (the paper's text) or reference (the authors' CLIP4OR module and preprocessing).
+    #[arg(long, default_value = "paper")]
+    arch: Arch,
+    /// swin-t (the paper), swin-micro (CPU-sized), swin-nano (tests); --arch reference: swin-t.
     #[arg(long, default_value = "swin-t")]
     vision: VisionPreset,
-    /// imu2clip (the paper) or cnn1d (the reference code's Sensor1DCNN).
-    #[arg(long, default_value = "imu2clip")]
-    sensor_encoder: SensorEncoderKind,
-    /// mlp (the paper) or linear (the reference code).
-    #[arg(long, default_value = "mlp")]
-    fusion: FusionKind,
     /// torchvision swin_t ImageNet weights exported as safetensors (swin-t only).
     #[arg(long)]
     pretrained: Option<PathBuf>,
-    /// Feed pixels in [0, 1] like the reference code instead of ImageNet-normalised.
+    /// Feed pixels in [0, 1] instead of ImageNet-normalised (--arch paper; the reference
+    /// always does).
     #[arg(long)]
     no_imagenet_norm: bool,
-    #[arg(long, default_value_t = 20)]
-    epochs: usize,
+    /// Default: 20 (paper), 10 (reference).
+    #[arg(long)]
+    epochs: Option<usize>,
     #[arg(long, default_value_t = 64)]
     batch_size: usize,
-    #[arg(long, default_value_t = 1e-4)]
-    lr_start: f64,
-    #[arg(long, default_value_t = 1e-3)]
-    lr_peak: f64,
-    /// Epochs of the linear warm-up from --lr-start to --lr-peak.
-    #[arg(long, default_value_t = 10)]
-    warmup_epochs: usize,
-    /// Train the "mask a" baseline: the action input is zeroed in training and queries.
+    /// Default: 1e-4 (both).
+    #[arg(long)]
+    lr_start: Option<f64>,
+    /// Default: 1e-3 (paper), 1e-4 (reference: their scheduler never stepped).
+    #[arg(long)]
+    lr_peak: Option<f64>,
+    /// Epochs of the linear warm-up from --lr-start to --lr-peak. Default: 10 (paper), 0.
+    #[arg(long)]
+    warmup_epochs: Option<usize>,
+    /// Train the "mask a" baseline: the action embedding is zeroed in training and queries.
     #[arg(long)]
     mask_action: bool,
     #[arg(long, default_value_t = 0)]
@@ -80,20 +85,36 @@ pub struct TrainArgs {
     /// Continue from the model's last checkpoint.
     #[arg(long)]
     resume: bool,
-    /// Splits to train on.
-    #[arg(long, default_value = "train", value_delimiter = ',')]
+    /// Triplets to train on: split names, or <split>:train for the first ¾ of a split in
+    /// sorted log order (the reference split).
+    #[arg(
+        long,
+        default_value = "train",
+        value_delimiter = ',',
+        conflicts_with = "protocol"
+    )]
     splits: Vec<String>,
-    #[arg(long, default_value_t = 2048)]
-    shuffle_buffer: usize,
+    /// table1: train on table1:train, the training part of the reference split of the store
+    /// ingested with `mcrl ingest --protocol table1` (README: reproducing Table 1).
+    #[arg(long)]
+    protocol: Option<Protocol>,
+    /// full: a random permutation of the whole training set every epoch (held in memory);
+    /// buffer: streamed through --shuffle-buffer samples.
+    #[arg(long, default_value = "full")]
+    shuffle: Shuffle,
+    /// Samples in the shuffle buffer (--shuffle buffer only).
+    #[arg(long)]
+    shuffle_buffer: Option<usize>,
     /// JPEG decode threads.
     #[arg(long, default_value_t = 2)]
     loader_threads: usize,
     /// libtorch threads (default: libtorch's choice).
     #[arg(long)]
     torch_threads: Option<usize>,
-    /// Gradient-norm clip (0 disables).
-    #[arg(long, default_value_t = 1.0)]
-    grad_clip: f64,
+    /// Clip the global gradient norm to this value (default: no clipping, as the paper and
+    /// the reference code).
+    #[arg(long)]
+    grad_clip: Option<f64>,
     /// Stop after this many optimiser steps.
     #[arg(long)]
     max_steps: Option<u64>,
@@ -105,6 +126,27 @@ pub struct TrainArgs {
     json: bool,
     #[arg(long, short = 'q')]
     quiet: bool,
+}
+
+/// Settings of a published evaluation protocol.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Protocol {
+    /// The paper's Table 1 as the reference code ran it (split `table1`, first ¾ / last ¼).
+    Table1,
+}
+
+impl Protocol {
+    fn train_selector(self) -> &'static str {
+        match self {
+            Protocol::Table1 => "table1:train",
+        }
+    }
+
+    fn test_selector(self) -> &'static str {
+        match self {
+            Protocol::Table1 => "table1:test",
+        }
+    }
 }
 
 /// Write embeddings/model=<id>/ for every triplet with an existing checkpoint.
@@ -140,37 +182,67 @@ struct RetrievalArgs {
     /// A model trained with --mask-action, reported beside.
     #[arg(long)]
     baseline: Option<String>,
-    #[arg(long, default_value = "test")]
+    /// A split, or <split>:test for the last ¼ of a split in sorted log order (the reference
+    /// split).
+    #[arg(long, default_value = "test", conflicts_with = "protocol")]
     split: String,
+    /// table1: evaluate on table1:test (15,369 triplets on TartanDrive, as the paper's Table 1).
+    #[arg(long)]
+    protocol: Option<Protocol>,
     #[arg(long)]
     json: bool,
 }
 
-pub fn run_train(a: TrainArgs) -> anyhow::Result<ExitCode> {
-    let store = a.store.open()?;
-    let mut cfg = TrainConfig::new(store.root(), &a.model_id);
-    cfg.device = a.device;
+/// The training configuration of the command line; settings that would do nothing under the
+/// chosen architecture or shuffle are refused rather than ignored.
+fn train_config(a: &TrainArgs, root: &std::path::Path) -> anyhow::Result<TrainConfig> {
+    let mut cfg = TrainConfig::for_arch(root, &a.model_id, a.arch);
+    if a.arch == Arch::Reference && a.no_imagenet_norm {
+        anyhow::bail!("--no-imagenet-norm does nothing under --arch reference, which always feeds [0, 1] pixels; drop it");
+    }
+    if a.shuffle == Shuffle::Full && a.shuffle_buffer.is_some() {
+        anyhow::bail!("--shuffle-buffer applies to --shuffle buffer only (--shuffle full permutes the whole split)");
+    }
+    cfg.device = a.device.clone();
     cfg.vision = a.vision;
-    cfg.sensor_encoder = a.sensor_encoder;
-    cfg.fusion = a.fusion;
-    cfg.pretrained = a.pretrained;
-    cfg.imagenet_norm = !a.no_imagenet_norm;
-    cfg.epochs = a.epochs;
+    cfg.pretrained = a.pretrained.clone();
+    cfg.imagenet_norm = a.arch == Arch::Paper && !a.no_imagenet_norm;
+    if let Some(e) = a.epochs {
+        cfg.epochs = e;
+    }
     cfg.batch_size = a.batch_size;
-    cfg.lr_start = a.lr_start;
-    cfg.lr_peak = a.lr_peak;
-    cfg.warmup_epochs = a.warmup_epochs;
+    if let Some(v) = a.lr_start {
+        cfg.lr_start = v;
+    }
+    if let Some(v) = a.lr_peak {
+        cfg.lr_peak = v;
+    }
+    if let Some(v) = a.warmup_epochs {
+        cfg.warmup_epochs = v;
+    }
     cfg.mask_action = a.mask_action;
     cfg.seed = a.seed;
     cfg.resume = a.resume;
-    cfg.splits = a.splits;
-    cfg.shuffle_buffer = a.shuffle_buffer;
+    cfg.splits = match a.protocol {
+        Some(p) => vec![p.train_selector().to_string()],
+        None => a.splits.clone(),
+    };
+    cfg.shuffle = a.shuffle;
+    if let Some(n) = a.shuffle_buffer {
+        cfg.shuffle_buffer = n;
+    }
     cfg.loader_threads = a.loader_threads.max(1);
     cfg.torch_threads = a.torch_threads;
-    cfg.grad_clip = (a.grad_clip > 0.0).then_some(a.grad_clip);
+    cfg.grad_clip = a.grad_clip;
     cfg.max_steps = a.max_steps;
     cfg.progress = !a.quiet && !a.json;
     cfg.embed_after = !a.no_embed;
+    Ok(cfg)
+}
+
+pub fn run_train(a: TrainArgs) -> anyhow::Result<ExitCode> {
+    let store = a.store.open()?;
+    let cfg = train_config(&a, store.root())?;
     let report = mcrl_trainer::train(&cfg)?;
     store.push_model(&a.model_id)?;
     if a.json {
@@ -211,11 +283,15 @@ pub fn run_eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
     match a.what {
         EvalWhat::Retrieval(r) => {
             let store = r.store.open()?;
+            let split = match r.protocol {
+                Some(p) => p.test_selector().to_string(),
+                None => r.split.clone(),
+            };
             let report = mcrl_trainer::eval_retrieval(
                 store.root(),
                 &r.model_id,
                 r.baseline.as_deref(),
-                &r.split,
+                &split,
             )?;
             // The report is also written as models/<id>/retrieval-<split>.json.
             store.push_model(&r.model_id)?;

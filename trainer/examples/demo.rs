@@ -3,13 +3,18 @@
 //!
 //! ```text
 //! cargo run -p mcrl-trainer --example demo -- --store /tmp/mcrl-demo \
-//!     [--preset swin-nano|swin-micro] [--train-logs 40] [--test-logs 8] [--per-log 32] \
-//!     [--epochs 10] [--batch 32] [--threads 2]
+//!     [--arch paper|reference] [--preset swin-nano|swin-micro] [--train-logs 40] \
+//!     [--test-logs 8] [--per-log 32] [--epochs 10] [--batch 32] [--threads 2]
+//! ```
+//!
+//! `--arch reference` needs `--preset swin-t` (the authors' module is swin-t only).
+//!
+//! ```text
 //! ```
 
 use std::path::PathBuf;
 
-use mcrl_trainer::{eval_retrieval, synthetic, train, SensorEncoderKind, TrainConfig};
+use mcrl_trainer::{eval_retrieval, synthetic, train, Arch, TrainConfig};
 
 fn arg(args: &[String], name: &str, default: &str) -> String {
     args.iter()
@@ -30,9 +35,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             per_log,
         )?;
     }
-    let mut cfg = TrainConfig::new(&store, "demo");
+    let arch: Arch = arg(&args, "--arch", "paper").parse()?;
+    let mut cfg = TrainConfig::for_arch(&store, "demo", arch);
     cfg.vision = arg(&args, "--preset", "swin-nano").parse()?;
-    cfg.sensor_encoder = arg(&args, "--sensor", "cnn1d").parse::<SensorEncoderKind>()?;
+    cfg.lr_start = 1e-4;
+    cfg.lr_peak = 1e-3;
     cfg.epochs = arg(&args, "--epochs", "10").parse()?;
     cfg.batch_size = arg(&args, "--batch", "32").parse()?;
     cfg.warmup_epochs = cfg.epochs / 2;

@@ -2,7 +2,7 @@
 //!
 //! ```text
 //! cargo run -p mcrl-trainer --example throughput -- \
-//!     [--preset swin-nano|swin-micro|swin-t] [--sensor cnn1d|imu2clip] [--batch 16] \
+//!     [--preset swin-nano|swin-micro|swin-t] [--arch paper|reference] [--batch 16] \
 //!     [--steps 20] [--warmup 3] [--threads 2] [--device cpu|cuda:0] [--store <root>] \
 //!     [--make-store <root> --logs 8 --per-log 64]
 //! ```
@@ -10,14 +10,15 @@
 //! `--make-store` first writes a synthetic store (`mcrl_trainer::synthetic`) and times the
 //! loader on it.
 //!
-//! The step is the one `train` runs (forward, symmetric InfoNCE, backward, clipping, Adam) on
+//! The step is the one `train` runs (forward, symmetric InfoNCE, backward, Adam; with
+//! `--grad-clip N` also the clipping) on
 //! random inputs already on the device; with `--store` it also times the loader alone over the
 //! train split (Parquet read, shuffle, JPEG decode, batching). Prints one JSON line.
 
 use std::time::Instant;
 
 use mcrl_trainer::data::{triplet_files, Loader, LoaderConfig};
-use mcrl_trainer::model::{FusionKind, Mcrl, ModelConfig, SensorEncoderKind, VisionPreset};
+use mcrl_trainer::model::{Arch, Mcrl, ModelConfig, VisionPreset};
 use mcrl_trainer::optim::Adam;
 use mcrl_trainer::parse_device;
 use tch::{nn, Kind, Tensor};
@@ -33,9 +34,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let preset: VisionPreset = arg(&args, "--preset")
         .unwrap_or_else(|| "swin-micro".into())
         .parse()?;
-    let sensor: SensorEncoderKind = arg(&args, "--sensor")
-        .unwrap_or_else(|| "cnn1d".into())
+    let arch: Arch = arg(&args, "--arch")
+        .unwrap_or_else(|| "paper".into())
         .parse()?;
+    let grad_clip: Option<f64> = arg(&args, "--grad-clip").map(|s| s.parse()).transpose()?;
     let batch: i64 = arg(&args, "--batch")
         .unwrap_or_else(|| "16".into())
         .parse()?;
@@ -52,7 +54,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     tch::set_num_threads(threads);
     tch::manual_seed(0);
 
-    let cfg = ModelConfig::new(preset, sensor, FusionKind::Mlp, false);
+    // Any preset for either arch here: the benchmark compares equal networks, and the
+    // authors' module with a smaller Swin is the same code path as with swin-t.
+    let cfg = ModelConfig::new(arch, preset, false);
     let vs = nn::VarStore::new(device);
     let model = Mcrl::new(&vs.root(), &cfg);
     let mut opt = Adam::new(&vs, 1e-4);
@@ -78,7 +82,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let loss = model.loss(&e);
         opt.zero_grad();
         loss.backward();
-        opt.clip_grad_norm(Some(1.0));
+        if grad_clip.is_some() {
+            opt.clip_grad_norm(grad_clip);
+        }
         opt.step();
         last = loss.double_value(&[]);
     }
@@ -123,9 +129,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!(
         "{}",
         serde_json::json!({
-            "impl": "mcrl-trainer (tch)",
+            "impl": "mcrl",
+            "version": concat!("mcrl-trainer ", env!("CARGO_PKG_VERSION"), " (tch 0.24, libtorch 2.11)"),
             "preset": preset.name(),
-            "sensor": format!("{sensor:?}").to_lowercase(),
+            "arch": arch.name(),
+            "grad_clip": grad_clip,
             "batch": batch,
             "threads": threads,
             "device": format!("{device:?}"),

@@ -6,7 +6,7 @@
 //! ckpt/optimizer.safetensors  Adam moments m.<var>, v.<var>
 //! ckpt/state.json             epochs done, global step, Adam step, per-epoch metrics
 //! metrics.csv, metrics.json   one row per finished epoch
-//! export/*.safetensors        the encoders for PyTorch users (see `export_encoders`)
+//! export/*.safetensors        PyTorch state dicts (see `model::export`)
 //! ```
 //!
 //! A checkpoint is written to `.ckpt-tmp/` and renamed into place (the previous one renamed
@@ -169,41 +169,4 @@ pub fn load_model(store: &Path, model_id: &str, device: Device) -> Result<Loaded
         config: file.model,
         state,
     })
-}
-
-/// Writes `export/`: `vision_encoder.safetensors` (torchvision `swin_t` names — `features.*`,
-/// `norm.*` — plus our `head.0`/`head.2`; `swin_t().load_state_dict(sd, strict=False)` takes the
-/// backbone), `state_encoder.safetensors`, `action_encoder.safetensors` (names as in
-/// `model::sensor`) and `heads.safetensors` (fusion, projectors, `logit_scale`, full names).
-pub fn export_encoders(dir: &Path, vs: &VarStore) -> Result<PathBuf, TrainError> {
-    let out = dir.join("export");
-    std::fs::create_dir_all(&out).map_err(TrainError::io("create", &out))?;
-    let all = named_cpu(vs);
-    let mut heads = Vec::new();
-    let mut groups: Vec<(&str, Vec<(String, Tensor)>)> = vec![
-        ("vision", Vec::new()),
-        ("state_encoder", Vec::new()),
-        ("action_encoder", Vec::new()),
-    ];
-    'vars: for (name, t) in all {
-        for (prefix, bucket) in groups.iter_mut() {
-            if let Some(rest) = name.strip_prefix(&format!("{prefix}.")) {
-                bucket.push((rest.to_string(), t));
-                continue 'vars;
-            }
-        }
-        heads.push((name, t));
-    }
-    for (prefix, bucket) in &groups {
-        let file = match *prefix {
-            "vision" => "vision_encoder",
-            p => p,
-        };
-        let path = out.join(format!("{file}.safetensors"));
-        Tensor::write_safetensors(bucket, &path)
-            .map_err(TrainError::torch("exporting an encoder"))?;
-    }
-    Tensor::write_safetensors(&heads, out.join("heads.safetensors"))
-        .map_err(TrainError::torch("exporting the heads"))?;
-    Ok(out)
 }

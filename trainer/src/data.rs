@@ -2,11 +2,15 @@
 //! are read row group by row group (only the columns training needs), passed through a seeded
 //! shuffle buffer, batched, their JPEGs decoded on a rayon pool, and the batches handed over a
 //! bounded channel by a background thread so the training step never waits on I/O when the
-//! loader keeps up. The order of samples is a pure function of (seed, epoch).
+//! loader keeps up. With [`Loader::from_memory`] the split is held in memory (read once) and
+//! every epoch is a full random permutation, as the paper's and the reference code's
+//! `DataLoader(shuffle=True)`. The order of samples is a pure function of (seed, epoch).
 
 use std::fs::File;
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 use std::sync::mpsc::{sync_channel, Receiver};
+use std::sync::Arc;
 use std::thread::JoinHandle;
 
 use arrow::array::{Array, AsArray, BinaryArray, FixedSizeListArray, Float32Array, StringArray};
@@ -31,6 +35,8 @@ pub struct TripletFile {
     pub split: String,
     pub log: String,
     pub path: PathBuf,
+    /// Only these rows of the file (a selection, see `selection`); None: all.
+    pub rows: Option<Range<u64>>,
 }
 
 fn sorted_dir(dir: &Path) -> Result<Vec<PathBuf>, TrainError> {
@@ -70,6 +76,7 @@ pub fn triplet_files(root: &Path, splits: &[String]) -> Result<Vec<TripletFile>,
                         split: split.clone(),
                         log: log.clone(),
                         path: f,
+                        rows: None,
                     });
                 }
             }
@@ -219,6 +226,12 @@ impl Batch {
 
 /// Decodes raw triplets into a batch (JPEGs in parallel on the current rayon pool).
 pub fn make_batch(raw: Vec<RawTriplet>, height: u32, width: u32) -> Result<Batch, TrainError> {
+    let refs: Vec<&RawTriplet> = raw.iter().collect();
+    make_batch_of(&refs, height, width)
+}
+
+/// [`make_batch`] of borrowed triplets (the in-memory loader's).
+pub fn make_batch_of(raw: &[&RawTriplet], height: u32, width: u32) -> Result<Batch, TrainError> {
     let decoded: Vec<Result<Vec<u8>, TrainError>> = raw
         .par_iter()
         .map(|t| {
@@ -240,7 +253,7 @@ pub fn make_batch(raw: Vec<RawTriplet>, height: u32, width: u32) -> Result<Batch
     for t in raw {
         state.extend_from_slice(&t.state);
         action.extend_from_slice(&t.action);
-        ids.push(t.id);
+        ids.push(t.id.clone());
     }
     let w = WINDOW_FRAMES as i64;
     Ok(Batch {
@@ -249,6 +262,24 @@ pub fn make_batch(raw: Vec<RawTriplet>, height: u32, width: u32) -> Result<Batch
         state: Tensor::from_slice(&state).view([b, w, N_STATE as i64]),
         action: Tensor::from_slice(&action).view([b, w, N_ACTION as i64]),
     })
+}
+
+/// Reads every selected triplet of `files` into memory, in file order (JPEGs stay compressed).
+pub fn load_all(files: &[TripletFile]) -> Result<Vec<RawTriplet>, TrainError> {
+    let mut out = Vec::new();
+    for file in files {
+        let mut row = 0u64;
+        read_triplets(&file.path, 256, |rows| {
+            for t in rows {
+                if file.rows.as_ref().is_none_or(|r| r.contains(&row)) {
+                    out.push(t);
+                }
+                row += 1;
+            }
+            Ok(())
+        })?;
+    }
+    Ok(out)
 }
 
 /// How one pass over the shards is read.
@@ -309,6 +340,49 @@ impl Loader {
     }
 }
 
+impl Loader {
+    /// One epoch over triplets held in memory, in a full random permutation of (seed, epoch)
+    /// (`cfg.shuffle_buffer` is not used).
+    pub fn from_memory(data: Arc<Vec<RawTriplet>>, cfg: LoaderConfig) -> Result<Self, TrainError> {
+        if cfg.batch_size == 0 {
+            return Err(TrainError::Config("batch size must be at least 1".into()));
+        }
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(cfg.threads.max(1))
+            .thread_name(|i| format!("mcrl-decode-{i}"))
+            .build()
+            .map_err(|e| TrainError::Config(format!("cannot start the decode pool ({e})")))?;
+        let (tx, rx) = sync_channel(cfg.prefetch.max(1));
+        let handle = std::thread::Builder::new()
+            .name("mcrl-loader".into())
+            .spawn(move || {
+                let mut order: Vec<usize> = (0..data.len()).collect();
+                order.shuffle(&mut epoch_rng(cfg.seed, cfg.epoch));
+                pool.install(|| {
+                    for chunk in order.chunks(cfg.batch_size) {
+                        if chunk.len() < cfg.batch_size && cfg.drop_last {
+                            break;
+                        }
+                        let rows: Vec<&RawTriplet> = chunk.iter().map(|&i| &data[i]).collect();
+                        let batch = make_batch_of(&rows, cfg.image_height, cfg.image_width);
+                        let failed = batch.is_err();
+                        if tx.send(batch).is_err() || failed {
+                            return;
+                        }
+                    }
+                });
+            })
+            .map_err(TrainError::io(
+                "spawn the loader thread for",
+                PathBuf::new(),
+            ))?;
+        Ok(Self {
+            rx,
+            handle: Some(handle),
+        })
+    }
+}
+
 impl Iterator for Loader {
     type Item = Result<Batch, TrainError>;
     fn next(&mut self) -> Option<Self::Item> {
@@ -349,8 +423,14 @@ fn run_loader(
     };
     for file in &files {
         let mut stopped = false;
+        let mut row = 0u64;
         let res = read_triplets(&file.path, cfg.batch_size.max(64), |rows| {
             for t in rows {
+                let selected = file.rows.as_ref().is_none_or(|r| r.contains(&row));
+                row += 1;
+                if !selected {
+                    continue;
+                }
                 let out = if shuffle {
                     if buffer.len() < cfg.shuffle_buffer {
                         buffer.push(t);

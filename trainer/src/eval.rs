@@ -15,9 +15,9 @@ use tch::{Device, Kind, Tensor};
 use mcrl_schemas::channels::EMBED_DIM;
 
 use crate::checkpoint::{model_dir, write_json};
-use crate::data::triplet_files;
 use crate::embed::read_embeddings;
 use crate::error::TrainError;
+use crate::selection::select_triplets;
 
 pub const RANKS: [usize; 4] = [1, 5, 10, 50];
 
@@ -99,10 +99,12 @@ pub fn rank_accuracy(ranks: &[usize], ks: &[usize]) -> Vec<f64> {
         .collect()
 }
 
+/// Triplet ids of a selector (`selection`): a split, or `<split>:test` of the reference split.
 fn split_ids(store: &Path, split: &str) -> Result<Vec<String>, TrainError> {
-    let files = triplet_files(store, &[split.to_string()])?;
+    let files = select_triplets(store, &[split.to_string()])?;
     let mut ids = Vec::new();
     for f in files {
+        let mut row = 0u64;
         let file = std::fs::File::open(&f.path).map_err(TrainError::io("open", &f.path))?;
         let perr = |e: &dyn fmt::Display| TrainError::Parquet {
             path: f.path.clone(),
@@ -122,7 +124,12 @@ fn split_ids(store: &Path, split: &str) -> Result<Vec<String>, TrainError> {
                 .as_any()
                 .downcast_ref::<arrow::array::StringArray>()
                 .ok_or_else(|| perr(&"`triplet_id` is not Utf8"))?;
-            ids.extend((0..col.len()).map(|i| col.value(i).to_string()));
+            for i in 0..col.len() {
+                if f.rows.as_ref().is_none_or(|r| r.contains(&row)) {
+                    ids.push(col.value(i).to_string());
+                }
+                row += 1;
+            }
         }
     }
     Ok(ids)
@@ -164,8 +171,9 @@ fn score_model(
     })
 }
 
-/// Retrieval on `split` (SPEC: `test`) for `model_id` and optionally a "mask a" baseline;
-/// also written to `models/<id>/retrieval-<split>.json` when the model folder exists.
+/// Retrieval on `split` (SPEC: `test`; `table1:test` for the reference split of Table 1) for
+/// `model_id` and optionally a "mask a" baseline; also written to
+/// `models/<id>/retrieval-<split>.json` (`:` as `-`) when the model folder exists.
 pub fn eval_retrieval(
     store: &Path,
     model_id: &str,
@@ -202,7 +210,8 @@ pub fn eval_retrieval(
     };
     let dir = model_dir(store, model_id);
     if dir.is_dir() {
-        write_json(&dir.join(format!("retrieval-{split}.json")), &report)?;
+        let name = split.replace(':', "-");
+        write_json(&dir.join(format!("retrieval-{name}.json")), &report)?;
     }
     Ok(report)
 }

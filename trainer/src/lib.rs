@@ -1,9 +1,10 @@
 //! mcrl-trainer: MCRL4OR contrastive pretraining with tch (libtorch) on the store's triplet
 //! shards (SPEC §5–7).
 //!
-//! - [`train`]: stream `triplets/split=…` shards, pretrain the vision (Swin), state and action
-//!   encoders with symmetric InfoNCE, checkpoint every epoch under `models/<id>/`, export the
-//!   encoders as safetensors, and (by default) write the embeddings.
+//! - [`train`]: read `triplets/split=…` shards, pretrain the vision (Swin), state and action
+//!   encoders with symmetric InfoNCE in the paper's or the authors' architecture
+//!   ([`Arch`]), checkpoint every epoch under `models/<id>/`, export PyTorch state dicts, and
+//!   (by default) write the embeddings.
 //! - [`embed`]: write `embeddings/model=<id>/` for every triplet, atomically.
 //! - [`eval_retrieval`]: rank-1/5/10/50 retrieval in both directions from the stored
 //!   embeddings, with the random and "mask a" baselines (paper Table 1).
@@ -19,6 +20,7 @@ pub mod eval;
 pub mod model;
 pub mod optim;
 pub mod query;
+pub mod selection;
 pub mod synthetic;
 pub mod train;
 
@@ -26,6 +28,6 @@ pub use checkpoint::{EpochMetrics, TrainerState};
 pub use embed::{embed, read_embeddings, EmbedReport, StoredEmbeddings};
 pub use error::TrainError;
 pub use eval::{eval_retrieval, RetrievalReport};
-pub use model::{FusionKind, ModelConfig, SensorEncoderKind, VisionPreset};
+pub use model::{Arch, ModelConfig, VisionPreset};
 pub use query::QueryEncoder;
-pub use train::{parse_device, train, TrainConfig, TrainReport};
+pub use train::{parse_device, train, Shuffle, TrainConfig, TrainReport};

@@ -1,9 +1,13 @@
-//! Contrastive pretraining (paper §3.4, SPEC §6): Adam with the linear warm-up schedule,
-//! symmetric InfoNCE, gradient clipping, a NaN guard, a checkpoint per epoch with exact resume
-//! (weights, BatchNorm statistics, Adam moments and step, data order and torch RNG seeded per
-//! epoch), metrics per epoch, a progress bar, and the encoders exported at the end.
+//! Contrastive pretraining (paper §3.4, SPEC §6): Adam with the linear warm-up schedule (the
+//! paper) or constant 1e-4 for 10 epochs (what the reference code ran), symmetric InfoNCE,
+//! optional gradient clipping (off by default: neither the paper nor the reference clips), a
+//! full random permutation of the training triplets every epoch (or a bounded shuffle buffer),
+//! a NaN guard, a checkpoint per epoch with exact resume (weights, BatchNorm statistics, Adam
+//! moments and step, data order and torch RNG seeded per epoch), metrics per epoch, a progress
+//! bar, and the model exported as PyTorch state dicts at the end.
 
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
@@ -14,11 +18,34 @@ use crate::checkpoint::{
     self, find_checkpoint, load_weights, model_dir, save_checkpoint, write_json, EpochMetrics,
     ModelFile, TrainerState,
 };
-use crate::data::{triplet_files, Loader, LoaderConfig};
+use crate::data::{load_all, Loader, LoaderConfig};
 use crate::embed::{embed, EmbedReport};
 use crate::error::TrainError;
-use crate::model::{swin, FusionKind, Mcrl, ModelConfig, SensorEncoderKind, VisionPreset};
+use crate::model::{export, swin, Arch, Mcrl, ModelConfig, VisionPreset};
 use crate::optim::Adam;
+use crate::selection::{select_triplets, selected_rows};
+
+/// How the training triplets are ordered each epoch.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Shuffle {
+    /// A full random permutation per epoch (the split is held in memory, read once).
+    #[default]
+    Full,
+    /// Streamed through a shuffle buffer of `shuffle_buffer` samples (bounded memory).
+    Buffer,
+}
+
+impl std::str::FromStr for Shuffle {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "full" => Ok(Self::Full),
+            "buffer" => Ok(Self::Buffer),
+            o => Err(format!("unknown shuffle `{o}` (expected full or buffer)")),
+        }
+    }
+}
 
 /// Everything `mcrl train` can set; [`TrainConfig::new`] holds the SPEC defaults.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -27,12 +54,12 @@ pub struct TrainConfig {
     pub model_id: String,
     /// `auto` (CUDA when available), `cpu`, `cuda` or `cuda:N`.
     pub device: String,
+    pub arch: Arch,
     pub vision: VisionPreset,
-    pub sensor_encoder: SensorEncoderKind,
-    pub fusion: FusionKind,
     /// torchvision `swin_t` ImageNet weights as safetensors (swin-t preset only).
     pub pretrained: Option<PathBuf>,
-    /// ImageNet mean/std normalisation of pixels (off: the reference's [0, 1] pixels).
+    /// ImageNet mean/std normalisation of pixels (paper arch; the reference always feeds
+    /// [0, 1] pixels).
     pub imagenet_norm: bool,
     pub epochs: usize,
     pub batch_size: usize,
@@ -44,8 +71,10 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Continue from the last checkpoint of `model_id` (a fresh start when it has none).
     pub resume: bool,
+    /// Selectors of the training triplets (`selection`): split names or `<split>:train`.
     pub splits: Vec<String>,
-    /// Samples held by the shuffle buffer (≤ 1: stored order).
+    pub shuffle: Shuffle,
+    /// Samples held by the shuffle buffer of `Shuffle::Buffer` (≤ 1: stored order).
     pub shuffle_buffer: usize,
     /// JPEG decode threads.
     pub loader_threads: usize,
@@ -64,14 +93,14 @@ pub struct TrainConfig {
 }
 
 impl TrainConfig {
+    /// The paper's settings (`--arch paper`).
     pub fn new(store: impl Into<PathBuf>, model_id: impl Into<String>) -> Self {
         Self {
             store: store.into(),
             model_id: model_id.into(),
             device: "auto".into(),
+            arch: Arch::Paper,
             vision: VisionPreset::SwinT,
-            sensor_encoder: SensorEncoderKind::Imu2clip,
-            fusion: FusionKind::Mlp,
             pretrained: None,
             imagenet_norm: true,
             epochs: 20,
@@ -83,25 +112,37 @@ impl TrainConfig {
             seed: 0,
             resume: false,
             splits: vec!["train".into()],
+            shuffle: Shuffle::Full,
             shuffle_buffer: 2048,
             loader_threads: 2,
             prefetch: 4,
             torch_threads: None,
-            grad_clip: Some(1.0),
+            grad_clip: None,
             max_steps: None,
             progress: true,
             embed_after: true,
         }
     }
 
+    /// The settings of `arch`: the paper's, or for `Arch::Reference` what the authors' code
+    /// ran (swin-t, [0, 1] pixels, Adam at a constant 1e-4 — their LambdaLR is stepped once,
+    /// after training — for 10 epochs, batch 64).
+    pub fn for_arch(store: impl Into<PathBuf>, model_id: impl Into<String>, arch: Arch) -> Self {
+        let mut c = Self::new(store, model_id);
+        c.arch = arch;
+        if arch == Arch::Reference {
+            c.imagenet_norm = false;
+            c.epochs = 10;
+            c.lr_start = 1e-4;
+            c.lr_peak = 1e-4;
+            c.warmup_epochs = 0;
+        }
+        c
+    }
+
     pub fn model_config(&self) -> ModelConfig {
-        let mut m = ModelConfig::new(
-            self.vision,
-            self.sensor_encoder,
-            self.fusion,
-            self.mask_action,
-        );
-        m.imagenet_norm = self.imagenet_norm;
+        let mut m = ModelConfig::new(self.arch, self.vision, self.mask_action);
+        m.imagenet_norm = self.imagenet_norm && self.arch == Arch::Paper;
         m
     }
 
@@ -136,6 +177,17 @@ impl TrainConfig {
         }
         if self.pretrained.is_some() && self.vision != VisionPreset::SwinT {
             return bad("pretrained torchvision weights fit only the swin-t preset");
+        }
+        if self.arch == Arch::Reference {
+            if self.vision != VisionPreset::SwinT {
+                return bad("--arch reference is the authors' CLIP4OR, whose vision encoder is swin-t only; pick --vision swin-t (or --arch paper for the smaller presets)");
+            }
+            if self.imagenet_norm {
+                return bad("--arch reference feeds [0, 1] pixels without ImageNet mean/std; ImageNet normalisation applies to --arch paper only");
+            }
+        }
+        if self.grad_clip.is_some_and(|c| !(c > 0.0)) {
+            return bad("the gradient clip must be a positive norm");
         }
         Ok(())
     }
@@ -218,16 +270,8 @@ fn write_metrics(dir: &std::path::Path, metrics: &[EpochMetrics]) -> Result<(), 
     std::fs::write(&path, csv).map_err(TrainError::io("write", &path))
 }
 
-fn total_rows(files: &[crate::data::TripletFile]) -> u64 {
-    files
-        .iter()
-        .filter_map(|f| {
-            let file = std::fs::File::open(&f.path).ok()?;
-            let r = parquet::file::reader::SerializedFileReader::new(file).ok()?;
-            use parquet::file::reader::FileReader;
-            Some(r.metadata().file_metadata().num_rows() as u64)
-        })
-        .sum()
+fn total_rows(files: &[crate::data::TripletFile]) -> Result<u64, TrainError> {
+    files.iter().map(selected_rows).sum()
 }
 
 /// Trains `cfg.model_id` on the store's triplets; see the module doc.
@@ -237,7 +281,7 @@ pub fn train(cfg: &TrainConfig) -> Result<TrainReport, TrainError> {
     if let Some(n) = cfg.torch_threads {
         tch::set_num_threads(n as i32);
     }
-    let files = triplet_files(&cfg.store, &cfg.splits)?;
+    let files = select_triplets(&cfg.store, &cfg.splits)?;
     if files.is_empty() {
         return Err(TrainError::NoTriplets {
             root: cfg.store.clone(),
@@ -267,11 +311,11 @@ pub fn train(cfg: &TrainConfig) -> Result<TrainReport, TrainError> {
             return Err(TrainError::Resume {
                 model_id: cfg.model_id.clone(),
                 reason: format!(
-                    "its model configuration differs from the requested one (saved {:?} / {:?} / {:?}, mask_action {})",
-                    saved.model.vision_preset,
-                    saved.model.sensor_encoder,
-                    saved.model.fusion,
-                    saved.model.mask_action
+                    "its model configuration differs from the requested one (saved --arch {} --vision {}, mask_action {}, imagenet_norm {})",
+                    saved.model.arch.name(),
+                    saved.model.vision_preset.name(),
+                    saved.model.mask_action,
+                    saved.model.imagenet_norm
                 ),
             });
         }
@@ -284,7 +328,7 @@ pub fn train(cfg: &TrainConfig) -> Result<TrainReport, TrainError> {
             })?;
         tracing::info!(model = %cfg.model_id, epochs_done = state.epochs_done, "resuming");
     } else if let Some(path) = &cfg.pretrained {
-        let n = swin::load_torchvision(&vs, "vision", path)?;
+        let n = swin::load_torchvision(&vs, mcfg.arch.backbone_prefix(), path)?;
         tracing::info!(tensors = n, path = %path.display(), "loaded ImageNet Swin-T weights");
     }
     write_json(
@@ -304,7 +348,14 @@ pub fn train(cfg: &TrainConfig) -> Result<TrainReport, TrainError> {
         .map(|t| t.numel() as i64)
         .sum();
     let start_epoch = state.epochs_done;
-    let rows = total_rows(&files);
+    let memory = match cfg.shuffle {
+        Shuffle::Full => Some(Arc::new(load_all(&files)?)),
+        Shuffle::Buffer => None,
+    };
+    let rows = match &memory {
+        Some(m) => m.len() as u64,
+        None => total_rows(&files)?,
+    };
     let steps_per_epoch = rows / cfg.batch_size as u64;
     let (h, w) = (
         mcfg.vision.image_height as u32,
@@ -320,20 +371,21 @@ pub fn train(cfg: &TrainConfig) -> Result<TrainReport, TrainError> {
         }
         opt.lr = cfg.lr_at(epoch);
         tch::manual_seed(cfg.seed.wrapping_add(1 + epoch as u64) as i64);
-        let loader = Loader::start(
-            files.clone(),
-            LoaderConfig {
-                batch_size: cfg.batch_size,
-                shuffle_buffer: cfg.shuffle_buffer,
-                seed: cfg.seed,
-                epoch,
-                drop_last: true,
-                threads: cfg.loader_threads,
-                prefetch: cfg.prefetch,
-                image_height: h,
-                image_width: w,
-            },
-        )?;
+        let lcfg = LoaderConfig {
+            batch_size: cfg.batch_size,
+            shuffle_buffer: cfg.shuffle_buffer,
+            seed: cfg.seed,
+            epoch,
+            drop_last: true,
+            threads: cfg.loader_threads,
+            prefetch: cfg.prefetch,
+            image_height: h,
+            image_width: w,
+        };
+        let loader = match &memory {
+            Some(m) => Loader::from_memory(Arc::clone(m), lcfg)?,
+            None => Loader::start(files.clone(), lcfg)?,
+        };
         let pb = progress_bar(cfg.progress, steps_per_epoch, epoch, cfg.epochs);
         let t0 = Instant::now();
         let mut wait = 0f64;
@@ -430,7 +482,7 @@ pub fn train(cfg: &TrainConfig) -> Result<TrainReport, TrainError> {
         save_checkpoint(&dir, &vs, &opt, &state)?;
         write_metrics(&dir, &state.metrics)?;
     }
-    checkpoint::export_encoders(&dir, &vs)?;
+    export::export(&dir, &vs, &mcfg, state.global_step as i64)?;
     drop(model);
     drop(vs);
     let embed = if cfg.embed_after {
@@ -477,6 +529,27 @@ mod tests {
         assert!((c.lr_at(5) - 5.5e-4).abs() < 1e-12);
         assert!((c.lr_at(10) - 1e-3).abs() < 1e-12);
         assert!((c.lr_at(19) - 1e-3).abs() < 1e-12);
+        assert_eq!(c.grad_clip, None);
+        assert_eq!(c.shuffle, Shuffle::Full);
+        // The reference ran a constant 1e-4 for 10 epochs.
+        let r = TrainConfig::for_arch("/tmp/x", "m", Arch::Reference);
+        assert_eq!(r.epochs, 10);
+        assert!((0..10).all(|e| (r.lr_at(e) - 1e-4).abs() < 1e-12));
+        assert!(!r.model_config().imagenet_norm);
+        assert!(r.validate().is_ok());
+    }
+
+    #[test]
+    fn settings_that_do_not_apply_to_the_reference_are_refused() {
+        let mut r = TrainConfig::for_arch("/tmp/x", "m", Arch::Reference);
+        r.vision = VisionPreset::SwinNano;
+        assert!(matches!(r.validate(), Err(TrainError::Config(m)) if m.contains("swin-t")));
+        let mut r = TrainConfig::for_arch("/tmp/x", "m", Arch::Reference);
+        r.imagenet_norm = true;
+        assert!(matches!(r.validate(), Err(TrainError::Config(m)) if m.contains("ImageNet")));
+        let mut p = TrainConfig::new("/tmp/x", "m");
+        p.grad_clip = Some(0.0);
+        assert!(p.validate().is_err());
     }
 
     #[test]

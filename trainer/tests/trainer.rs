@@ -17,8 +17,8 @@ use parquet::arrow::ArrowWriter;
 use mcrl_schemas::tables::embeddings_schema;
 use mcrl_trainer::synthetic;
 use mcrl_trainer::{
-    embed, eval_retrieval, read_embeddings, train, FusionKind, QueryEncoder, SensorEncoderKind,
-    TrainConfig, TrainError, VisionPreset,
+    embed, eval_retrieval, read_embeddings, train, QueryEncoder, Shuffle, TrainConfig, TrainError,
+    VisionPreset,
 };
 
 fn make_store(root: &Path, train_logs: usize, test_logs: usize, per_log: usize) {
@@ -29,8 +29,6 @@ fn nano(root: &Path, id: &str) -> TrainConfig {
     let mut c = TrainConfig::new(root, id);
     c.device = "cpu".into();
     c.vision = VisionPreset::SwinNano;
-    c.sensor_encoder = SensorEncoderKind::Cnn1d;
-    c.fusion = FusionKind::Mlp;
     c.batch_size = 32;
     c.lr_start = 1e-3;
     c.lr_peak = 1e-3;
@@ -164,6 +162,8 @@ fn resume_continues_exactly_and_the_nan_guard_keeps_the_last_checkpoint() {
     let root = dir.path();
     make_store(root, 2, 0, 32);
     let mut base = nano(root, "straight");
+    // The streaming loader (the default --shuffle full is exercised by the other tests).
+    base.shuffle = Shuffle::Buffer;
     base.batch_size = 16;
     base.embed_after = false;
     base.epochs = 2;

@@ -1,12 +1,21 @@
-//! The MCRL4OR model (paper §3.3, SPEC §6): a Swin vision encoder with a 2-layer MLP head, state
-//! and action sequence encoders, the fusion of vision and action, projectors, 128-d L2-normalised
-//! embeddings, a learnable temperature and the symmetric InfoNCE loss.
+//! The MCRL4OR model in its two architectures (SPEC §6, trainer/README.md has the table):
 //!
-//! Variable layout (also the names of the exported safetensors):
-//! `vision.features.*`, `vision.norm.*` (torchvision `swin_t` names), `vision.head.{0,2}`,
-//! `state_encoder.*`, `action_encoder.*`, `fusion.*`, `state_projector.*`,
-//! `scene_projector.*`, `logit_scale`.
+//! - [`Arch::Paper`] (default): the paper's text. Swin (`vision.*`, torchvision names) with a
+//!   2-layer MLP head (`vision.head.{0,2}`), IMU2CLIP encoders for state and action
+//!   (`state_encoder.net.*`, `action_encoder.net.*`), 2-layer MLP projectors on the three
+//!   encoders (`{vision,action,state}_projector.{0,2}`), a 2-layer MLP fusion of the projected
+//!   vision and action (`fusion.{0,2}`), L2 normalisation of the two aligned embeddings, ImageNet
+//!   mean/std on pixels.
+//! - [`Arch::Reference`]: the authors' `CLIP4OR` module with their names (`vision_encoder.0.*`
+//!   = torchvision swin_t, `vision_encoder.1` = Linear(768, 128), `vision_projector`,
+//!   `action_encoder`, `action_projector`, `action_vision_cmb` = Linear(256, 128),
+//!   `state_encoder`, `state_projector`): every encoder and projector output L2-normalised,
+//!   the sensor windows normalised per sample and channel, pixels in [0, 1].
+//!
+//! Both: a learnable temperature `logit_scale` (CLIP init, no clamp) and the symmetric InfoNCE.
+//! "mask a" zeroes the projected action embedding (the authors' `use_action=False`).
 
+pub mod export;
 pub mod sensor;
 pub mod swin;
 
@@ -16,8 +25,48 @@ use tch::{Kind, Tensor};
 
 use mcrl_schemas::channels::{EMBED_DIM, IMAGE_HEIGHT, IMAGE_WIDTH, N_ACTION, N_STATE};
 
-pub use sensor::SensorEncoderKind;
 pub use swin::SwinConfig;
+
+/// Which network is trained.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Arch {
+    /// The paper's text with IMU2CLIP's encoder (the default).
+    #[default]
+    Paper,
+    /// The authors' published `CLIP4OR` module and preprocessing.
+    Reference,
+}
+
+impl Arch {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Paper => "paper",
+            Self::Reference => "reference",
+        }
+    }
+
+    /// Where the Swin backbone's variables live (torchvision's `features.*`, `norm.*` below it).
+    pub fn backbone_prefix(self) -> &'static str {
+        match self {
+            Self::Paper => "vision",
+            Self::Reference => "vision_encoder.0",
+        }
+    }
+}
+
+impl std::str::FromStr for Arch {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "paper" => Ok(Self::Paper),
+            "reference" => Ok(Self::Reference),
+            o => Err(format!(
+                "unknown architecture `{o}` (expected paper or reference)"
+            )),
+        }
+    }
+}
 
 /// Named sizes of the Swin backbone.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -63,57 +112,29 @@ impl std::str::FromStr for VisionPreset {
     }
 }
 
-/// How vision and action embeddings are fused into the scene embedding.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum FusionKind {
-    /// Paper: 2-layer MLP on concat(vision, action).
-    Mlp,
-    /// Reference code: Linear(256, 128).
-    Linear,
-}
-
-impl std::str::FromStr for FusionKind {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "mlp" => Ok(Self::Mlp),
-            "linear" => Ok(Self::Linear),
-            o => Err(format!("unknown fusion `{o}` (expected mlp or linear)")),
-        }
-    }
-}
-
 /// Everything needed to rebuild a model; stored in `models/<id>/config.json`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ModelConfig {
+    pub arch: Arch,
     pub vision_preset: VisionPreset,
     pub vision: SwinConfig,
-    pub sensor_encoder: SensorEncoderKind,
-    pub fusion: FusionKind,
+    /// Width of the embeddings and of the sensor encoders (128; smaller only in tests).
     pub embed_dim: i64,
-    /// The "mask a" baseline: the action input is zeroed in training and in queries.
+    /// The "mask a" baseline: the action embedding is zeroed in training and in queries.
     pub mask_action: bool,
-    /// Normalise images with ImageNet mean/std (the pretrained weights expect it; the
-    /// reference code feeds [0, 1] pixels).
+    /// Normalise pixels with ImageNet mean/std (paper; the reference feeds [0, 1] pixels).
     pub imagenet_norm: bool,
 }
 
 impl ModelConfig {
-    pub fn new(
-        preset: VisionPreset,
-        sensor: SensorEncoderKind,
-        fusion: FusionKind,
-        mask_action: bool,
-    ) -> Self {
+    pub fn new(arch: Arch, preset: VisionPreset, mask_action: bool) -> Self {
         Self {
+            arch,
             vision_preset: preset,
             vision: preset.config(),
-            sensor_encoder: sensor,
-            fusion,
             embed_dim: EMBED_DIM as i64,
             mask_action,
-            imagenet_norm: true,
+            imagenet_norm: arch == Arch::Paper,
         }
     }
 
@@ -127,27 +148,29 @@ impl ModelConfig {
 /// `ln(1/0.07)`, CLIP's temperature initialisation.
 pub const LOGIT_SCALE_INIT: f64 = 2.659_260_036_932_778_4;
 
-/// The three encoders and heads. Inputs: images as u8 (B, H, W, 3) at the model's size, states
-/// (B, 240, 25), actions (B, 240, 2), all on the model's device.
+/// The encoders and heads. Inputs: images as u8 (B, H, W, 3) at the model's size, raw states
+/// (B, T, 25) and actions (B, T, 2), T ≤ 240, all on the model's device.
 #[derive(Debug)]
 pub struct Mcrl {
     pub config: ModelConfig,
     vision: nn::SequentialT,
-    state_encoder: nn::SequentialT,
-    action_encoder: nn::SequentialT,
-    fusion: nn::SequentialT,
+    vision_projector: nn::SequentialT,
+    state_encoder: Box<dyn ModuleT>,
     state_projector: nn::SequentialT,
-    scene_projector: nn::SequentialT,
+    action_encoder: Box<dyn ModuleT>,
+    action_projector: nn::SequentialT,
+    fusion: nn::SequentialT,
     pub logit_scale: Tensor,
     pixel_mean: Tensor,
     pixel_std: Tensor,
 }
 
-/// The three embeddings of a batch, each (B, 128) and L2-normalised.
+/// The three embeddings of a batch, each (B, d) and L2-normalised.
 #[derive(Debug)]
 pub struct Embeddings {
     pub locomotion: Tensor,
     pub scene: Tensor,
+    /// The vision encoder's feature (before the projector).
     pub vision: Tensor,
 }
 
@@ -159,43 +182,64 @@ fn l2(x: &Tensor) -> Tensor {
 impl Mcrl {
     pub fn new(p: &nn::Path, config: &ModelConfig) -> Self {
         let d = config.embed_dim;
-        let vp = p / "vision";
-        let backbone = swin::swin(&vp, &config.vision);
         let c = config.vision.out_dim();
-        let h0 = nn::linear(&vp / "head" / "0", c, c, Default::default());
-        let h2 = nn::linear(&vp / "head" / "2", c, d, Default::default());
-        let vision = nn::seq_t()
-            .add(backbone)
-            .add(h0)
-            .add_fn(|x| x.gelu("none"))
-            .add(h2);
-        let fp = p / "fusion";
-        let fusion = match config.fusion {
-            FusionKind::Mlp => nn::seq_t()
-                .add(nn::linear(&fp / "0", 2 * d, 2 * d, Default::default()))
-                .add_fn(|x| x.gelu("none"))
-                .add(nn::linear(&fp / "2", 2 * d, d, Default::default())),
-            FusionKind::Linear => {
-                nn::seq_t().add(nn::linear(&fp / "0", 2 * d, d, Default::default()))
+        let ns = N_STATE as i64;
+        let na = N_ACTION as i64;
+        let (
+            vision,
+            vision_projector,
+            state_encoder,
+            state_projector,
+            action_encoder,
+            action_projector,
+            fusion,
+        ): (_, _, Box<dyn ModuleT>, _, Box<dyn ModuleT>, _, _) = match config.arch {
+            Arch::Paper => {
+                let vp = p / "vision";
+                let vision = nn::seq_t()
+                    .add(swin::swin(&vp, &config.vision))
+                    .add(sensor::mlp2(&(&vp / "head"), c, c, d));
+                (
+                    vision,
+                    sensor::mlp2(&(p / "vision_projector"), d, d, d),
+                    Box::new(sensor::Imu2clip::new(&(p / "state_encoder"), ns, d)),
+                    sensor::mlp2(&(p / "state_projector"), d, d, d),
+                    Box::new(sensor::Imu2clip::new(&(p / "action_encoder"), na, d)),
+                    sensor::mlp2(&(p / "action_projector"), d, d, d),
+                    sensor::mlp2(&(p / "fusion"), 2 * d, 2 * d, d),
+                )
+            }
+            Arch::Reference => {
+                let vp = p / "vision_encoder";
+                let vision = nn::seq_t()
+                    .add(swin::swin(&(&vp / "0"), &config.vision))
+                    .add(nn::linear(&vp / "1", c, d, Default::default()));
+                (
+                    vision,
+                    sensor::ref_projector(&(p / "vision_projector"), d),
+                    Box::new(sensor::RefSensorCnn::new(&(p / "state_encoder"), ns, d)),
+                    sensor::ref_projector(&(p / "state_projector"), d),
+                    Box::new(sensor::RefSensorCnn::new(&(p / "action_encoder"), na, d)),
+                    sensor::ref_projector(&(p / "action_projector"), d),
+                    nn::seq_t().add(nn::linear(
+                        p / "action_vision_cmb",
+                        2 * d,
+                        d,
+                        Default::default(),
+                    )),
+                )
             }
         };
         let dev = p.device();
         Self {
             config: config.clone(),
             vision,
-            state_encoder: sensor::sensor_encoder(
-                &(p / "state_encoder"),
-                config.sensor_encoder,
-                N_STATE as i64,
-            ),
-            action_encoder: sensor::sensor_encoder(
-                &(p / "action_encoder"),
-                config.sensor_encoder,
-                N_ACTION as i64,
-            ),
+            vision_projector,
+            state_encoder,
+            state_projector,
+            action_encoder,
+            action_projector,
             fusion,
-            state_projector: sensor::projector(&(p / "state_projector"), d),
-            scene_projector: sensor::projector(&(p / "scene_projector"), d),
             logit_scale: p.var("logit_scale", &[], nn::Init::Const(LOGIT_SCALE_INIT)),
             pixel_mean: Tensor::from_slice(&[0.485f32, 0.456, 0.406])
                 .view([1, 3, 1, 1])
@@ -203,6 +247,30 @@ impl Mcrl {
             pixel_std: Tensor::from_slice(&[0.229f32, 0.224, 0.225])
                 .view([1, 3, 1, 1])
                 .to_device(dev),
+        }
+    }
+
+    fn reference(&self) -> bool {
+        self.config.arch == Arch::Reference
+    }
+
+    /// The reference L2-normalises every encoder and projector output; the paper only the
+    /// two aligned embeddings.
+    fn between(&self, x: Tensor) -> Tensor {
+        if self.reference() {
+            l2(&x)
+        } else {
+            x
+        }
+    }
+
+    /// Sensor windows as the encoders take them: the reference normalises each sample and
+    /// channel (`(x − mean) / max(std, 1)`); the paper's encoder normalises inside.
+    fn sensor_input(&self, x: &Tensor) -> Tensor {
+        if self.reference() {
+            sensor::normalise_window(x)
+        } else {
+            x.shallow_clone()
         }
     }
 
@@ -216,23 +284,37 @@ impl Mcrl {
         }
     }
 
-    /// Locomotion embedding of states (B, 240, 25).
+    /// Locomotion embedding of raw states (B, T, 25).
     pub fn encode_state(&self, state: &Tensor, train: bool) -> Tensor {
-        let h = l2(&self.state_encoder.forward_t(state, train));
-        l2(&self.state_projector.forward_t(&h, train))
+        let f = self.between(
+            self.state_encoder
+                .forward_t(&self.sensor_input(state), train),
+        );
+        l2(&self.state_projector.forward_t(&f, train))
     }
 
-    /// Scene (fused) and vision embeddings of images (B, H, W, 3) u8 and actions (B, 240, 2).
+    /// Scene (fused) and vision embeddings of images (B, H, W, 3) u8 and raw actions (B, T, 2).
     pub fn encode_scene(&self, images: &Tensor, action: &Tensor, train: bool) -> (Tensor, Tensor) {
-        let v = l2(&self.vision.forward_t(&self.preprocess(images), train));
-        let action = if self.config.mask_action {
-            action.zeros_like()
+        let vf = self.vision.forward_t(&self.preprocess(images), train);
+        let vision = l2(&vf);
+        let vf = if self.reference() {
+            vision.shallow_clone()
         } else {
-            action.shallow_clone()
+            vf
         };
-        let a = l2(&self.action_encoder.forward_t(&action, train));
-        let fused = self.fusion.forward_t(&Tensor::cat(&[&v, &a], 1), train);
-        (l2(&self.scene_projector.forward_t(&fused, train)), v)
+        let v = self.between(self.vision_projector.forward_t(&vf, train));
+        let a = self.between(
+            self.action_encoder
+                .forward_t(&self.sensor_input(action), train),
+        );
+        let a = self.between(self.action_projector.forward_t(&a, train));
+        let a = if self.config.mask_action {
+            a.zeros_like()
+        } else {
+            a
+        };
+        let scene = l2(&self.fusion.forward_t(&Tensor::cat(&[&v, &a], 1), train));
+        (scene, vision)
     }
 
     pub fn forward(
@@ -280,13 +362,10 @@ mod tests {
 
     #[test]
     fn model_shapes_and_normalisation() {
-        for (sensor, fusion) in [
-            (SensorEncoderKind::Cnn1d, FusionKind::Linear),
-            (SensorEncoderKind::Imu2clip, FusionKind::Mlp),
-        ] {
+        for arch in [Arch::Paper, Arch::Reference] {
             tch::manual_seed(3);
             let vs = nn::VarStore::new(Device::Cpu);
-            let cfg = ModelConfig::new(VisionPreset::SwinNano, sensor, fusion, false);
+            let cfg = ModelConfig::new(arch, VisionPreset::SwinNano, false);
             let m = Mcrl::new(&vs.root(), &cfg);
             let b = 4;
             let img = Tensor::randint(255, [b, 28, 112, 3], (Kind::Uint8, Device::Cpu));
@@ -301,6 +380,22 @@ mod tests {
             let loss = m.loss(&e).double_value(&[]);
             assert!(loss.is_finite() && loss > 0.0);
             assert!((m.temperature() - 0.07).abs() < 1e-6);
+            let names: Vec<String> = vs.variables().into_keys().collect();
+            let want = match arch {
+                Arch::Paper => [
+                    "vision.head.2.weight",
+                    "fusion.2.bias",
+                    "state_encoder.net.5.weight_hh_l0",
+                ],
+                Arch::Reference => [
+                    "vision_encoder.1.weight",
+                    "action_vision_cmb.bias",
+                    "state_encoder.gn4.weight",
+                ],
+            };
+            for w in want {
+                assert!(names.iter().any(|n| n == w), "{arch:?} lacks {w}");
+            }
         }
     }
 
@@ -320,20 +415,17 @@ mod tests {
 
     #[test]
     fn mask_action_ignores_the_action() {
-        tch::manual_seed(4);
-        let vs = nn::VarStore::new(Device::Cpu);
-        let cfg = ModelConfig::new(
-            VisionPreset::SwinNano,
-            SensorEncoderKind::Cnn1d,
-            FusionKind::Mlp,
-            true,
-        );
-        let m = Mcrl::new(&vs.root(), &cfg);
-        let img = Tensor::randint(255, [2, 28, 112, 3], (Kind::Uint8, Device::Cpu));
-        let a1 = Tensor::randn([2, 240, 2], (Kind::Float, Device::Cpu));
-        let a2 = Tensor::randn([2, 240, 2], (Kind::Float, Device::Cpu));
-        let (s1, _) = m.encode_scene(&img, &a1, false);
-        let (s2, _) = m.encode_scene(&img, &a2, false);
-        assert_eq!((s1 - s2).abs().max().double_value(&[]), 0.0);
+        for arch in [Arch::Paper, Arch::Reference] {
+            tch::manual_seed(4);
+            let vs = nn::VarStore::new(Device::Cpu);
+            let cfg = ModelConfig::new(arch, VisionPreset::SwinNano, true);
+            let m = Mcrl::new(&vs.root(), &cfg);
+            let img = Tensor::randint(255, [2, 28, 112, 3], (Kind::Uint8, Device::Cpu));
+            let a1 = Tensor::randn([2, 240, 2], (Kind::Float, Device::Cpu));
+            let a2 = Tensor::randn([2, 240, 2], (Kind::Float, Device::Cpu));
+            let (s1, _) = m.encode_scene(&img, &a1, false);
+            let (s2, _) = m.encode_scene(&img, &a2, false);
+            assert_eq!((s1 - s2).abs().max().double_value(&[]), 0.0);
+        }
     }
 }

@@ -109,8 +109,8 @@ fn stochastic_depth(xs: Tensor, p: f64, train: bool) -> Tensor {
     xs * (noise / survival)
 }
 
-/// `relative_position_index` of torchvision (a buffer there, recomputed here).
-fn relative_position_index(w: i64, device: Device) -> Tensor {
+/// `relative_position_index` of torchvision (a buffer there, recomputed here): (w⁴,) int64.
+pub fn relative_position_index(w: i64, device: Device) -> Tensor {
     let n = (w * w) as usize;
     let mut idx = Vec::with_capacity(n * n);
     for a in 0..n as i64 {
