@@ -1,42 +1,56 @@
 #!/usr/bin/env bash
 # Trainer benchmark (called by scripts/bench.sh): training-step samples/s of our tch model
-# against the same model in PyTorch (benches/trainer/torch_baseline.py), same preset, batch and
-# threads, alternating runs on this machine; and the loader alone against the step.
-# Needs a full PyTorch for the baseline: installed once into .cache/bench-py (several GB).
+# against the same network in PyTorch 2.11 (benches/trainer/torch_baseline.py, built from the
+# modules the parity tests check), for both architectures, same preset, batch and threads,
+# in alternating runs on this machine; the load average is printed with every run because the
+# machine may be shared. Then the loader alone against the step.
+# Needs the full PyTorch wheel: installed once into .cache/torch-py-2.11 (scripts/torch-py.sh).
+#
+#   BENCH_PRESET=swin-micro BENCH_BATCH=16 BENCH_STEPS=10 BENCH_ROUNDS=3 bash scripts/bench-trainer.sh
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 OUT="${BENCH_OUT:-$ROOT/bench-out}"
 PRESET="${BENCH_PRESET:-swin-micro}"
 BATCH="${BENCH_BATCH:-16}"
 STEPS="${BENCH_STEPS:-10}"
+ROUNDS="${BENCH_ROUNDS:-3}"
+ARCHS="${BENCH_ARCHS:-paper reference}"
 THREADS="${BENCH_THREADS:-$(nproc)}"
-PYDIR="$ROOT/.cache/bench-py"
+PY="${MCRL_PYTHON:-$ROOT/.venv/bin/python}"
 mkdir -p "$OUT"
 cd "$ROOT"
-if [ ! -f "$PYDIR/.installed" ]; then
-  python3 -m pip install -q --disable-pip-version-check --target "$PYDIR" torch==2.11.0
-  python3 -m pip install -q --disable-pip-version-check --no-deps --target "$PYDIR" torchvision==0.26.0
-  touch "$PYDIR/.installed"
-fi
+TORCH_PY="$(bash scripts/torch-py.sh)"
 cargo build --release -q -p mcrl-trainer --example throughput
-ours() { target/release/examples/throughput --preset "$PRESET" --sensor cnn1d --batch "$BATCH" --steps "$STEPS" --threads "$THREADS" "$@"; }
-theirs() { PYTHONPATH="$PYDIR" python3 benches/trainer/torch_baseline.py --preset "$PRESET" --batch "$BATCH" --steps "$STEPS" --threads "$THREADS"; }
+load() { cut -d' ' -f1-3 /proc/loadavg; }
+ours() { target/release/examples/throughput --arch "$1" --preset "$PRESET" --batch "$BATCH" --steps "$STEPS" --threads "$THREADS" "${@:2}"; }
+theirs() { PYTHONPATH="$TORCH_PY" "$PY" benches/trainer/torch_baseline.py --arch "$1" --preset "$PRESET" --batch "$BATCH" --steps "$STEPS" --threads "$THREADS"; }
+# One JSON line per run, with the load average (1, 5, 15 min) just before it.
+tag() { "$PY" -c 'import json, sys; r = json.loads(sys.stdin.read().strip().splitlines()[-1]); r["loadavg_before"] = sys.argv[1]; print(json.dumps(r))' "$1"; }
 
-echo "== trainer: $PRESET, batch $BATCH, $THREADS threads, train step samples/s (two alternating runs each)"
+echo "== trainer: $PRESET, batch $BATCH, $THREADS threads, train step samples/s ($ROUNDS alternating rounds per arch)"
 : > "$OUT/trainer.jsonl"
-for round in 1 2; do
-  ours | tail -n1 | sed 's/^{/{"impl":"mcrl",/' | tee -a "$OUT/trainer.jsonl"
-  theirs | tail -n1 | sed 's/^{/{"impl":"pytorch",/' | tee -a "$OUT/trainer.jsonl"
+for round in $(seq "$ROUNDS"); do
+  for arch in $ARCHS; do
+    l="$(load)"; ours "$arch" | tag "$l" | tee -a "$OUT/trainer.jsonl"
+    l="$(load)"; theirs "$arch" | tag "$l" | tee -a "$OUT/trainer.jsonl"
+  done
 done
-python3 - "$OUT/trainer.jsonl" <<'PY'
-import json, sys
+"$PY" - "$OUT/trainer.jsonl" <<'PY'
+import json, statistics, sys
 rows = [json.loads(l) for l in open(sys.argv[1]) if l.strip()]
-def best(impl):
-    return max(r["step_samples_per_s"] for r in rows if r["impl"] == impl)
-ours, theirs = best("mcrl"), best("pytorch")
-print(f"best of two: mcrl {ours:.2f} samples/s, PyTorch {theirs:.2f} samples/s: {ours / theirs:.2f}x")
+for arch in dict.fromkeys(r["arch"] for r in rows):
+    sps = {impl: [r["step_samples_per_s"] for r in rows if r["arch"] == arch and r["impl"] == impl]
+           for impl in ("mcrl", "pytorch")}
+    if not sps["mcrl"] or not sps["pytorch"]:
+        sys.exit(f"arch {arch}: missing runs ({ {k: len(v) for k, v in sps.items()} })")
+    med = {k: statistics.median(v) for k, v in sps.items()}
+    loads = [r["loadavg_before"].split()[0] for r in rows if r["arch"] == arch]
+    print(f"{arch}: mcrl {', '.join(f'{x:.2f}' for x in sps['mcrl'])} samples/s; "
+          f"PyTorch {', '.join(f'{x:.2f}' for x in sps['pytorch'])}; "
+          f"median ratio {med['mcrl'] / med['pytorch']:.2f}x "
+          f"(1-min load before the runs: {', '.join(loads)})")
 PY
 
 echo "== trainer: loader alone (Parquet, shuffle, JPEG decode, batching) vs the step"
 rm -rf "$OUT/loader-store"
-ours --make-store "$OUT/loader-store" --logs 8 --per-log 64 | tee "$OUT/loader.json"
+ours paper --make-store "$OUT/loader-store" --logs 8 --per-log 64 | tee "$OUT/loader.json"

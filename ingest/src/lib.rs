@@ -4,7 +4,8 @@
 //! (SPEC §1–5).
 //!
 //! - [`source`] reads containers, [`ros`] decodes messages;
-//! - [`sync`] is the resampler, [`triplets`] the windowing, [`observation`] the images;
+//! - [`sync`] is the resampler ([`sync_reference`] the reference code's alignment), [`triplets`]
+//!   the windowing, [`observation`] the images;
 //! - [`pipeline`] runs one log, and [`ingest_paths`] a batch of them in parallel.
 
 pub mod bench;
@@ -16,6 +17,7 @@ pub mod ros;
 pub mod source;
 pub mod split;
 pub mod sync;
+pub mod sync_reference;
 pub mod triplets;
 
 use std::path::{Path, PathBuf};
@@ -27,7 +29,7 @@ use serde::Serialize;
 pub use error::IngestError;
 pub use pipeline::{ingest_log, IngestOptions, LogReport, LogStatus};
 pub use split::SplitRule;
-pub use sync::SyncParams;
+pub use sync::{SyncMode, SyncParams};
 
 /// `--shard i/n`: this worker takes the logs whose stable hash of the log id is `i` modulo `n`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

@@ -413,6 +413,9 @@ impl<'a> LogIngest<'a> {
         }
         for (topic, frame) in std::mem::take(&mut self.pending_camera) {
             if self.camera_topic.as_deref() == Some(&*topic) {
+                if let Some(r) = self.resampler.as_mut() {
+                    r.push_camera(frame.stamp_ns);
+                }
                 self.windows.push_camera(frame);
             }
         }
@@ -498,6 +501,29 @@ impl<'a> LogIngest<'a> {
             }
         }
         self.frame_buf = frames;
+        Ok(())
+    }
+
+    /// At the end of the log: the frames the synchroniser still held (`--sync reference`
+    /// aligns a second once every stream has passed it), routed like those of `feed`.
+    fn finish_sync(&mut self) -> Result<(), IngestError> {
+        let mut frames = Vec::new();
+        if let Some(r) = self.resampler.as_mut() {
+            r.finish(&mut frames);
+            self.report.warnings.extend(r.take_warnings());
+        }
+        for frame in frames {
+            self.frames.push(&frame);
+            if self.frames.is_full() {
+                self.flush_frames()?;
+            }
+            if let Some(window) = self.windows.push_frame(frame) {
+                self.pending_windows.push(window);
+                if self.pending_windows.len() >= IMAGE_BATCH {
+                    self.flush_windows()?;
+                }
+            }
+        }
         Ok(())
     }
 
@@ -642,6 +668,9 @@ impl<'a> LogIngest<'a> {
             data: msg.data.slice_ref(view.data),
         };
         if self.chosen.is_some() {
+            if let Some(r) = self.resampler.as_mut() {
+                r.push_camera(stamp);
+            }
             self.windows.push_camera(frame);
         } else {
             if self.pending_camera.len() >= PENDING_CAMERA_CAP {
@@ -781,7 +810,10 @@ fn ingest_log_inner(
     let hash = content_hash(path)?;
     if !opts.force {
         if let Some(entry) = store.catalog_entry(log_id).map_err(store_err)? {
-            if entry.content_hash == hash && entry.split == split {
+            // Also redone when the synchronisation parameters differ (say, --sync reference).
+            let same_params = serde_json::from_str::<SyncParams>(&entry.sync_params)
+                .is_ok_and(|p| p == opts.params);
+            if entry.content_hash == hash && entry.split == split && same_params {
                 progress(meta.len());
                 report.frames = entry.n_frames as u64;
                 report.valid_frames = entry.n_valid_frames as u64;
@@ -878,6 +910,7 @@ fn ingest_log_inner(
     progress(meta.len().saturating_sub(reported));
     let mut warnings = src.take_warnings();
     ingest.try_resolve(i64::MAX, true, listed.as_ref())?;
+    ingest.finish_sync()?;
     ingest.flush_frames()?;
     ingest.flush_windows()?;
 

@@ -1,10 +1,12 @@
 //! Synchronisation (SPEC §3): every channel is interpolated onto a 400 Hz grid that starts at the
 //! latest first sample and ends at the earliest last sample, without bridging gaps, and each 10
-//! grid samples are averaged into one 40 Hz frame.
+//! grid samples are averaged into one 40 Hz frame ([`SyncMode::Average`], the paper).
+//! [`SyncMode::Reference`] is the authors' code instead (module [`crate::sync_reference`]).
+//! [`Resampler`] runs whichever the parameters name.
 //!
-//! The resampler is streaming: samples are pushed topic by topic as the log is read, and a grid
-//! point is evaluated as soon as every stream has a sample at or after it. It keeps only the
-//! samples that later grid points can still need, so memory does not grow with the log.
+//! The averaging resampler is streaming: samples are pushed topic by topic as the log is read,
+//! and a grid point is evaluated as soon as every stream has a sample at or after it. It keeps
+//! only the samples that later grid points can still need, so memory does not grow with the log.
 
 use std::collections::VecDeque;
 
@@ -14,9 +16,38 @@ use mcrl_schemas::channels::{
 };
 use serde::Serialize;
 
-/// Parameters of synchronisation, stored in the Parquet metadata of every table.
+/// How the streams of a log become 40 Hz frames.
+#[derive(Clone, Copy, Debug, Default, Serialize, serde::Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum SyncMode {
+    /// The paper: every stream interpolated onto a 400 Hz grid, averaged to 40 Hz.
+    #[default]
+    Average,
+    /// The reference code (`utils/dtw.py`, `utils/dataset.py`): every stream aligned onto the
+    /// IMU stamps by a per-second DTW, then every 10th IMU row (`iloc[::10]`).
+    Reference,
+}
+
+impl std::str::FromStr for SyncMode {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "average" => Ok(Self::Average),
+            "reference" => Ok(Self::Reference),
+            o => Err(format!(
+                "unknown sync `{o}` (expected average or reference)"
+            )),
+        }
+    }
+}
+
+/// Parameters of synchronisation, stored in the Parquet metadata of every table and in the
+/// catalog (so both say which sync made a log's tables).
 #[derive(Clone, Debug, Serialize, serde::Deserialize, PartialEq)]
 pub struct SyncParams {
+    /// Absent in tables written before the reference sync existed: those averaged.
+    #[serde(default)]
+    pub sync: SyncMode,
     pub grid_hz: f64,
     pub frame_hz: f64,
     pub max_gap_s: f64,
@@ -30,6 +61,7 @@ pub struct SyncParams {
 impl Default for SyncParams {
     fn default() -> Self {
         SyncParams {
+            sync: SyncMode::Average,
             grid_hz: 400.0,
             frame_hz: 40.0,
             max_gap_s: mcrl_schemas::channels::DEFAULT_MAX_GAP_S,
@@ -82,11 +114,46 @@ pub struct Frame {
     pub t_ns: i64,
     pub values: [f32; N_CHANNELS],
     pub valid: bool,
+    /// The reference sync's camera stamp aligned to this frame (None: average sync, which
+    /// picks images by time in the window assembler).
+    pub camera_ns: Option<i64>,
 }
 
 struct Sample {
     t_ns: i64,
     values: Vec<f64>,
+}
+
+/// A sample is refused when a value is not finite or its stamp does not follow the stream's
+/// previous one (both synchronisers).
+pub(crate) fn check_sample(
+    spec: &StreamSpec,
+    last_t: Option<i64>,
+    t_ns: i64,
+    values: &[f64],
+) -> Result<(), SampleError> {
+    for (k, v) in values.iter().enumerate() {
+        if !v.is_finite() {
+            let channel = spec
+                .channels
+                .get(k)
+                .map(|&c| mcrl_schemas::CHANNELS[c].name)
+                .unwrap_or("?");
+            return Err(SampleError::NotFinite {
+                channel,
+                value: *v,
+                t_ns,
+            });
+        }
+    }
+    match last_t {
+        Some(last) if t_ns == last => Err(SampleError::Duplicate { t_ns }),
+        Some(last) if t_ns < last => Err(SampleError::OutOfOrder {
+            t_ns,
+            previous_ns: last,
+        }),
+        _ => Ok(()),
+    }
 }
 
 struct Stream {
@@ -98,8 +165,105 @@ struct Stream {
     count: u64,
 }
 
+/// The synchroniser of one log: the averaging resampler or the reference alignment.
+pub enum Resampler {
+    Average(AveragingResampler),
+    Reference(crate::sync_reference::ReferenceSync),
+}
+
+impl Resampler {
+    /// The synchroniser that `params.sync` names.
+    pub fn new(specs: Vec<StreamSpec>, params: &SyncParams) -> Resampler {
+        match params.sync {
+            SyncMode::Average => Resampler::Average(AveragingResampler::new(specs, params)),
+            SyncMode::Reference => {
+                Resampler::Reference(crate::sync_reference::ReferenceSync::new(specs))
+            }
+        }
+    }
+
+    /// The first frame's time base, once known.
+    pub fn t0(&self) -> Option<i64> {
+        match self {
+            Resampler::Average(r) => r.t0(),
+            Resampler::Reference(r) => r.t0(),
+        }
+    }
+
+    /// The end of the synchronised span so far.
+    pub fn t1(&self) -> Option<i64> {
+        match self {
+            Resampler::Average(r) => r.t1(),
+            Resampler::Reference(r) => r.t1(),
+        }
+    }
+
+    /// (frames emitted, valid frames emitted).
+    pub fn frames_emitted(&self) -> (u64, u64) {
+        match self {
+            Resampler::Average(r) => r.frames_emitted(),
+            Resampler::Reference(r) => r.frames_emitted(),
+        }
+    }
+
+    /// Streams that have received no sample yet.
+    pub fn silent_streams(&self) -> Vec<&str> {
+        match self {
+            Resampler::Average(r) => r.silent_streams(),
+            Resampler::Reference(r) => r.silent_streams(),
+        }
+    }
+
+    /// Checks a sample before it is pushed, without changing anything.
+    pub fn check(&self, stream: usize, t_ns: i64, values: &[f64]) -> Result<(), SampleError> {
+        match self {
+            Resampler::Average(r) => r.check(stream, t_ns, values),
+            Resampler::Reference(r) => r.check(stream, t_ns, values),
+        }
+    }
+
+    /// Adds one sample of `stream` and appends every frame that became complete to `out`.
+    pub fn push(
+        &mut self,
+        stream: usize,
+        t_ns: i64,
+        values: &[f64],
+        out: &mut Vec<Frame>,
+    ) -> Result<(), SampleError> {
+        match self {
+            Resampler::Average(r) => r.push(stream, t_ns, values, out),
+            Resampler::Reference(r) => r.push(stream, t_ns, values, out),
+        }
+    }
+
+    /// The stamp of a frame of the chosen camera topic (only the reference sync uses it; a
+    /// stamp out of order is ignored there, as the window assembler ignores the frame).
+    pub fn push_camera(&mut self, t_ns: i64) {
+        if let Resampler::Reference(r) = self {
+            r.push_camera(t_ns);
+        }
+    }
+
+    /// Notes on the alignment for the log's report (reference sync: shifted streams, seconds
+    /// without samples).
+    pub fn take_warnings(&mut self) -> Vec<String> {
+        match self {
+            Resampler::Average(_) => Vec::new(),
+            Resampler::Reference(r) => r.take_warnings(),
+        }
+    }
+
+    /// At the end of the log: appends the frames still held (the reference sync aligns a
+    /// second only once every stream has passed it; the averaging resampler holds none).
+    pub fn finish(&mut self, out: &mut Vec<Frame>) {
+        if let Resampler::Reference(r) = self {
+            r.finish(out);
+        }
+    }
+}
+
 /// The streaming 400 Hz → 40 Hz resampler of one log.
-pub struct Resampler {
+pub struct AveragingResampler {
     streams: Vec<Stream>,
     max_gap_ns: i64,
     t0: Option<i64>,
@@ -111,8 +275,8 @@ pub struct Resampler {
     frames_valid: u64,
 }
 
-impl Resampler {
-    pub fn new(specs: Vec<StreamSpec>, params: &SyncParams) -> Resampler {
+impl AveragingResampler {
+    pub fn new(specs: Vec<StreamSpec>, params: &SyncParams) -> AveragingResampler {
         let streams = specs
             .into_iter()
             .map(|spec| Stream {
@@ -124,7 +288,7 @@ impl Resampler {
                 count: 0,
             })
             .collect();
-        Resampler {
+        AveragingResampler {
             streams,
             max_gap_ns: params.max_gap_ns(),
             t0: None,
@@ -163,29 +327,7 @@ impl Resampler {
     /// Checks a sample before it is pushed, without changing anything.
     pub fn check(&self, stream: usize, t_ns: i64, values: &[f64]) -> Result<(), SampleError> {
         let s = &self.streams[stream];
-        for (k, v) in values.iter().enumerate() {
-            if !v.is_finite() {
-                let channel = s
-                    .spec
-                    .channels
-                    .get(k)
-                    .map(|&c| mcrl_schemas::CHANNELS[c].name)
-                    .unwrap_or("?");
-                return Err(SampleError::NotFinite {
-                    channel,
-                    value: *v,
-                    t_ns,
-                });
-            }
-        }
-        match s.last_t {
-            Some(last) if t_ns == last => Err(SampleError::Duplicate { t_ns }),
-            Some(last) if t_ns < last => Err(SampleError::OutOfOrder {
-                t_ns,
-                previous_ns: last,
-            }),
-            _ => Ok(()),
-        }
+        check_sample(&s.spec, s.last_t, t_ns, values)
     }
 
     /// Adds one sample of `stream` (values in the order of its spec's channels) and appends
@@ -298,6 +440,7 @@ impl Resampler {
             t_ns: frame_t,
             values: mean.map(|v| v as f32),
             valid,
+            camera_ns: None,
         });
         self.frames_out += 1;
         self.frames_valid += u64::from(valid);

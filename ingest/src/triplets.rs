@@ -1,7 +1,10 @@
 //! Triplets (SPEC §4): 240-frame windows every `stride` frames, each paired with the first camera
 //! frame at or after its start (plus `image_offset_s`) and no more than one camera period later.
-//! Windows with an invalid frame or without an image are dropped and counted. Camera frames are
-//! held undecoded only while a window that may choose them is still open.
+//! Under `--sync reference` the frames carry the camera stamp the reference alignment gave them,
+//! and a window takes the image of its frame at `image_offset_s` (the reference code's
+//! `data.iloc[n_his]`, 4 s) instead. Windows with an invalid frame or without an image are
+//! dropped and counted. Camera frames are held undecoded only while a window that may choose
+//! them is still open.
 
 use std::collections::{BTreeMap, VecDeque};
 use std::sync::Arc;
@@ -18,13 +21,15 @@ use mcrl_schemas::channels::{
 use mcrl_schemas::tables::{triplet_id, triplets_schema, SUMMARY_COLUMNS};
 
 use crate::observation::CameraFrame;
-use crate::sync::{Frame, SyncParams};
+use crate::sync::{Frame, SyncMode, SyncParams};
 
 /// A complete window with its chosen camera frame, before the image is processed.
 pub struct Window {
     pub index: u64,
     pub start_frame: u64,
     pub t_start_ns: i64,
+    /// The last frame's stamp plus one frame period.
+    pub t_end_ns: i64,
     pub image_target_ns: i64,
     pub camera: Arc<CameraFrame>,
     /// `window_frames × 27` values, frame-major.
@@ -51,6 +56,10 @@ pub struct WindowAssembler {
     next_unassigned: u64,
     last_camera_ns: Option<i64>,
     intervals: Vec<i64>,
+    /// Reference sync: images chosen by the stamp their frame carries.
+    by_stamp: bool,
+    offset_frames: usize,
+    by_stamp_camera: BTreeMap<i64, Arc<CameraFrame>>,
     pub counts: WindowCounts,
 }
 
@@ -72,6 +81,10 @@ impl WindowAssembler {
             next_unassigned: 0,
             last_camera_ns: None,
             intervals: Vec::new(),
+            by_stamp: params.sync == SyncMode::Reference,
+            offset_frames: ((params.image_offset_s * 40.0).round() as usize)
+                .min(params.window_frames.saturating_sub(1)),
+            by_stamp_camera: BTreeMap::new(),
             counts: WindowCounts::default(),
         }
     }
@@ -110,6 +123,10 @@ impl WindowAssembler {
         }
         self.last_camera_ns = Some(frame.stamp_ns);
         let frame = Arc::new(frame);
+        if self.by_stamp {
+            self.by_stamp_camera.insert(frame.stamp_ns, frame);
+            return;
+        }
         if self.t0.is_none() {
             if self.early_camera.len() == EARLY_CAMERA_CAP {
                 self.early_camera.pop_front();
@@ -138,10 +155,16 @@ impl WindowAssembler {
         self.frames.push_back(frame);
         if (end as usize) < self.window || !(end as usize - self.window).is_multiple_of(self.stride)
         {
+            if self.by_stamp {
+                self.forget_old_cameras();
+            }
             return None;
         }
         let start_frame = end - self.window as u64;
         let w = start_frame / self.stride as u64;
+        if self.by_stamp {
+            return self.window_by_stamp(w, start_frame);
+        }
         let camera = self.assigned.remove(&w);
         // Windows before this one can no longer complete; forget their images.
         self.assigned.retain(|&k, _| k > w);
@@ -168,7 +191,55 @@ impl WindowAssembler {
             index: w,
             start_frame,
             t_start_ns: self.frames[0].t_ns,
+            t_end_ns: self.frames[self.frames.len() - 1].t_ns + FRAME_STEP_NS,
             image_target_ns: target,
+            camera,
+            values,
+        })
+    }
+
+    /// Camera frames no open window can still choose under the reference sync: stamps below
+    /// the one aligned to the image frame of the oldest window that may still complete (the
+    /// aligned stamps never decrease).
+    fn forget_old_cameras(&mut self) {
+        let keep_from = self
+            .frames
+            .get(self.offset_frames)
+            .or(self.frames.back())
+            .and_then(|f| f.camera_ns);
+        if let Some(t) = keep_from {
+            self.by_stamp_camera = self.by_stamp_camera.split_off(&t);
+        }
+    }
+
+    /// A complete window under the reference sync: its image is the camera frame aligned to
+    /// its frame at the image offset.
+    fn window_by_stamp(&mut self, w: u64, start_frame: u64) -> Option<Window> {
+        let wanted = self
+            .frames
+            .get(self.offset_frames)
+            .and_then(|f| f.camera_ns);
+        let camera = wanted.and_then(|t| self.by_stamp_camera.get(&t).cloned());
+        self.forget_old_cameras();
+        if self.frames.iter().any(|f| !f.valid) {
+            self.counts.dropped_invalid += 1;
+            return None;
+        }
+        let Some(camera) = camera else {
+            self.counts.dropped_no_image += 1;
+            return None;
+        };
+        let mut values = Vec::with_capacity(self.window * N_CHANNELS);
+        for f in &self.frames {
+            values.extend_from_slice(&f.values);
+        }
+        self.counts.complete += 1;
+        Some(Window {
+            index: w,
+            start_frame,
+            t_start_ns: self.frames[0].t_ns,
+            t_end_ns: self.frames[self.frames.len() - 1].t_ns + FRAME_STEP_NS,
+            image_target_ns: camera.stamp_ns,
             camera,
             values,
         })
@@ -258,7 +329,6 @@ pub fn triplets_batch(
             summaries[k].push(*v);
         }
     }
-    let window_ns = window_frames as i64 * FRAME_STEP_NS;
     let mut columns: Vec<ArrayRef> = vec![
         Arc::new(StringArray::from_iter_values(
             rows.iter()
@@ -275,7 +345,7 @@ pub fn triplets_batch(
             rows.iter().map(|r| r.window.t_start_ns),
         )),
         Arc::new(Int64Array::from_iter_values(
-            rows.iter().map(|r| r.window.t_start_ns + window_ns),
+            rows.iter().map(|r| r.window.t_end_ns),
         )),
         Arc::new(Int64Array::from_iter_values(
             rows.iter().map(|r| r.image_t_ns),
@@ -309,6 +379,7 @@ mod tests {
             t_ns: index as i64 * FRAME_STEP_NS,
             values,
             valid,
+            camera_ns: None,
         }
     }
 
@@ -365,6 +436,41 @@ mod tests {
         // The camera stopped at 2.9 s: window 4 (start 8 s) has no image... and window 0 does.
         assert_eq!(kept, 1);
         assert_eq!(a.counts.dropped_no_image, 1);
+    }
+
+    #[test]
+    fn the_reference_sync_picks_the_image_aligned_to_the_frame_at_the_offset() {
+        let params = SyncParams {
+            sync: SyncMode::Reference,
+            stride_frames: 10,
+            image_offset_s: 4.0,
+            ..SyncParams::default()
+        };
+        let mut a = WindowAssembler::new(&params);
+        a.set_t0(0);
+        let mut windows = Vec::new();
+        let cam = |f: u64| (f / 4) as i64 * 100_000_000 + 7; // a camera stamp per 4 frames
+        for f in 0..300u64 {
+            if f % 4 == 0 {
+                a.push_camera(camera(cam(f)));
+            }
+            let mut fr = frame(f, true);
+            fr.camera_ns = Some(cam(f));
+            windows.extend(a.push_frame(fr));
+        }
+        // Windows at 0, 10, …, 60 (ending at 239 … 299).
+        assert_eq!(windows.len(), 7);
+        for w in &windows {
+            assert_eq!(
+                w.camera.stamp_ns,
+                cam(w.start_frame + 160),
+                "window {}",
+                w.index
+            );
+            assert_eq!(w.t_end_ns, (w.start_frame as i64 + 240) * FRAME_STEP_NS);
+        }
+        // Only the cameras that open windows may still choose are held.
+        assert!(a.by_stamp_camera.len() < 30, "{}", a.by_stamp_camera.len());
     }
 
     #[test]

@@ -5,7 +5,7 @@ use std::process::ExitCode;
 
 use anyhow::{bail, Context};
 use clap::Args;
-use mcrl_ingest::{IngestOptions, LogStatus, Shard, SplitRule, SyncParams};
+use mcrl_ingest::{IngestOptions, LogStatus, Shard, SplitRule, SyncMode, SyncParams};
 use mcrl_schemas::TopicMap;
 use mcrl_store::Store;
 
@@ -25,6 +25,8 @@ use mcrl_store::Store;
 ///   mcrl ingest bags/*.bag --store store/ --split-file train.csv --split-file test.csv
 ///
 ///   mcrl ingest logs/ --store store/ --shard $JOB_COMPLETION_INDEX/8 --json > summary.json
+///
+///   mcrl ingest bags/ --store table1/ --protocol table1     # the paper's Table 1 as the authors ran it
 ///
 /// The exit code is 1 when any log failed; the other logs still land.
 #[derive(Args)]
@@ -74,6 +76,18 @@ pub struct IngestArgs {
     /// Pick the camera frame this long after the window start (the reference code uses 4 s).
     #[arg(long, default_value_t = 0.0)]
     image_offset_s: f64,
+    /// average: the paper's 400 Hz interpolation and 40 Hz means (SPEC §3); reference: the
+    /// authors' code, every stream aligned onto the IMU stamps by a per-second DTW, then every
+    /// 10th row, images as that alignment gives them (SPEC §6). Recorded in the catalog and
+    /// the Parquet metadata.
+    #[arg(long)]
+    sync: Option<SyncMode>,
+    /// table1: the paper's Table 1 as the authors' code ran it: --sync reference (unless
+    /// --sync is given), a 0.25 s stride, the image at 4 s, and every log in split `table1`,
+    /// which `mcrl train/eval --protocol table1` divide like their code (first ¾ / last ¼ of
+    /// the triplets in sorted log order).
+    #[arg(long, conflicts_with_all = ["split", "split_file", "stride_s", "image_offset_s"])]
+    protocol: Option<Protocol>,
     /// Stored observation size, WIDTHxHEIGHT.
     #[arg(long, default_value = "448x112")]
     image_size: String,
@@ -84,6 +98,16 @@ pub struct IngestArgs {
     #[arg(long, short = 'q')]
     quiet: bool,
 }
+
+/// Settings of a published evaluation protocol.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Protocol {
+    /// Paper Table 1 (cross-modal retrieval on TartanDrive) as the reference code ran it.
+    Table1,
+}
+
+/// Split, stride (s), image offset (s) and sync of `--protocol table1`.
+const TABLE1: (&str, f64, f64, SyncMode) = ("table1", 0.25, 4.0, SyncMode::Reference);
 
 fn parse_size(s: &str) -> anyhow::Result<(u32, u32)> {
     let (w, h) = s
@@ -96,7 +120,15 @@ fn parse_size(s: &str) -> anyhow::Result<(u32, u32)> {
     Ok((w, h))
 }
 
-pub fn run(args: IngestArgs) -> anyhow::Result<ExitCode> {
+pub fn run(mut args: IngestArgs) -> anyhow::Result<ExitCode> {
+    let mut sync = args.sync.unwrap_or_default();
+    if let Some(Protocol::Table1) = args.protocol {
+        let (split, stride_s, image_offset_s, protocol_sync) = TABLE1;
+        args.split = Some(split.into());
+        args.stride_s = stride_s;
+        args.image_offset_s = image_offset_s;
+        sync = args.sync.unwrap_or(protocol_sync);
+    }
     let topic_map = match &args.topics {
         Some(path) => TopicMap::from_file(path)?,
         None => TopicMap::tartandrive(),
@@ -142,6 +174,7 @@ pub fn run(args: IngestArgs) -> anyhow::Result<ExitCode> {
     }
     let (image_width, image_height) = parse_size(&args.image_size)?;
     let params = SyncParams {
+        sync,
         max_gap_s: args.max_gap_s,
         stride_frames: stride_frames as usize,
         image_offset_s: args.image_offset_s,

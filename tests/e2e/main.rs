@@ -10,3 +10,4 @@ mod containers;
 mod independent_writers;
 mod ingest_behaviour;
 mod object_store;
+mod reference_protocol;

@@ -336,8 +336,6 @@ fn train_and_eval_on_an_s3_compatible_server() {
             "cpu",
             "--vision",
             "swin-nano",
-            "--sensor-encoder",
-            "cnn1d",
             "--epochs",
             "1",
             "--batch-size",

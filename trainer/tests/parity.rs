@@ -393,6 +393,7 @@ fn full_model_step(arch: Arch, file: &str) {
         masks.insert(name.clone(), tiny);
     }
     opt.step();
+    let mut worst_step = 0f64;
     for (name, p) in &params {
         let theirs = get(&f, &format!("step.{name}"));
         let keep = masks[name].logical_not();
@@ -402,11 +403,13 @@ fn full_model_step(arch: Arch, file: &str) {
         } else {
             d.max().double_value(&[])
         };
+        worst_step = worst_step.max(d);
         assert!(
             d <= 1e-5,
             "{file}: {name} after one Adam step differs by {d:e}"
         );
     }
+    println!("{file}: parameters after one Adam step: max |ours − PyTorch| = {worst_step:.2e}");
     println!(
         "{file}: gradients within {worst_grad:.1e} of each tensor's largest; one Adam step matches within 1e-5 on {} tensors; elements with vanishing gradients: {}",
         params.len(),
