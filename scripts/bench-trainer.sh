@@ -49,6 +49,10 @@ for arch in dict.fromkeys(r["arch"] for r in rows):
           f"PyTorch {', '.join(f'{x:.2f}' for x in sps['pytorch'])}; "
           f"median ratio {med['mcrl'] / med['pytorch']:.2f}x "
           f"(1-min load before the runs: {', '.join(loads)})")
+    for impl in ("mcrl", "pytorch"):
+        ph = [r["phase_ms"] for r in rows if r["arch"] == arch and r["impl"] == impl]
+        print(f"  {impl:8} median ms per step: " + ", ".join(
+            f"{k} {statistics.median(p[k] for p in ph):.1f}" for k in ("forward", "backward", "optimizer")))
 PY
 
 echo "== trainer: loader alone (Parquet, shuffle, JPEG decode, batching) vs the step"

@@ -54,18 +54,28 @@ def main():
         return model.embed(img, state, action)
 
     sync = (lambda: torch.cuda.synchronize()) if dev.type == "cuda" else (lambda: None)
+    phases = [0.0, 0.0, 0.0]  # forward with the loss, backward, optimiser (seconds)
     for i in range(a.warmup + a.steps):
         if i == a.warmup:
             sync()
             t0 = time.perf_counter()
+            phases = [0.0, 0.0, 0.0]
+        tp = time.perf_counter()
         loc, scene, _ = embed()
         loss = m.info_nce(loc, scene, model.logit_scale)
+        sync()
+        phases[0] += time.perf_counter() - tp
+        tp = time.perf_counter()
         opt.zero_grad(set_to_none=False)
         loss.backward()
+        sync()
+        phases[1] += time.perf_counter() - tp
+        tp = time.perf_counter()
         if a.grad_clip:
             torch.nn.utils.clip_grad_norm_(model.parameters(), a.grad_clip)
         opt.step()
         last = loss.item()
+        phases[2] += time.perf_counter() - tp
     sync()
     secs = time.perf_counter() - t0
     print(json.dumps({
@@ -73,6 +83,7 @@ def main():
         "batch": a.batch, "threads": a.threads, "device": a.device, "grad_clip": a.grad_clip,
         "parameters": sum(q.numel() for q in model.parameters()),
         "steps": a.steps, "step_samples_per_s": a.steps * a.batch / secs, "last_loss": last,
+        "phase_ms": {k: 1e3 * v / a.steps for k, v in zip(("forward", "backward", "optimizer"), phases)},
     }))
 
 

@@ -210,10 +210,9 @@ impl ReferenceSync {
     }
 
     fn stream(&self, i: usize) -> &RefStream {
-        if i == self.imu_index {
-            &self.imu
-        } else {
-            self.others[i].as_ref().unwrap_or(&self.imu)
+        match self.others.get(i) {
+            Some(Some(s)) => s,
+            _ => &self.imu,
         }
     }
 

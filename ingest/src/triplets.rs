@@ -67,6 +67,8 @@ pub struct WindowAssembler {
 const EARLY_CAMERA_CAP: usize = 64;
 /// Intervals kept to estimate the camera period.
 const INTERVAL_SAMPLES: usize = 256;
+/// Reference sync: camera frames older than the newest by this much are forgotten.
+const CAMERA_HORIZON_NS: i64 = 8_000_000_000;
 
 impl WindowAssembler {
     pub fn new(params: &SyncParams) -> WindowAssembler {
@@ -124,7 +126,18 @@ impl WindowAssembler {
         self.last_camera_ns = Some(frame.stamp_ns);
         let frame = Arc::new(frame);
         if self.by_stamp {
+            // Frames trail the camera by the reference alignment's lag (about a second); a
+            // camera frame this much older than the newest can no longer be chosen unless a
+            // stream has not started, and holding it then would grow with the log.
+            let horizon = frame.stamp_ns - CAMERA_HORIZON_NS;
             self.by_stamp_camera.insert(frame.stamp_ns, frame);
+            if self
+                .by_stamp_camera
+                .first_key_value()
+                .is_some_and(|(&t, _)| t < horizon)
+            {
+                self.by_stamp_camera = self.by_stamp_camera.split_off(&horizon);
+            }
             return;
         }
         if self.t0.is_none() {

@@ -69,29 +69,42 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let images = Tensor::randint(256, [batch, h, w, 3], (Kind::Uint8, device));
     let state = Tensor::randn([batch, 240, 25], (Kind::Float, device));
     let action = Tensor::randn([batch, 240, 2], (Kind::Float, device));
+    let sync = || {
+        if device.is_cuda() {
+            tch::Cuda::synchronize(0);
+        }
+    };
     let mut t0 = Instant::now();
     let mut last = 0.0;
+    // Seconds per phase over the timed steps: forward with the loss, backward, optimiser.
+    let mut phases = [0f64; 3];
     for i in 0..warmup + steps {
         if i == warmup {
-            if device.is_cuda() {
-                tch::Cuda::synchronize(0);
-            }
+            sync();
             t0 = Instant::now();
+            phases = [0.0; 3];
         }
+        let tp = Instant::now();
         let e = model.forward(&images, &state, &action, true);
         let loss = model.loss(&e);
+        sync();
+        phases[0] += tp.elapsed().as_secs_f64();
+        let tp = Instant::now();
         opt.zero_grad();
         loss.backward();
+        sync();
+        phases[1] += tp.elapsed().as_secs_f64();
+        let tp = Instant::now();
         if grad_clip.is_some() {
             opt.clip_grad_norm(grad_clip);
         }
         opt.step();
         last = loss.double_value(&[]);
+        phases[2] += tp.elapsed().as_secs_f64();
     }
-    if device.is_cuda() {
-        tch::Cuda::synchronize(0);
-    }
+    sync();
     let secs = t0.elapsed().as_secs_f64();
+    let ms = |s: f64| 1e3 * s / steps.max(1) as f64;
     let step_sps = (steps as f64 * batch as f64) / secs;
 
     let mut store = arg(&args, "--store");
@@ -140,6 +153,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             "parameters": params,
             "steps": steps,
             "step_samples_per_s": step_sps,
+            "phase_ms": {
+                "forward": ms(phases[0]),
+                "backward": ms(phases[1]),
+                "optimizer": ms(phases[2]),
+            },
             "loader_samples_per_s": loader_sps,
             "last_loss": last,
         })

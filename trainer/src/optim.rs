@@ -77,31 +77,28 @@ impl Adam {
         total
     }
 
-    /// One step of `torch.optim.Adam` (its single-tensor path on the CPU, no weight decay):
-    /// `m ← lerp(m, g, 1−β₁)`, `v ← β₂v + (1−β₂)g²`, `p ← p − lr/(1−β₁ᵗ) · m / (√v/√(1−β₂ᵗ) + ε)`,
-    /// in place, with two temporaries per parameter.
+    /// One step of `torch.optim.Adam` (no weight decay): `m ← lerp(m, g, 1−β₁)`,
+    /// `v ← lerp(v, g², 1−β₂)` (= β₂v + (1−β₂)g²), `p ← p − lr/(1−β₁ᵗ) · m / (√v/√(1−β₂ᵗ) + ε)`,
+    /// written as `p − s · m / (√v + ε√(1−β₂ᵗ))` with `s = lr·√(1−β₂ᵗ)/(1−β₁ᵗ)`: seven in-place
+    /// kernels and two temporaries per parameter, as many as PyTorch's single-tensor path
+    /// (the parity tests hold the result within 1e-6 of it).
     pub fn step(&mut self) {
         let _g = tch::no_grad_guard();
         self.step += 1;
         let bc1 = 1.0 - self.beta1.powi(self.step as i32);
         let bc2_sqrt = (1.0 - self.beta2.powi(self.step as i32)).sqrt();
-        let step_size = self.lr / bc1;
+        let s = self.lr * bc2_sqrt / bc1;
         for (((_, p), m), v) in self.params.iter_mut().zip(&mut self.m).zip(&mut self.v) {
             let g = p.grad();
             if !g.defined() {
                 continue;
             }
             let _ = m.f_lerp_(&g, 1.0 - self.beta1);
-            let _ = v.f_mul_scalar_(self.beta2);
-            let _ = v.f_addcmul_(&(&g * (1.0 - self.beta2)), &g);
+            let _ = v.f_lerp_(&g.square(), 1.0 - self.beta2);
             let mut denom = v.sqrt();
-            let _ = denom.f_div_scalar_(bc2_sqrt);
-            let _ = denom.f_add_scalar_(self.eps);
-            // denom ← m / denom · (−step size), then p += denom.
-            let _ = denom.f_reciprocal_();
-            let _ = denom.f_mul_(m);
-            let _ = denom.f_mul_scalar_(-step_size);
-            let _ = p.f_add_(&denom);
+            let _ = denom.f_add_scalar_(self.eps * bc2_sqrt);
+            let _ = denom.f_mul_scalar_(-1.0 / s);
+            let _ = p.f_addcdiv_(m, &denom);
         }
     }
 
