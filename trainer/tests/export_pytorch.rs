@@ -70,6 +70,30 @@ fn a_reference_export_loads_strict_into_clip4or_and_reproduces_mcrl_embed() {
     let export = root.join("models/ref/export/clip4or.safetensors");
     assert!(export.is_file(), "no {}", export.display());
 
+    // The API's query path gives the stored embeddings for this architecture too.
+    let q = mcrl_trainer::QueryEncoder::load(root, "ref", "cpu").expect("query encoder");
+    let stored = mcrl_trainer::read_embeddings(root, "ref").expect("embeddings");
+    let files = mcrl_trainer::data::triplet_files(root, &["test".to_string()]).expect("shards");
+    let mut first = None;
+    mcrl_trainer::data::read_triplets(&files[0].path, 4, |rows| {
+        first = first.take().or(rows.into_iter().next());
+        Ok(())
+    })
+    .expect("a test shard");
+    let t = first.expect("a test triplet");
+    let i = stored.index[&t.id];
+    let diff = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max)
+    };
+    let loc = q.encode_state(&t.state).expect("encode state");
+    let scene = q.encode_scene(&t.jpeg, &t.action).expect("encode scene");
+    assert!(diff(&loc, &stored.locomotion[i * 128..(i + 1) * 128]) < 1e-4);
+    assert!(diff(&scene, &stored.scene[i * 128..(i + 1) * 128]) < 1e-4);
+    drop(q);
+
     let result = check(&py, &torch_path, root, "ref");
     println!("{result}");
     assert_eq!(result["ok"], true, "{result}");
