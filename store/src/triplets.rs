@@ -25,6 +25,9 @@ pub struct TripletFile {
     pub split: String,
     pub log: String,
     pub path: PathBuf,
+    /// Only these rows of the file (a selection such as the reference split's first ¾, made by
+    /// the trainer); None: all. The store's listing always says None.
+    pub rows: Option<std::ops::Range<u64>>,
 }
 
 impl Store {
@@ -34,7 +37,12 @@ impl Store {
         Ok(self
             .triplet_files(splits)?
             .into_iter()
-            .map(|(split, log, path)| TripletFile { split, log, path })
+            .map(|(split, log, path)| TripletFile {
+                split,
+                log,
+                path,
+                rows: None,
+            })
             .collect())
     }
 }

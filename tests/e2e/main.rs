@@ -12,5 +12,6 @@ mod golden;
 mod independent_writers;
 mod ingest_behaviour;
 mod object_store;
+mod reference_protocol;
 mod serve_limits;
 mod watch;

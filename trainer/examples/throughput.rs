@@ -2,7 +2,7 @@
 //!
 //! ```text
 //! cargo run -p mcrl-trainer --example throughput -- \
-//!     [--preset swin-nano|swin-micro|swin-t] [--sensor cnn1d|imu2clip] [--batch 16] \
+//!     [--preset swin-nano|swin-micro|swin-t] [--arch paper|reference] [--batch 16] \
 //!     [--steps 20] [--warmup 3] [--threads 2] [--device cpu|cuda:0] [--store <root>] \
 //!     [--make-store <root> --logs 8 --per-log 64]
 //! ```
@@ -10,14 +10,15 @@
 //! `--make-store` first writes a synthetic store (`mcrl_trainer::synthetic`) and times the
 //! loader on it.
 //!
-//! The step is the one `train` runs (forward, symmetric InfoNCE, backward, clipping, Adam) on
+//! The step is the one `train` runs (forward, symmetric InfoNCE, backward, Adam; with
+//! `--grad-clip N` also the clipping) on
 //! random inputs already on the device; with `--store` it also times the loader alone over the
 //! train split (Parquet read, shuffle, JPEG decode, batching). Prints one JSON line.
 
 use std::time::Instant;
 
 use mcrl_trainer::data::{triplet_files, Loader, LoaderConfig};
-use mcrl_trainer::model::{FusionKind, Mcrl, ModelConfig, SensorEncoderKind, VisionPreset};
+use mcrl_trainer::model::{Arch, Mcrl, ModelConfig, VisionPreset};
 use mcrl_trainer::optim::Adam;
 use mcrl_trainer::parse_device;
 use tch::{nn, Kind, Tensor};
@@ -33,9 +34,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let preset: VisionPreset = arg(&args, "--preset")
         .unwrap_or_else(|| "swin-micro".into())
         .parse()?;
-    let sensor: SensorEncoderKind = arg(&args, "--sensor")
-        .unwrap_or_else(|| "cnn1d".into())
+    let arch: Arch = arg(&args, "--arch")
+        .unwrap_or_else(|| "paper".into())
         .parse()?;
+    let grad_clip: Option<f64> = arg(&args, "--grad-clip").map(|s| s.parse()).transpose()?;
     let batch: i64 = arg(&args, "--batch")
         .unwrap_or_else(|| "16".into())
         .parse()?;
@@ -52,7 +54,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     tch::set_num_threads(threads);
     tch::manual_seed(0);
 
-    let cfg = ModelConfig::new(preset, sensor, FusionKind::Mlp, false);
+    // Any preset for either arch here: the benchmark compares equal networks, and the
+    // authors' module with a smaller Swin is the same code path as with swin-t.
+    let cfg = ModelConfig::new(arch, preset, false);
     let vs = nn::VarStore::new(device);
     let model = Mcrl::new(&vs.root(), &cfg);
     let mut opt = Adam::new(&vs, 1e-4);
@@ -65,27 +69,42 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let images = Tensor::randint(256, [batch, h, w, 3], (Kind::Uint8, device));
     let state = Tensor::randn([batch, 240, 25], (Kind::Float, device));
     let action = Tensor::randn([batch, 240, 2], (Kind::Float, device));
+    let sync = || {
+        if device.is_cuda() {
+            tch::Cuda::synchronize(0);
+        }
+    };
     let mut t0 = Instant::now();
     let mut last = 0.0;
+    // Seconds per phase over the timed steps: forward with the loss, backward, optimiser.
+    let mut phases = [0f64; 3];
     for i in 0..warmup + steps {
         if i == warmup {
-            if device.is_cuda() {
-                tch::Cuda::synchronize(0);
-            }
+            sync();
             t0 = Instant::now();
+            phases = [0.0; 3];
         }
+        let tp = Instant::now();
         let e = model.forward(&images, &state, &action, true);
         let loss = model.loss(&e);
+        sync();
+        phases[0] += tp.elapsed().as_secs_f64();
+        let tp = Instant::now();
         opt.zero_grad();
         loss.backward();
-        opt.clip_grad_norm(Some(1.0));
+        sync();
+        phases[1] += tp.elapsed().as_secs_f64();
+        let tp = Instant::now();
+        if grad_clip.is_some() {
+            opt.clip_grad_norm(grad_clip);
+        }
         opt.step();
         last = loss.double_value(&[]);
+        phases[2] += tp.elapsed().as_secs_f64();
     }
-    if device.is_cuda() {
-        tch::Cuda::synchronize(0);
-    }
+    sync();
     let secs = t0.elapsed().as_secs_f64();
+    let ms = |s: f64| 1e3 * s / steps.max(1) as f64;
     let step_sps = (steps as f64 * batch as f64) / secs;
 
     let mut store = arg(&args, "--store");
@@ -123,15 +142,22 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!(
         "{}",
         serde_json::json!({
-            "impl": "mcrl-trainer (tch)",
+            "impl": "mcrl",
+            "version": concat!("mcrl-trainer ", env!("CARGO_PKG_VERSION"), " (tch 0.24, libtorch 2.11)"),
             "preset": preset.name(),
-            "sensor": format!("{sensor:?}").to_lowercase(),
+            "arch": arch.name(),
+            "grad_clip": grad_clip,
             "batch": batch,
             "threads": threads,
             "device": format!("{device:?}"),
             "parameters": params,
             "steps": steps,
             "step_samples_per_s": step_sps,
+            "phase_ms": {
+                "forward": ms(phases[0]),
+                "backward": ms(phases[1]),
+                "optimizer": ms(phases[2]),
+            },
             "loader_samples_per_s": loader_sps,
             "last_loss": last,
         })

@@ -261,6 +261,7 @@ pub fn embed_with(
                 split: log.splits.first().cloned().unwrap_or_default(),
                 log: log.log_id.clone(),
                 path: path.clone(),
+                rows: None,
             })
             .collect();
         let loader = Loader::start(

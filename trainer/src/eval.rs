@@ -14,9 +14,9 @@ use tch::{Device, Kind, Tensor};
 use mcrl_schemas::channels::EMBED_DIM;
 
 use crate::checkpoint::{model_dir, write_json};
-use crate::data::triplet_files;
 use crate::embed::read_embeddings;
 use crate::error::TrainError;
+use crate::selection::select_triplets;
 
 pub const RANKS: [usize; 4] = [1, 5, 10, 50];
 
@@ -98,10 +98,19 @@ pub fn rank_accuracy(ranks: &[usize], ks: &[usize]) -> Vec<f64> {
         .collect()
 }
 
+/// Triplet ids of a selector (`selection`): a split, or `<split>:test` of the reference split.
 fn split_ids(store: &Path, split: &str) -> Result<Vec<String>, TrainError> {
     let mut ids = Vec::new();
-    for f in triplet_files(store, &[split.to_string()])? {
-        ids.extend(mcrl_store::triplets::read_triplet_ids(&f.path)?);
+    for f in select_triplets(store, &[split.to_string()])? {
+        let all = mcrl_store::triplets::read_triplet_ids(&f.path)?;
+        match &f.rows {
+            Some(r) => ids.extend(
+                all.into_iter()
+                    .skip(r.start as usize)
+                    .take(r.end.saturating_sub(r.start) as usize),
+            ),
+            None => ids.extend(all),
+        }
     }
     Ok(ids)
 }
@@ -142,8 +151,9 @@ fn score_model(
     })
 }
 
-/// Retrieval on `split` (SPEC: `test`) for `model_id` and optionally a "mask a" baseline;
-/// also written to `models/<id>/retrieval-<split>.json` when the model folder exists.
+/// Retrieval on `split` (SPEC: `test`; `table1:test` for the reference split of Table 1) for
+/// `model_id` and optionally a "mask a" baseline; also written to
+/// `models/<id>/retrieval-<split>.json` (`:` as `-`) when the model folder exists.
 pub fn eval_retrieval(
     store: &Path,
     model_id: &str,
@@ -180,7 +190,8 @@ pub fn eval_retrieval(
     };
     let dir = model_dir(store, model_id);
     if dir.is_dir() {
-        write_json(&dir.join(format!("retrieval-{split}.json")), &report)?;
+        let name = split.replace(':', "-");
+        write_json(&dir.join(format!("retrieval-{name}.json")), &report)?;
     }
     Ok(report)
 }

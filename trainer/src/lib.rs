@@ -2,8 +2,9 @@
 //! shards (SPEC §5–7). Every path and Parquet file goes through `mcrl-store`.
 //!
 //! - [`train`]: stream `triplets/split=…` shards, pretrain the vision (Swin), state and action
-//!   encoders with symmetric InfoNCE, checkpoint every epoch under `models/<id>/`, export the
-//!   encoders as safetensors, and (by default) write the embeddings.
+//!   encoders with symmetric InfoNCE in the paper's or the authors' architecture ([`Arch`]),
+//!   checkpoint every epoch under `models/<id>/`, export the encoders as safetensors and
+//!   PyTorch state dicts, and (by default) write the embeddings.
 //! - [`embed`]: embed the logs whose embeddings are missing or stale, one log at a time, each
 //!   published atomically by the store (per-log layout, SPEC §5).
 //! - [`eval_retrieval`]: rank-1/5/10/50 retrieval in both directions from the stored
@@ -20,6 +21,7 @@ pub mod eval;
 pub mod model;
 pub mod optim;
 pub mod query;
+pub mod selection;
 pub mod synthetic;
 pub mod train;
 
@@ -27,6 +29,6 @@ pub use checkpoint::{EpochMetrics, TrainerState};
 pub use embed::{embed, embed_with, read_embeddings, EmbedOptions, EmbedReport, StoredEmbeddings};
 pub use error::TrainError;
 pub use eval::{eval_retrieval, RetrievalReport};
-pub use model::{FusionKind, ModelConfig, SensorEncoderKind, VisionPreset};
+pub use model::{Arch, ModelConfig, VisionPreset};
 pub use query::QueryEncoder;
-pub use train::{parse_device, train, TrainConfig, TrainReport};
+pub use train::{parse_device, train, Shuffle, TrainConfig, TrainReport};
