@@ -13,6 +13,8 @@ pub const FRAMES: &str = "frames";
 pub const TRIPLETS: &str = "triplets";
 pub const EMBEDDINGS: &str = "embeddings";
 pub const MODELS: &str = "models";
+/// Dynamics predictors (SPEC §8): `dynamics/model=<id>/`.
+pub const DYNAMICS: &str = "dynamics";
 pub const TABLES: [&str; 4] = [LOGS, FRAMES, TRIPLETS, EMBEDDINGS];
 
 /// Hive partition keys (folder names `split=…`, `log=…`, `model=…`).
@@ -36,6 +38,13 @@ pub const COL_ACTION: &str = "action";
 pub const COL_LOCOMOTION: &str = "locomotion";
 pub const COL_SCENE: &str = "scene";
 pub const COL_VISION: &str = "vision";
+/// Dynamics predictions (SPEC §8): the last history frame, the horizon step (1-based), the
+/// predicted frame's time and the predicted pose.
+pub const COL_T0_NS: &str = "t0_ns";
+pub const COL_STEP: &str = "step";
+pub const COL_PRED: &str = "pred";
+/// A predicted pose: x y z qx qy qz qw in the log's frame (like `pos_*`, `quat_*`).
+pub const POSE_DIM: usize = 7;
 
 /// Summary columns of a triplet, for SQL (all Float32).
 pub const SUMMARY_COLUMNS: [&str; 8] = [
@@ -162,6 +171,18 @@ pub fn embeddings_schema() -> SchemaRef {
     ]))
 }
 
+/// `dynamics/model=<id>/predictions/log=<log_id>/part-*.parquet` (SPEC §8): one row per
+/// test sample and horizon step.
+pub fn predictions_schema() -> SchemaRef {
+    Arc::new(Schema::new(vec![
+        Field::new(COL_LOG_ID, DataType::Utf8, false),
+        Field::new(COL_T0_NS, DataType::Int64, false),
+        Field::new(COL_STEP, DataType::Int32, false),
+        Field::new(COL_T_NS, DataType::Int64, false),
+        Field::new(COL_PRED, f32_list(POSE_DIM as i32), false),
+    ]))
+}
+
 /// `triplet_id = <log_id>:<start frame index>` (SPEC §4).
 pub fn triplet_id(log_id: &str, start_frame: usize) -> String {
     format!("{log_id}:{start_frame}")
@@ -193,6 +214,11 @@ mod tests {
         );
         assert!(embeddings_schema().field_with_name(COL_SCENE).is_ok());
         assert!(logs_schema().field_with_name("content_hash").is_ok());
+        let preds = predictions_schema();
+        assert_eq!(
+            preds.field_with_name(COL_PRED).unwrap().data_type(),
+            &f32_list(7)
+        );
     }
 
     #[test]

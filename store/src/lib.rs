@@ -7,7 +7,9 @@
 //! storage. It knows nothing of how logs are decoded or models trained.
 
 pub mod catalog;
+pub mod dynamics;
 pub mod error;
+pub mod frames;
 pub mod layout;
 pub mod publish;
 pub mod remote;
@@ -16,7 +18,9 @@ pub mod url;
 pub mod writer;
 
 pub use catalog::CatalogEntry;
+pub use dynamics::{CheckpointFiles, DynamicsDir, DynamicsFile, PredictionRow};
 pub use error::StoreError;
+pub use frames::LogFrames;
 pub use layout::Store;
 pub use publish::{LogStaging, StagedDir};
 pub use remote::{prepare_local, Remote};

@@ -1,0 +1,420 @@
+//! The folder of a dynamics predictor (SPEC §5, §8) and its typed readers and writers:
+//!
+//! ```text
+//! dynamics/model=<id>/config.json                        what was trained, on what, how
+//! dynamics/model=<id>/ckpt/{weights.safetensors,optimizer.safetensors,state.json}
+//! dynamics/model=<id>/metrics.json, metrics.csv          one row per epoch
+//! dynamics/model=<id>/report.json                      the last evaluation report
+//! dynamics/model=<id>/predictions/log=<log_id>/part-0.parquet
+//!     log_id, t0_ns, step, t_ns, pred FixedSizeList<Float32, 7> (x y z qx qy qz qw)
+//! ```
+//!
+//! Checkpoints are written to `.ckpt-tmp/` and swapped in by renames (the old one renamed
+//! aside first), so a killed run leaves the old or the new one. The predictions of all test
+//! logs are staged under `_staging/` and replace the old `predictions/` folder in one rename.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use arrow::array::{
+    Array, ArrayRef, AsArray, FixedSizeListArray, Float32Array, Int32Array, Int64Array,
+    RecordBatch, StringArray,
+};
+use arrow::datatypes::{Float32Type, Int32Type, Int64Type};
+
+use mcrl_schemas::tables::{
+    predictions_schema, COL_LOG_ID, COL_PRED, COL_STEP, COL_T0_NS, COL_T_NS, DYNAMICS, PART_LOG,
+    PART_MODEL, POSE_DIM,
+};
+
+use crate::error::StoreError;
+use crate::layout::{parquet_files, partition_values, Store};
+use crate::publish::{replace_dir, StagedDir};
+use crate::writer::{read_file, write_file, TableKind};
+
+/// One predicted pose: sample `t0_ns` (its last history frame) of `log_id`, horizon `step`
+/// (1-based) at frame time `t_ns`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PredictionRow {
+    pub log_id: String,
+    pub t0_ns: i64,
+    pub step: i32,
+    pub t_ns: i64,
+    pub pred: [f32; POSE_DIM],
+}
+
+/// The small files of a dynamics model folder.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DynamicsFile {
+    Config,
+    Metrics,
+    MetricsCsv,
+    /// The last evaluation report (`report.json`).
+    Report,
+}
+
+/// The three files of one checkpoint folder.
+#[derive(Clone, Debug)]
+pub struct CheckpointFiles {
+    pub weights: PathBuf,
+    pub optimizer: PathBuf,
+    pub state: PathBuf,
+}
+
+impl CheckpointFiles {
+    pub fn of(dir: &Path) -> Self {
+        Self {
+            weights: dir.join("weights.safetensors"),
+            optimizer: dir.join("optimizer.safetensors"),
+            state: dir.join("state.json"),
+        }
+    }
+}
+
+/// `dynamics/model=<id>/` of one store.
+#[derive(Clone, Debug)]
+pub struct DynamicsDir {
+    store: Store,
+    model_id: String,
+    dir: PathBuf,
+}
+
+/// A model id must be a plain folder name (it becomes `model=<id>`).
+pub fn check_model_id(model_id: &str) -> Result<(), StoreError> {
+    let bad = model_id.is_empty()
+        || model_id.starts_with('.')
+        || model_id
+            .chars()
+            .any(|c| !(c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.')));
+    if bad {
+        return Err(StoreError::Invalid(format!(
+            "the model id {model_id:?} must be a plain name of letters, digits, '_', '-' or '.' (not starting with '.')"
+        )));
+    }
+    Ok(())
+}
+
+impl Store {
+    /// The folder of dynamics model `model_id` (which need not exist yet).
+    pub fn dynamics(&self, model_id: &str) -> Result<DynamicsDir, StoreError> {
+        check_model_id(model_id)?;
+        let dir = self
+            .root()
+            .join(DYNAMICS)
+            .join(format!("{PART_MODEL}={model_id}"));
+        Ok(DynamicsDir {
+            store: self.clone(),
+            model_id: model_id.to_string(),
+            dir,
+        })
+    }
+
+    /// Dynamics models with a folder in the store, sorted.
+    pub fn dynamics_models(&self) -> Result<Vec<String>, StoreError> {
+        partition_values(&self.root().join(DYNAMICS), PART_MODEL)
+    }
+}
+
+impl DynamicsDir {
+    pub fn model_id(&self) -> &str {
+        &self.model_id
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.dir
+    }
+
+    pub fn exists(&self) -> bool {
+        self.file(DynamicsFile::Config).is_file()
+    }
+
+    pub fn create(&self) -> Result<(), StoreError> {
+        std::fs::create_dir_all(&self.dir).map_err(StoreError::io("cannot create", &self.dir))
+    }
+
+    pub fn file(&self, f: DynamicsFile) -> PathBuf {
+        match f {
+            DynamicsFile::Config => self.dir.join("config.json"),
+            DynamicsFile::Metrics => self.dir.join("metrics.json"),
+            DynamicsFile::MetricsCsv => self.dir.join("metrics.csv"),
+            DynamicsFile::Report => self.dir.join("report.json"),
+        }
+    }
+
+    /// Writes a small file through a temporary name and a rename.
+    pub fn write(&self, f: DynamicsFile, contents: &[u8]) -> Result<(), StoreError> {
+        self.create()?;
+        let path = self.file(f);
+        let tmp = path.with_extension("tmp");
+        std::fs::write(&tmp, contents).map_err(StoreError::io("cannot write", &tmp))?;
+        std::fs::rename(&tmp, &path).map_err(StoreError::io("cannot rename into place", &path))
+    }
+
+    pub fn read(&self, f: DynamicsFile) -> Result<String, StoreError> {
+        let path = self.file(f);
+        std::fs::read_to_string(&path).map_err(|e| {
+            if e.kind() == std::io::ErrorKind::NotFound && f == DynamicsFile::Config {
+                StoreError::Invalid(format!(
+                    "dynamics model {} does not exist in {} (no {}); train it with `mcrl dynamics train --model-id {}`",
+                    self.model_id,
+                    self.store.root().display(),
+                    path.display(),
+                    self.model_id
+                ))
+            } else {
+                StoreError::io("cannot read", &path)(e)
+            }
+        })
+    }
+
+    fn ckpt_live(&self) -> PathBuf {
+        self.dir.join("ckpt")
+    }
+
+    fn ckpt_old(&self) -> PathBuf {
+        self.dir.join(".ckpt-old")
+    }
+
+    fn ckpt_tmp(&self) -> PathBuf {
+        self.dir.join(".ckpt-tmp")
+    }
+
+    /// The live checkpoint folder, falling back to the one renamed aside by an interrupted swap.
+    pub fn find_checkpoint(&self) -> Option<PathBuf> {
+        [self.ckpt_live(), self.ckpt_old()].into_iter().find(|d| {
+            let f = CheckpointFiles::of(d);
+            f.state.is_file() && f.weights.is_file()
+        })
+    }
+
+    /// An empty folder to write the next checkpoint into; publish it with
+    /// [`Self::commit_checkpoint`].
+    pub fn begin_checkpoint(&self) -> Result<PathBuf, StoreError> {
+        let tmp = self.ckpt_tmp();
+        if tmp.exists() {
+            std::fs::remove_dir_all(&tmp).map_err(StoreError::io("cannot remove", &tmp))?;
+        }
+        std::fs::create_dir_all(&tmp).map_err(StoreError::io("cannot create", &tmp))?;
+        Ok(tmp)
+    }
+
+    /// Swaps the folder of [`Self::begin_checkpoint`] in as the live checkpoint.
+    pub fn commit_checkpoint(&self) -> Result<(), StoreError> {
+        let (tmp, live, old) = (self.ckpt_tmp(), self.ckpt_live(), self.ckpt_old());
+        if old.exists() {
+            std::fs::remove_dir_all(&old).map_err(StoreError::io("cannot remove", &old))?;
+        }
+        if live.exists() {
+            std::fs::rename(&live, &old).map_err(StoreError::io("cannot move aside", &live))?;
+        }
+        std::fs::rename(&tmp, &live).map_err(StoreError::io("cannot publish", &tmp))?;
+        if old.exists() {
+            std::fs::remove_dir_all(&old).map_err(StoreError::io("cannot remove", &old))?;
+        }
+        Ok(())
+    }
+
+    pub fn predictions_dir(&self) -> PathBuf {
+        self.dir.join("predictions")
+    }
+
+    /// Replaces all predictions of the model by `rows`, one file per log, in one rename.
+    pub fn write_predictions(&self, rows: &[PredictionRow]) -> Result<usize, StoreError> {
+        let mut by_log: BTreeMap<&str, Vec<&PredictionRow>> = BTreeMap::new();
+        for r in rows {
+            by_log.entry(r.log_id.as_str()).or_default().push(r);
+        }
+        let staged = StagedDir::new(&self.store, &format!("dynamics-{}", self.model_id))?;
+        let root = staged.path().join("predictions");
+        std::fs::create_dir_all(&root).map_err(StoreError::io("cannot create", &root))?;
+        for (log_id, rows) in &by_log {
+            let batch = predictions_batch(rows)?;
+            let path = root
+                .join(format!("{PART_LOG}={log_id}"))
+                .join("part-0.parquet");
+            write_file(
+                &path,
+                predictions_schema(),
+                TableKind::Frames,
+                &[],
+                &[batch],
+            )?;
+        }
+        self.create()?;
+        replace_dir(
+            &root,
+            &self.predictions_dir(),
+            &staged.path().join("graveyard"),
+        )?;
+        Ok(rows.len())
+    }
+
+    /// Every stored prediction of the model (all logs), in file order.
+    pub fn read_predictions(&self) -> Result<Vec<PredictionRow>, StoreError> {
+        let dir = self.predictions_dir();
+        let logs = partition_values(&dir, PART_LOG)?;
+        if logs.is_empty() {
+            return Err(StoreError::Invalid(format!(
+                "dynamics model {} has no predictions in {}; run `mcrl dynamics train --model-id {}` to write them",
+                self.model_id,
+                dir.display(),
+                self.model_id
+            )));
+        }
+        let mut out = Vec::new();
+        for log in logs {
+            for path in parquet_files(&dir.join(format!("{PART_LOG}={log}")))? {
+                for batch in read_file(&path)? {
+                    decode_predictions(&batch, &mut out).map_err(|m| StoreError::ReadParquet {
+                        path: path.clone(),
+                        message: m,
+                    })?;
+                }
+            }
+        }
+        Ok(out)
+    }
+}
+
+fn predictions_batch(rows: &[&PredictionRow]) -> Result<RecordBatch, StoreError> {
+    let values = Float32Array::from_iter_values(rows.iter().flat_map(|r| r.pred));
+    let item = Arc::new(arrow::datatypes::Field::new(
+        "item",
+        arrow::datatypes::DataType::Float32,
+        false,
+    ));
+    let pred = FixedSizeListArray::try_new(item, POSE_DIM as i32, Arc::new(values), None).map_err(
+        |source| StoreError::Arrow {
+            context: "building the pred column of the dynamics predictions".into(),
+            source,
+        },
+    )?;
+    let columns: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from_iter_values(
+            rows.iter().map(|r| r.log_id.as_str()),
+        )),
+        Arc::new(Int64Array::from_iter_values(rows.iter().map(|r| r.t0_ns))),
+        Arc::new(Int32Array::from_iter_values(rows.iter().map(|r| r.step))),
+        Arc::new(Int64Array::from_iter_values(rows.iter().map(|r| r.t_ns))),
+        Arc::new(pred),
+    ];
+    RecordBatch::try_new(predictions_schema(), columns).map_err(|source| StoreError::Arrow {
+        context: "building a batch of dynamics predictions".into(),
+        source,
+    })
+}
+
+fn decode_predictions(batch: &RecordBatch, out: &mut Vec<PredictionRow>) -> Result<(), String> {
+    let col = |name: &str| {
+        batch
+            .column_by_name(name)
+            .ok_or_else(|| format!("no column {name}"))
+    };
+    let log = col(COL_LOG_ID)?
+        .as_string_opt::<i32>()
+        .ok_or("log_id is not Utf8")?;
+    let t0 = col(COL_T0_NS)?
+        .as_primitive_opt::<Int64Type>()
+        .ok_or("t0_ns is not Int64")?;
+    let step = col(COL_STEP)?
+        .as_primitive_opt::<Int32Type>()
+        .ok_or("step is not Int32")?;
+    let t = col(COL_T_NS)?
+        .as_primitive_opt::<Int64Type>()
+        .ok_or("t_ns is not Int64")?;
+    let pred = col(COL_PRED)?
+        .as_fixed_size_list_opt()
+        .filter(|l| l.value_length() == POSE_DIM as i32)
+        .ok_or("pred is not FixedSizeList<Float32, 7>")?;
+    let values = pred
+        .values()
+        .as_primitive_opt::<Float32Type>()
+        .ok_or("pred items are not Float32")?;
+    for row in 0..batch.num_rows() {
+        if log.is_null(row) || t0.is_null(row) || step.is_null(row) || t.is_null(row) {
+            return Err(format!("row {row} has a null key"));
+        }
+        let mut p = [0f32; POSE_DIM];
+        let base = (pred.offset() + row) * POSE_DIM;
+        for (k, v) in p.iter_mut().enumerate() {
+            *v = values.value(base + k);
+        }
+        out.push(PredictionRow {
+            log_id: log.value(row).to_string(),
+            t0_ns: t0.value(row),
+            step: step.value(row),
+            t_ns: t.value(row),
+            pred: p,
+        });
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(log: &str, t0: i64, step: i32) -> PredictionRow {
+        PredictionRow {
+            log_id: log.into(),
+            t0_ns: t0,
+            step,
+            t_ns: t0 + step as i64 * 25_000_000,
+            pred: [step as f32, 2.0, 3.0, 0.0, 0.0, 0.0, 1.0],
+        }
+    }
+
+    #[test]
+    fn predictions_round_trip_and_replace_atomically() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).unwrap();
+        let d = store.dynamics("kbm-1").unwrap();
+        assert!(d.path().ends_with("dynamics/model=kbm-1"));
+        let rows = vec![row("b", 10, 1), row("b", 10, 2), row("a", 5, 1)];
+        assert_eq!(d.write_predictions(&rows).unwrap(), 3);
+        let back = d.read_predictions().unwrap();
+        assert_eq!(
+            back,
+            vec![rows[2].clone(), rows[0].clone(), rows[1].clone()]
+        );
+        assert!(d
+            .predictions_dir()
+            .join("log=a")
+            .join("part-0.parquet")
+            .is_file());
+        // A second write replaces every log (b disappears).
+        d.write_predictions(&[row("a", 7, 1)]).unwrap();
+        assert_eq!(d.read_predictions().unwrap(), vec![row("a", 7, 1)]);
+        assert_eq!(std::fs::read_dir(store.staging_dir()).unwrap().count(), 0);
+    }
+
+    #[test]
+    fn checkpoints_swap_and_ids_are_checked() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).unwrap();
+        assert!(store.dynamics("../x").is_err());
+        assert!(store.dynamics("").is_err());
+        let d = store.dynamics("g").unwrap();
+        assert!(d.find_checkpoint().is_none());
+        let err = d.read(DynamicsFile::Config).unwrap_err().to_string();
+        assert!(err.contains("dynamics model g does not exist"), "{err}");
+        for round in 0..2 {
+            let tmp = d.begin_checkpoint().unwrap();
+            let f = CheckpointFiles::of(&tmp);
+            std::fs::write(&f.weights, format!("w{round}")).unwrap();
+            std::fs::write(&f.state, "{}").unwrap();
+            d.commit_checkpoint().unwrap();
+        }
+        let live = d.find_checkpoint().unwrap();
+        assert_eq!(
+            std::fs::read_to_string(CheckpointFiles::of(&live).weights).unwrap(),
+            "w1"
+        );
+        d.write(DynamicsFile::Config, b"{\"a\":1}").unwrap();
+        assert!(d.exists());
+        assert_eq!(store.dynamics_models().unwrap(), vec!["g"]);
+        let err = d.read_predictions().unwrap_err().to_string();
+        assert!(err.contains("has no predictions"), "{err}");
+    }
+}
