@@ -8,6 +8,7 @@
 //! - [`eval_retrieval`]: rank-1/5/10/50 retrieval in both directions from the stored
 //!   embeddings, with the random and "mask a" baselines (paper Table 1).
 //! - [`QueryEncoder`]: the API's query path.
+//! - [`StateEncoder`]: the frozen locomotion encoder of a trained model, for downstream tasks.
 //!
 //! Nothing here needs a GPU; `device = "auto"` uses CUDA when the build and machine have it.
 
@@ -19,6 +20,7 @@ pub mod eval;
 pub mod model;
 pub mod optim;
 pub mod query;
+pub mod state_encoder;
 pub mod synthetic;
 pub mod train;
 
@@ -28,4 +30,5 @@ pub use error::TrainError;
 pub use eval::{eval_retrieval, RetrievalReport};
 pub use model::{FusionKind, ModelConfig, SensorEncoderKind, VisionPreset};
 pub use query::QueryEncoder;
+pub use state_encoder::StateEncoder;
 pub use train::{parse_device, train, TrainConfig, TrainReport};
