@@ -1,0 +1,422 @@
+//! `mcrl dynamics eval`: the paper's Table 2 from the store alone. Each model's stored test
+//! predictions are joined with the `frames` table on (log, `t_ns`) and scored with
+//! [`crate::metrics`]; "hold still" and "constant velocity" are computed on the same samples
+//! from the frames. All models of one report are scored on the samples they all predicted
+//! (the intersection of their (log, `t0_ns`) keys), so their numbers are comparable.
+
+use std::collections::{BTreeMap, HashMap};
+use std::fmt;
+
+use serde::{Deserialize, Serialize};
+
+use mcrl_schemas::channels::{ACTION_CHANNELS, N_ACTION, N_CHANNELS};
+use mcrl_store::{LogFrames, Store};
+
+use crate::error::DynError;
+use crate::geometry::{frame_pose, Pose};
+use crate::metrics::{Accum, Metrics};
+use crate::model::{ModelFile, PredictorKind};
+use crate::predictor::{baseline_poses, read_model_file};
+use crate::sample::{contiguous, SampleInput};
+
+/// How the single RMSE of the table is formed (also printed and written in the JSON).
+pub const RMSE_DEFINITION: &str =
+    "RMSE = sqrt(mean over test samples, horizon steps and the 7 pose components \
+     (x y z in m, qx qy qz qw) of the squared error), quaternions compared up to sign; \
+     pos = sqrt(mean |p̂ − p|²) in m, orient = sqrt(mean |q̂ − q|²) and its RMS angle in degrees";
+
+/// One line of the report.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Row {
+    pub method: String,
+    pub backbone: String,
+    /// The dynamics model (None for the two reference baselines).
+    pub model_id: Option<String>,
+    pub predictor: Option<PredictorKind>,
+    pub encoder: Option<String>,
+    pub epochs: Option<usize>,
+    /// The paper's Table 2 figure for this method, on TartanDrive (m = 4 s, n = 2 s).
+    pub paper_rmse: Option<f64>,
+    pub paper_epochs: Option<usize>,
+    pub metrics: Metrics,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Report {
+    pub split: String,
+    pub logs: Vec<String>,
+    pub samples: usize,
+    pub history_s: f64,
+    pub horizon_s: f64,
+    pub steps: usize,
+    pub rmse_definition: String,
+    pub rows: Vec<Row>,
+    /// Whether GRU + frozen encoder < GRU from scratch < KBM < hold still holds, and why not.
+    pub notes: Vec<String>,
+}
+
+/// (method, backbone, paper RMSE, paper epochs, rank in the table) of a model.
+fn describe(f: &ModelFile) -> (String, String, Option<f64>, Option<usize>, u8) {
+    match (f.predictor, f.encoder.as_deref()) {
+        (PredictorKind::Kbm, _) => (
+            "KBM".into(),
+            "Mathematical model".into(),
+            Some(1.1638),
+            None,
+            2,
+        ),
+        (PredictorKind::Gru, None) => (
+            "TartanDrive".into(),
+            "GRU".into(),
+            Some(0.1674),
+            Some(5000),
+            3,
+        ),
+        (PredictorKind::Gru, Some(m)) => (
+            format!("Ours (MCRL4OR {m})"),
+            "GRU".into(),
+            Some(0.0593),
+            Some(240),
+            4,
+        ),
+        (PredictorKind::Informer, None) => (
+            "Informer, no encoder".into(),
+            "Informer".into(),
+            None,
+            None,
+            5,
+        ),
+        (PredictorKind::Informer, Some(m)) => (
+            format!("Ours (MCRL4OR {m})"),
+            "Informer".into(),
+            Some(0.0355),
+            Some(240),
+            6,
+        ),
+    }
+}
+
+type Key = (String, i64);
+/// Per horizon step (index k − 1): the frame time and predicted pose, once read.
+type Steps = Vec<Option<(i64, [f32; 7])>>;
+
+/// A model's predictions by sample: per step (1-based, index k − 1) the frame time and pose.
+fn predictions_by_sample(
+    store: &Store,
+    model_id: &str,
+    horizon: usize,
+) -> Result<HashMap<Key, Steps>, DynError> {
+    let rows = store.dynamics(model_id)?.read_predictions()?;
+    let mut by: HashMap<Key, Steps> = HashMap::new();
+    for r in rows {
+        if r.step < 1 || r.step as usize > horizon {
+            return Err(DynError::BadModel {
+                model_id: model_id.into(),
+                reason: format!(
+                    "its predictions hold step {} (log {}, t0_ns {}), outside 1..={horizon}",
+                    r.step, r.log_id, r.t0_ns
+                ),
+            });
+        }
+        let slot = by
+            .entry((r.log_id.clone(), r.t0_ns))
+            .or_insert_with(|| vec![None; horizon]);
+        slot[r.step as usize - 1] = Some((r.t_ns, r.pred));
+    }
+    Ok(by)
+}
+
+/// The SampleInput of the window ending at frame `e` (history `h`, horizon `f`).
+fn input_at(frames: &LogFrames, e: usize, h: usize, f: usize) -> SampleInput {
+    let mut history = Vec::with_capacity(h * N_CHANNELS);
+    for j in e + 1 - h..=e {
+        history.extend_from_slice(frames.frame(j));
+    }
+    let mut future_action = Vec::with_capacity(f * N_ACTION);
+    for j in e + 1..=e + f {
+        future_action.extend_from_slice(&frames.frame(j)[ACTION_CHANNELS]);
+    }
+    SampleInput {
+        history,
+        future_action,
+    }
+}
+
+/// Scores `model_id` and `baselines` on the test predictions they share (see the module doc).
+pub fn evaluate(store: &Store, model_id: &str, baselines: &[String]) -> Result<Report, DynError> {
+    let mut ids = vec![model_id.to_string()];
+    for b in baselines {
+        if !ids.contains(b) {
+            ids.push(b.clone());
+        }
+    }
+    let files: Vec<ModelFile> = ids
+        .iter()
+        .map(|id| read_model_file(store, id))
+        .collect::<Result<_, _>>()?;
+    let main = &files[0];
+    let horizon = main.window.horizon;
+    for f in &files[1..] {
+        if f.window.horizon != horizon {
+            return Err(DynError::Config(format!(
+                "model {} predicts {} steps and {} predicts {}: a report compares one horizon",
+                main.model_id, horizon, f.model_id, f.window.horizon
+            )));
+        }
+    }
+    let preds: Vec<_> = ids
+        .iter()
+        .map(|id| predictions_by_sample(store, id, horizon))
+        .collect::<Result<_, _>>()?;
+    let complete =
+        |m: &HashMap<Key, Steps>, k: &Key| m.get(k).is_some_and(|v| v.iter().all(|s| s.is_some()));
+    let mut keys: Vec<Key> = preds[0]
+        .keys()
+        .filter(|k| preds.iter().all(|m| complete(m, k)))
+        .cloned()
+        .collect();
+    keys.sort();
+    if keys.is_empty() {
+        return Err(DynError::NoData {
+            root: store.root().display().to_string(),
+            reason: format!(
+                "models {ids:?} have no complete test sample in common (different --history-s or --stride-s?)"
+            ),
+        });
+    }
+    let h = main.window.history;
+    let mut frames: BTreeMap<String, LogFrames> = BTreeMap::new();
+    let mut acc: Vec<Accum> = (0..ids.len() + 2).map(|_| Accum::new(horizon)).collect();
+    for (log, t0) in &keys {
+        if !frames.contains_key(log) {
+            frames.insert(log.clone(), store.read_frames(log)?);
+        }
+        let fr = &frames[log];
+        let bad = |why: String| DynError::BadModel {
+            model_id: model_id.to_string(),
+            reason: format!("a prediction for log {log}, t0_ns {t0} {why}"),
+        };
+        let e = fr
+            .index_of(*t0)
+            .ok_or_else(|| bad("is not anchored on a frame of the log".into()))?;
+        if e + horizon >= fr.len() || e + 1 < h || !contiguous(fr, e + 1 - h, e + 1 + horizon) {
+            return Err(bad("does not lie on valid frames of the log".into()));
+        }
+        let truth: Vec<Pose> = (1..=horizon).map(|k| frame_pose(fr.frame(e + k))).collect();
+        for (mi, m) in preds.iter().enumerate() {
+            let steps = &m[&(log.clone(), *t0)];
+            for (k, s) in steps.iter().enumerate() {
+                let Some((t_ns, p)) = s else { continue };
+                if *t_ns != fr.t_ns[e + k + 1] {
+                    return Err(DynError::BadModel {
+                        model_id: ids[mi].clone(),
+                        reason: format!(
+                            "its step {} of log {log}, t0_ns {t0} says t_ns {t_ns}, the frame is at {}",
+                            k + 1,
+                            fr.t_ns[e + k + 1]
+                        ),
+                    });
+                }
+                acc[mi].add(k, &p.map(|v| v as f64), &truth[k]);
+            }
+        }
+        let input = input_at(fr, e, h, horizon);
+        let n = ids.len();
+        acc[n].add_trajectory(&baseline_poses(&input, false), &truth);
+        acc[n + 1].add_trajectory(&baseline_poses(&input, true), &truth);
+    }
+    let mut rows: Vec<(u8, Row)> = Vec::new();
+    let n = ids.len();
+    for (name, a) in [("hold still", &acc[n]), ("constant velocity", &acc[n + 1])] {
+        rows.push((
+            if name == "hold still" { 0 } else { 1 },
+            Row {
+                method: name.into(),
+                backbone: "-".into(),
+                model_id: None,
+                predictor: None,
+                encoder: None,
+                epochs: None,
+                paper_rmse: None,
+                paper_epochs: None,
+                metrics: a.finish(),
+            },
+        ));
+    }
+    for (i, f) in files.iter().enumerate() {
+        let epochs = match f.predictor {
+            PredictorKind::Kbm => None,
+            _ => Some(crate::train::epochs_done(store, &f.model_id)?),
+        };
+        let (method, backbone, paper_rmse, paper_epochs, rank) = describe(f);
+        rows.push((
+            rank,
+            Row {
+                method,
+                backbone,
+                model_id: Some(f.model_id.clone()),
+                predictor: Some(f.predictor),
+                encoder: f.encoder.clone(),
+                epochs,
+                paper_rmse,
+                paper_epochs,
+                metrics: acc[i].finish(),
+            },
+        ));
+    }
+    rows.sort_by_key(|(r, _)| *r);
+    let rows: Vec<Row> = rows.into_iter().map(|(_, r)| r).collect();
+    let notes = order_notes(&rows);
+    Ok(Report {
+        split: main.test_splits.join(","),
+        logs: frames.keys().cloned().collect(),
+        samples: keys.len(),
+        history_s: main.window.history_s(),
+        horizon_s: main.window.horizon_s(),
+        steps: horizon,
+        rmse_definition: RMSE_DEFINITION.into(),
+        rows,
+        notes,
+    })
+}
+
+/// Checks the order the issue asks for: GRU + frozen encoder < GRU from scratch < KBM < hold
+/// still (on the combined RMSE), for the rows present.
+fn order_notes(rows: &[Row]) -> Vec<String> {
+    let find = |pred: &dyn Fn(&Row) -> bool| rows.iter().find(|r| pred(r));
+    let chain = [
+        find(&|r| r.predictor == Some(PredictorKind::Gru) && r.encoder.is_some()),
+        find(&|r| r.predictor == Some(PredictorKind::Gru) && r.encoder.is_none()),
+        find(&|r| r.predictor == Some(PredictorKind::Kbm)),
+        find(&|r| r.method == "hold still"),
+    ];
+    let present: Vec<&Row> = chain.iter().flatten().copied().collect();
+    if present.len() < 2 {
+        return Vec::new();
+    }
+    let label = |r: &Row| match (&r.model_id, r.predictor, &r.encoder) {
+        (Some(id), Some(PredictorKind::Gru), Some(_)) => format!("GRU + frozen encoder ({id})"),
+        (Some(id), Some(PredictorKind::Gru), None) => format!("GRU from scratch ({id})"),
+        (Some(id), Some(PredictorKind::Kbm), _) => format!("KBM ({id})"),
+        _ => r.method.clone(),
+    };
+    let mut fails = Vec::new();
+    for w in present.windows(2) {
+        let (a, b) = (w[0], w[1]);
+        if a.metrics.combined_rmse >= b.metrics.combined_rmse {
+            fails.push(format!(
+                "{} ({:.4}) is not below {} ({:.4})",
+                label(a),
+                a.metrics.combined_rmse,
+                label(b),
+                b.metrics.combined_rmse
+            ));
+        }
+    }
+    let chain_text = present
+        .iter()
+        .map(|r| label(r))
+        .collect::<Vec<_>>()
+        .join(" < ");
+    if fails.is_empty() {
+        vec![format!("order holds: {chain_text}")]
+    } else {
+        let mut v = vec![format!("order {chain_text} does NOT hold:")];
+        v.extend(fails);
+        v
+    }
+}
+
+fn fmt_opt(v: Option<f64>) -> String {
+    v.map_or("-".into(), |x| format!("{x:.4}"))
+}
+
+impl fmt::Display for Report {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(
+            f,
+            "Dynamics prediction (paper Table 2), split={}: {} samples from {} logs, history {} s, horizon {} s ({} steps at 40 Hz)",
+            self.split,
+            self.samples,
+            self.logs.len(),
+            self.history_s,
+            self.horizon_s,
+            self.steps
+        )?;
+        writeln!(f, "{}", self.rmse_definition)?;
+        writeln!(f)?;
+        writeln!(
+            f,
+            "{:<24} {:<19} {:<14} {:>6} {:>8} {:>8} {:>8} {:>8}   {:>6} {:>8}",
+            "method",
+            "backbone",
+            "model",
+            "epochs",
+            "RMSE",
+            "pos m",
+            "orient",
+            "orient°",
+            "paper",
+            "(epochs)"
+        )?;
+        for r in &self.rows {
+            let m = &r.metrics;
+            writeln!(
+                f,
+                "{:<24} {:<19} {:<14} {:>6} {:>8.4} {:>8.4} {:>8.4} {:>8.3}   {:>6} {:>8}",
+                r.method,
+                r.backbone,
+                r.model_id.as_deref().unwrap_or("-"),
+                r.epochs.map_or("-".into(), |e| e.to_string()),
+                m.combined_rmse,
+                m.pos_rmse_m,
+                m.orient_rmse,
+                m.orient_rmse_deg,
+                fmt_opt(r.paper_rmse),
+                r.paper_epochs.map_or("-".into(), |e| e.to_string()),
+            )?;
+        }
+        writeln!(f)?;
+        writeln!(
+            f,
+            "combined RMSE by horizon step (position RMSE in m in brackets):"
+        )?;
+        write!(f, "{:>5} {:>6}", "step", "t s")?;
+        for r in &self.rows {
+            let name = r.model_id.clone().unwrap_or_else(|| r.method.clone());
+            write!(f, " {:>20}", truncate(&name, 20))?;
+        }
+        writeln!(f)?;
+        let every = 10.min(self.steps.max(1));
+        let mut steps: Vec<usize> = (every..=self.steps).step_by(every).collect();
+        if steps.last() != Some(&self.steps) {
+            steps.push(self.steps);
+        }
+        for s in steps {
+            write!(f, "{:>5} {:>6.3}", s, s as f64 * crate::sample::FRAME_DT)?;
+            for r in &self.rows {
+                let m = &r.metrics.per_step[s - 1];
+                write!(f, " {:>10.4} ({:>7.3})", m.combined_rmse, m.pos_rmse_m)?;
+            }
+            writeln!(f)?;
+        }
+        writeln!(f)?;
+        writeln!(
+            f,
+            "paper figures: TartanDrive test set, history m = 4 s, horizon n = 2 s (Informer with m = 2 s: 0.0394); ours: this store's {} split",
+            self.split
+        )?;
+        for n in &self.notes {
+            writeln!(f, "{n}")?;
+        }
+        Ok(())
+    }
+}
+
+fn truncate(s: &str, n: usize) -> String {
+    if s.chars().count() <= n {
+        s.to_string()
+    } else {
+        s.chars().take(n - 1).collect::<String>() + "…"
+    }
+}
