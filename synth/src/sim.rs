@@ -239,7 +239,9 @@ impl Sim {
 
         // Longitudinal dynamics.
         let v0 = self.v;
-        let drive = 3.2 * thr * (1.0 - v0 / 13.0).max(0.0);
+        // Spinning wheels transmit less of the drive: traction falls with the terrain's slip.
+        let traction = 1.0 - 0.5 * p.slip;
+        let drive = 3.2 * thr * traction * (1.0 - v0 / 13.0).max(0.0);
         let brake = 7.0 * brk * (v0 / 0.5).tanh();
         let rolling = G * p.rolling * (v0 / 0.3).tanh();
         let drag = 0.012 * v0 * v0;

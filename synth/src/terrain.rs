@@ -92,7 +92,7 @@ impl Terrain {
                 rough_mm: 12.0,
                 sink_mm: 18.0,
                 slip: 0.55,
-                grip: 0.7,
+                grip: 0.55,
             },
         }
     }
