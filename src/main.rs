@@ -1,7 +1,7 @@
 //! The `mcrl` command line: one binary for every job — `synth` makes logs, `ingest` turns logs
 //! into the store, `sql` explores it (in process, or on a Ballista cluster that `cluster` runs),
-//! `train`/`embed`/`eval` learn and measure embeddings, and `serve` answers retrieval and SQL
-//! over HTTP.
+//! `train`/`embed`/`eval` learn and measure embeddings, `dynamics` predicts the vehicle's
+//! motion (the paper's Task 2), and `serve` answers retrieval and SQL over HTTP.
 
 mod commands;
 
@@ -43,6 +43,7 @@ enum Command {
     Train(commands::train::TrainArgs),
     Embed(commands::train::EmbedArgs),
     Eval(commands::train::EvalArgs),
+    Dynamics(commands::dynamics::DynamicsArgs),
     Serve(commands::serve::ServeArgs),
     /// Benchmarks that print a ratio against a baseline measured in the same run.
     Bench(commands::bench::BenchArgs),
@@ -64,6 +65,7 @@ fn main() -> ExitCode {
         Command::Train(args) => commands::train::run_train(args),
         Command::Embed(args) => commands::train::run_embed(args),
         Command::Eval(args) => commands::train::run_eval(args),
+        Command::Dynamics(args) => commands::dynamics::run(args),
         Command::Serve(args) => commands::serve::run(args),
         Command::Bench(args) => commands::bench::run(args),
     };

@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod cluster;
+pub mod dynamics;
 pub mod ingest;
 pub mod remote;
 pub mod serve;

@@ -7,6 +7,7 @@ mod bad_inputs;
 mod cluster;
 mod common;
 mod containers;
+mod dynamics;
 mod independent_writers;
 mod ingest_behaviour;
 mod object_store;

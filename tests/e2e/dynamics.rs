@@ -1,0 +1,332 @@
+//! Dynamics prediction through the real binary: `mcrl synth` logs ingested with a train and a
+//! test split, `mcrl dynamics train` (KBM and a one-epoch GRU), `mcrl dynamics eval` (text and
+//! JSON, agreeing with what training reported), `POST /v1/predict/trajectory` on `mcrl serve`
+//! (a stored window and a raw history, and its 4xx answers), and the CLI's clear errors for a
+//! model id that does not exist, a store without frames and a history longer than the
+//! encoder's window.
+
+use std::io::{Read, Write};
+use std::net::TcpStream;
+use std::process::{Child, Stdio};
+use std::time::{Duration, Instant};
+
+use crate::common::{run_mcrl, scratch, stderr, stdout, synth_logs};
+
+/// The synth logs ingested into one store (once per run): the first two as `train`, the third
+/// as `test`.
+fn store() -> std::path::PathBuf {
+    static STORE: std::sync::OnceLock<std::path::PathBuf> = std::sync::OnceLock::new();
+    STORE.get_or_init(ingest_store).clone()
+}
+
+fn ingest_store() -> std::path::PathBuf {
+    let store = scratch("dynamics-store");
+    let mut logs: Vec<_> = std::fs::read_dir(synth_logs())
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .collect();
+    logs.sort();
+    assert_eq!(logs.len(), 3);
+    for (files, split) in [(&logs[..2], "train"), (&logs[2..], "test")] {
+        let mut args = vec!["ingest".to_string()];
+        args.extend(files.iter().map(|p| p.display().to_string()));
+        args.extend([
+            "--store".into(),
+            store.display().to_string(),
+            "--split".into(),
+            split.into(),
+        ]);
+        let a: Vec<&str> = args.iter().map(String::as_str).collect();
+        let o = run_mcrl(&a);
+        assert!(o.status.success(), "ingest failed: {}", stderr(&o));
+    }
+    store
+}
+
+struct KillOnDrop(Child);
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn http(port: u16, method: &str, path: &str, body: &str) -> Option<(u16, serde_json::Value)> {
+    let mut s = TcpStream::connect(("127.0.0.1", port)).ok()?;
+    s.set_read_timeout(Some(Duration::from_secs(60))).ok()?;
+    let head = format!(
+        "{method} {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n",
+        body.len()
+    );
+    s.write_all(head.as_bytes()).ok()?;
+    s.write_all(body.as_bytes()).ok()?;
+    let mut buf = Vec::new();
+    s.read_to_end(&mut buf).ok()?;
+    let text = String::from_utf8_lossy(&buf).to_string();
+    let status = text.split(' ').nth(1)?.parse().ok()?;
+    let (_, payload) = text.split_once("\r\n\r\n")?;
+    let payload = if text
+        .to_ascii_lowercase()
+        .contains("transfer-encoding: chunked")
+    {
+        // Small answers come as one chunk: "<hex>\r\n<data>\r\n0\r\n\r\n".
+        payload.split_once("\r\n").map(|(_, r)| r).unwrap_or("")
+    } else {
+        payload
+    };
+    let end = payload.rfind('}').map(|i| i + 1).unwrap_or(payload.len());
+    Some((
+        status,
+        serde_json::from_str(&payload[..end]).unwrap_or(serde_json::Value::Null),
+    ))
+}
+
+#[cfg(feature = "torch")]
+#[test]
+fn dynamics_train_eval_and_predict_over_http() {
+    let store = store();
+    let s = store.to_str().unwrap();
+    let o = run_mcrl(&[
+        "dynamics",
+        "train",
+        "--store",
+        s,
+        "--model-id",
+        "kbm",
+        "--predictor",
+        "kbm",
+        "--stride-s",
+        "0.5",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let trained: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(trained["test_samples"].as_u64().unwrap() > 10, "{trained}");
+    let kbm_rmse = trained["report"]["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|r| r["model_id"] == "kbm")
+        .unwrap()["metrics"]["combined_rmse"]
+        .as_f64()
+        .unwrap();
+    assert!(store.join("dynamics/model=kbm/predictions").is_dir());
+
+    let o = run_mcrl(&[
+        "dynamics",
+        "train",
+        "--store",
+        s,
+        "--model-id",
+        "gru",
+        "--predictor",
+        "gru",
+        "--stride-s",
+        "0.5",
+        "--epochs",
+        "1",
+        "--device",
+        "cpu",
+        "-q",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+
+    let o = run_mcrl(&[
+        "dynamics",
+        "eval",
+        "--store",
+        s,
+        "--model-id",
+        "gru",
+        "--baseline",
+        "kbm",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let rep: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let rows = rep["rows"].as_array().unwrap();
+    let methods: Vec<&str> = rows.iter().map(|r| r["method"].as_str().unwrap()).collect();
+    assert_eq!(
+        methods,
+        vec!["hold still", "constant velocity", "KBM", "TartanDrive"]
+    );
+    let again = rows.iter().find(|r| r["model_id"] == "kbm").unwrap()["metrics"]["combined_rmse"]
+        .as_f64()
+        .unwrap();
+    assert!((again - kbm_rmse).abs() < 1e-12, "{again} vs {kbm_rmse}");
+    let o = run_mcrl(&[
+        "dynamics",
+        "eval",
+        "--store",
+        s,
+        "--model-id",
+        "gru",
+        "--baseline",
+        "kbm",
+    ]);
+    let text = stdout(&o);
+    assert!(
+        text.contains("paper Table 2") && text.contains("1.1638"),
+        "{text}"
+    );
+
+    // The API: a stored window, a raw history, and bad input.
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map(|a| a.port())
+        .unwrap();
+    let child = crate::common::mcrl()
+        .args([
+            "serve",
+            "--store",
+            s,
+            "--addr",
+            &format!("127.0.0.1:{port}"),
+        ])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let _serve = KillOnDrop(child);
+    let t = Instant::now();
+    while http(port, "GET", "/healthz", "").map(|r| r.0) != Some(200) {
+        assert!(t.elapsed() < Duration::from_secs(60), "serve did not start");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let (st, models) = http(port, "GET", "/v1/dynamics/models", "").unwrap();
+    assert_eq!(st, 200, "{models}");
+    assert_eq!(models["models"].as_array().unwrap().len(), 2, "{models}");
+    let test_log = models["models"][0]["test_logs"][0]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let o = run_mcrl(&[
+        "sql",
+        &format!(
+            "SELECT t_ns FROM frames WHERE log_id = '{test_log}' ORDER BY t_ns LIMIT 1 OFFSET 200"
+        ),
+        "--store",
+        s,
+        "--format",
+        "csv",
+    ]);
+    let t_ns: i64 = stdout(&o).lines().nth(1).unwrap().trim().parse().unwrap();
+    let body = format!(r#"{{"model": "kbm", "log_id": "{test_log}", "t_ns": {t_ns}}}"#);
+    let (st, r) = http(port, "POST", "/v1/predict/trajectory", &body).unwrap();
+    assert_eq!(st, 200, "{r}");
+    assert_eq!(r["poses"].as_array().unwrap().len(), 80);
+    assert_eq!(r["truth"].as_array().unwrap().len(), 80);
+    assert_eq!(r["history"].as_array().unwrap().len(), 80);
+    assert!(r["pos_rmse_m"].as_f64().unwrap().is_finite());
+
+    // A raw history: 80 frames of the same log's state and action, from the triplets' window.
+    let state: Vec<Vec<f64>> = (0..80)
+        .map(|_| {
+            let mut f = vec![0.0; 25];
+            f[20] = 1.0; // quat_w
+            f
+        })
+        .collect();
+    let action: Vec<Vec<f64>> = (0..80).map(|_| vec![0.5, 0.0]).collect();
+    let fut: Vec<Vec<f64>> = (0..40).map(|_| vec![0.5, 0.2]).collect();
+    let body = serde_json::json!({"model": "gru", "history": {"state": state, "action": action}, "future_action": fut});
+    let (st, r) = http(port, "POST", "/v1/predict/trajectory", &body.to_string()).unwrap();
+    assert_eq!(st, 200, "{r}");
+    assert_eq!(r["poses"].as_array().unwrap().len(), 40);
+
+    for (body, want, needle) in [
+        (r#"{"model": "nope", "log_id": "x", "t_ns": 1}"#.to_string(), 404, "unknown dynamics model"),
+        (format!(r#"{{"model": "kbm", "log_id": "nolog", "t_ns": {t_ns}}}"#), 404, "no frames"),
+        (format!(r#"{{"model": "kbm", "log_id": "{test_log}", "t_ns": 5}}"#), 400, "not within half a frame"),
+        (r#"{"model": "kbm"}"#.to_string(), 400, "give either"),
+        (
+            serde_json::json!({"model": "kbm", "history": {"state": vec![vec![0.0; 25]; 90], "action": vec![vec![0.0; 2]; 90]}, "future_action": [[0.1, 0.0]]}).to_string(),
+            400,
+            "90 history frames",
+        ),
+        (
+            serde_json::json!({"model": "kbm", "history": {"state": vec![vec![0.0; 24]; 80], "action": vec![vec![0.0; 2]; 80]}, "future_action": [[0.1, 0.0]]}).to_string(),
+            400,
+            "every frame has 25",
+        ),
+    ] {
+        let (st, r) = http(port, "POST", "/v1/predict/trajectory", &body).unwrap();
+        assert_eq!(st, want, "{body}: {r}");
+        assert!(r["error"].as_str().unwrap().contains(needle), "{body}: {r}");
+    }
+}
+
+#[cfg(feature = "torch")]
+#[test]
+fn dynamics_cli_errors_are_clear() {
+    let store = store();
+    let s = store.to_str().unwrap();
+    let o = run_mcrl(&[
+        "dynamics",
+        "eval",
+        "--store",
+        s,
+        "--model-id",
+        "does-not-exist",
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("dynamics model does-not-exist does not exist"),
+        "{}",
+        stderr(&o)
+    );
+
+    let o = run_mcrl(&[
+        "dynamics",
+        "train",
+        "--store",
+        s,
+        "--model-id",
+        "g",
+        "--predictor",
+        "gru",
+        "--encoder",
+        "m",
+        "--history-s",
+        "7",
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("longer than the encoder's window of 6 s"),
+        "{}",
+        stderr(&o)
+    );
+
+    // A store whose catalog has a log but whose frames table is gone.
+    let bare = scratch("dynamics-no-frames");
+    let o = run_mcrl(&[
+        "ingest",
+        synth_logs().join("").to_str().unwrap(),
+        "--store",
+        bare.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    std::fs::remove_dir_all(bare.join("frames")).unwrap();
+    let o = run_mcrl(&[
+        "dynamics",
+        "train",
+        "--store",
+        bare.to_str().unwrap(),
+        "--model-id",
+        "k",
+        "--predictor",
+        "kbm",
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("no frames"), "{}", stderr(&o));
+}
+
+#[cfg(not(feature = "torch"))]
+#[test]
+fn dynamics_without_libtorch_says_how_to_get_it() {
+    let o = run_mcrl(&["dynamics", "eval", "--store", "x", "--model-id", "y"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("without libtorch"), "{}", stderr(&o));
+}
