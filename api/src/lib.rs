@@ -11,6 +11,7 @@ mod encoder;
 mod error;
 mod handlers;
 mod metrics;
+mod predict;
 pub mod search;
 mod sql;
 mod state;
@@ -92,6 +93,8 @@ pub fn router(state: AppState) -> Router {
         .route("/v1/triplets/{id}/image", get(handlers::get_image))
         .route("/v1/sql", post(handlers::sql))
         .route("/v1/admin/reload", post(handlers::reload))
+        .route("/v1/predict/trajectory", post(predict::predict_trajectory))
+        .route("/v1/dynamics/models", get(predict::list_models))
         .route_layer(middleware::from_fn_with_state(state.clone(), track))
         .fallback(handlers::not_found)
         .method_not_allowed_fallback(handlers::method_not_allowed);
