@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # `make demo`: the main job end to end on a local store — synthetic logs → ingest → SQL →
 # train a CPU-sized model → embeddings → retrieval report → serve. Sized for ~10 minutes on
-# 2 cores after the build; a rerun reuses what is there (--resume). Override with DEMO_LOGS, DEMO_SECONDS, DEMO_EPOCHS, DEMO_ADDR.
+# 2 cores after the build; a rerun reuses what is there (--resume). Override with DEMO_LOGS, DEMO_SECONDS, DEMO_EPOCHS, DEMO_ADDR,
+# DEMO_DYN_EPOCHS (dynamics predictors).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 MCRL="$ROOT/target/release/mcrl"
@@ -11,28 +12,35 @@ SECONDS_PER_LOG="${DEMO_SECONDS:-120}"
 EPOCHS="${DEMO_EPOCHS:-6}"
 VISION="${DEMO_VISION:-swin-nano}"
 ADDR="${DEMO_ADDR:-127.0.0.1:8080}"
+DYN_EPOCHS="${DEMO_DYN_EPOCHS:-30}"
 STORE="$DEMO/store"
 
 step() { printf '\n\033[1m== %s\033[0m\n' "$*"; }
 
-step "1/6 synthesise $LOGS drive logs of ${SECONDS_PER_LOG} s into $DEMO/logs"
+step "1/7 synthesise $LOGS drive logs of ${SECONDS_PER_LOG} s into $DEMO/logs"
 "$MCRL" synth --out "$DEMO/logs" --logs "$LOGS" --seconds "$SECONDS_PER_LOG" --seed 7
 
-step "2/6 ingest them into $STORE (a second run is a no-op)"
+step "2/7 ingest them into $STORE (a second run is a no-op)"
 "$MCRL" ingest "$DEMO/logs" --store "$STORE"
 
-step "3/6 explore with SQL"
+step "3/7 explore with SQL"
 "$MCRL" sql "SELECT split, count(*) AS triplets, round(avg(speed_mean), 2) AS speed, round(avg(accel_z_std), 3) AS accel_z_std FROM triplets GROUP BY split ORDER BY split" --store "$STORE"
 "$MCRL" sql "SELECT triplet_id, round(accel_z_std, 3) AS roughness, round(speed_mean, 2) AS speed FROM triplets ORDER BY accel_z_std DESC LIMIT 5" --store "$STORE"
 
-step "4/6 train MCRL4OR ($VISION, $EPOCHS epochs, CPU) and the mask-a baseline and write embeddings"
+step "4/7 train MCRL4OR ($VISION, $EPOCHS epochs, CPU) and the mask-a baseline and write embeddings"
 "$MCRL" train --store "$STORE" --model-id demo --vision "$VISION" --epochs "$EPOCHS" --batch-size 32 --warmup-epochs 2 --device auto --resume
 "$MCRL" train --store "$STORE" --model-id demo-mask-a --vision "$VISION" --epochs "$EPOCHS" --batch-size 32 --warmup-epochs 2 --device auto --resume --mask-action
 
-step "5/6 retrieval on the test split (SPEC §7, Table 1 style)"
+step "5/7 retrieval on the test split (SPEC §7, Table 1 style)"
 "$MCRL" eval retrieval --store "$STORE" --model-id demo --baseline demo-mask-a
 
-step "6/6 serve"
+step "6/7 dynamics prediction (paper Task 2, Table 2): KBM, GRU from scratch, GRU + the frozen encoder of demo"
+"$MCRL" dynamics train --store "$STORE" --model-id demo-kbm --predictor kbm --resume -q > /dev/null
+"$MCRL" dynamics train --store "$STORE" --model-id demo-gru --predictor gru --epochs "$DYN_EPOCHS" --device auto --resume -q > /dev/null
+"$MCRL" dynamics train --store "$STORE" --model-id demo-gru-mcrl --predictor gru --encoder demo --epochs "$DYN_EPOCHS" --device auto --resume -q > /dev/null
+"$MCRL" dynamics eval --store "$STORE" --model-id demo-gru-mcrl --baseline demo-gru,demo-kbm
+
+step "7/7 serve"
 echo "page:    http://$ADDR/"
 echo "example: curl -s http://$ADDR/v1/search/scenes -H 'content-type: application/json' -d '{\"triplet_id\": \"$("$MCRL" sql "SELECT triplet_id FROM triplets WHERE split = 'test' LIMIT 1" --store "$STORE" --format csv | tail -n1)\", \"k\": 5}'"
 echo "(ctrl-c to stop)"
