@@ -12,7 +12,7 @@ SECONDS_PER_LOG="${DEMO_SECONDS:-120}"
 EPOCHS="${DEMO_EPOCHS:-6}"
 VISION="${DEMO_VISION:-swin-nano}"
 ADDR="${DEMO_ADDR:-127.0.0.1:8080}"
-DYN_EPOCHS="${DEMO_DYN_EPOCHS:-30}"
+DYN_EPOCHS="${DEMO_DYN_EPOCHS:-20}"
 STORE="$DEMO/store"
 
 step() { printf '\n\033[1m== %s\033[0m\n' "$*"; }
@@ -35,13 +35,16 @@ step "5/7 retrieval on the test split (SPEC §7, Table 1 style)"
 "$MCRL" eval retrieval --store "$STORE" --model-id demo --baseline demo-mask-a
 
 step "6/7 dynamics prediction (paper Task 2, Table 2): KBM, GRU from scratch, GRU + the frozen encoder of demo"
-"$MCRL" dynamics train --store "$STORE" --model-id demo-kbm --predictor kbm --resume -q > /dev/null
-"$MCRL" dynamics train --store "$STORE" --model-id demo-gru --predictor gru --epochs "$DYN_EPOCHS" --device auto --resume -q > /dev/null
-"$MCRL" dynamics train --store "$STORE" --model-id demo-gru-mcrl --predictor gru --encoder demo --epochs "$DYN_EPOCHS" --device auto --resume -q > /dev/null
+# Samples every 0.5 s (half of the default density) and 20 epochs keep this to a few minutes on 2 cores.
+DYN=(--stride-s 0.5 --device auto --resume -q)
+"$MCRL" dynamics train --store "$STORE" --model-id demo-kbm --predictor kbm "${DYN[@]}" > /dev/null
+"$MCRL" dynamics train --store "$STORE" --model-id demo-gru --predictor gru --epochs "$DYN_EPOCHS" "${DYN[@]}" > /dev/null
+"$MCRL" dynamics train --store "$STORE" --model-id demo-gru-mcrl --predictor gru --encoder demo --epochs "$DYN_EPOCHS" "${DYN[@]}" > /dev/null
 "$MCRL" dynamics eval --store "$STORE" --model-id demo-gru-mcrl --baseline demo-gru,demo-kbm
 
 step "7/7 serve"
 echo "page:    http://$ADDR/"
 echo "example: curl -s http://$ADDR/v1/search/scenes -H 'content-type: application/json' -d '{\"triplet_id\": \"$("$MCRL" sql "SELECT triplet_id FROM triplets WHERE split = 'test' LIMIT 1" --store "$STORE" --format csv | tail -n1)\", \"k\": 5}'"
+echo "dynamics: curl -s http://$ADDR/v1/dynamics/models; POST /v1/predict/trajectory with {\"model\": \"demo-gru-mcrl\", \"log_id\": ..., \"t_ns\": ...} (the page plots it)"
 echo "(ctrl-c to stop)"
 exec "$MCRL" serve --store "$STORE" --addr "$ADDR" --model demo

@@ -56,6 +56,7 @@ pub struct DynTrainConfig {
     pub train_splits: Vec<String>,
     pub test_splits: Vec<String>,
     pub grad_clip: Option<f64>,
+    /// libtorch intra-op threads (None: libtorch's default, one per core).
     pub torch_threads: Option<usize>,
     /// Network sizes (None: the predictor's defaults).
     pub net: Option<NetConfig>,
@@ -86,7 +87,9 @@ impl DynTrainConfig {
             train_splits: vec!["train".into()],
             test_splits: vec!["test".into()],
             grad_clip: Some(1.0),
-            torch_threads: None,
+            // The networks are small: one libtorch thread beats several that spin-wait for
+            // cores other jobs hold (16 s against 215 s per GRU epoch on a loaded 2-core VM).
+            torch_threads: Some(1),
             net: None,
             progress: true,
         }

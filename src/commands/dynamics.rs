@@ -106,9 +106,10 @@ mod imp {
         /// Gradient-norm clip (0 disables).
         #[arg(long, default_value_t = 1.0)]
         grad_clip: f64,
-        /// libtorch threads (default: libtorch's choice).
-        #[arg(long)]
-        torch_threads: Option<usize>,
+        /// libtorch threads; 0 is libtorch's choice (one per core). The networks are small, so
+        /// one thread is usually fastest on a shared CPU.
+        #[arg(long, default_value_t = 1)]
+        torch_threads: usize,
         /// Print the report as JSON on stdout.
         #[arg(long)]
         json: bool,
@@ -164,7 +165,7 @@ mod imp {
         cfg.train_splits = a.train_split;
         cfg.test_splits = a.test_split;
         cfg.grad_clip = (a.grad_clip > 0.0).then_some(a.grad_clip);
-        cfg.torch_threads = a.torch_threads;
+        cfg.torch_threads = (a.torch_threads > 0).then_some(a.torch_threads);
         cfg.progress = !a.quiet && !a.json;
         let r = mcrl_dynamics::train(&cfg)?;
         if a.json {
