@@ -1,7 +1,7 @@
 //! The `mcrl` command line: one command for every job — `synth` makes logs, `ingest` turns logs
 //! into the store, `sql` explores it (in process, or on a Ballista cluster that `cluster` runs),
-//! `train`/`embed`/`eval` learn and measure embeddings, and `serve` answers retrieval and SQL
-//! over HTTP.
+//! `train`/`embed`/`eval` learn and measure embeddings, `dynamics` predicts the vehicle's
+//! motion (the paper's Task 2), and `serve` answers retrieval and SQL over HTTP.
 //!
 //! This binary does not link libtorch, so it starts at once; the commands that need it run in
 //! `mcrl-train`, which this binary execs transparently (`route.rs`, `commands/torch.rs`).

@@ -66,6 +66,8 @@ pub struct Limits {
     pub sql: Gate,
     pub large_search: Gate,
     pub download: Gate,
+    /// Trajectory predictions (each runs a network on a blocking thread).
+    pub predict: Gate,
 }
 
 impl Limits {
@@ -81,6 +83,11 @@ impl Limits {
                 cfg.download_concurrency,
                 "image or window downloads",
                 "--download-concurrency",
+            ),
+            predict: Gate::new(
+                cfg.large_search_concurrency,
+                "trajectory predictions",
+                "--search-concurrency",
             ),
         }
     }

@@ -52,6 +52,50 @@ fn error_response(description: &str) -> Value {
     })
 }
 
+/// Frames of `channels` numbers, any number of frames up to the parser's cap (the length a
+/// dynamics model needs is the model's: a wrong one is a 400 that names it).
+fn frames(channels: usize, what: &str) -> Value {
+    let max_frames = WINDOW_FRAMES * N_STATE / channels;
+    json!({
+        "description": what,
+        "oneOf": [
+            {"type": "array", "items": number(), "minItems": channels,
+             "maxItems": max_frames * channels,
+             "description": format!("frames × {channels} numbers, frame-major")},
+            {"type": "array", "minItems": 1, "maxItems": WINDOW_FRAMES,
+             "items": {"type": "array", "items": number(), "minItems": channels, "maxItems": channels},
+             "description": format!("one array of {channels} numbers per frame")}
+        ]
+    })
+}
+
+/// `POST /v1/predict/trajectory`'s two request forms.
+fn predict_request() -> Value {
+    let model = json!({"type": "string", "description": "a dynamics model id (`dynamics/model=<id>/`, see GET /v1/dynamics/models)"});
+    json!({"oneOf": [
+        {"type": "object", "additionalProperties": false,
+         "required": ["model", "history", "future_action"],
+         "properties": {
+            "model": model,
+            "history": {"type": "object", "additionalProperties": false,
+                "required": ["state", "action"],
+                "properties": {
+                    "state": frames(N_STATE, "the model's history length in frames × 25 state channels (SPEC channels 2–26)"),
+                    "action": frames(N_ACTION, "the same frames × 2 (throttle, steer)")
+                }},
+            "future_action": frames(N_ACTION, "planned frames × 2 (throttle, steer), at most the model's horizon")
+         }},
+        {"type": "object", "additionalProperties": false,
+         "required": ["model", "log_id", "t_ns"],
+         "properties": {
+            "model": model,
+            "log_id": {"type": "string", "description": "a stored log"},
+            "t_ns": {"type": "integer", "format": "int64",
+                     "description": "t_ns of the last history frame (the nearest frame within 12.5 ms)"}
+         }}
+    ]})
+}
+
 /// Responses of an operation: `ok` plus the listed error statuses.
 fn responses(ok: Value, errors: &[u16], token: bool) -> Value {
     let mut r = Map::new();
@@ -481,6 +525,37 @@ pub fn document(st: &AppState) -> Value {
                 }})), &[503], token)
         }}),
     );
+    let unbuilt = if cfg!(feature = "torch") {
+        ""
+    } else {
+        " This server was built without libtorch: it answers 501."
+    };
+    paths.insert(
+        "/v1/predict/trajectory".into(),
+        json!({"post": {
+            "summary": "Dynamics prediction (the paper's Task 2): future poses from a history and planned controls",
+            "description": format!(
+                "Predicts the next poses (x y z qx qy qz qw in the log's frame, one per 40 Hz frame) with a model trained by \
+                 `mcrl dynamics train`. Either `history` (exactly the model's history length) and `future_action` (at most its \
+                 horizon), or `log_id` + `t_ns` of a stored log's last history frame (the answer then has the true poses and the \
+                 path so far). Lengths that do not fit the model are a 400 that names them. At most {} predictions at once \
+                 (429 with Retry-After).{unbuilt}", cfg.large_search_concurrency),
+            "requestBody": json_body(json!({"$ref": "#/components/schemas/PredictRequest"})),
+            "responses": responses(ok_json("The predicted poses", json!({"type": "object"})),
+                &[400, 404, 413, 415, 422, 429, 501, 503], token)
+        }}),
+    );
+    paths.insert(
+        "/v1/dynamics/models".into(),
+        json!({"get": {
+            "summary": "The store's dynamics models",
+            "description": format!("Each with its predictor, encoder, history and horizon, and test logs.{unbuilt}"),
+            "responses": responses(ok_json("{models: [{id, predictor, encoder, history_s, horizon_s, test_logs}]}", json!({
+                "type": "object", "required": ["models"],
+                "properties": {"models": {"type": "array", "items": {"type": "object"}}}})),
+                &[501, 503], token)
+        }}),
+    );
     paths.insert(
         "/v1/openapi.json".into(),
         json!({"get": {"summary": "This document",
@@ -533,6 +608,7 @@ pub fn document(st: &AppState) -> Value {
                 "SearchResult": search_result(),
                 "SearchResponse": search_response(),
                 "Triplet": triplet(),
+                "PredictRequest": predict_request(),
                 "SqlRequest": {
                     "type": "object", "additionalProperties": false, "required": ["query"],
                     "properties": {
@@ -709,6 +785,27 @@ mod tests {
             .filter_map(|p| p["name"].as_str().map(String::from))
             .collect();
         assert_eq!(params, names::<ListParams>());
+    }
+
+    #[test]
+    fn predict_forms_cover_exactly_the_request_fields() {
+        let d = served(None);
+        let forms = d["components"]["schemas"]["PredictRequest"]["oneOf"]
+            .as_array()
+            .expect("forms")
+            .clone();
+        let mut described = BTreeSet::new();
+        for f in &forms {
+            assert_eq!(f["additionalProperties"], json!(false));
+            described.extend(keys(&f["properties"]));
+        }
+        assert_eq!(described, names::<crate::predict::PredictRequest>());
+        assert_eq!(
+            keys(&forms[0]["properties"]["history"]["properties"]),
+            names::<crate::predict::History>()
+        );
+        assert!(d["paths"]["/v1/predict/trajectory"]["post"].is_object());
+        assert!(d["paths"]["/v1/dynamics/models"]["get"].is_object());
     }
 
     #[test]

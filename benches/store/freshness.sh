@@ -41,7 +41,7 @@ echo "== setup: $LOGS logs of 60 s, model $VISION ($STEPS steps), in $WORK"
 "$MCRL" synth --out "$WORK/logs" --logs "$LOGS" --seconds 60 --seed 11 >/dev/null
 "$MCRL" ingest "$WORK/logs" --store "$WORK/store" --quiet 2>/dev/null
 "$MCRL" train --store "$WORK/store" --model-id fresh --device cpu --vision "$VISION" \
-  --sensor-encoder cnn1d --epochs 1 --max-steps "$STEPS" --batch-size 16 --splits train,test \
+  --epochs 1 --max-steps "$STEPS" --batch-size 16 --splits train,test \
   --no-embed --quiet >/dev/null
 t=$(now)
 "$MCRL" embed --store "$WORK/store" --model-id fresh --device cpu --all >/dev/null 2>&1

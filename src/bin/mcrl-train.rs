@@ -1,10 +1,12 @@
-//! `mcrl-train`: the half of mcrl that links libtorch — `train`, `embed`, `eval`, and `serve`
+//! `mcrl-train`: the half of mcrl that links libtorch — `train`, `embed`, `eval`, `dynamics`, and `serve`
 //! with query encoders — plus every other command, so it is a complete mcrl on its own. Users
 //! run `mcrl`, which execs this binary for the commands listed in `commands/torch.rs`; keeping
 //! libtorch out of `mcrl` saves its start-up (≈0.3 s of static initialisers) for everything else.
 
 #[path = "../commands/mod.rs"]
 mod commands;
+#[path = "../commands/dynamics.rs"]
+mod dynamics;
 /// `serve` with query encoders (`mcrl` leaves it out when built with libtorch).
 #[path = "../commands/serve.rs"]
 mod serve;
@@ -37,6 +39,8 @@ enum Command {
     Embed(train::EmbedArgs),
     #[command(about = about("eval"))]
     Eval(train::EvalArgs),
+    #[command(about = about("dynamics"))]
+    Dynamics(dynamics::DynamicsArgs),
     #[command(about = about("serve"))]
     Serve(serve::ServeArgs),
     #[command(flatten)]
@@ -50,6 +54,7 @@ fn main() -> ExitCode {
         Command::Train(args) => train::run_train(args),
         Command::Embed(args) => train::run_embed(args),
         Command::Eval(args) => train::run_eval(args),
+        Command::Dynamics(args) => dynamics::run(args),
         Command::Serve(args) => serve::run(args),
         Command::Other(command) => command.run(),
     })

@@ -88,7 +88,8 @@ pub struct ServeArgs {
     /// array_agg, string_agg, …); larger ones are a 422.
     #[arg(long, default_value_t = 256)]
     sql_max_value_kb: usize,
-    /// Searches with k > 100 served at once; more are answered 429.
+    /// Searches with k > 100 served at once, and as many trajectory predictions; more are
+    /// answered 429.
     #[arg(long, default_value_t = 4)]
     search_concurrency: usize,
     /// Image and window downloads served at once; more are answered 429.

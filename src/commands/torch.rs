@@ -39,6 +39,11 @@ pub const TORCH_COMMANDS: &[TorchCommand] = &[
         optional: false,
     },
     TorchCommand {
+        name: "dynamics",
+        about: "Dynamics prediction (the paper's Task 2, Table 2): train and evaluate predictors",
+        optional: false,
+    },
+    TorchCommand {
         name: "serve",
         about: "Serve kNN cross-modal retrieval and read-only SQL over the store",
         optional: true,

@@ -9,9 +9,11 @@
 //! storage. It knows nothing of how logs are decoded or models trained.
 
 pub mod catalog;
+pub mod dynamics;
 pub mod embeddings;
 pub mod error;
 pub mod fingerprint;
+pub mod frames;
 pub mod layout;
 pub mod models;
 pub mod object_stores;
@@ -24,8 +26,10 @@ pub mod url;
 pub mod writer;
 
 pub use catalog::CatalogEntry;
+pub use dynamics::{CheckpointFiles, DynamicsDir, DynamicsFile, PredictionRow};
 pub use embeddings::{EmbeddingRows, EmbeddingStamp, EmbeddingsWriter};
 pub use error::StoreError;
+pub use frames::LogFrames;
 pub use layout::{Store, TripletLog};
 pub use models::ModelFolder;
 pub use publish::{LogStaging, StagedDir};

@@ -8,6 +8,7 @@ mod cli;
 mod cluster;
 mod common;
 mod containers;
+mod dynamics;
 mod golden;
 mod independent_writers;
 mod ingest_behaviour;

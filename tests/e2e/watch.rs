@@ -74,8 +74,6 @@ fn tiny_model() -> &'static PathBuf {
             "cpu",
             "--vision",
             "swin-nano",
-            "--sensor-encoder",
-            "cnn1d",
             "--epochs",
             "1",
             "--batch-size",

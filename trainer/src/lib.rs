@@ -10,6 +10,7 @@
 //! - [`eval_retrieval`]: rank-1/5/10/50 retrieval in both directions from the stored
 //!   embeddings, with the random and "mask a" baselines (paper Table 1).
 //! - [`QueryEncoder`]: the API's query path.
+//! - [`StateEncoder`]: the frozen locomotion encoder of a trained model, for downstream tasks.
 //!
 //! Nothing here needs a GPU; `device = "auto"` uses CUDA when the build and machine have it.
 
@@ -22,6 +23,7 @@ pub mod model;
 pub mod optim;
 pub mod query;
 pub mod selection;
+pub mod state_encoder;
 pub mod synthetic;
 pub mod train;
 
@@ -31,4 +33,5 @@ pub use error::TrainError;
 pub use eval::{eval_retrieval, RetrievalReport};
 pub use model::{Arch, ModelConfig, VisionPreset};
 pub use query::QueryEncoder;
+pub use state_encoder::StateEncoder;
 pub use train::{parse_device, train, Shuffle, TrainConfig, TrainReport};
