@@ -84,7 +84,14 @@ fn store() -> &'static (PathBuf, Vec<String>) {
             ],
         )
         .expect("batch");
-        let dir = store.embeddings_dir("e2e");
+        // Per-log layout (SPEC §5); the ghosts ride along in the first log's file.
+        let first_log = triplets
+            .first()
+            .and_then(|b| b.column_by_name("log_id"))
+            .and_then(|c| c.as_any().downcast_ref::<StringArray>())
+            .map(|c| c.value(0).to_string())
+            .expect("log_id");
+        let dir = store.embeddings_log_dir("e2e", &first_log);
         std::fs::create_dir_all(&dir).expect("mkdir");
         let f = std::fs::File::create(dir.join("random.parquet")).expect("create");
         let mut w = parquet::arrow::ArrowWriter::try_new(f, schema, None).expect("writer");
