@@ -236,12 +236,15 @@ fn decode_compressed(
     Ok((w, h))
 }
 
+/// Width, height, pixel layout and, when the pixels are read in place, their byte range.
+type RawLowerHalf = (u32, u32, Layout, Option<std::ops::Range<usize>>);
+
 /// The lower half of a raw image: either a byte range of the message that the resizer reads in
 /// place (rgb8, bgr8, mono8 with rows packed), or converted into `pixels`.
 fn lower_half_raw(
     frame: &CameraFrame,
     pixels: &mut Vec<u8>,
-) -> Result<(u32, u32, Layout, Option<std::ops::Range<usize>>), ObservationError> {
+) -> Result<RawLowerHalf, ObservationError> {
     let encoding = frame.encoding.as_deref().unwrap_or_default();
     let shape_err = |reason: String| ObservationError::Shape {
         offset: frame.offset,

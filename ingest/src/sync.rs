@@ -166,6 +166,8 @@ struct Stream {
 }
 
 /// The synchroniser of one log: the averaging resampler or the reference alignment.
+// One per log, so the variants' sizes do not matter.
+#[allow(clippy::large_enum_variant)]
 pub enum Resampler {
     Average(AveragingResampler),
     Reference(crate::sync_reference::ReferenceSync),

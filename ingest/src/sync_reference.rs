@@ -58,9 +58,9 @@ pub fn dtw_match(a: &[i64], b: &[i64]) -> Vec<Option<usize>> {
     let dis = |i: usize, j: usize| (a[i] - b[j]).abs();
     let mut dp = vec![0i64; m * n];
     let mut acc = 0;
-    for j in 0..n {
+    for (j, cell) in dp.iter_mut().take(n).enumerate() {
         acc += dis(0, j);
-        dp[j] = acc;
+        *cell = acc;
     }
     for i in 1..m {
         dp[i * n] = dp[(i - 1) * n] + dis(i, 0);
@@ -277,10 +277,7 @@ impl ReferenceSync {
 
     /// Aligns every IMU second that every stream has passed, then joins what it can.
     fn advance(&mut self, eof: bool, out: &mut Vec<Frame>) {
-        loop {
-            let Some(&(t, _)) = self.imu.pending.front() else {
-                break;
-            };
+        while let Some(&(t, _)) = self.imu.pending.front() {
             let s = second(t);
             let imu_done = eof || self.imu.last_t.is_some_and(|l| second(l) > s);
             let camera_used = self.camera.count > 0 || !eof;
@@ -364,7 +361,7 @@ impl ReferenceSync {
             };
             let row = self.next_row;
             self.next_row += 1;
-            if row % KEEP_EVERY != 0 {
+            if !row.is_multiple_of(KEEP_EVERY) {
                 continue;
             }
             values[CH_BRAKE_ON] =

@@ -186,7 +186,7 @@ impl TrainConfig {
                 return bad("--arch reference feeds [0, 1] pixels without ImageNet mean/std; ImageNet normalisation applies to --arch paper only");
             }
         }
-        if self.grad_clip.is_some_and(|c| !(c > 0.0)) {
+        if self.grad_clip.is_some_and(|c| c.is_nan() || c <= 0.0) {
             return bad("the gradient clip must be a positive norm");
         }
         Ok(())
