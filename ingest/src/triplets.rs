@@ -195,20 +195,31 @@ impl WindowAssembler {
                 return None;
             }
         };
+        Some(self.complete_window(w, start_frame, target, camera))
+    }
+
+    /// The window over the frames held now, with its image; counted as complete.
+    fn complete_window(
+        &mut self,
+        index: u64,
+        start_frame: u64,
+        image_target_ns: i64,
+        camera: Arc<CameraFrame>,
+    ) -> Window {
         let mut values = Vec::with_capacity(self.window * N_CHANNELS);
         for f in &self.frames {
             values.extend_from_slice(&f.values);
         }
         self.counts.complete += 1;
-        Some(Window {
-            index: w,
+        Window {
+            index,
             start_frame,
             t_start_ns: self.frames[0].t_ns,
             t_end_ns: self.frames[self.frames.len() - 1].t_ns + FRAME_STEP_NS,
-            image_target_ns: target,
+            image_target_ns,
             camera,
             values,
-        })
+        }
     }
 
     /// Camera frames no open window can still choose under the reference sync: stamps below
@@ -242,20 +253,7 @@ impl WindowAssembler {
             self.counts.dropped_no_image += 1;
             return None;
         };
-        let mut values = Vec::with_capacity(self.window * N_CHANNELS);
-        for f in &self.frames {
-            values.extend_from_slice(&f.values);
-        }
-        self.counts.complete += 1;
-        Some(Window {
-            index: w,
-            start_frame,
-            t_start_ns: self.frames[0].t_ns,
-            t_end_ns: self.frames[self.frames.len() - 1].t_ns + FRAME_STEP_NS,
-            image_target_ns: camera.stamp_ns,
-            camera,
-            values,
-        })
+        Some(self.complete_window(w, start_frame, camera.stamp_ns, camera))
     }
 }
 

@@ -7,7 +7,7 @@
 //! `DataLoader(shuffle=True)`. The order of samples is a pure function of (seed, epoch).
 
 use std::path::{Path, PathBuf};
-use std::sync::mpsc::{sync_channel, Receiver};
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
 use std::sync::Arc;
 use std::thread::JoinHandle;
 
@@ -172,39 +172,40 @@ fn epoch_rng(seed: u64, epoch: usize) -> ChaCha8Rng {
 
 impl Loader {
     pub fn start(files: Vec<TripletFile>, cfg: LoaderConfig) -> Result<Self, TrainError> {
-        if cfg.batch_size == 0 {
-            return Err(TrainError::Config("batch size must be at least 1".into()));
-        }
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(cfg.threads.max(1))
-            .thread_name(|i| format!("mcrl-decode-{i}"))
-            .build()
-            .map_err(|e| TrainError::Config(format!("cannot start the decode pool ({e})")))?;
-        let (tx, rx) = sync_channel(cfg.prefetch.max(1));
-        let handle = std::thread::Builder::new()
-            .name("mcrl-loader".into())
-            .spawn(move || {
-                let result =
-                    pool.install(|| run_loader(files, &cfg, &mut |b| tx.send(Ok(b)).is_ok()));
-                if let Err(e) = result {
-                    let _ = tx.send(Err(e));
-                }
-            })
-            .map_err(TrainError::io(
-                "spawn the loader thread for",
-                PathBuf::new(),
-            ))?;
-        Ok(Self {
-            rx,
-            handle: Some(handle),
+        Self::spawn(cfg, move |cfg, tx| {
+            let result = run_loader(files, cfg, &mut |b| tx.send(Ok(b)).is_ok());
+            if let Err(e) = result {
+                let _ = tx.send(Err(e));
+            }
         })
     }
-}
 
-impl Loader {
     /// One epoch over triplets held in memory, in a full random permutation of (seed, epoch)
     /// (`cfg.shuffle_buffer` is not used).
     pub fn from_memory(data: Arc<Vec<RawTriplet>>, cfg: LoaderConfig) -> Result<Self, TrainError> {
+        Self::spawn(cfg, move |cfg, tx| {
+            let mut order: Vec<usize> = (0..data.len()).collect();
+            order.shuffle(&mut epoch_rng(cfg.seed, cfg.epoch));
+            for chunk in order.chunks(cfg.batch_size) {
+                if chunk.len() < cfg.batch_size && cfg.drop_last {
+                    break;
+                }
+                let rows: Vec<&RawTriplet> = chunk.iter().map(|&i| &data[i]).collect();
+                let batch = make_batch_of(&rows, cfg.image_height, cfg.image_width);
+                let failed = batch.is_err();
+                if tx.send(batch).is_err() || failed {
+                    return;
+                }
+            }
+        })
+    }
+
+    /// Runs `produce` on the loader thread inside a decode pool of `cfg.threads`, handing its
+    /// batches over a channel of `cfg.prefetch` slots.
+    fn spawn(
+        cfg: LoaderConfig,
+        produce: impl FnOnce(&LoaderConfig, &SyncSender<Result<Batch, TrainError>>) + Send + 'static,
+    ) -> Result<Self, TrainError> {
         if cfg.batch_size == 0 {
             return Err(TrainError::Config("batch size must be at least 1".into()));
         }
@@ -216,23 +217,7 @@ impl Loader {
         let (tx, rx) = sync_channel(cfg.prefetch.max(1));
         let handle = std::thread::Builder::new()
             .name("mcrl-loader".into())
-            .spawn(move || {
-                let mut order: Vec<usize> = (0..data.len()).collect();
-                order.shuffle(&mut epoch_rng(cfg.seed, cfg.epoch));
-                pool.install(|| {
-                    for chunk in order.chunks(cfg.batch_size) {
-                        if chunk.len() < cfg.batch_size && cfg.drop_last {
-                            break;
-                        }
-                        let rows: Vec<&RawTriplet> = chunk.iter().map(|&i| &data[i]).collect();
-                        let batch = make_batch_of(&rows, cfg.image_height, cfg.image_width);
-                        let failed = batch.is_err();
-                        if tx.send(batch).is_err() || failed {
-                            return;
-                        }
-                    }
-                });
-            })
+            .spawn(move || pool.install(|| produce(&cfg, &tx)))
             .map_err(TrainError::io(
                 "spawn the loader thread for",
                 PathBuf::new(),
