@@ -5,6 +5,9 @@
 //! a NaN guard, a checkpoint per epoch with exact resume (weights, BatchNorm statistics, Adam
 //! moments and step, data order and torch RNG seeded per epoch), metrics per epoch, a progress
 //! bar, and the model exported as PyTorch state dicts at the end.
+//!
+//! The torch RNG is libtorch's process-wide generator: two trainings running at once in one
+//! process draw from it in turn, and neither is then reproducible (one run per process is).
 
 use std::path::PathBuf;
 use std::sync::Arc;

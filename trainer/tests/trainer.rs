@@ -9,7 +9,7 @@
 
 use std::fs::File;
 use std::path::Path;
-use std::sync::Arc;
+use std::sync::{Arc, RwLock, RwLockReadGuard, RwLockWriteGuard};
 
 use arrow::array::{ArrayRef, RecordBatch, StringArray};
 use parquet::arrow::ArrowWriter;
@@ -27,6 +27,19 @@ fn test_shard(root: &Path) -> std::path::PathBuf {
     Store::at(root)
         .triplets_dir("test", "20211010_00")
         .join(mcrl_store::layout::part_file_name(0))
+}
+
+/// Training seeds libtorch's one process-wide generator (init, dropout, drop-path), and cargo
+/// runs these tests on threads of one process: a test that wants bit-exact runs must have the
+/// generator to itself. The others share it (their checks do not depend on the draws).
+static TORCH_RNG: RwLock<()> = RwLock::new(());
+
+fn torch_rng_shared() -> RwLockReadGuard<'static, ()> {
+    TORCH_RNG.read().unwrap_or_else(|e| e.into_inner())
+}
+
+fn torch_rng_alone() -> RwLockWriteGuard<'static, ()> {
+    TORCH_RNG.write().unwrap_or_else(|e| e.into_inner())
 }
 
 fn make_store(root: &Path, train_logs: usize, test_logs: usize, per_log: usize) {
@@ -50,6 +63,7 @@ fn nano(root: &Path, id: &str) -> TrainConfig {
 
 #[test]
 fn training_beats_random_mask_a_and_an_untrained_model() {
+    let _rng = torch_rng_shared();
     let dir = tempfile::tempdir().expect("tempdir");
     let root = dir.path();
     make_store(root, 8, 2, 32);
@@ -162,6 +176,7 @@ fn weights(root: &Path, id: &str) -> Vec<(String, tch::Tensor)> {
 
 #[test]
 fn resume_continues_exactly_and_the_nan_guard_keeps_the_last_checkpoint() {
+    let _rng = torch_rng_alone();
     let dir = tempfile::tempdir().expect("tempdir");
     let root = dir.path();
     make_store(root, 2, 0, 32);
@@ -226,6 +241,7 @@ fn resume_continues_exactly_and_the_nan_guard_keeps_the_last_checkpoint() {
 
 #[test]
 fn embeddings_replace_atomically_and_eval_matches_a_hand_computation() {
+    let _rng = torch_rng_shared();
     let dir = tempfile::tempdir().expect("tempdir");
     let root = dir.path();
     make_store(root, 1, 1, 20);
