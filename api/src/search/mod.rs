@@ -1,13 +1,15 @@
 //! Nearest-neighbour search over L2-normalised embeddings: cosine similarity is the inner
 //! product. [`Matrix`] holds the vectors contiguously in 16-row panels (dimension-major inside a
 //! panel) so that the exact scan is a register-blocked FMA kernel with no horizontal sums;
-//! [`top_k`] and [`top_k_batch`] split the panels across rayon threads and keep a small heap per
-//! query. [`HnswIndex`] is the approximate alternative for large stores.
+//! [`top_k`] and [`top_k_batch`] split the panels across rayon threads when no other scan is
+//! running (see [`ACTIVE_SCANS`]) and keep a small heap per query. [`HnswIndex`] is the
+//! approximate alternative for large stores.
 
 mod hnsw;
 mod kernel;
 
 use std::cmp::Ordering;
+use std::sync::atomic::{self, AtomicUsize};
 
 use rayon::prelude::*;
 
@@ -21,6 +23,32 @@ const CHUNK_ROWS: usize = 2048;
 
 /// Below this many rows a search stays on the calling thread.
 const PARALLEL_MIN_ROWS: usize = 16_384;
+
+/// Exact scans running now, in this process. A scan that starts while another runs stays on its
+/// own (blocking) thread instead of splitting over the shared rayon pool: with concurrent
+/// queries the cores are busy anyway, and on the pool a later query's chunks can overtake an
+/// earlier one's. `benches/api/http_bench.rs` at 100k rows, 8 connections, 2 cores: p99
+/// 189–224 ms with every scan on the pool, 59 ms with every scan serial, at the same
+/// 230–245 requests/s.
+static ACTIVE_SCANS: AtomicUsize = AtomicUsize::new(0);
+
+/// Counts one scan in [`ACTIVE_SCANS`] while it lives.
+struct ActiveScan {
+    alone: bool,
+}
+
+impl ActiveScan {
+    fn enter() -> Self {
+        let before = ACTIVE_SCANS.fetch_add(1, atomic::Ordering::AcqRel);
+        Self { alone: before == 0 }
+    }
+}
+
+impl Drop for ActiveScan {
+    fn drop(&mut self) {
+        ACTIVE_SCANS.fetch_sub(1, atomic::Ordering::AcqRel);
+    }
+}
 
 /// A dense `n × dim` f32 matrix stored in panels of [`PANEL`] rows: element `(r, d)` lives at
 /// `panels[(r / PANEL) · PANEL · dim + d · PANEL + r % PANEL]`. Padding rows are zero.
@@ -234,7 +262,8 @@ pub fn top_k_batch(m: &Matrix, queries: &[f32], k: usize, filter: RowFilter<'_>)
             filter,
         )
     };
-    let tops = if m.n < PARALLEL_MIN_ROWS || rayon::current_num_threads() == 1 {
+    let active = ActiveScan::enter();
+    let tops = if m.n < PARALLEL_MIN_ROWS || rayon::current_num_threads() == 1 || !active.alone {
         let mut tops = vec![TopK::new(k); nq];
         let mut p = 0;
         while p < n_panels {
@@ -340,6 +369,23 @@ mod tests {
         assert_eq!(m.len(), 37);
         assert_eq!(m.to_rows(), rows);
         assert_eq!(m.row(20), rows[100..105].to_vec());
+    }
+
+    #[test]
+    fn a_scan_beside_another_stays_serial_and_finds_the_same_rows() {
+        let (n, dim) = (3 * PARALLEL_MIN_ROWS, 16);
+        let rows = random_unit(n, dim, 5);
+        let m = Matrix::from_rows(&rows, dim);
+        let q = random_unit(1, dim, 6);
+        let want = naive(&rows, dim, &q, 10, None);
+        let other = ActiveScan::enter();
+        assert!(
+            !ActiveScan::enter().alone,
+            "a second scan must see the first"
+        );
+        same(&top_k(&m, &q, 10, None), &want);
+        drop(other);
+        same(&top_k(&m, &q, 10, None), &want);
     }
 
     #[test]
