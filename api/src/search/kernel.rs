@@ -1,8 +1,9 @@
 //! The exact-scan kernel: scores a range of 16-row panels against groups of up to six queries
 //! at once (`Q` queries × `S` partial sums over the dimension × 2 vectors of 8 lanes stay in
 //! registers), then offers only the lanes that beat each query's current top-k threshold.
-//! AVX2+FMA on x86-64 when the CPU has it (checked once at run time), portable code otherwise;
-//! both are tested against a naive scan.
+//! AVX-512F on x86-64 when the CPU has it (one 16-lane register per panel column), else
+//! AVX2+FMA (two 8-lane registers), else portable code (checked at run time); each is tested
+//! against the others and a naive scan.
 
 use std::ops::Range;
 
@@ -62,6 +63,11 @@ impl Ctx<'_> {
     ) {
         #[cfg(target_arch = "x86_64")]
         {
+            if has_avx512() {
+                // SAFETY: the CPU supports AVX-512F (checked above); bounds as for AVX2 below.
+                unsafe { x86::group512::<Q, S>(self, range, qs, tops) };
+                return;
+            }
             if has_avx2() {
                 // SAFETY: the CPU supports AVX2 and FMA (checked above); bounds are asserted in
                 // `scan` and every pointer offset below stays inside those slices.
@@ -117,6 +123,11 @@ impl Ctx<'_> {
 #[cfg(target_arch = "x86_64")]
 fn has_avx2() -> bool {
     std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+}
+
+#[cfg(target_arch = "x86_64")]
+fn has_avx512() -> bool {
+    std::arch::is_x86_feature_detected!("avx512f")
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -180,6 +191,56 @@ mod x86 {
                     let mut scores = [0f32; PANEL];
                     _mm256_storeu_ps(scores.as_mut_ptr(), lo);
                     _mm256_storeu_ps(scores.as_mut_ptr().add(8), hi);
+                    ctx.offer(p, &scores, top);
+                }
+            }
+        }
+    }
+
+    /// [`group`] with one 512-bit register per panel column: half the FMAs, and FAISS's
+    /// BLAS uses the same width where the CPU has it.
+    #[allow(clippy::needless_range_loop)]
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn group512<const Q: usize, const S: usize>(
+        ctx: &Ctx<'_>,
+        range: Range<usize>,
+        qs: &[f32],
+        tops: &mut [TopK],
+    ) {
+        let dim = ctx.dim;
+        let qp = qs.as_ptr();
+        for p in range {
+            let base = ctx.panels.as_ptr().add(p * PANEL * dim);
+            let mut acc = [[_mm512_setzero_ps(); S]; Q];
+            let mut d = 0;
+            while d + S <= dim {
+                for s in 0..S {
+                    let col = _mm512_loadu_ps(base.add((d + s) * PANEL));
+                    for q in 0..Q {
+                        let b = _mm512_set1_ps(*qp.add(q * dim + d + s));
+                        acc[q][s] = _mm512_fmadd_ps(col, b, acc[q][s]);
+                    }
+                }
+                d += S;
+            }
+            while d < dim {
+                let col = _mm512_loadu_ps(base.add(d * PANEL));
+                for q in 0..Q {
+                    let b = _mm512_set1_ps(*qp.add(q * dim + d));
+                    acc[q][0] = _mm512_fmadd_ps(col, b, acc[q][0]);
+                }
+                d += 1;
+            }
+            for q in 0..Q {
+                let mut v = acc[q][0];
+                for part in acc[q].iter().skip(1) {
+                    v = _mm512_add_ps(v, *part);
+                }
+                let top = &mut tops[q];
+                let thr = _mm512_set1_ps(top.threshold());
+                if _mm512_cmp_ps_mask::<_CMP_GT_OQ>(v, thr) != 0 {
+                    let mut scores = [0f32; PANEL];
+                    _mm512_storeu_ps(scores.as_mut_ptr(), v);
                     ctx.offer(p, &scores, top);
                 }
             }
@@ -252,6 +313,8 @@ mod tests {
     use super::super::{Matrix, TopK};
     use super::*;
 
+    /// Every kernel this CPU can run (portable always; AVX2 and AVX-512 where present), on
+    /// both tile shapes, must give the portable kernel's hits.
     #[test]
     fn portable_and_simd_agree() {
         let dim = 19;
@@ -265,14 +328,47 @@ mod tests {
             filter: None,
         };
         let n_panels = 300usize.div_ceil(PANEL);
-        let mut a = vec![TopK::new(7); 6];
-        ctx.group_portable::<6, 1>(0..n_panels, &qs, &mut a);
-        let mut b = vec![TopK::new(7); 6];
-        ctx.group::<6, 1>(0..n_panels, &qs, &mut b);
-        for (x, y) in a.into_iter().zip(b) {
-            let (x, y) = (x.into_sorted(), y.into_sorted());
-            for (h, g) in x.iter().zip(&y) {
-                assert!((h.score - g.score).abs() < 1e-5);
+        type Kernel = fn(&Ctx<'_>, Range<usize>, &[f32], &mut [TopK]);
+        let mut kernels: Vec<(&str, Kernel, Kernel)> = vec![(
+            "portable",
+            |c, r, q, t| c.group_portable::<6, 1>(r, q, t),
+            |c, r, q, t| c.group_portable::<3, 2>(r, q, t),
+        )];
+        #[cfg(target_arch = "x86_64")]
+        {
+            if has_avx2() {
+                // SAFETY (both closures): AVX2 and FMA are present.
+                kernels.push((
+                    "avx2",
+                    |c, r, q, t| unsafe { x86::group::<6, 1>(c, r, q, t) },
+                    |c, r, q, t| unsafe { x86::group::<3, 2>(c, r, q, t) },
+                ));
+            }
+            if has_avx512() {
+                // SAFETY (both closures): AVX-512F is present.
+                kernels.push((
+                    "avx512",
+                    |c, r, q, t| unsafe { x86::group512::<6, 1>(c, r, q, t) },
+                    |c, r, q, t| unsafe { x86::group512::<3, 2>(c, r, q, t) },
+                ));
+            }
+        }
+        let mut want = vec![TopK::new(7); 6];
+        ctx.group_portable::<6, 1>(0..n_panels, &qs, &mut want);
+        let want: Vec<_> = want.into_iter().map(TopK::into_sorted).collect();
+        for (name, six, three) in kernels {
+            let mut a = vec![TopK::new(7); 6];
+            six(&ctx, 0..n_panels, &qs, &mut a);
+            let mut b = vec![TopK::new(7); 3];
+            three(&ctx, 0..n_panels, &qs[..3 * dim], &mut b);
+            for (q, got) in a.into_iter().chain(b).enumerate() {
+                let got = got.into_sorted();
+                let want = &want[q % 6];
+                assert_eq!(got.len(), want.len(), "{name}");
+                for (h, g) in got.iter().zip(want) {
+                    assert_eq!(h.index, g.index, "{name}, query {q}");
+                    assert!((h.score - g.score).abs() < 1e-5, "{name}, query {q}");
+                }
             }
         }
     }
