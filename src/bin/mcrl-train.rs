@@ -50,6 +50,13 @@ enum Command {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     commands::init_logging(&cli.log);
+    if matches!(
+        cli.command,
+        Command::Train(_) | Command::Embed(_) | Command::Eval(_) | Command::Dynamics(_)
+    ) {
+        // Batch work whose every step peaks the same way; not `serve` (see the function).
+        mcrl_trainer::memory::keep_freed_tensor_memory();
+    }
     commands::exit_code(match cli.command {
         Command::Train(args) => train::run_train(args),
         Command::Embed(args) => train::run_embed(args),

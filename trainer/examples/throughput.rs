@@ -4,8 +4,11 @@
 //! cargo run -p mcrl-trainer --example throughput -- \
 //!     [--preset swin-nano|swin-micro|swin-t] [--arch paper|reference] [--batch 16] \
 //!     [--steps 20] [--warmup 3] [--threads 2] [--device cpu|cuda:0] [--store <root>] \
-//!     [--make-store <root> --logs 8 --per-log 64]
+//!     [--make-store <root> --logs 8 --per-log 64] [--glibc-defaults]
 //! ```
+//!
+//! Like `mcrl-train`, it keeps freed tensor memory in the process
+//! (`mcrl_trainer::memory`); `--glibc-defaults` measures without that.
 //!
 //! `--make-store` first writes a synthetic store (`mcrl_trainer::synthetic`) and times the
 //! loader on it.
@@ -18,6 +21,7 @@
 use std::time::Instant;
 
 use mcrl_trainer::data::{triplet_files, Loader, LoaderConfig};
+use mcrl_trainer::memory::keep_freed_tensor_memory;
 use mcrl_trainer::model::{Arch, Mcrl, ModelConfig, VisionPreset};
 use mcrl_trainer::optim::Adam;
 use mcrl_trainer::parse_device;
@@ -51,6 +55,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .unwrap_or_else(|| "2".into())
         .parse()?;
     let device = parse_device(&arg(&args, "--device").unwrap_or_else(|| "cpu".into()))?;
+    // As `mcrl-train` does for train/embed/eval/dynamics; `--glibc-defaults` leaves malloc as is.
+    let kept_memory = !args.iter().any(|a| a == "--glibc-defaults") && keep_freed_tensor_memory();
     tch::set_num_threads(threads);
     tch::manual_seed(0);
 
@@ -142,7 +148,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!(
         "{}",
         serde_json::json!({
-            "impl": "mcrl",
+            "impl": if kept_memory { "mcrl" } else { "mcrl-glibc-defaults" },
             "version": concat!("mcrl-trainer ", env!("CARGO_PKG_VERSION"), " (tch 0.24, libtorch 2.11)"),
             "preset": preset.name(),
             "arch": arch.name(),

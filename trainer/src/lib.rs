@@ -19,6 +19,7 @@ pub mod data;
 pub mod embed;
 pub mod error;
 pub mod eval;
+pub mod memory;
 pub mod model;
 pub mod optim;
 pub mod query;
