@@ -550,23 +550,14 @@ fn train_net(
             let tgt = tgt_all.index_select(0, &ix).to_device(device);
             let pred = net.forward(&x)?;
             let loss = ((pred - tgt).square() * &weights).mean(Kind::Float);
-            let lv = loss.double_value(&[]);
-            let diverged = |what, value| DynError::NonFinite {
-                epoch,
-                step: state.global_step,
-                what,
-                value,
-            };
-            if !lv.is_finite() {
-                return Err(diverged("loss", lv));
-            }
-            opt.zero_grad();
-            loss.backward();
-            let gn = opt.clip_grad_norm(cfg.grad_clip);
-            if !gn.is_finite() {
-                return Err(diverged("gradient norm", gn));
-            }
-            opt.step();
+            let (lv, _) =
+                opt.guarded_step(&loss, cfg.grad_clip)
+                    .map_err(|d| DynError::NonFinite {
+                        epoch,
+                        step: state.global_step,
+                        what: d.what,
+                        value: d.value,
+                    })?;
             state.global_step += 1;
             steps += 1;
             loss_sum += lv;

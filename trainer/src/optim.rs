@@ -10,6 +10,14 @@ use tch::{Device, Tensor};
 
 use crate::error::TrainError;
 
+/// What made [`Adam::guarded_step`] refuse a step: `"loss"` or `"gradient norm"`, and its
+/// value.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Divergence {
+    pub what: &'static str,
+    pub value: f64,
+}
+
 pub struct Adam {
     pub lr: f64,
     pub beta1: f64,
@@ -49,6 +57,35 @@ impl Adam {
         for (_, p) in &mut self.params {
             p.zero_grad();
         }
+    }
+
+    /// One guarded training step on `loss` (a scalar): refuses a non-finite loss before
+    /// backpropagating and a non-finite gradient norm before stepping, so a diverged step
+    /// leaves the weights and moments as they were; clips to `max_norm` when set. Returns the
+    /// loss and the gradient norm (before clipping).
+    pub fn guarded_step(
+        &mut self,
+        loss: &Tensor,
+        max_norm: Option<f64>,
+    ) -> Result<(f64, f64), Divergence> {
+        let lv = loss.double_value(&[]);
+        if !lv.is_finite() {
+            return Err(Divergence {
+                what: "loss",
+                value: lv,
+            });
+        }
+        self.zero_grad();
+        loss.backward();
+        let gn = self.clip_grad_norm(max_norm);
+        if !gn.is_finite() {
+            return Err(Divergence {
+                what: "gradient norm",
+                value: gn,
+            });
+        }
+        self.step();
+        Ok((lv, gn))
     }
 
     /// The global L2 norm of the gradients; when `max_norm` is set and exceeded, the
@@ -169,5 +206,32 @@ mod tests {
         assert!(before > 1.0);
         let after = opt.clip_grad_norm(None);
         assert!((after - 1.0).abs() < 1e-4, "{after}");
+    }
+
+    #[test]
+    fn a_guarded_step_refuses_what_is_not_finite_and_leaves_the_weights() {
+        let vs = VarStore::new(Device::Cpu);
+        let w = vs.root().var("w", &[1], nn::Init::Const(1.0));
+        let mut opt = Adam::new(&vs, 0.1);
+        // A NaN loss is refused before backward.
+        let nan = (&w * f64::NAN).sum(Kind::Float);
+        let d = opt.guarded_step(&nan, None).expect_err("NaN loss");
+        assert_eq!(d.what, "loss");
+        assert!(d.value.is_nan());
+        // A finite loss (√0) whose gradient is infinite: refused before the step.
+        let steep = (&w - 1.0).sqrt().sum(Kind::Float);
+        let d = opt
+            .guarded_step(&steep, None)
+            .expect_err("infinite gradient");
+        assert_eq!(d.what, "gradient norm");
+        assert_eq!(opt.step, 0);
+        assert_eq!(w.double_value(&[0]), 1.0);
+        // A sound step goes through: loss w², gradient 2.
+        let (loss, grad_norm) = opt
+            .guarded_step(&(&w * &w).sum(Kind::Float), None)
+            .expect("finite step");
+        assert_eq!((loss, opt.step), (1.0, 1));
+        assert!((grad_norm - 2.0).abs() < 1e-6);
+        assert!((w.double_value(&[0]) - 0.9).abs() < 1e-6);
     }
 }

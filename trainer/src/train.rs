@@ -404,24 +404,15 @@ pub fn train(cfg: &TrainConfig) -> Result<TrainReport, TrainError> {
             let ac = batch.action.to_device(device);
             let e = model.forward(&images, &st, &ac, true);
             let loss = model.loss(&e);
-            let lv = loss.double_value(&[]);
-            let diverged = |what, value| TrainError::NonFinite {
-                epoch,
-                step: state.global_step,
-                what,
-                value,
-                last_good: last_good(&state),
-            };
-            if !lv.is_finite() {
-                return Err(diverged("loss", lv));
-            }
-            opt.zero_grad();
-            loss.backward();
-            let gn = opt.clip_grad_norm(cfg.grad_clip);
-            if !gn.is_finite() {
-                return Err(diverged("gradient norm", gn));
-            }
-            opt.step();
+            let (lv, gn) =
+                opt.guarded_step(&loss, cfg.grad_clip)
+                    .map_err(|d| TrainError::NonFinite {
+                        epoch,
+                        step: state.global_step,
+                        what: d.what,
+                        value: d.value,
+                        last_good: last_good(&state),
+                    })?;
             state.global_step += 1;
             steps += 1;
             samples += n;
