@@ -3,7 +3,11 @@
 //! staging folder as they complete; only chosen camera frames are decoded (on the rayon pool).
 //! At the end the log is published atomically with its catalog row.
 
-use std::collections::{HashMap, HashSet};
+use std::collections::HashSet;
+
+// FxHash: the topic maps are looked up several times per message, and SipHash showed in the
+// profile (5 % of a message-heavy ingest); topic names are not attacker-chosen keys.
+use rustc_hash::FxHashMap as HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
@@ -180,8 +184,8 @@ fn build_plans(
     chosen: &HashMap<String, usize>,
 ) -> (Vec<StreamSpec>, HashMap<String, TopicPlan>) {
     let mut specs: Vec<StreamSpec> = Vec::new();
-    let mut plans: HashMap<String, TopicPlan> = HashMap::new();
-    let mut stream_of: HashMap<(String, Upsampling, bool), usize> = HashMap::new();
+    let mut plans: HashMap<String, TopicPlan> = HashMap::default();
+    let mut stream_of: HashMap<(String, Upsampling, bool), usize> = HashMap::default();
     for (index, channel) in CHANNELS.iter().enumerate() {
         let Some(source) = map.channel(channel.name) else {
             continue;
@@ -345,7 +349,7 @@ impl<'a> LogIngest<'a> {
             .map_or(0, |first| now_ns.saturating_sub(first));
         let patient = listed.is_none() && !final_call && waited < self.opts.topic_grace_ns;
         let give_up = final_call || listed.is_some() || waited > MISSING_TOPIC_WAIT_NS;
-        let mut chosen = HashMap::new();
+        let mut chosen = HashMap::default();
         let mut missing: Option<(String, String)> = None;
         for (name, source) in &map.channels {
             match source.sources.iter().position(|s| known(&s.topic)) {
@@ -894,7 +898,7 @@ fn ingest_log_inner(
     )
     .map_err(store_err)?;
 
-    let mut candidate_extractors = HashMap::new();
+    let mut candidate_extractors = HashMap::default();
     for source in opts.topic_map.channels.values() {
         for fs in &source.sources {
             let entry: &mut (Vec<String>, Option<FieldExtractor>) = candidate_extractors
@@ -911,7 +915,7 @@ fn ingest_log_inner(
         opts,
         chosen: None,
         camera_topic: None,
-        plans: HashMap::new(),
+        plans: HashMap::default(),
         resampler: None,
         windows: WindowAssembler::new(&opts.params),
         pending_windows: Vec::new(),
@@ -922,11 +926,11 @@ fn ingest_log_inner(
         pending_camera: Vec::new(),
         encoding: None,
         candidate_extractors,
-        layouts: HashMap::new(),
-        seen: HashMap::new(),
+        layouts: HashMap::default(),
+        seen: HashMap::default(),
         first_log_ns: None,
         frame_buf: Vec::new(),
-        slots: HashMap::new(),
+        slots: HashMap::default(),
         values_buf: Vec::new(),
         plan_values_buf: Vec::new(),
         feed_buf: Vec::new(),

@@ -2,6 +2,8 @@
 //! message, so each definition text is parsed once per file rather than once per message.
 
 use std::collections::HashMap;
+
+use rustc_hash::FxHashMap;
 use std::sync::Arc;
 
 use super::{DecodeError, MessageLayout};
@@ -15,7 +17,8 @@ type Compiled = Result<Arc<MessageLayout>, DecodeError>;
 /// schema whose text equals an earlier one (another channel of the same type) is found by value.
 #[derive(Default)]
 pub struct LayoutCache {
-    by_pointer: HashMap<usize, (Arc<SchemaDef>, Compiled)>,
+    /// Looked up once per message: FxHash, not SipHash.
+    by_pointer: FxHashMap<usize, (Arc<SchemaDef>, Compiled)>,
     by_value: HashMap<SchemaDef, Compiled>,
 }
 
