@@ -9,7 +9,9 @@ OUT="${BENCH_OUT:-$ROOT/bench-out}"
 THREADS="${BENCH_THREADS:-$(nproc)}"
 mkdir -p "$OUT"
 cd "$ROOT"
-cargo build --release -q -p mcrl-api --example search_bench --example http_bench
+# With the root package selected too, features unify as in `make build`: no second release
+# build of DataFusion and its dependencies, only the examples.
+cargo build --release -q -p mcrl -p mcrl-api --features mcrl/torch --example search_bench --example http_bench
 export MCRL_PYTHON="${MCRL_PYTHON:-$ROOT/.venv/bin/python}"
 
 echo "== search: exact top-50 vs FAISS IndexFlatIP ($THREADS threads)"

@@ -16,7 +16,7 @@ fi
 export LD_LIBRARY_PATH="$LIBTORCH/lib:${LD_LIBRARY_PATH:-}"
 export TCH_FORCE_CUDA=1
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-target/cuda}"
-cargo build --release -p mcrl-trainer --example throughput
+cargo build --release -p mcrl -p mcrl-trainer --features mcrl/torch --example throughput
 bin="$CARGO_TARGET_DIR/release/examples/throughput"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
 peak=0
