@@ -3,9 +3,10 @@
 //! libtorch takes CPU tensor memory from glibc's malloc. With glibc's defaults, a freed block
 //! above the (adaptive) mmap threshold goes back to the kernel, and so does free memory at the
 //! top of the heap beyond the trim threshold; every training step then allocates its
-//! activations again and the kernel zero-fills and faults them in once more. On the 2-core CI
-//! machine that was about 12 % of a swin-micro CPU step (`scripts/bench-trainer.sh`, README
-//! "Training"). A training step's peak is reached again every step, so keeping the memory is
+//! activations again and the kernel zero-fills and faults them in once more. On the 2-core
+//! development VM that was about 12 % of a swin-micro CPU step (`scripts/bench-trainer.sh`,
+//! README "Training"; that script gives PyTorch these same two values through glibc's
+//! `MALLOC_MMAP_THRESHOLD_`/`MALLOC_TRIM_THRESHOLD_`, so keep them equal). A training step's peak is reached again every step, so keeping the memory is
 //! no loss; a long-running server, whose load varies, keeps glibc's defaults (`mcrl serve` does
 //! not call this).
 
