@@ -15,7 +15,9 @@ ADDR="${DEMO_ADDR:-127.0.0.1:8080}"
 DYN_EPOCHS="${DEMO_DYN_EPOCHS:-20}"
 STORE="$DEMO/store"
 
-step() { printf '\n\033[1m== %s\033[0m\n' "$*"; }
+# Each step prints the time since the demo started, so a slow step shows where it is.
+START=$(date +%s)
+step() { printf '\n\033[1m== %s\033[0m  (%d s in)\n' "$*" "$(( $(date +%s) - START ))"; }
 
 step "1/7 synthesise $LOGS drive logs of ${SECONDS_PER_LOG} s into $DEMO/logs"
 "$MCRL" synth --out "$DEMO/logs" --logs "$LOGS" --seconds "$SECONDS_PER_LOG" --seed 7
