@@ -4,13 +4,13 @@
 //! At the end the log is published atomically with its catalog row.
 
 use std::collections::HashSet;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
 
 // FxHash: the topic maps are looked up several times per message, and SipHash showed in the
 // profile (5 % of a message-heavy ingest); topic names are not attacker-chosen keys.
 use rustc_hash::FxHashMap as HashMap;
-use std::path::{Path, PathBuf};
-use std::sync::Arc;
-use std::time::Instant;
 
 use mcrl_schemas::channels::FRAME_STEP_NS;
 use mcrl_schemas::tables::{

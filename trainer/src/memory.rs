@@ -6,9 +6,9 @@
 //! activations again and the kernel zero-fills and faults them in once more. On the 2-core
 //! development VM that was about 12 % of a swin-micro CPU step (`scripts/bench-trainer.sh`,
 //! README "Training"; that script gives PyTorch these same two values through glibc's
-//! `MALLOC_MMAP_THRESHOLD_`/`MALLOC_TRIM_THRESHOLD_`, so keep them equal). A training step's peak is reached again every step, so keeping the memory is
-//! no loss; a long-running server, whose load varies, keeps glibc's defaults (`mcrl serve` does
-//! not call this).
+//! `MALLOC_MMAP_THRESHOLD_`/`MALLOC_TRIM_THRESHOLD_`, so keep them equal). A training step's
+//! peak is reached again every step, so keeping the memory is no loss; a long-running server,
+//! whose load varies, keeps glibc's defaults (`mcrl serve` does not call this).
 
 /// Largest block glibc may serve from the heap (bigger ones are mmapped, as before).
 const MMAP_THRESHOLD: i32 = 1 << 30;

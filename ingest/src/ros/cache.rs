@@ -2,9 +2,9 @@
 //! message, so each definition text is parsed once per file rather than once per message.
 
 use std::collections::HashMap;
+use std::sync::Arc;
 
 use rustc_hash::FxHashMap;
-use std::sync::Arc;
 
 use super::{DecodeError, MessageLayout};
 use crate::source::SchemaDef;
