@@ -30,7 +30,7 @@ apt:
 venv: $(VENV)/.installed
 $(VENV)/.installed: requirements-test.txt tests/fixtures/requirements.txt
 	python3 -m venv $(VENV)
-	$(PY) -m pip install -q --disable-pip-version-check -r requirements-test.txt
+	$(PY) -m pip install -q --disable-pip-version-check --no-cache-dir -r requirements-test.txt
 	touch $@
 
 ## libtorch 2.11 (CPU use of PyPI's torch==2.11.0 wheel, no Python deps) into .cache/.
@@ -59,6 +59,9 @@ build: libtorch
 ## The whole test suite: unit tests, end-to-end tests with files from independent writers,
 ## the HTTP server, the page in headless Chromium, tiny training runs on CPU, and SQL on a
 ## Ballista scheduler and executor started on loopback.
+## Without incremental caches: a full run compiles every crate once, and the caches would only
+## add a gigabyte to target/debug (CI, a clean clone on a small disk, ran out of space).
+test: export CARGO_INCREMENTAL ?= 0
 test: deps parity-deps
 	cargo test --workspace --features mcrl/torch,mcrl/ballista
 

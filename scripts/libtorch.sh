@@ -23,7 +23,7 @@ mkdir -p "$WHEELS"
 wheel="$(ls "$WHEELS"/torch-"$TORCH_VERSION"-*.whl 2>/dev/null | head -n1 || true)"
 if [[ -z "$wheel" ]]; then
   echo "downloading torch==$TORCH_VERSION (large, once) into $WHEELS" >&2
-  python3 -m pip download --no-deps --dest "$WHEELS" "torch==$TORCH_VERSION" >&2
+  python3 -m pip download --no-cache-dir --no-deps --dest "$WHEELS" "torch==$TORCH_VERSION" >&2
   wheel="$(ls "$WHEELS"/torch-"$TORCH_VERSION"-*.whl | head -n1)"
 fi
 
@@ -50,7 +50,7 @@ toolkit="$(grep '^cuda-toolkit==' <<<"$pins" || true)"
 if [[ -n "$toolkit" ]]; then
   tk_wheel="$(ls "$WHEELS"/cuda_toolkit-"${toolkit#cuda-toolkit==}"-*.whl 2>/dev/null | head -n1 || true)"
   if [[ -z "$tk_wheel" ]]; then
-    python3 -m pip download --no-deps --dest "$WHEELS" "$toolkit" >&2
+    python3 -m pip download --no-cache-dir --no-deps --dest "$WHEELS" "$toolkit" >&2
     tk_wheel="$(ls "$WHEELS"/cuda_toolkit-"${toolkit#cuda-toolkit==}"-*.whl | head -n1)"
   fi
   pins="$pins"$'\n'"$(read_pins "$tk_wheel")"
@@ -63,6 +63,6 @@ done
 echo "installing $wheel ${extra[*]:-} into $DEST" >&2
 
 rm -rf "$DEST"
-python3 -m pip install --no-deps --no-compile --target "$DEST" "$wheel" "${extra[@]}" >&2
+python3 -m pip install --no-cache-dir --no-deps --no-compile --target "$DEST" "$wheel" "${extra[@]}" >&2
 touch "$STAMP"
 echo "LIBTORCH=$DEST/torch"

@@ -1,11 +1,9 @@
 //! End-to-end tests: the real server on a loopback port over a store written by the test;
 //! every endpoint, and every kind of bad input answering a JSON 4xx.
 
-mod common;
-
 use std::time::{Duration, Instant};
 
-use common::*;
+use crate::common::*;
 use mcrl_api::IndexKind;
 use serde_json::json;
 

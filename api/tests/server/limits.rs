@@ -2,11 +2,9 @@
 //! function that can build a huge value fails at the per-value cap, the memory pool, the row,
 //! byte and time limits answer clear 4xx, and full gates answer 429 with `Retry-After`.
 
-mod common;
-
 use std::time::Duration;
 
-use common::*;
+use crate::common::*;
 use serde_json::json;
 
 fn sql(srv: &TestServer, q: &str) -> Resp {

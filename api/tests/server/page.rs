@@ -2,13 +2,11 @@
 //! exactly one (the true pair) framed red, and a screenshot of it is not blank and shows red.
 //! Skips, saying so, only when no Chromium is installed (`apt-get install -y chromium`).
 
-mod common;
-
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 
-use common::*;
+use crate::common::*;
 
 fn chromium() -> Option<PathBuf> {
     for name in [
