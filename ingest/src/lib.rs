@@ -27,7 +27,7 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 pub use error::IngestError;
-pub use pipeline::{ingest_log, IngestOptions, LogReport, LogStatus};
+pub use pipeline::{ingest_log, IngestOptions, LogReport, LogStatus, SkipCheck};
 pub use split::SplitRule;
 pub use sync::{SyncMode, SyncParams};
 

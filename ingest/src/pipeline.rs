@@ -6,7 +6,7 @@
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 // FxHash: the topic maps are looked up several times per message, and SipHash showed in the
 // profile (5 % of a message-heavy ingest); topic names are not attacker-chosen keys.
@@ -39,6 +39,9 @@ pub struct IngestOptions {
     pub split: SplitRule,
     /// Redo logs whose content hash is already in the catalog.
     pub force: bool,
+    /// Decide every skip by the content hash, even for a file whose size and modification time
+    /// are those recorded in the catalog (for tools that rewrite a file and restore its mtime).
+    pub rehash: bool,
     /// Drop non-finite, duplicate and out-of-order samples with a warning instead of failing.
     pub lenient: bool,
     /// How long (log time) to wait for a preferred alternative topic before using a fallback,
@@ -53,6 +56,7 @@ impl Default for IngestOptions {
             params: SyncParams::default(),
             split: SplitRule::default(),
             force: false,
+            rehash: false,
             lenient: false,
             topic_grace_ns: 2_000_000_000,
         }
@@ -68,12 +72,31 @@ pub enum LogStatus {
     Failed,
 }
 
+/// What showed that a skipped log is unchanged.
+#[derive(Clone, Copy, Debug, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum SkipCheck {
+    /// Same size and modification time as recorded: the file was not read.
+    SizeAndMtime,
+    /// Same BLAKE3 content hash: the file was read once, to hash it.
+    ContentHash,
+}
+
+/// How old a file's modification time must be, when ingest looks at it, for the catalog to
+/// record it as a skip key. A write within the same timestamp tick would leave the mtime as it
+/// was, and some file systems tick in seconds; a file this old has settled (the race that git's
+/// "racily clean" index entries guard against).
+const MTIME_SETTLED: Duration = Duration::from_secs(2);
+
 /// The per-log part of the JSON summary.
 #[derive(Clone, Debug, Serialize)]
 pub struct LogReport {
     pub path: String,
     pub log_id: String,
     pub status: LogStatus,
+    /// For a skipped log: what showed it unchanged.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub skip_check: Option<SkipCheck>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
     pub split: String,
@@ -95,6 +118,7 @@ impl LogReport {
             path: path.display().to_string(),
             log_id: log_id.to_string(),
             status: LogStatus::Failed,
+            skip_check: None,
             error: None,
             split: String::new(),
             bytes: 0,
@@ -109,6 +133,12 @@ impl LogReport {
             warnings: Vec::new(),
         }
     }
+}
+
+fn nanos_since_epoch(t: SystemTime) -> Option<i64> {
+    t.duration_since(UNIX_EPOCH)
+        .ok()
+        .and_then(|d| i64::try_from(d.as_nanos()).ok())
 }
 
 /// The log id of a file: its stem, made safe for a Hive folder name.
@@ -835,16 +865,27 @@ fn ingest_log_inner(
         path: path.to_path_buf(),
         source,
     };
+    let looked_at = SystemTime::now();
     let meta = std::fs::metadata(path).map_err(|source| IngestError::Io {
         path: path.to_path_buf(),
         source,
     })?;
     report.bytes = meta.len();
+    let mtime = meta.modified().ok();
+    let mtime_ns = mtime.and_then(nanos_since_epoch);
+    let settled_mtime_ns = mtime
+        .filter(|m| {
+            looked_at
+                .duration_since(*m)
+                .is_ok_and(|age| age >= MTIME_SETTLED)
+        })
+        .and_then(nanos_since_epoch);
     let split = opts.split.split_of(log_id);
     report.split = split.clone();
     // The skip decision: only a log in the catalog with the same split and size can be
-    // unchanged, and only then is the file hashed before it is read. Otherwise the hash is
-    // computed by the one read that decodes the file.
+    // unchanged. If its modification time is also the one recorded (recorded only once settled),
+    // it is skipped unread; otherwise it is hashed before it is read. A log that is not skipped
+    // is hashed by the one read that decodes it.
     let mut known_hash = None;
     if !opts.force {
         if let Some(entry) = store.catalog_entry(log_id).map_err(store_err)? {
@@ -852,16 +893,25 @@ fn ingest_log_inner(
             let same_params = serde_json::from_str::<SyncParams>(&entry.sync_params)
                 .is_ok_and(|p| p == opts.params);
             if entry.split == split && entry.size_bytes == meta.len() as i64 && same_params {
-                let hash = content_hash(path)?;
-                if entry.content_hash == hash {
+                let same_mtime =
+                    entry.source_mtime_ns.is_some() && entry.source_mtime_ns == mtime_ns;
+                let check = if same_mtime && !opts.rehash {
+                    Some(SkipCheck::SizeAndMtime)
+                } else {
+                    let hash = content_hash(path)?;
+                    let same = entry.content_hash == hash;
+                    known_hash = Some(hash);
+                    same.then_some(SkipCheck::ContentHash)
+                };
+                if let Some(check) = check {
                     progress(meta.len());
+                    report.skip_check = Some(check);
                     report.frames = entry.n_frames as u64;
                     report.valid_frames = entry.n_valid_frames as u64;
                     report.triplets = entry.n_triplets as u64;
                     report.topics = entry.topics;
                     return Ok(LogStatus::Skipped);
                 }
-                known_hash = Some(hash);
             }
         }
     }
@@ -1031,6 +1081,7 @@ fn ingest_log_inner(
             .to_string(),
         content_hash: hash,
         size_bytes: meta.len() as i64,
+        source_mtime_ns: settled_mtime_ns,
         format: match format {
             LogFormat::Mcap => "mcap".into(),
             LogFormat::Bag => "bag".into(),

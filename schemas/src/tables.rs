@@ -138,6 +138,10 @@ pub fn logs_schema() -> SchemaRef {
         Field::new("source_path", DataType::Utf8, false),
         Field::new("content_hash", DataType::Utf8, false),
         Field::new("size_bytes", DataType::Int64, false),
+        // The file's modification time when it was read, kept only where it was at least
+        // `mtime` seconds old then (ingest's cheap skip key); null otherwise, and in catalogs
+        // written before the column existed.
+        Field::new("source_mtime_ns", DataType::Int64, true),
         Field::new("format", DataType::Utf8, false),
         Field::new("message_encoding", DataType::Utf8, false),
         Field::new(PART_SPLIT, DataType::Utf8, false),

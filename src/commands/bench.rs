@@ -24,11 +24,15 @@ enum BenchWhat {
 }
 
 /// Reading and hashing logs from a cold page cache: the content hash as its own pass before
-/// the decoding read (how ingest worked before) against the hash computed by the decoding read.
+/// the decoding read (how ingest worked before) against the hash computed by the decoding read;
+/// then a re-ingest of the same, unchanged logs, skipped by their content hash (--rehash)
+/// against skipped by size and modification time.
 ///
 ///   mcrl bench hash bench-logs/
 ///
 /// Each file's pages are dropped from the page cache (posix_fadvise DONTNEED) before each pass.
+/// The re-ingest goes into a temporary store; the mtime check can only apply to files last
+/// written at least 2 s before they were ingested.
 #[derive(Args)]
 #[command(verbatim_doc_comment)]
 struct HashBench {
@@ -107,10 +111,54 @@ fn hash(args: HashBench) -> anyhow::Result<ExitCode> {
             .map_err(anyhow::Error::msg)?;
         one_pass += started.elapsed().as_secs_f64();
     }
+    let dir = tempfile::tempdir().context("temp store")?;
+    let store = Store::open(dir.path())?;
+    let ingest = |rehash: bool| -> anyhow::Result<(f64, mcrl_ingest::IngestSummary)> {
+        let opts = IngestOptions {
+            rehash,
+            ..IngestOptions::default()
+        };
+        let started = Instant::now();
+        let summary = mcrl_ingest::ingest_paths(&store, &files, &opts, None, 1, &|_| {})
+            .map_err(anyhow::Error::msg)?;
+        if let Some(failed) = summary.logs.iter().find(|l| l.status == LogStatus::Failed) {
+            bail!(
+                "benchmark ingest failed: {}",
+                failed.error.as_deref().unwrap_or("?")
+            );
+        }
+        Ok((started.elapsed().as_secs_f64(), summary))
+    };
+    ingest(false)?;
+    let mut reingest = [0.0; 2];
+    let mut by_mtime = 0;
+    for (slot, rehash) in [(0, true), (1, false)] {
+        for f in &files {
+            evicted &= evict(f);
+        }
+        let (seconds, summary) = ingest(rehash)?;
+        if summary.skipped != files.len() {
+            bail!(
+                "the re-ingest redid {} of {} unchanged logs",
+                files.len() - summary.skipped,
+                files.len()
+            );
+        }
+        reingest[slot] = seconds;
+        if !rehash {
+            by_mtime = summary
+                .logs
+                .iter()
+                .filter(|l| l.skip_check == Some(mcrl_ingest::SkipCheck::SizeAndMtime))
+                .count();
+        }
+    }
     let report = serde_json::json!({
         "files": files.len(), "bytes": bytes, "page_cache_evicted": evicted,
         "hash_then_read_s": two_pass, "read_with_hash_s": one_pass,
         "saving": 1.0 - one_pass / two_pass,
+        "reingest_by_hash_s": reingest[0], "reingest_by_mtime_s": reingest[1],
+        "skipped_by_mtime": by_mtime,
     });
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -121,6 +169,13 @@ fn hash(args: HashBench) -> anyhow::Result<ExitCode> {
             bytes as f64 / 1e6,
             if evicted { "" } else { " (eviction refused: numbers are warm)" },
             two_pass / one_pass
+        );
+        println!(
+            "re-ingest of the unchanged logs, cold: skipped by content hash {:.3} s, by size and mtime {:.4} s ({:.0}× faster; {by_mtime} of {} by mtime)",
+            reingest[0],
+            reingest[1],
+            reingest[0] / reingest[1],
+            files.len()
         );
     }
     Ok(ExitCode::SUCCESS)

@@ -8,7 +8,7 @@ use std::process::ExitCode;
 
 use anyhow::{bail, Context};
 use clap::Args;
-use mcrl_ingest::{IngestOptions, LogStatus, Shard, SplitRule, SyncMode, SyncParams};
+use mcrl_ingest::{IngestOptions, LogStatus, Shard, SkipCheck, SplitRule, SyncMode, SyncParams};
 use mcrl_schemas::TopicMap;
 use mcrl_store::Store;
 
@@ -18,8 +18,9 @@ use mcrl_store::Store;
 /// (zero-order hold for commands, linear for sensors, normalised lerp for the orientation),
 /// averaged to 40 Hz frames, and cut into 6 s windows every 2 s, each paired with the first
 /// camera frame of the window (its lower half, 448×112 JPEG). Logs are published atomically:
-/// frames, then triplets, then their catalog row. An unchanged log (same content hash) is
-/// skipped; --force redoes it.
+/// frames, then triplets, then their catalog row. An unchanged log is skipped: one with the
+/// size and modification time recorded in the catalog without being read, otherwise one with
+/// the same content hash (BLAKE3); --force redoes it, --rehash always compares hashes.
 ///
 /// Examples:
 ///
@@ -87,6 +88,11 @@ pub struct IngestArgs {
     /// Redo logs that are already in the catalog with the same content hash.
     #[arg(long)]
     force: bool,
+    /// Decide skips by the content hash alone. By default a log whose size and modification
+    /// time are those in the catalog is skipped without being read; use this after a tool that
+    /// rewrites files and restores their mtime.
+    #[arg(long, conflicts_with = "force")]
+    rehash: bool,
     /// Drop non-finite, duplicate and out-of-order samples with a warning instead of failing the log.
     #[arg(long)]
     lenient: bool,
@@ -216,6 +222,7 @@ pub fn run(mut args: IngestArgs) -> anyhow::Result<ExitCode> {
         params,
         split,
         force: args.force,
+        rehash: args.rehash,
         lenient: args.lenient,
         ..IngestOptions::default()
     };
@@ -275,7 +282,14 @@ pub fn run(mut args: IngestArgs) -> anyhow::Result<ExitCode> {
                     log.log_id, log.split, log.frames, log.triplets,
                     log.dropped_invalid_windows, log.dropped_no_image_windows
                 ),
-                LogStatus::Skipped => eprintln!("skipped {} (unchanged since its last ingest; --force redoes it)", log.log_id),
+                LogStatus::Skipped => eprintln!(
+                    "skipped {} (unchanged since its last ingest: {}; --force redoes it)",
+                    log.log_id,
+                    match log.skip_check {
+                        Some(SkipCheck::SizeAndMtime) => "same size and modification time",
+                        _ => "same content hash",
+                    }
+                ),
                 LogStatus::Failed => eprintln!(
                     "FAILED {}: {}",
                     log.log_id,

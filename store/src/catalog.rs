@@ -33,6 +33,10 @@ pub struct CatalogEntry {
     pub source_path: String,
     pub content_hash: String,
     pub size_bytes: i64,
+    /// The source file's modification time as ingest saw it before reading, recorded only when
+    /// the file was already old enough that a later write would move it (see ingest's skip
+    /// decision); `None` in catalogs written before the column existed.
+    pub source_mtime_ns: Option<i64>,
     pub format: String,
     pub message_encoding: String,
     pub split: String,
@@ -100,6 +104,7 @@ impl CatalogEntry {
             s(&self.source_path),
             s(&self.content_hash),
             i(self.size_bytes),
+            Arc::new(Int64Array::from(vec![self.source_mtime_ns])),
             s(&self.format),
             s(&self.message_encoding),
             s(&self.split),
@@ -171,6 +176,11 @@ impl CatalogEntry {
             ints("ingested_at_ns")?,
         );
         let duration = floats("duration_s")?;
+        // Optional: absent from catalogs written before it existed.
+        let mtime = match batch.column_by_name("source_mtime_ns") {
+            Some(_) => Some(ints("source_mtime_ns")?),
+            None => None,
+        };
         let topics = col("topics")?
             .as_list_opt::<i32>()
             .cloned()
@@ -200,6 +210,10 @@ impl CatalogEntry {
                 source_path: source_path.value(row).to_string(),
                 content_hash: content_hash.value(row).to_string(),
                 size_bytes: size.value(row),
+                source_mtime_ns: mtime
+                    .as_ref()
+                    .filter(|m| m.is_valid(row))
+                    .map(|m| m.value(row)),
                 format: format.value(row).to_string(),
                 message_encoding: enc.value(row).to_string(),
                 split: split.value(row).to_string(),
@@ -266,6 +280,7 @@ pub(crate) mod tests {
             source_path: "/data/x.mcap".into(),
             content_hash: "abc".into(),
             size_bytes: 10,
+            source_mtime_ns: Some(1_700_000_000_000_000_000),
             format: "mcap".into(),
             message_encoding: "ros1".into(),
             split: "train".into(),
@@ -299,5 +314,28 @@ pub(crate) mod tests {
         assert_eq!(store.catalog().unwrap(), vec![entry.clone()]);
         assert_eq!(store.catalog_entry("20210910_13").unwrap(), Some(entry));
         assert_eq!(store.catalog_entry("nope").unwrap(), None);
+    }
+
+    #[test]
+    fn catalogs_from_before_the_mtime_column_still_read() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).unwrap();
+        let entry = sample_entry("old_log");
+        let batch = entry.to_batch().unwrap();
+        let keep: Vec<usize> = (0..batch.num_columns())
+            .filter(|&i| batch.schema().field(i).name() != "source_mtime_ns")
+            .collect();
+        let old = batch.project(&keep).unwrap();
+        write_file(
+            &store.catalog_file(&entry.log_id),
+            old.schema(),
+            TableKind::Logs,
+            &[],
+            &[old],
+        )
+        .unwrap();
+        let read = store.catalog_entry("old_log").unwrap().unwrap();
+        assert_eq!(read.source_mtime_ns, None);
+        assert_eq!(read.content_hash, entry.content_hash);
     }
 }

@@ -165,6 +165,7 @@ mod tests {
             source_path: "x".into(),
             content_hash: "h".into(),
             size_bytes: 1,
+            source_mtime_ns: None,
             format: "bag".into(),
             message_encoding: "ros1".into(),
             split: "test".into(),

@@ -62,6 +62,99 @@ fn reingest_is_a_noop_and_force_redoes_without_duplicates() {
     );
 }
 
+/// The one log of a run's `--json` summary.
+fn only_log(summary: &serde_json::Value) -> &serde_json::Value {
+    let logs = summary["logs"].as_array().expect("logs");
+    assert_eq!(logs.len(), 1, "{summary}");
+    &logs[0]
+}
+
+#[test]
+fn a_settled_unchanged_log_is_skipped_unread_and_a_touched_one_by_its_hash() {
+    let mut sources: Vec<_> = std::fs::read_dir(synth_logs())
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .collect();
+    sources.sort();
+    let dir = scratch("skip-keys");
+    let log = dir.join("skipkey.mcap");
+    let bytes = std::fs::read(&sources[0]).unwrap();
+    std::fs::write(&log, &bytes).unwrap();
+    let an_hour_ago = std::time::SystemTime::now() - Duration::from_secs(3600);
+    let set_mtime = |t: std::time::SystemTime| {
+        std::fs::File::options()
+            .write(true)
+            .open(&log)
+            .unwrap()
+            .set_modified(t)
+            .unwrap()
+    };
+    set_mtime(an_hour_ago);
+    let store = scratch("store-skip-keys");
+    let (first, out) = ingest_json(&[log.as_path()], &store, &[]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert_eq!(only_log(&first)["status"], "ingested", "{first}");
+    let recorded = mcrl_store::Store::at(&store)
+        .catalog_entry("skipkey")
+        .unwrap()
+        .unwrap();
+    let want_ns = an_hour_ago
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_nanos() as i64;
+    assert_eq!(recorded.source_mtime_ns, Some(want_ns));
+
+    // Same size and mtime: skipped without being read.
+    let (again, _) = ingest_json(&[log.as_path()], &store, &[]);
+    assert_eq!(only_log(&again)["status"], "skipped", "{again}");
+    assert_eq!(only_log(&again)["skip_check"], "size_and_mtime", "{again}");
+    assert_eq!(only_log(&again)["triplets"], first["logs"][0]["triplets"]);
+
+    // A change that keeps size and mtime (one byte of the header's library name, outside
+    // every CRC) passes that check; --rehash compares hashes and redoes the log.
+    let mut changed = bytes.clone();
+    let profile_len = u32::from_le_bytes(changed[17..21].try_into().unwrap()) as usize;
+    let library_at = 21 + profile_len;
+    let library_len =
+        u32::from_le_bytes(changed[library_at..library_at + 4].try_into().unwrap()) as usize;
+    assert!(library_len > 0, "the synth log names its library");
+    let last = library_at + 4 + library_len - 1;
+    changed[last] = if changed[last] == b'X' { b'Y' } else { b'X' };
+    std::fs::write(&log, &changed).unwrap();
+    set_mtime(an_hour_ago);
+    let (kept, _) = ingest_json(&[log.as_path()], &store, &[]);
+    assert_eq!(only_log(&kept)["skip_check"], "size_and_mtime", "{kept}");
+    let (rehashed, out) = ingest_json(&[log.as_path()], &store, &["--rehash"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert_eq!(only_log(&rehashed)["status"], "ingested", "{rehashed}");
+    assert_eq!(
+        only_log(&rehashed)["triplets"],
+        first["logs"][0]["triplets"]
+    );
+
+    // Rewritten with the same bytes just now: the new mtime is not trusted (too fresh to be
+    // recorded, and not the recorded one), so the hash decides, and the fresh mtime is not kept.
+    std::fs::write(&log, &changed).unwrap();
+    let (touched, _) = ingest_json(&[log.as_path()], &store, &[]);
+    assert_eq!(only_log(&touched)["status"], "skipped", "{touched}");
+    assert_eq!(
+        only_log(&touched)["skip_check"],
+        "content_hash",
+        "{touched}"
+    );
+    let (forced, _) = ingest_json(&[log.as_path()], &store, &["--force"]);
+    assert_eq!(only_log(&forced)["status"], "ingested", "{forced}");
+    let recorded = mcrl_store::Store::at(&store)
+        .catalog_entry("skipkey")
+        .unwrap()
+        .unwrap();
+    assert_eq!(
+        recorded.source_mtime_ns, None,
+        "a file written just now has not settled"
+    );
+}
+
 #[test]
 fn split_files_place_logs_and_a_changed_split_moves_them() {
     let logs = synth_logs();

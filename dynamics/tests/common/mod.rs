@@ -87,6 +87,7 @@ fn catalog_entry(f: &LogFrames, split: &str) -> CatalogEntry {
         source_path: format!("/sim/{}.mcap", f.log_id),
         content_hash: "sim".into(),
         size_bytes: 0,
+        source_mtime_ns: None,
         format: "mcap".into(),
         message_encoding: "ros1".into(),
         split: split.into(),
