@@ -671,8 +671,11 @@ fn schemathesis(port: u16, token: Option<&str>) {
             "25",
             "--seed",
             "20261216",
+            // One worker: with two, hypothesis describes strategies from two threads at once,
+            // and CPython 3.11's `ast.parse` is not safe for that ("SystemError: AST
+            // constructor recursion depth mismatch", seen once in this suite).
             "--workers",
-            "2",
+            "1",
             "--request-timeout",
             "30",
             "--no-color",
