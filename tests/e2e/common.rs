@@ -108,6 +108,17 @@ pub fn synth_logs() -> &'static PathBuf {
     })
 }
 
+/// The MCAP files of `synth_logs()`, sorted.
+pub fn synth_mcap_files() -> Vec<PathBuf> {
+    let mut logs: Vec<_> = std::fs::read_dir(synth_logs())
+        .expect("the synth logs folder")
+        .map(|e| e.expect("a folder entry").path())
+        .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .collect();
+    logs.sort();
+    logs
+}
+
 /// Reads every batch of every Parquet file under `dir` (recursively, sorted).
 pub fn read_parquet_dir(dir: &Path) -> Vec<RecordBatch> {
     let mut files = Vec::new();

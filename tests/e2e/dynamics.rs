@@ -10,7 +10,7 @@ use std::net::TcpStream;
 use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
 
-use crate::common::{run_mcrl, scratch, stderr, stdout, synth_logs};
+use crate::common::{run_mcrl, scratch, stderr, stdout, synth_logs, synth_mcap_files};
 
 /// The synth logs ingested into one store (once per run): the first two as `train`, the third
 /// as `test`.
@@ -21,12 +21,7 @@ fn store() -> std::path::PathBuf {
 
 fn ingest_store() -> std::path::PathBuf {
     let store = scratch("dynamics-store");
-    let mut logs: Vec<_> = std::fs::read_dir(synth_logs())
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
-        .collect();
-    logs.sort();
+    let logs = synth_mcap_files();
     assert_eq!(logs.len(), 3);
     for (files, split) in [(&logs[..2], "train"), (&logs[2..], "test")] {
         let mut args = vec!["ingest".to_string()];

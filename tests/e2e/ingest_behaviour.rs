@@ -71,12 +71,7 @@ fn only_log(summary: &serde_json::Value) -> &serde_json::Value {
 
 #[test]
 fn a_settled_unchanged_log_is_skipped_unread_and_a_touched_one_by_its_hash() {
-    let mut sources: Vec<_> = std::fs::read_dir(synth_logs())
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
-        .collect();
-    sources.sort();
+    let sources = synth_mcap_files();
     let dir = scratch("skip-keys");
     let log = dir.join("skipkey.mcap");
     let bytes = std::fs::read(&sources[0]).unwrap();
