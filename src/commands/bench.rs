@@ -81,6 +81,17 @@ fn evict(path: &std::path::Path) -> bool {
     unsafe { libc::posix_fadvise(file.as_raw_fd(), 0, 0, libc::POSIX_FADV_DONTNEED) == 0 }
 }
 
+/// A benchmark that ingested less than every log would time the wrong work.
+fn no_failed_log(summary: &mcrl_ingest::IngestSummary) -> anyhow::Result<()> {
+    if let Some(failed) = summary.logs.iter().find(|l| l.status == LogStatus::Failed) {
+        bail!(
+            "benchmark ingest failed: {}",
+            failed.error.as_deref().unwrap_or("?")
+        );
+    }
+    Ok(())
+}
+
 fn hash(args: HashBench) -> anyhow::Result<ExitCode> {
     let files = mcrl_ingest::expand_inputs(&args.inputs).map_err(anyhow::Error::msg)?;
     let bytes: u64 = files
@@ -121,12 +132,7 @@ fn hash(args: HashBench) -> anyhow::Result<ExitCode> {
         let started = Instant::now();
         let summary = mcrl_ingest::ingest_paths(&store, &files, &opts, None, 1, &|_| {})
             .map_err(anyhow::Error::msg)?;
-        if let Some(failed) = summary.logs.iter().find(|l| l.status == LogStatus::Failed) {
-            bail!(
-                "benchmark ingest failed: {}",
-                failed.error.as_deref().unwrap_or("?")
-            );
-        }
+        no_failed_log(&summary)?;
         Ok((started.elapsed().as_secs_f64(), summary))
     };
     ingest(false)?;
@@ -256,12 +262,7 @@ fn ingest(args: IngestBench) -> anyhow::Result<ExitCode> {
             mcrl_ingest::ingest_paths(&store, &files, &IngestOptions::default(), None, j, &|_| {})
                 .map_err(anyhow::Error::msg)?;
         let secs = started.elapsed().as_secs_f64();
-        if let Some(failed) = summary.logs.iter().find(|l| l.status == LogStatus::Failed) {
-            bail!(
-                "benchmark ingest failed: {}",
-                failed.error.as_deref().unwrap_or("?")
-            );
-        }
+        no_failed_log(&summary)?;
         runs.push(serde_json::json!({
             "jobs": j,
             "seconds": secs,
