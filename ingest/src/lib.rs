@@ -8,6 +8,7 @@
 //!   the windowing, [`observation`] the images;
 //! - [`pipeline`] runs one log, and [`ingest_paths`] a batch of them in parallel.
 
+mod background;
 pub mod bench;
 pub mod error;
 pub mod frames;

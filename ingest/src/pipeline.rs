@@ -1,9 +1,10 @@
 //! Ingest of one log, streaming: messages are read in file order, the mapped fields decoded,
 //! pushed through the resampler and the window assembler, and frames and triplets written to a
-//! staging folder as they complete; only chosen camera frames are decoded (on the rayon pool).
+//! staging folder as they complete; only chosen camera frames are decoded, on the rayon pool
+//! while the reading goes on.
 //! At the end the log is published atomically with its catalog row.
 
-use std::collections::HashSet;
+use std::collections::{HashSet, VecDeque};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
@@ -19,12 +20,12 @@ use mcrl_schemas::tables::{
 use mcrl_schemas::{TopicMap, Upsampling, CHANNELS};
 use mcrl_store::catalog::TopicStats;
 use mcrl_store::{CatalogEntry, LogStaging, ParquetSink, Store, TableKind};
-use rayon::prelude::*;
 use serde::Serialize;
 
+use crate::background::{panic_message, Background};
 use crate::error::IngestError;
 use crate::frames::FramesBatcher;
-use crate::observation::{make_observation, CameraFrame};
+use crate::observation::{make_observation, CameraFrame, Observation, ObservationError};
 use crate::ros::{image_view, FieldExtractor, MessageLayout};
 use crate::source::{self, LogFormat, MessageEncoding, RawMessage};
 use crate::split::SplitRule;
@@ -279,7 +280,10 @@ struct LogIngest<'a> {
     plans: HashMap<String, TopicPlan>,
     resampler: Option<Resampler>,
     windows: WindowAssembler,
-    pending_windows: Vec<Window>,
+    /// Complete windows, in order, whose observations are being made on the pool.
+    observing: VecDeque<(Window, Background<Result<Observation, ObservationError>>)>,
+    /// Triplets whose observation is made, not yet written.
+    triplet_rows: Vec<TripletRow>,
     frames: FramesBatcher,
     frames_sink: ParquetSink,
     triplets_sink: ParquetSink,
@@ -304,8 +308,11 @@ struct LogIngest<'a> {
     staging_t0: Option<i64>,
 }
 
-/// Camera frames handed to the rayon pool at once.
-const IMAGE_BATCH: usize = 32;
+/// Most windows whose observation is being made at once; each holds its camera frame (and so
+/// the decompressed chunk it is a slice of).
+const OBSERVING_CAP: usize = 32;
+/// Triplets written to the staging Parquet file at once.
+const TRIPLET_BATCH: usize = 32;
 /// Camera frames held while the topic choice is pending.
 const PENDING_CAMERA_CAP: usize = 64;
 /// How long (log time) a required topic may stay absent in a file without a topic list.
@@ -547,10 +554,7 @@ impl<'a> LogIngest<'a> {
                 self.flush_frames()?;
             }
             if let Some(window) = self.windows.push_frame(frame) {
-                self.pending_windows.push(window);
-                if self.pending_windows.len() >= IMAGE_BATCH {
-                    self.flush_windows()?;
-                }
+                self.observe(window)?;
             }
         }
         self.frame_buf = frames;
@@ -571,10 +575,7 @@ impl<'a> LogIngest<'a> {
                 self.flush_frames()?;
             }
             if let Some(window) = self.windows.push_frame(frame) {
-                self.pending_windows.push(window);
-                if self.pending_windows.len() >= IMAGE_BATCH {
-                    self.flush_windows()?;
-                }
+                self.observe(window)?;
             }
         }
         Ok(())
@@ -597,45 +598,73 @@ impl<'a> LogIngest<'a> {
             })
     }
 
-    /// Decodes the chosen camera frames of the pending windows in parallel and writes triplets.
-    fn flush_windows(&mut self) -> Result<(), IngestError> {
-        if self.pending_windows.is_empty() {
-            return Ok(());
-        }
-        let windows = std::mem::take(&mut self.pending_windows);
+    /// Hands a complete window's camera frame to the pool, so that its observation is made
+    /// while later messages are read, and takes in the observations already made.
+    fn observe(&mut self, window: Window) -> Result<(), IngestError> {
         let (w, h) = (self.opts.params.image_width, self.opts.params.image_height);
-        let results: Vec<_> = windows
-            .into_par_iter()
-            .map(|window| {
-                let obs = make_observation(&window.camera, w, h);
-                (window, obs)
-            })
-            .collect();
-        let mut rows = Vec::with_capacity(results.len());
-        for (window, obs) in results {
-            match obs {
-                Ok(obs) => rows.push(TripletRow {
-                    image_t_ns: window.camera.stamp_ns,
-                    window,
-                    jpeg: obs.jpeg,
-                    width: obs.width,
-                    height: obs.height,
-                }),
-                Err(e) => {
-                    self.windows.counts.dropped_no_image += 1;
-                    self.windows.counts.complete = self.windows.counts.complete.saturating_sub(1);
-                    self.report.warnings.push(format!(
-                        "{}: camera topic {}: {e}; window {} dropped",
-                        self.path.display(),
-                        self.camera_topic.as_deref().unwrap_or("?"),
-                        window.index
-                    ));
-                }
+        let camera = Arc::clone(&window.camera);
+        let task = Background::spawn(move || make_observation(&camera, w, h));
+        self.observing.push_back((window, task));
+        while let Some((_, task)) = self.observing.front_mut() {
+            if !task.is_ready() && self.observing.len() <= OBSERVING_CAP {
+                break;
+            }
+            self.take_observation()?;
+        }
+        if self.triplet_rows.len() >= TRIPLET_BATCH {
+            self.write_triplets()?;
+        }
+        Ok(())
+    }
+
+    /// The oldest window's observation (waited for, or made here): a triplet row, or a
+    /// dropped window with a warning when its camera frame cannot be decoded.
+    fn take_observation(&mut self) -> Result<(), IngestError> {
+        let Some((window, task)) = self.observing.pop_front() else {
+            return Ok(());
+        };
+        let obs = task.wait().map_err(|message| IngestError::Panic {
+            path: self.path.clone(),
+            message: format!(
+                "making the observation of window {}: {message}",
+                window.index
+            ),
+        })?;
+        match obs {
+            Ok(obs) => self.triplet_rows.push(TripletRow {
+                image_t_ns: window.camera.stamp_ns,
+                window,
+                jpeg: obs.jpeg,
+                width: obs.width,
+                height: obs.height,
+            }),
+            Err(e) => {
+                self.windows.counts.dropped_no_image += 1;
+                self.windows.counts.complete = self.windows.counts.complete.saturating_sub(1);
+                self.report.warnings.push(format!(
+                    "{}: camera topic {}: {e}; window {} dropped",
+                    self.path.display(),
+                    self.camera_topic.as_deref().unwrap_or("?"),
+                    window.index
+                ));
             }
         }
-        if rows.is_empty() {
+        Ok(())
+    }
+
+    /// At the end of the log: every observation still being made, then the last triplets.
+    fn finish_observations(&mut self) -> Result<(), IngestError> {
+        while !self.observing.is_empty() {
+            self.take_observation()?;
+        }
+        self.write_triplets()
+    }
+
+    fn write_triplets(&mut self) -> Result<(), IngestError> {
+        if self.triplet_rows.is_empty() {
             return Ok(());
         }
+        let rows = std::mem::take(&mut self.triplet_rows);
         let batch = triplets_batch(&self.log_id, &rows, self.opts.params.window_frames).map_err(
             |source| IngestError::Arrow {
                 path: self.path.clone(),
@@ -830,17 +859,10 @@ pub fn ingest_log(
     }));
     let outcome = match result {
         Ok(r) => r,
-        Err(panic) => {
-            let message = panic
-                .downcast_ref::<String>()
-                .cloned()
-                .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
-                .unwrap_or_else(|| "unknown panic".into());
-            Err(IngestError::Panic {
-                path: path.to_path_buf(),
-                message,
-            })
-        }
+        Err(panic) => Err(IngestError::Panic {
+            path: path.to_path_buf(),
+            message: panic_message(&*panic),
+        }),
     };
     match outcome {
         Ok(status) => report.status = status,
@@ -968,7 +990,8 @@ fn ingest_log_inner(
         plans: HashMap::default(),
         resampler: None,
         windows: WindowAssembler::new(&opts.params),
-        pending_windows: Vec::new(),
+        observing: VecDeque::new(),
+        triplet_rows: Vec::new(),
         frames: FramesBatcher::new(log_id),
         frames_sink,
         triplets_sink,
@@ -1012,7 +1035,7 @@ fn ingest_log_inner(
     ingest.try_resolve(i64::MAX, true, listed.as_ref())?;
     ingest.finish_sync()?;
     ingest.flush_frames()?;
-    ingest.flush_windows()?;
+    ingest.finish_observations()?;
 
     let resampler = ingest.resampler.as_ref();
     if let Some(silent) = resampler

@@ -4,12 +4,12 @@
 
 use std::io::Read;
 use std::path::Path;
-use std::sync::mpsc;
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 
 use bytes::Bytes;
 
 use super::SourceError;
+use crate::background::Background;
 
 /// A chunk compression scheme.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -176,43 +176,21 @@ fn zstd_whole(job: &ChunkJob) -> Option<Vec<u8>> {
     })
 }
 
-/// A chunk queued for decompression on the pool.
-///
-/// The job sits in a shared slot that either a pool thread or the waiting reader takes, whichever
-/// comes first. This matters when the reader itself runs on a rayon worker (the pipeline ingests
-/// logs with `par_iter`): if every worker blocked on a chunk still queued behind it, the pool
-/// would deadlock; instead the reader decompresses the chunk itself.
+/// A chunk queued for decompression on the pool (see [`Background`] for why the reader runs
+/// it itself when no pool thread has started it).
 pub(crate) struct PendingChunk {
-    job: Arc<Mutex<Option<ChunkJob>>>,
-    receiver: mpsc::Receiver<Result<Bytes, SourceError>>,
+    task: Background<Result<Bytes, SourceError>>,
     path: Arc<Path>,
     offset: u64,
-}
-
-fn take_job(slot: &Mutex<Option<ChunkJob>>) -> Option<ChunkJob> {
-    // A panic elsewhere cannot leave the Option half-written, so a poisoned lock is still usable.
-    slot.lock()
-        .unwrap_or_else(|poisoned| poisoned.into_inner())
-        .take()
 }
 
 impl PendingChunk {
     /// Starts decompressing in the background.
     pub fn spawn(job: ChunkJob) -> PendingChunk {
-        let (sender, receiver) = mpsc::sync_channel(1);
         let path = Arc::clone(&job.path);
         let offset = job.offset;
-        let slot = Arc::new(Mutex::new(Some(job)));
-        let worker_slot = Arc::clone(&slot);
-        rayon::spawn(move || {
-            if let Some(job) = take_job(&worker_slot) {
-                // The reader may have been dropped meanwhile; then nobody wants the result.
-                let _ = sender.send(decompress(&job));
-            }
-        });
         PendingChunk {
-            job: slot,
-            receiver,
+            task: Background::spawn(move || decompress(&job)),
             path,
             offset,
         }
@@ -220,15 +198,13 @@ impl PendingChunk {
 
     /// The decompressed bytes: decompresses here if no pool thread has started yet, else waits.
     pub fn wait(self) -> Result<Bytes, SourceError> {
-        if let Some(job) = take_job(&self.job) {
-            return decompress(&job);
-        }
-        self.receiver.recv().unwrap_or_else(|_| {
+        let (path, offset) = (self.path, self.offset);
+        self.task.wait().unwrap_or_else(|panic| {
             Err(SourceError::Decompress {
-                path: self.path.to_path_buf(),
-                offset: self.offset,
+                path: path.to_path_buf(),
+                offset,
                 compression: "?".to_string(),
-                reason: "the decompression task stopped without a result".to_string(),
+                reason: format!("the decompression task failed: {panic}"),
             })
         })
     }
