@@ -40,11 +40,16 @@ for kind in message-heavy image-heavy; do
   start=$(date +%s.%N)
   taskset -c 0 "$MCRL" ingest "$OUT/logs-$kind" --store "$OUT/rs-ingest" --jobs 1 -q
   end=$(date +%s.%N)
-  "$PY" - "$OUT/python-ingest-$kind.json" "$start" "$end" "$kind" <<'PY'
+  "$PY" - "$OUT/python-ingest-$kind.json" "$start" "$end" "$kind" "$OUT/ingest-$kind.json" <<'PY'
 import json, sys
 py = json.load(open(sys.argv[1]))
 rs = float(sys.argv[3]) - float(sys.argv[2])
 print(f"{sys.argv[4]}: python baseline {py['seconds']:.2f} s; mcrl ingest --jobs 1 {rs:.2f} s (whole process, both on one core); speed-up {py['seconds'] / rs:.1f}x")
+# The same ceiling as `mcrl bench ingest` prints: reading and the observations alone, from its
+# --jobs 1 run above.
+c = json.load(open(sys.argv[5]))["one_core_ceiling"]
+least = c["read_seconds"] + c["observation_seconds"]
+print(f"  ceiling: mcrl's read {c['read_seconds']:.2f} s + the observations {c['observation_seconds']:.2f} s = {least:.2f} s; at most {py['seconds'] / least:.1f}x were the rest free")
 PY
 done
 

@@ -103,6 +103,9 @@ pub struct LogReport {
     pub split: String,
     pub bytes: u64,
     pub seconds: f64,
+    /// Time spent making the observations (JPEG decode, crop, resize, encode), summed over
+    /// the threads that made them: with one job, the part of `seconds` that is image work.
+    pub observation_seconds: f64,
     pub frames: u64,
     pub valid_frames: u64,
     pub triplets: u64,
@@ -124,6 +127,7 @@ impl LogReport {
             split: String::new(),
             bytes: 0,
             seconds: 0.0,
+            observation_seconds: 0.0,
             frames: 0,
             valid_frames: 0,
             triplets: 0,
@@ -269,6 +273,9 @@ struct Pending {
     values: Vec<f64>,
 }
 
+/// An observation, or why the camera frame gave none, and how long making it took.
+type TimedObservation = (Result<Observation, ObservationError>, Duration);
+
 /// The state of one log being ingested.
 struct LogIngest<'a> {
     path: PathBuf,
@@ -281,7 +288,7 @@ struct LogIngest<'a> {
     resampler: Option<Resampler>,
     windows: WindowAssembler,
     /// Complete windows, in order, whose observations are being made on the pool.
-    observing: VecDeque<(Window, Background<Result<Observation, ObservationError>>)>,
+    observing: VecDeque<(Window, Background<TimedObservation>)>,
     /// Triplets whose observation is made, not yet written.
     triplet_rows: Vec<TripletRow>,
     frames: FramesBatcher,
@@ -603,7 +610,11 @@ impl<'a> LogIngest<'a> {
     fn observe(&mut self, window: Window) -> Result<(), IngestError> {
         let (w, h) = (self.opts.params.image_width, self.opts.params.image_height);
         let camera = Arc::clone(&window.camera);
-        let task = Background::spawn(move || make_observation(&camera, w, h));
+        let task = Background::spawn(move || {
+            let started = Instant::now();
+            let obs = make_observation(&camera, w, h);
+            (obs, started.elapsed())
+        });
         self.observing.push_back((window, task));
         while let Some((_, task)) = self.observing.front_mut() {
             if !task.is_ready() && self.observing.len() <= OBSERVING_CAP {
@@ -623,13 +634,14 @@ impl<'a> LogIngest<'a> {
         let Some((window, task)) = self.observing.pop_front() else {
             return Ok(());
         };
-        let obs = task.wait().map_err(|message| IngestError::Panic {
+        let (obs, took) = task.wait().map_err(|message| IngestError::Panic {
             path: self.path.clone(),
             message: format!(
                 "making the observation of window {}: {message}",
                 window.index
             ),
         })?;
+        self.report.observation_seconds += took.as_secs_f64();
         match obs {
             Ok(obs) => self.triplet_rows.push(TripletRow {
                 image_t_ns: window.camera.stamp_ns,
@@ -1085,6 +1097,7 @@ fn ingest_log_inner(
     warnings.append(&mut ingest.report.warnings);
     let camera_topic = ingest.camera_topic.clone().unwrap_or_default();
     let dropped_samples = ingest.report.dropped_samples;
+    let observation_seconds = ingest.report.observation_seconds;
     let triplets_written = ingest.triplets_written;
     let encoding = ingest.encoding;
     let LogIngest {
@@ -1140,6 +1153,7 @@ fn ingest_log_inner(
     report.dropped_invalid_windows = counts.dropped_invalid;
     report.dropped_no_image_windows = counts.dropped_no_image;
     report.dropped_samples = dropped_samples;
+    report.observation_seconds = observation_seconds;
     report.topics = topics;
     report.warnings = warnings;
     Ok(LogStatus::Ingested)

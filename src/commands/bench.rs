@@ -252,6 +252,7 @@ fn ingest(args: IngestBench) -> anyhow::Result<ExitCode> {
         }));
     }
     let floor_s = floor_rows[0]["seconds"].as_f64().unwrap_or(f64::NAN);
+    let reader_s = floor_rows[2]["seconds"].as_f64().unwrap_or(f64::NAN);
     let floor_mb_s = bytes as f64 / 1e6 / floor_s;
     let mut runs = Vec::new();
     for j in [1, jobs] {
@@ -263,9 +264,11 @@ fn ingest(args: IngestBench) -> anyhow::Result<ExitCode> {
                 .map_err(anyhow::Error::msg)?;
         let secs = started.elapsed().as_secs_f64();
         no_failed_log(&summary)?;
+        let observation_s: f64 = summary.logs.iter().map(|l| l.observation_seconds).sum();
         runs.push(serde_json::json!({
             "jobs": j,
             "seconds": secs,
+            "observation_seconds": observation_s,
             "mb_per_s": bytes as f64 / 1e6 / secs,
             "messages_per_s": messages as f64 / secs,
             "triplets_per_s": summary.triplets as f64 / secs,
@@ -282,6 +285,11 @@ fn ingest(args: IngestBench) -> anyhow::Result<ExitCode> {
         }
         _ => 1.0,
     };
+    // At one core, ingest reads every message and makes every observation whatever else it
+    // does, so the floor over the sum of those two is the most it could reach: the part of the
+    // gap to the floor that decoding, resampling and writing could still close.
+    let observation_s = runs[0]["observation_seconds"].as_f64().unwrap_or(0.0);
+    let ceiling = floor_s / (reader_s + observation_s);
     let report = serde_json::json!({
         "files": files.len(),
         "bytes": bytes,
@@ -290,6 +298,12 @@ fn ingest(args: IngestBench) -> anyhow::Result<ExitCode> {
         "floors": floor_rows,
         "ingest": runs,
         "jobs_speedup": speedup,
+        "one_core_ceiling": {
+            "what": "the mcap floor over mcrl's read plus the observations of the --jobs 1 run",
+            "read_seconds": reader_s,
+            "observation_seconds": observation_s,
+            "ratio_over_floor": ceiling,
+        },
     });
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -319,6 +333,18 @@ fn ingest(args: IngestBench) -> anyhow::Result<ExitCode> {
                 r["ratio_over_floor"].as_f64().unwrap_or(0.0)
             );
         }
+        let one = &report["ingest"][0];
+        let triplets = one["triplets"].as_u64().unwrap_or(0).max(1);
+        println!(
+            "  of which, at --jobs 1, the {triplets} observations (JPEG decode, crop, resize, encode): \
+             {observation_s:.3} s, {:.2} ms each, {:.0} % of the run",
+            observation_s * 1e3 / triplets as f64,
+            100.0 * observation_s / one["seconds"].as_f64().unwrap_or(f64::NAN),
+        );
+        println!(
+            "  ceiling at --jobs 1: the floor over mcrl's read ({reader_s:.3} s) plus the observations \
+             = {ceiling:.2}× the mcap floor, were decoding, resampling and writing free"
+        );
         if runs.len() == 2 {
             println!("--jobs {jobs} over --jobs 1: {speedup:.2}×");
         }
