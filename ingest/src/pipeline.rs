@@ -315,9 +315,11 @@ struct LogIngest<'a> {
     staging_t0: Option<i64>,
 }
 
-/// Most windows whose observation is being made at once; each holds its camera frame (and so
-/// the decompressed chunk it is a slice of).
-const OBSERVING_CAP: usize = 32;
+/// Most windows whose observation is being made at once, per pool thread. Each holds its
+/// camera frame, and so the decompressed chunk the frame is a slice of: with 32 in flight the
+/// peak RSS of a 30 min log grew by 44 MB, while two per thread already keep the pool busy (a
+/// window completes every 2 s of log, far apart next to the milliseconds an image takes).
+const OBSERVING_PER_THREAD: usize = 2;
 /// Triplets written to the staging Parquet file at once.
 const TRIPLET_BATCH: usize = 32;
 /// Camera frames held while the topic choice is pending.
@@ -617,7 +619,8 @@ impl<'a> LogIngest<'a> {
         });
         self.observing.push_back((window, task));
         while let Some((_, task)) = self.observing.front_mut() {
-            if !task.is_ready() && self.observing.len() <= OBSERVING_CAP {
+            let cap = OBSERVING_PER_THREAD * rayon::current_num_threads();
+            if !task.is_ready() && self.observing.len() <= cap {
                 break;
             }
             self.take_observation()?;
