@@ -317,7 +317,7 @@ struct LogIngest<'a> {
 
 /// Most windows whose observation is being made at once, per pool thread. Each holds its
 /// camera frame, and so the decompressed chunk the frame is a slice of: with 32 in flight the
-/// peak RSS of a 30 min log grew by 44 MB, while two per thread already keep the pool busy (a
+/// peak RSS of a 30 min log grew by about 40 MB, while two per thread already keep the pool busy (a
 /// window completes every 2 s of log, far apart next to the milliseconds an image takes).
 const OBSERVING_PER_THREAD: usize = 2;
 /// Triplets written to the staging Parquet file at once.
