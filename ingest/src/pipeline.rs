@@ -940,6 +940,24 @@ fn ingest_log_inner(
                     known_hash = Some(hash);
                     same.then_some(SkipCheck::ContentHash)
                 };
+                if check == Some(SkipCheck::ContentHash)
+                    && settled_mtime_ns.is_some()
+                    && entry.source_mtime_ns != settled_mtime_ns
+                {
+                    // Unchanged but touched (or copied without its mtime): record the new mtime
+                    // so that the next run skips the log unread instead of hashing it again.
+                    let updated = CatalogEntry {
+                        source_mtime_ns: settled_mtime_ns,
+                        ..entry.clone()
+                    };
+                    if let Err(e) = store.update_catalog_entry(&entry, &updated) {
+                        report.warnings.push(format!(
+                            "{}: unchanged, but its new modification time could not be recorded \
+                             in the catalog, so the next run will hash it again: {e}",
+                            path.display()
+                        ));
+                    }
+                }
                 if let Some(check) = check {
                     progress(meta.len());
                     report.skip_check = Some(check);

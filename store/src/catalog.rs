@@ -14,6 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::StoreError;
 use crate::layout::{parquet_files, Store};
+use crate::publish::{sync_dir, StagedDir};
 use crate::writer::{read_file, write_file, TableKind};
 
 /// Statistics of one topic of a log.
@@ -256,6 +257,29 @@ impl Store {
         Ok(entries)
     }
 
+    /// Rewrites a published log's catalog row, by an atomic rename over its file, if the row
+    /// is still `expected`. Returns false, and changes nothing, when it is not: another ingest
+    /// republished the log meanwhile, and its row must not be overwritten with an older one.
+    pub fn update_catalog_entry(
+        &self,
+        expected: &CatalogEntry,
+        updated: &CatalogEntry,
+    ) -> Result<bool, StoreError> {
+        if expected.log_id != updated.log_id {
+            return Ok(false);
+        }
+        let staged = StagedDir::new(self, &updated.log_id)?;
+        let file = staged.path().join("catalog.parquet");
+        updated.write(&file)?;
+        if self.catalog_entry(&expected.log_id)?.as_ref() != Some(expected) {
+            return Ok(false);
+        }
+        let target = self.catalog_file(&updated.log_id);
+        std::fs::rename(&file, &target).map_err(StoreError::io("cannot publish", &target))?;
+        sync_dir(target.parent());
+        Ok(true)
+    }
+
     /// The catalog row of one log, if it is published.
     pub fn catalog_entry(&self, log_id: &str) -> Result<Option<CatalogEntry>, StoreError> {
         let file = self.catalog_file(log_id);
@@ -348,5 +372,29 @@ pub(crate) mod tests {
             .unwrap()
             .to_string();
         assert!(text.contains("| 2 | 1          |"), "{text}");
+    }
+
+    #[test]
+    fn a_catalog_row_is_updated_only_while_it_is_the_one_expected() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).unwrap();
+        let entry = sample_entry("log_a");
+        entry.write(&store.catalog_file(&entry.log_id)).unwrap();
+        let updated = CatalogEntry {
+            source_mtime_ns: Some(1_800_000_000_000_000_000),
+            ..entry.clone()
+        };
+        assert!(store.update_catalog_entry(&entry, &updated).unwrap());
+        assert_eq!(store.catalog_entry("log_a").unwrap(), Some(updated.clone()));
+        // A row republished meanwhile (here: the first update) is not overwritten with the
+        // one read before it.
+        let stale = CatalogEntry {
+            source_mtime_ns: Some(1),
+            ..entry.clone()
+        };
+        assert!(!store.update_catalog_entry(&entry, &stale).unwrap());
+        assert_eq!(store.catalog_entry("log_a").unwrap(), Some(updated));
+        // Nothing is left in staging either way.
+        assert_eq!(std::fs::read_dir(store.staging_dir()).unwrap().count(), 0);
     }
 }

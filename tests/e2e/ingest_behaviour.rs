@@ -148,6 +148,36 @@ fn a_settled_unchanged_log_is_skipped_unread_and_a_touched_one_by_its_hash() {
         recorded.source_mtime_ns, None,
         "a file written just now has not settled"
     );
+
+    // Given a settled mtime that is not the recorded one (a copy that lost its mtime, say): still
+    // skipped by its hash, and that mtime is recorded, so the next run skips it unread.
+    let two_hours_ago = std::time::SystemTime::now() - Duration::from_secs(7200);
+    set_mtime(two_hours_ago);
+    let (hashed, _) = ingest_json(&[log.as_path()], &store, &[]);
+    assert_eq!(only_log(&hashed)["skip_check"], "content_hash", "{hashed}");
+    let refreshed = mcrl_store::Store::at(&store)
+        .catalog_entry("skipkey")
+        .unwrap()
+        .unwrap();
+    let want_ns = two_hours_ago
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_nanos() as i64;
+    assert_eq!(refreshed.source_mtime_ns, Some(want_ns));
+    assert_eq!(
+        mcrl_store::CatalogEntry {
+            source_mtime_ns: None,
+            ..refreshed
+        },
+        recorded,
+        "only the mtime of the row changes"
+    );
+    let (unread, _) = ingest_json(&[log.as_path()], &store, &[]);
+    assert_eq!(
+        only_log(&unread)["skip_check"],
+        "size_and_mtime",
+        "{unread}"
+    );
 }
 
 #[test]
