@@ -1,6 +1,7 @@
 //! `mcrl bench ingest`: ingest throughput as a ratio over the floor of reading the same files
 //! with the `mcap` crate (and over two other read-only floors), on one core and on all cores,
-//! measured in one run.
+//! measured in one run, with the one-core ceiling that reading and the images leave; and
+//! `mcrl bench hash`: the content hash and the skip keys from a cold page cache.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -50,6 +51,10 @@ struct HashBench {
 ///
 /// Each configuration ingests into a fresh temporary store (--force semantics), so the content
 /// hash, decode, resampling, image and Parquet work are all counted.
+///
+/// It also prints how long the images (the observations) took in the one-job run, and a
+/// one-core ceiling: the floor's time over mcrl's own read plus those images. One core must do
+/// both, so that is as far as ingest could get were decoding, resampling and writing free.
 #[derive(Args)]
 #[command(verbatim_doc_comment)]
 struct IngestBench {

@@ -87,18 +87,19 @@ fn a_settled_unchanged_log_is_skipped_unread_and_a_touched_one_by_its_hash() {
     };
     set_mtime(an_hour_ago);
     let store = scratch("store-skip-keys");
+    let catalog_row = || {
+        mcrl_store::Store::at(&store)
+            .catalog_entry("skipkey")
+            .unwrap()
+            .unwrap()
+    };
+    let epoch_ns = |t: std::time::SystemTime| {
+        t.duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos() as i64
+    };
     let (first, out) = ingest_json(&[log.as_path()], &store, &[]);
     assert!(out.status.success(), "{}", stderr(&out));
     assert_eq!(only_log(&first)["status"], "ingested", "{first}");
-    let recorded = mcrl_store::Store::at(&store)
-        .catalog_entry("skipkey")
-        .unwrap()
-        .unwrap();
-    let want_ns = an_hour_ago
-        .duration_since(std::time::UNIX_EPOCH)
-        .unwrap()
-        .as_nanos() as i64;
-    assert_eq!(recorded.source_mtime_ns, Some(want_ns));
+    assert_eq!(catalog_row().source_mtime_ns, Some(epoch_ns(an_hour_ago)));
 
     // Same size and mtime: skipped without being read.
     let (again, _) = ingest_json(&[log.as_path()], &store, &[]);
@@ -140,10 +141,7 @@ fn a_settled_unchanged_log_is_skipped_unread_and_a_touched_one_by_its_hash() {
     );
     let (forced, _) = ingest_json(&[log.as_path()], &store, &["--force"]);
     assert_eq!(only_log(&forced)["status"], "ingested", "{forced}");
-    let recorded = mcrl_store::Store::at(&store)
-        .catalog_entry("skipkey")
-        .unwrap()
-        .unwrap();
+    let recorded = catalog_row();
     assert_eq!(
         recorded.source_mtime_ns, None,
         "a file written just now has not settled"
@@ -155,15 +153,8 @@ fn a_settled_unchanged_log_is_skipped_unread_and_a_touched_one_by_its_hash() {
     set_mtime(two_hours_ago);
     let (hashed, _) = ingest_json(&[log.as_path()], &store, &[]);
     assert_eq!(only_log(&hashed)["skip_check"], "content_hash", "{hashed}");
-    let refreshed = mcrl_store::Store::at(&store)
-        .catalog_entry("skipkey")
-        .unwrap()
-        .unwrap();
-    let want_ns = two_hours_ago
-        .duration_since(std::time::UNIX_EPOCH)
-        .unwrap()
-        .as_nanos() as i64;
-    assert_eq!(refreshed.source_mtime_ns, Some(want_ns));
+    let refreshed = catalog_row();
+    assert_eq!(refreshed.source_mtime_ns, Some(epoch_ns(two_hours_ago)));
     assert_eq!(
         mcrl_store::CatalogEntry {
             source_mtime_ns: None,
