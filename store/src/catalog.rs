@@ -260,6 +260,9 @@ impl Store {
     /// Rewrites a published log's catalog row, by an atomic rename over its file, if the row
     /// is still `expected`. Returns false, and changes nothing, when it is not: another ingest
     /// republished the log meanwhile, and its row must not be overwritten with an older one.
+    /// The check comes just before the rename, not with it (the store has no lock), so a
+    /// republish in that instant is not excluded, just as two racing publishes of one log
+    /// are not.
     pub fn update_catalog_entry(
         &self,
         expected: &CatalogEntry,
