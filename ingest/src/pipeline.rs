@@ -317,8 +317,9 @@ struct LogIngest<'a> {
 
 /// Most windows whose observation is being made at once, per pool thread. Each holds its
 /// camera frame, and so the decompressed chunk the frame is a slice of: with 32 in flight the
-/// peak RSS of a 30 min log grew by about 40 MB, while two per thread already keep the pool busy (a
-/// window completes every 2 s of log, far apart next to the milliseconds an image takes).
+/// peak RSS of a 30 min log grew by about 40 MB, while two per thread already keep the pool
+/// busy (a window completes every 2 s of log, far apart next to the milliseconds an image
+/// takes).
 const OBSERVING_PER_THREAD: usize = 2;
 /// Triplets written to the staging Parquet file at once.
 const TRIPLET_BATCH: usize = 32;
@@ -618,8 +619,8 @@ impl<'a> LogIngest<'a> {
             (obs, started.elapsed())
         });
         self.observing.push_back((window, task));
+        let cap = OBSERVING_PER_THREAD * rayon::current_num_threads();
         while let Some((_, task)) = self.observing.front_mut() {
-            let cap = OBSERVING_PER_THREAD * rayon::current_num_threads();
             if !task.is_ready() && self.observing.len() <= cap {
                 break;
             }

@@ -339,11 +339,11 @@ fn ingest(args: IngestBench) -> anyhow::Result<ExitCode> {
             );
         }
         let one = &report["ingest"][0];
-        let triplets = one["triplets"].as_u64().unwrap_or(0).max(1);
+        let triplets = one["triplets"].as_u64().unwrap_or(0);
         println!(
             "  of which, at --jobs 1, the {triplets} observations (JPEG decode, crop, resize, encode): \
              {observation_s:.3} s, {:.2} ms each, {:.0} % of the run",
-            observation_s * 1e3 / triplets as f64,
+            observation_s * 1e3 / triplets.max(1) as f64,
             100.0 * observation_s / one["seconds"].as_f64().unwrap_or(f64::NAN),
         );
         println!(
