@@ -367,13 +367,11 @@ pub(crate) mod tests {
         // SQL reads old and new rows side by side, the old one's mtime as null.
         let new = sample_entry("new_log");
         new.write(&store.catalog_file(&new.log_id)).unwrap();
-        let (_, batches) = store
-            .query("SELECT count(*) AS n, count(source_mtime_ns) AS with_mtime FROM logs")
-            .await
-            .unwrap();
-        let text = arrow::util::pretty::pretty_format_batches(&batches)
-            .unwrap()
-            .to_string();
+        let text = crate::sql::tests::query_text(
+            &store,
+            "SELECT count(*) AS n, count(source_mtime_ns) AS with_mtime FROM logs",
+        )
+        .await;
         assert!(text.contains("| 2 | 1          |"), "{text}");
     }
 

@@ -134,22 +134,28 @@ impl Store {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::catalog::CatalogEntry;
+
+    /// The result of one query, pretty-printed, for tests that look for a row.
+    pub(crate) async fn query_text(store: &Store, sql: &str) -> String {
+        let (_, batches) = store.query(sql).await.unwrap();
+        arrow::util::pretty::pretty_format_batches(&batches)
+            .unwrap()
+            .to_string()
+    }
 
     #[tokio::test]
     async fn empty_store_answers_and_catalog_is_queryable() {
         // Not even the table folders exist: every table reads as empty.
         let dir = tempfile::tempdir().unwrap();
         for table in ["triplets", "frames", "embeddings", "logs"] {
-            let (_, batches) = Store::at(dir.path())
-                .query(&format!("SELECT count(*) AS n FROM {table}"))
-                .await
-                .unwrap();
-            let text = arrow::util::pretty::pretty_format_batches(&batches)
-                .unwrap()
-                .to_string();
+            let text = query_text(
+                &Store::at(dir.path()),
+                &format!("SELECT count(*) AS n FROM {table}"),
+            )
+            .await;
             assert!(text.contains("| 0 |"), "{table}: {text}");
         }
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
@@ -187,13 +193,7 @@ mod tests {
         entry.log_id = "b".into();
         entry.n_triplets = 3;
         entry.write(&store.catalog_file("b")).unwrap();
-        let (_, batches) = store
-            .query("SELECT sum(n_triplets) AS n FROM logs")
-            .await
-            .unwrap();
-        let text = arrow::util::pretty::pretty_format_batches(&batches)
-            .unwrap()
-            .to_string();
+        let text = query_text(&store, "SELECT sum(n_triplets) AS n FROM logs").await;
         assert!(text.contains("10"), "{text}");
     }
 }
