@@ -36,8 +36,9 @@ pub fn mcap_read_floor(path: &Path) -> Result<ReadFloor, String> {
 }
 
 /// The same floor through the `mcap` crate's streaming reader (`sans_io::LinearReader`, chunks
-/// decompressed as they stream, 1 MiB reads, no CRC checks): the reader the ingest would use if
-/// it read MCAP through the crate (see the README for why it does not).
+/// decompressed by the crate as they stream, serially, 1 MiB reads, no CRC checks). The ingest
+/// reads through the same reader but takes the chunks whole and decompresses them on the rayon
+/// pool ([`source_floor`]).
 pub fn mcap_linear_floor(path: &Path) -> Result<ReadFloor, String> {
     use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
     use std::io::Read;
@@ -74,8 +75,9 @@ pub fn mcap_linear_floor(path: &Path) -> Result<ReadFloor, String> {
     })
 }
 
-/// The hand-written streaming reader that the ingest uses (`source::open`), reading every
-/// message and doing nothing with it, on the calling thread's rayon pool.
+/// The streaming reader that the ingest uses (`source::open`: for MCAP, the `mcap` crate's
+/// `LinearReader` with chunks decompressed a few ahead on the calling thread's rayon pool, and
+/// the content hash on the way), reading every message and doing nothing with it.
 pub fn source_floor(path: &Path) -> Result<ReadFloor, String> {
     let started = Instant::now();
     let mut source = crate::source::open(path).map_err(|e| e.to_string())?;

@@ -16,11 +16,10 @@ use bytes::Bytes;
 
 use super::bytes_reader::FieldReader;
 use super::chunks::{ChunkJob, Compression, PendingChunk, MAX_RECORD_LEN};
-use super::mcap::read_up_to;
 use super::read_ahead::{self, Queued, ReadAhead, RecordFormat};
 use super::{
-    finish_hash, HashingFile, MessageEncoding, MessageSource, RawMessage, SchemaDef, SourceError,
-    TopicInfo, BAG_MAGIC,
+    finish_hash, read_up_to, HashingFile, MessageEncoding, MessageSource, RawMessage, SchemaDef,
+    SourceError, TopicInfo, BAG_MAGIC,
 };
 
 const OP_MESSAGE_DATA: u8 = 0x02;

@@ -1,6 +1,6 @@
-//! Bounds-checked little-endian field parsing over an in-memory record body, used by both
-//! container readers. Every read returns None past the end so corrupt lengths become errors,
-//! never panics.
+//! Bounds-checked little-endian field parsing over an in-memory record body: the bag reader's
+//! records, and the framing of the records inside a decompressed chunk for both readers. Every
+//! read returns None past the end so corrupt lengths become errors, never panics.
 
 use bytes::Bytes;
 
@@ -56,29 +56,11 @@ impl FieldReader {
         Some(self.array::<1>()?[0])
     }
 
-    pub fn u16(&mut self) -> Option<u16> {
-        self.array().map(u16::from_le_bytes)
-    }
-
     pub fn u32(&mut self) -> Option<u32> {
         self.array().map(u32::from_le_bytes)
     }
 
     pub fn u64(&mut self) -> Option<u64> {
         self.array().map(u64::from_le_bytes)
-    }
-
-    /// MCAP string: uint32 length + UTF-8 bytes.
-    pub fn string(&mut self) -> Option<String> {
-        let length = self.u32()? as usize;
-        let bytes = self.borrow(length)?;
-        Some(String::from_utf8_lossy(bytes).into_owned())
-    }
-
-    /// The rest of the body.
-    pub fn rest(&mut self) -> Bytes {
-        let start = self.pos.min(self.data.len());
-        self.pos = self.data.len();
-        self.data.slice(start..)
     }
 }

@@ -1,42 +1,46 @@
-//! Streaming MCAP reader: walks the data section record by record from a buffered reader,
-//! decompressing chunks (zstd, lz4, none) on the rayon pool a few chunks ahead, and yields the
-//! messages in file order. Works with and without chunks, summary and footer; a file cut off
-//! mid-record yields everything before the cut and then records a warning.
+//! Streaming MCAP reader through the `mcap` crate: its sans-I/O `LinearReader` frames the data
+//! section and `mcap::parse_record` parses the schema, channel and chunk records (the summary
+//! comes from its `SummaryReader`), while this module feeds the file in 1 MiB reads through the
+//! content hash, decompresses chunks on the rayon pool a few ahead of the consumer
+//! (`read_ahead.rs`), and hands out each message as a zero-copy slice of its decompressed chunk.
+//! Works with and without chunks, summary and footer; a file cut off mid-record yields
+//! everything before the cut and then records a warning.
 //!
-//! Records are parsed by hand (the format is a flat sequence of `opcode u8, length u64, body`)
-//! so that nothing but the current records is ever in memory and every error can name its
-//! byte offset.
+//! The reader runs in `emit_chunks` mode: the crate's own chunk decompression is serial and lends
+//! out records borrowed from its buffer, so using it would mean decompressing on the reading
+//! thread and copying every message.
 
 use std::collections::{HashMap, HashSet};
 use std::fs::File;
-use std::io::{BufReader, Read, Seek, SeekFrom};
+use std::io::{Read, Seek, SeekFrom};
 use std::path::Path;
 use std::sync::Arc;
 
+use ::mcap::records::{op, ChunkHeader, Record as McapRecord};
+use ::mcap::sans_io::{
+    LinearReadEvent, LinearReader, LinearReaderOptions, SummaryReadEvent, SummaryReader,
+    SummaryReaderOptions,
+};
+use ::mcap::McapError;
 use bytes::Bytes;
 
 use super::bytes_reader::FieldReader;
 use super::chunks::{ChunkJob, Compression, PendingChunk, MAX_RECORD_LEN};
 use super::read_ahead::{self, Queued, ReadAhead, RecordFormat};
 use super::{
-    finish_hash, skip_bytes, HashingFile, MessageEncoding, MessageSource, RawMessage, SchemaDef,
-    SourceError, TopicInfo, MCAP_MAGIC,
+    read_up_to, HashingFile, MessageEncoding, MessageSource, RawMessage, SchemaDef, SourceError,
+    TopicInfo, MCAP_MAGIC,
 };
-
-const OP_SCHEMA: u8 = 0x03;
-const OP_CHANNEL: u8 = 0x04;
-const OP_MESSAGE: u8 = 0x05;
-const OP_CHUNK: u8 = 0x06;
-const OP_FOOTER: u8 = 0x02;
-const OP_STATISTICS: u8 = 0x0B;
-const OP_DATA_END: u8 = 0x0F;
 
 /// opcode (1) + length (8).
 const RECORD_PREFIX_LEN: u64 = 9;
-/// Footer record (9 + 20 bytes) followed by the closing magic.
-const FOOTER_AND_MAGIC_LEN: u64 = RECORD_PREFIX_LEN + 20 + 8;
-/// The summary is read eagerly only when it is small; it is a convenience, not a requirement.
-const MAX_SUMMARY_LEN: u64 = 64 << 20;
+/// channel id (2) + sequence (4) + log time (8) + publish time (8).
+const MESSAGE_HEADER_LEN: usize = 22;
+/// Bytes read from the file at a time, whatever the reader asks for: its requests are exact
+/// (nine bytes for a record prefix), and reading that little would cost a system call each.
+const READ_SIZE: usize = 1 << 20;
+/// The summary is a convenience, not a requirement: a larger record in it means "no summary".
+const MAX_SUMMARY_RECORD_LEN: usize = 64 << 20;
 
 struct Channel {
     topic: Arc<str>,
@@ -51,8 +55,14 @@ type Item = Queued<Record>;
 /// A streaming reader of one MCAP file.
 pub struct McapSource {
     path: Arc<Path>,
-    reader: BufReader<HashingFile>,
+    file: HashingFile,
     file_len: u64,
+    linear: LinearReader,
+    /// A second handle on the file, for looking at a record the linear reader has not finished.
+    peek: File,
+    /// Bytes read from the file and handed to `linear`.
+    fed: u64,
+    /// File offset of the record `linear` yields next: the magic plus every record before it.
     position: u64,
     ahead: ReadAhead<Record>,
     schemas: HashMap<u16, Arc<SchemaDef>>,
@@ -72,20 +82,28 @@ impl McapSource {
         };
         let file = File::open(path).map_err(io_error)?;
         let file_len = file.metadata().map_err(io_error)?.len();
-        let mut reader = BufReader::with_capacity(1 << 20, HashingFile::new(file));
+        let peek = File::open(path).map_err(io_error)?;
+        let mut file = HashingFile::new(file);
         let mut magic = [0u8; 8];
-        let got = read_up_to(&mut reader, &mut magic).map_err(io_error)?;
+        let got = read_up_to(&mut file, &mut magic).map_err(io_error)?;
         if got < magic.len() || &magic != MCAP_MAGIC {
             return Err(SourceError::UnknownFormat {
                 path: path.to_path_buf(),
                 magic: format!("{:?}", String::from_utf8_lossy(&magic[..got])),
             });
         }
-        let summary_topics = read_summary_topics(path, file_len);
+        let mut linear = LinearReader::new_with_options(reader_options());
+        // The reader checks the magic again; it was read here for the error message above.
+        linear.insert(magic.len()).copy_from_slice(&magic);
+        linear.notify_read(magic.len());
+        let summary_topics = read_summary_topics(&peek, file_len);
         Ok(McapSource {
             path: Arc::from(path),
-            reader,
+            file,
             file_len,
+            linear,
+            peek,
+            fed: magic.len() as u64,
             position: magic.len() as u64,
             ahead: ReadAhead::new(),
             schemas: HashMap::new(),
@@ -111,166 +129,229 @@ impl McapSource {
         }
     }
 
-    /// Reads the next top-level record. None when a record was skipped or the input ended cleanly.
+    fn io_error(&self, source: std::io::Error) -> Item {
+        Queued::Error(SourceError::Io {
+            path: self.path.to_path_buf(),
+            source,
+        })
+    }
+
+    /// Reads the next top-level record. None when the data section ended cleanly.
     fn next_top_level(&mut self) -> Option<Item> {
-        let record_offset = self.position;
-        let mut prefix = [0u8; RECORD_PREFIX_LEN as usize];
-        let got = match read_up_to(&mut self.reader, &mut prefix) {
-            Ok(got) => got,
-            Err(source) => {
-                return Some(Queued::Error(SourceError::Io {
-                    path: self.path.to_path_buf(),
-                    source,
-                }))
-            }
-        };
-        self.position += got as u64;
-        if got == 0 {
-            return Some(Queued::Truncated {
-                offset: record_offset,
-                description: "ends without an MCAP footer".to_string(),
-            });
-        }
-        if got < prefix.len() {
-            return Some(Queued::Truncated {
-                offset: record_offset,
-                description: "is cut off inside the opcode/length prefix of a record".to_string(),
-            });
-        }
-        let opcode = prefix[0];
-        let mut length_bytes = [0u8; 8];
-        length_bytes.copy_from_slice(&prefix[1..]);
-        let length = u64::from_le_bytes(length_bytes);
-        let available = self.file_len.saturating_sub(self.position);
-        if length > available {
-            if opcode == OP_CHUNK && available <= MAX_RECORD_LEN {
-                self.salvage_partial_chunk(available, record_offset);
-            }
-            return Some(Queued::Truncated {
-                offset: record_offset,
-                description: format!(
-                    "is cut off inside a record (opcode {opcode:#04x}) that needs {length} bytes but only \
-                     {available} remain"
-                ),
-            });
-        }
-        match opcode {
-            OP_FOOTER | OP_DATA_END => {
-                // Everything after the data section is summary; no messages follow.
-                self.ahead.input_done = true;
-                if let Ok(skipped) = skip_bytes(&mut self.reader, length) {
-                    self.position += skipped;
+        loop {
+            let offset = self.position;
+            let event = match self.linear.next_event() {
+                // Only after the end magic, which the reader never reaches: it stops at the
+                // data end or footer record.
+                None => {
+                    self.ahead.input_done = true;
+                    return None;
                 }
-                None
-            }
-            OP_SCHEMA | OP_CHANNEL | OP_MESSAGE | OP_CHUNK if length > MAX_RECORD_LEN => {
-                Some(Queued::Error(self.corrupt(
-                    record_offset,
-                    format!(
-                        "a record (opcode {opcode:#04x}) claims {length} bytes, more than the {MAX_RECORD_LEN} \
-                         bytes this reader accepts for one record"
-                    ),
-                )))
-            }
-            OP_SCHEMA | OP_CHANNEL | OP_MESSAGE | OP_CHUNK => {
-                let body = match self.read_body(length) {
-                    Ok(body) => body,
-                    Err(item) => return Some(item),
-                };
-                if opcode == OP_CHUNK {
-                    Some(self.start_chunk(body, record_offset, false))
-                } else {
-                    Some(Queued::Record {
-                        record: (opcode, body),
-                        offset: record_offset,
+                Some(Err(McapError::RecordTooLarge { opcode, len })) if skippable(opcode) => {
+                    if let Err(item) = self.skip_record(len) {
+                        return Some(item);
+                    }
+                    continue;
+                }
+                Some(Err(error)) => return Some(Queued::Error(self.reader_error(offset, error))),
+                Some(Ok(event)) => event,
+            };
+            let (opcode, data) = match event {
+                LinearReadEvent::ReadRequest(need) => {
+                    if let Err(item) = self.feed(need) {
+                        return Some(item);
+                    }
+                    continue;
+                }
+                LinearReadEvent::Record { opcode, data } => (opcode, data),
+            };
+            self.position += RECORD_PREFIX_LEN + data.len() as u64;
+            match opcode {
+                // Everything after the data section is summary; no messages follow.
+                op::DATA_END | op::FOOTER => {
+                    self.ahead.input_done = true;
+                    return None;
+                }
+                op::SCHEMA | op::CHANNEL | op::MESSAGE => {
+                    return Some(Queued::Record {
+                        record: (opcode, Bytes::copy_from_slice(data)),
+                        offset,
                     })
                 }
+                op::CHUNK => {
+                    let chunk = match ::mcap::parse_record(op::CHUNK, data) {
+                        Ok(McapRecord::Chunk { header, data }) => {
+                            Ok((header, Bytes::copy_from_slice(&data)))
+                        }
+                        Ok(_) => Err("the chunk record parses as another kind of record".into()),
+                        Err(error) => Err(format!(
+                            "the chunk header does not parse: {}",
+                            detail(&error)
+                        )),
+                    };
+                    return Some(match chunk {
+                        Ok((header, compressed)) => {
+                            self.start_chunk(header, compressed, offset, false)
+                        }
+                        Err(reason) => Queued::Error(self.corrupt(offset, reason)),
+                    });
+                }
+                // The header, indexes, attachments, metadata: not needed for streaming messages.
+                // They were read rather than sought past, for the content hash.
+                _ => continue,
             }
-            _ => {
-                // Indexes, attachments, metadata, statistics: not needed for streaming messages,
-                // but read rather than sought past, for the content hash.
-                match skip_bytes(&mut self.reader, length) {
-                    Ok(skipped) => self.position += skipped,
-                    Err(source) => {
-                        return Some(Queued::Error(SourceError::Io {
-                            path: self.path.to_path_buf(),
-                            source,
-                        }))
+        }
+    }
+
+    /// Reads the next block of the file into the linear reader, which needs `need` more bytes to
+    /// finish the record it is on. A record that runs past the end of the file is a cut.
+    fn feed(&mut self, need: usize) -> Result<(), Item> {
+        if need > READ_SIZE {
+            if let Some(len) = self.skippable_record_len()? {
+                return self.skip_record(len);
+            }
+        }
+        let remaining = self.file_len.saturating_sub(self.fed);
+        if need as u64 > remaining {
+            return Err(self.cut_off());
+        }
+        // `remaining` is at least `need`, so it fits in a usize.
+        let want = need.max(READ_SIZE).min(remaining as usize);
+        let got = read_up_to(&mut self.file, self.linear.insert(want));
+        let got = match got {
+            Ok(got) => got,
+            Err(source) => return Err(self.io_error(source)),
+        };
+        self.fed += got as u64;
+        self.linear.notify_read(got);
+        if got < need {
+            // The file shrank since it was opened.
+            self.file_len = self.fed;
+            return Err(self.cut_off());
+        }
+        Ok(())
+    }
+
+    /// The body length of the record at `position` when it is one that is skipped (an
+    /// attachment, metadata, an index), else None.
+    fn skippable_record_len(&self) -> Result<Option<u64>, Item> {
+        let prefix = match read_at(&self.peek, self.position, RECORD_PREFIX_LEN) {
+            Ok(prefix) => prefix,
+            Err(source) => return Err(self.io_error(source)),
+        };
+        Ok(record_prefix(prefix)
+            .filter(|&(opcode, _)| skippable(opcode))
+            .map(|(_, len)| len))
+    }
+
+    /// Streams past the record at `position`, whose body is `len` bytes, through the content
+    /// hash without holding it, and goes on with a fresh linear reader after it. The linear
+    /// reader would hold a whole attachment in memory before handing it out, and refuses one
+    /// over its record limit; both are legal in a log and neither matters to its messages.
+    fn skip_record(&mut self, len: u64) -> Result<(), Item> {
+        let end = self
+            .position
+            .saturating_add(RECORD_PREFIX_LEN)
+            .saturating_add(len);
+        if end > self.file_len {
+            return Err(self.cut_off());
+        }
+        if end < self.fed {
+            // The reader asks for more only while the record runs past what it was given.
+            return Err(Queued::Error(self.corrupt(
+                self.position,
+                "a record to skip ends inside what was already read",
+            )));
+        }
+        let to_skip = end - self.fed;
+        let copied = std::io::copy(&mut (&mut self.file).take(to_skip), &mut std::io::sink());
+        let copied = match copied {
+            Ok(copied) => copied,
+            Err(source) => return Err(self.io_error(source)),
+        };
+        self.fed += copied;
+        if copied < to_skip {
+            // The file shrank since it was opened.
+            self.file_len = self.fed;
+            return Err(self.cut_off());
+        }
+        self.position = end;
+        self.linear = LinearReader::new_with_options(reader_options().with_skip_start_magic(true));
+        Ok(())
+    }
+
+    /// The record at `position` runs past the end of the file: says where and how, and queues
+    /// the complete records at the start of a chunk that the cut goes through, so that a
+    /// recorder killed mid-write loses only what was really not written.
+    fn cut_off(&mut self) -> Item {
+        let offset = self.position;
+        let remaining = self.file_len.saturating_sub(offset);
+        if remaining == 0 {
+            return Queued::Truncated {
+                offset,
+                description: "ends without an MCAP footer".to_string(),
+            };
+        }
+        if remaining < RECORD_PREFIX_LEN {
+            return Queued::Truncated {
+                offset,
+                description: "is cut off inside the opcode/length prefix of a record".to_string(),
+            };
+        }
+        // The linear reader holds these bytes but does not lend out a record it cannot finish;
+        // they are read again, by a handle of their own (the content hash saw them already).
+        let prefix = match read_at(&self.peek, offset, RECORD_PREFIX_LEN) {
+            Ok(prefix) => prefix,
+            Err(source) => return self.io_error(source),
+        };
+        let Some((opcode, length)) = record_prefix(prefix) else {
+            return Queued::Truncated {
+                offset,
+                description: "is cut off inside the opcode/length prefix of a record".to_string(),
+            };
+        };
+        let available = remaining - RECORD_PREFIX_LEN;
+        if opcode == op::CHUNK && available <= MAX_RECORD_LEN {
+            match read_at(&self.peek, offset + RECORD_PREFIX_LEN, available) {
+                Ok(body) => {
+                    if let Some(chunk) = self.partial_chunk(body, offset) {
+                        self.ahead.push_salvaged(chunk);
                     }
                 }
-                None
+                Err(source) => return self.io_error(source),
             }
+        }
+        Queued::Truncated {
+            offset,
+            description: format!(
+                "is cut off inside a record (opcode {opcode:#04x}) that needs {length} bytes but only \
+                 {available} remain"
+            ),
         }
     }
 
-    fn read_body(&mut self, length: u64) -> Result<Bytes, Item> {
-        let mut body = vec![0u8; length as usize];
-        let got = read_up_to(&mut self.reader, &mut body).map_err(|source| {
-            Queued::Error(SourceError::Io {
-                path: self.path.to_path_buf(),
-                source,
-            })
-        })?;
-        self.position += got as u64;
-        if got < body.len() {
-            return Err(Queued::Truncated {
-                offset: self.position,
-                description: "is cut off inside a record body".to_string(),
-            });
-        }
-        Ok(Bytes::from(body))
+    /// The readable start of a chunk that the end of the file cuts off; None when not even its
+    /// header is there.
+    fn partial_chunk(&self, body: Bytes, offset: u64) -> Option<Item> {
+        use binrw::BinRead;
+        let mut cursor = std::io::Cursor::new(&body[..]);
+        let header = ChunkHeader::read_le(&mut cursor).ok()?;
+        let start = usize::try_from(cursor.position()).ok()?;
+        let records = body.slice(start..);
+        let len = usize::try_from(header.compressed_size)
+            .unwrap_or(usize::MAX)
+            .min(records.len());
+        Some(self.start_chunk(header, records.slice(..len), offset, true))
     }
 
-    /// Queues the complete records at the start of a chunk that the file cuts off: recorders
-    /// killed mid-write lose only what was really not written.
-    fn salvage_partial_chunk(&mut self, available: u64, offset: u64) {
-        let Ok(body) = self.read_body(available) else {
-            return;
-        };
-        let chunk = self.start_chunk(body, offset, true);
-        self.ahead.push_salvaged(chunk);
-    }
-
-    fn start_chunk(&self, body: Bytes, offset: u64, partial: bool) -> Item {
-        let mut fields = FieldReader::new(body);
-        let header = (|| {
-            let _message_start_time = fields.u64()?;
-            let _message_end_time = fields.u64()?;
-            let uncompressed_size = fields.u64()?;
-            let uncompressed_crc = fields.u32()?;
-            let compression = fields.string()?;
-            let records_len = fields.u64()?;
-            Some((
-                uncompressed_size,
-                uncompressed_crc,
-                compression,
-                records_len,
-            ))
-        })();
-        let Some((uncompressed_size, crc, compression_name, records_len)) = header else {
-            return Queued::Error(self.corrupt(
-                offset,
-                "the chunk header is shorter than the format requires",
-            ));
-        };
-        let records_len = if partial {
-            records_len.min(fields.remaining() as u64)
-        } else {
-            records_len
-        };
-        let compressed = match usize::try_from(records_len).ok().and_then(|len| fields.bytes(len)) {
-            Some(records) => records,
-            None => {
-                return Queued::Error(self.corrupt(
-                    offset,
-                    format!(
-                        "the chunk claims {records_len} bytes of records but its record has only {} left",
-                        fields.remaining()
-                    ),
-                ))
-            }
-        };
-        let compression = match compression_name.as_str() {
+    fn start_chunk(
+        &self,
+        header: ChunkHeader,
+        compressed: Bytes,
+        offset: u64,
+        partial: bool,
+    ) -> Item {
+        let compression = match header.compression.as_str() {
             "" | "none" => Compression::None,
             "zstd" => Compression::Zstd,
             "lz4" => Compression::Lz4Frame,
@@ -278,17 +359,18 @@ impl McapSource {
                 return Queued::Error(SourceError::UnknownCompression {
                     path: self.path.to_path_buf(),
                     offset,
-                    compression: compression_name,
+                    compression: header.compression,
                     supported: "zstd, lz4, none",
                 })
             }
         };
+        let crc = header.uncompressed_crc;
         let job = ChunkJob {
             path: Arc::clone(&self.path),
             offset,
             compression,
             compressed,
-            uncompressed_size,
+            uncompressed_size: header.uncompressed_size,
             // A CRC of 0 means the writer did not compute one.
             crc: (crc != 0).then_some(crc),
             partial,
@@ -298,6 +380,18 @@ impl McapSource {
             partial,
             pending: PendingChunk::spawn(job),
         }
+    }
+
+    /// An error from the linear reader about the record at `offset`, as a sentence.
+    fn reader_error(&self, offset: u64, error: McapError) -> SourceError {
+        let reason = match error {
+            McapError::RecordTooLarge { opcode, len } => format!(
+                "a record (opcode {opcode:#04x}) claims {len} bytes, more than the {MAX_RECORD_LEN} bytes \
+                 this reader accepts for one record"
+            ),
+            other => format!("the record here does not parse: {}", detail(&other)),
+        };
+        self.corrupt(offset, reason)
     }
 
     fn warn_channel_once(&mut self, channel_id: u16, message: String) {
@@ -313,121 +407,174 @@ impl McapSource {
         body: Bytes,
         offset: u64,
     ) -> Option<Result<RawMessage, SourceError>> {
-        let mut fields = FieldReader::new(body);
-        match opcode {
-            OP_SCHEMA => {
-                let parsed = (|| {
-                    let id = fields.u16()?;
-                    let name = fields.string()?;
-                    let encoding = fields.string()?;
-                    let length = fields.u32()? as usize;
-                    let text = fields.bytes(length)?;
-                    Some((id, name, encoding, text))
-                })();
-                let Some((id, name, encoding, text)) = parsed else {
-                    return Some(Err(self.corrupt(
-                        offset,
-                        "a schema record is shorter than its fields require",
-                    )));
+        if opcode == op::MESSAGE {
+            return self.message_record(body, offset);
+        }
+        let record = match ::mcap::parse_record(opcode, &body) {
+            Ok(record) => record,
+            Err(error) => {
+                let kind = match opcode {
+                    op::SCHEMA => "schema",
+                    op::CHANNEL => "channel",
+                    _ => "",
                 };
-                let text = String::from_utf8_lossy(&text).into_owned();
+                return Some(Err(self.corrupt(
+                    offset,
+                    format!("a {kind} record does not parse: {}", detail(&error)),
+                )));
+            }
+        };
+        match record {
+            McapRecord::Schema { header, data } => {
+                let text = String::from_utf8_lossy(&data).into_owned();
                 self.schemas.insert(
-                    id,
+                    header.id,
                     Arc::new(SchemaDef {
-                        name,
-                        encoding,
+                        name: header.name,
+                        encoding: header.encoding,
                         text,
                     }),
                 );
                 None
             }
-            OP_CHANNEL => {
-                let parsed = (|| {
-                    let id = fields.u16()?;
-                    let schema_id = fields.u16()?;
-                    let topic = fields.string()?;
-                    let message_encoding = fields.string()?;
-                    Some((id, schema_id, topic, message_encoding))
-                })();
-                let Some((id, schema_id, topic, message_encoding)) = parsed else {
-                    return Some(Err(self.corrupt(
-                        offset,
-                        "a channel record is shorter than its fields require",
-                    )));
-                };
-                if !self.channels.contains_key(&id) {
-                    self.channel_order.push(id);
+            McapRecord::Channel(channel) => {
+                if !self.channels.contains_key(&channel.id) {
+                    self.channel_order.push(channel.id);
                 }
                 self.channels.insert(
-                    id,
+                    channel.id,
                     Channel {
-                        topic: Arc::from(topic.as_str()),
-                        schema_id,
-                        message_encoding,
+                        topic: Arc::from(channel.topic.as_str()),
+                        schema_id: channel.schema_id,
+                        message_encoding: channel.message_encoding,
                     },
                 );
                 None
-            }
-            OP_MESSAGE => {
-                let parsed = (|| {
-                    let channel_id = fields.u16()?;
-                    let _sequence = fields.u32()?;
-                    let log_time = fields.u64()?;
-                    let _publish_time = fields.u64()?;
-                    Some((channel_id, log_time))
-                })();
-                let Some((channel_id, log_time_ns)) = parsed else {
-                    return Some(Err(self.corrupt(
-                        offset,
-                        "a message record is shorter than its fields require",
-                    )));
-                };
-                let data = fields.rest();
-                let Some(channel) = self.channels.get(&channel_id) else {
-                    return Some(Err(SourceError::UnknownReference {
-                        path: self.path.to_path_buf(),
-                        offset,
-                        what: "channel",
-                        id: u32::from(channel_id),
-                    }));
-                };
-                let topic = Arc::clone(&channel.topic);
-                let encoding = match channel.message_encoding.as_str() {
-                    "ros1" => MessageEncoding::Ros1,
-                    "cdr" => MessageEncoding::Cdr,
-                    other => {
-                        let warning = format!(
-                            "{}: skipping topic {topic}, whose message encoding {other:?} is neither ros1 nor cdr",
-                            self.path.display()
-                        );
-                        self.warn_channel_once(channel_id, warning);
-                        return None;
-                    }
-                };
-                let schema_id = channel.schema_id;
-                let Some(schema) = self.schemas.get(&schema_id).cloned() else {
-                    let warning = format!(
-                        "{}: skipping topic {topic}, whose channel names schema {schema_id}, which the file does \
-                         not define before its first message (byte offset {offset})",
-                        self.path.display()
-                    );
-                    self.warn_channel_once(channel_id, warning);
-                    return None;
-                };
-                self.messages_yielded += 1;
-                Some(Ok(RawMessage {
-                    topic,
-                    log_time_ns,
-                    encoding,
-                    schema,
-                    data,
-                    offset,
-                }))
             }
             // Other records inside chunks (none are defined today) are ignored.
             _ => None,
         }
     }
+
+    /// A message record: its fixed header (channel u16, sequence u32, log and publish time u64)
+    /// is read in place and the payload stays a slice of `body`. This is the one record parsed
+    /// here rather than by `mcap::parse_record`: through binrw it cost about 0.1 µs more per
+    /// message, 7–9 % of reading a message-heavy log (README, "Ingest").
+    fn message_record(
+        &mut self,
+        body: Bytes,
+        offset: u64,
+    ) -> Option<Result<RawMessage, SourceError>> {
+        let header = body.get(..MESSAGE_HEADER_LEN).and_then(|header| {
+            let channel_id = u16::from_le_bytes(header[0..2].try_into().ok()?);
+            let log_time_ns = u64::from_le_bytes(header[6..14].try_into().ok()?);
+            Some((channel_id, log_time_ns))
+        });
+        let Some((channel_id, log_time_ns)) = header else {
+            return Some(Err(self.corrupt(
+                offset,
+                format!(
+                    "a message record of {} bytes is shorter than its {MESSAGE_HEADER_LEN}-byte header",
+                    body.len()
+                ),
+            )));
+        };
+        let data = body.slice(MESSAGE_HEADER_LEN..);
+        let Some(channel) = self.channels.get(&channel_id) else {
+            return Some(Err(SourceError::UnknownReference {
+                path: self.path.to_path_buf(),
+                offset,
+                what: "channel",
+                id: u32::from(channel_id),
+            }));
+        };
+        let topic = Arc::clone(&channel.topic);
+        let encoding = match channel.message_encoding.as_str() {
+            "ros1" => MessageEncoding::Ros1,
+            "cdr" => MessageEncoding::Cdr,
+            other => {
+                let warning = format!(
+                    "{}: skipping topic {topic}, whose message encoding {other:?} is neither ros1 nor cdr",
+                    self.path.display()
+                );
+                self.warn_channel_once(channel_id, warning);
+                return None;
+            }
+        };
+        let schema_id = channel.schema_id;
+        let Some(schema) = self.schemas.get(&schema_id).cloned() else {
+            let warning = format!(
+                "{}: skipping topic {topic}, whose channel names schema {schema_id}, which the file does \
+                 not define before its first message (byte offset {offset})",
+                self.path.display()
+            );
+            self.warn_channel_once(channel_id, warning);
+            return None;
+        };
+        self.messages_yielded += 1;
+        Some(Ok(RawMessage {
+            topic,
+            log_time_ns,
+            encoding,
+            schema,
+            data,
+            offset,
+        }))
+    }
+}
+
+/// An `mcap` error as one line. Its parse errors say only "Record parse failed"; the binrw error
+/// inside says what ran out and in which field, but prints as a multi-line coloured backtrace.
+fn detail(error: &McapError) -> String {
+    let McapError::Parse(parse) = error else {
+        return error.to_string();
+    };
+    let binrw::Error::Backtrace(backtrace) = parse else {
+        return parse.to_string();
+    };
+    let mut line = backtrace.error.to_string();
+    for frame in &backtrace.frames {
+        let context = match frame {
+            binrw::error::BacktraceFrame::Full { message, .. }
+            | binrw::error::BacktraceFrame::Message(message) => message.to_string(),
+            binrw::error::BacktraceFrame::Custom(custom) => custom.to_string(),
+        };
+        // "While parsing field 'name' in SchemaHeader" goes on the sentence.
+        let mut chars = context.chars();
+        line.push_str(", ");
+        line.extend(chars.next().map(|first| first.to_ascii_lowercase()));
+        line.push_str(chars.as_str());
+    }
+    line
+}
+
+/// How the linear reader is set up: chunks come out whole, records over the limit are errors.
+fn reader_options() -> LinearReaderOptions {
+    LinearReaderOptions::default()
+        .with_emit_chunks(true)
+        .with_record_length_limit(MAX_RECORD_LEN as usize)
+}
+
+/// Records that say nothing about the messages: attachments, metadata, indexes, statistics.
+fn skippable(opcode: u8) -> bool {
+    !matches!(
+        opcode,
+        op::SCHEMA | op::CHANNEL | op::MESSAGE | op::CHUNK | op::DATA_END | op::FOOTER
+    )
+}
+
+/// The opcode and body length in a record's 9-byte prefix; None when it is shorter.
+fn record_prefix(prefix: Bytes) -> Option<(u8, u64)> {
+    let mut fields = FieldReader::new(prefix);
+    Some((fields.u8()?, fields.u64()?))
+}
+
+/// `len` bytes of the file at `offset` (fewer where the file ends first).
+fn read_at(mut file: &File, offset: u64, len: u64) -> std::io::Result<Bytes> {
+    file.seek(SeekFrom::Start(offset))?;
+    let mut bytes = Vec::new();
+    file.take(len).read_to_end(&mut bytes)?;
+    Ok(Bytes::from(bytes))
 }
 
 impl RecordFormat for McapSource {
@@ -442,6 +589,8 @@ impl RecordFormat for McapSource {
         self.next_top_level()
     }
 
+    /// Chunks hold a flat sequence of `opcode u8, length u64, body`; `parse_record` parses each
+    /// body in [`McapSource::apply_record`].
     fn chunk_record(records: &mut FieldReader) -> Option<Record> {
         let opcode = records.u8()?;
         let length = usize::try_from(records.u64()?).ok()?;
@@ -495,6 +644,7 @@ impl MessageSource for McapSource {
             .collect()
     }
 
+    /// The records handed out so far; up to one read ahead of that is already read.
     fn bytes_read(&self) -> u64 {
         self.position
     }
@@ -504,93 +654,39 @@ impl MessageSource for McapSource {
     }
 
     fn content_hash(&mut self) -> Result<String, SourceError> {
-        finish_hash(&mut self.reader, &self.path)
+        self.file.finish_hash(&self.path)
     }
 }
 
-/// Reads until `buffer` is full or the input ends; returns the number of bytes read.
-pub(crate) fn read_up_to<R: Read + ?Sized>(
-    reader: &mut R,
-    buffer: &mut [u8],
-) -> std::io::Result<usize> {
-    let mut filled = 0;
-    while filled < buffer.len() {
-        match reader.read(&mut buffer[filled..]) {
-            Ok(0) => break,
-            Ok(n) => filled += n,
-            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
-            Err(e) => return Err(e),
+/// Topics with message counts from the summary section (`mcap::sans_io::SummaryReader`), when
+/// the file has a footer pointing at one. Any problem means "no summary": the linear read does
+/// not depend on it.
+fn read_summary_topics(mut file: &File, file_len: u64) -> Option<Vec<TopicInfo>> {
+    let mut reader = SummaryReader::new_with_options(
+        SummaryReaderOptions::default()
+            .with_file_size(file_len)
+            .with_record_length_limit(MAX_SUMMARY_RECORD_LEN),
+    );
+    while let Some(event) = reader.next_event() {
+        match event.ok()? {
+            SummaryReadEvent::ReadRequest(need) => {
+                let got = read_up_to(&mut file, reader.insert(need)).ok()?;
+                reader.notify_read(got);
+            }
+            SummaryReadEvent::SeekRequest(to) => reader.notify_seeked(file.seek(to).ok()?),
         }
     }
-    Ok(filled)
-}
-
-/// Topics with message counts from the summary section, when the file has a footer pointing at
-/// one. Any problem means "no summary": the linear read does not depend on it.
-fn read_summary_topics(path: &Path, file_len: u64) -> Option<Vec<TopicInfo>> {
-    let footer_start = file_len.checked_sub(FOOTER_AND_MAGIC_LEN)?;
-    let mut file = File::open(path).ok()?;
-    file.seek(SeekFrom::Start(footer_start)).ok()?;
-    let mut footer = [0u8; FOOTER_AND_MAGIC_LEN as usize];
-    file.read_exact(&mut footer).ok()?;
-    if footer[0] != OP_FOOTER || &footer[footer.len() - 8..] != MCAP_MAGIC {
+    let summary = reader.finish()?;
+    if summary.channels.is_empty() {
         return None;
     }
-    let mut fields = FieldReader::new(Bytes::copy_from_slice(&footer[1..]));
-    if fields.u64()? != 20 {
-        return None;
-    }
-    let summary_start = fields.u64()?;
-    if summary_start == 0
-        || summary_start >= footer_start
-        || footer_start - summary_start > MAX_SUMMARY_LEN
-    {
-        return None;
-    }
-    file.seek(SeekFrom::Start(summary_start)).ok()?;
-    let mut summary = vec![0u8; (footer_start - summary_start) as usize];
-    file.read_exact(&mut summary).ok()?;
-    let mut records = FieldReader::new(Bytes::from(summary));
-    let mut schema_names: HashMap<u16, String> = HashMap::new();
-    let mut channels: Vec<(u16, u16, String)> = Vec::new();
-    let mut counts: Option<HashMap<u16, u64>> = None;
-    while !records.is_empty() {
-        let opcode = records.u8()?;
-        let length = usize::try_from(records.u64()?).ok()?;
-        let mut body = FieldReader::new(records.bytes(length)?);
-        match opcode {
-            OP_SCHEMA => {
-                let id = body.u16()?;
-                schema_names.insert(id, body.string()?);
-            }
-            OP_CHANNEL => {
-                let id = body.u16()?;
-                let schema_id = body.u16()?;
-                channels.push((id, schema_id, body.string()?));
-            }
-            OP_STATISTICS => {
-                // message_count u64, schema u16, channel u32, attachment u32, metadata u32, chunk u32,
-                // start u64, end u64, then the per-channel count map.
-                body.bytes(8 + 2 + 4 + 4 + 4 + 4 + 8 + 8)?;
-                let map_len = body.u32()? as usize;
-                let mut map = FieldReader::new(body.bytes(map_len)?);
-                let mut per_channel = HashMap::new();
-                while !map.is_empty() {
-                    let id = map.u16()?;
-                    per_channel.insert(id, map.u64()?);
-                }
-                counts = Some(per_channel);
-            }
-            _ => {}
-        }
-    }
-    if channels.is_empty() {
-        return None;
-    }
+    let counts = summary.stats.as_ref().map(|s| &s.channel_message_counts);
+    let mut channels: Vec<_> = summary.channels.values().collect();
+    channels.sort_by_key(|channel| channel.id);
     let mut by_topic: Vec<TopicInfo> = Vec::new();
-    for (id, schema_id, topic) in channels {
-        let count = counts.as_ref().map(|c| c.get(&id).copied().unwrap_or(0));
-        if let Some(existing) = by_topic.iter_mut().find(|t| t.topic == topic) {
+    for channel in channels {
+        let count = counts.map(|c| c.get(&channel.id).copied().unwrap_or(0));
+        if let Some(existing) = by_topic.iter_mut().find(|t| t.topic == channel.topic) {
             existing.message_count = match (existing.message_count, count) {
                 (Some(a), Some(b)) => Some(a + b),
                 _ => None,
@@ -598,8 +694,12 @@ fn read_summary_topics(path: &Path, file_len: u64) -> Option<Vec<TopicInfo>> {
             continue;
         }
         by_topic.push(TopicInfo {
-            topic,
-            type_name: schema_names.get(&schema_id).cloned().unwrap_or_default(),
+            topic: channel.topic.clone(),
+            type_name: channel
+                .schema
+                .as_ref()
+                .map(|schema| schema.name.clone())
+                .unwrap_or_default(),
             message_count: count,
         });
     }

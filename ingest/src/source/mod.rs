@@ -96,6 +96,15 @@ impl HashingFile {
             hasher: blake3::Hasher::new(),
         }
     }
+
+    /// Reads the file to its end (hashing the rest) and returns the hash of everything read.
+    pub fn finish_hash(&mut self, path: &Path) -> Result<String, SourceError> {
+        std::io::copy(self, &mut std::io::sink()).map_err(|source| SourceError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Ok(self.hasher.finalize().to_hex().to_string())
+    }
 }
 
 impl Read for HashingFile {
@@ -106,24 +115,30 @@ impl Read for HashingFile {
     }
 }
 
-/// Reads `reader` to its end (hashing the rest) and returns the hash of everything read.
+/// Reads the rest of a buffered log file (hashing it) and returns the hash of the whole file.
+/// The bytes still in the buffer were hashed when they were read.
 pub(crate) fn finish_hash(
     reader: &mut std::io::BufReader<HashingFile>,
     path: &Path,
 ) -> Result<String, SourceError> {
-    std::io::copy(reader, &mut std::io::sink()).map_err(|source| SourceError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    Ok(reader.get_ref().hasher.finalize().to_hex().to_string())
+    reader.get_mut().finish_hash(path)
 }
 
-/// Skips `count` bytes by reading them, so that they are hashed.
-pub(crate) fn skip_bytes(
-    reader: &mut std::io::BufReader<HashingFile>,
-    count: u64,
-) -> std::io::Result<u64> {
-    std::io::copy(&mut reader.by_ref().take(count), &mut std::io::sink())
+/// Reads until `buffer` is full or the input ends; returns the number of bytes read.
+pub(crate) fn read_up_to<R: Read + ?Sized>(
+    reader: &mut R,
+    buffer: &mut [u8],
+) -> std::io::Result<usize> {
+    let mut filled = 0;
+    while filled < buffer.len() {
+        match reader.read(&mut buffer[filled..]) {
+            Ok(0) => break,
+            Ok(n) => filled += n,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(filled)
 }
 
 /// The container format of a log file.

@@ -37,6 +37,15 @@ struct McapSpec {
 }
 
 fn write_mcap(path: &Path, spec: &McapSpec) -> Expected {
+    write_mcap_with_attachment(path, spec, None)
+}
+
+/// [`write_mcap`], with an attachment of `attachment_len` bytes halfway through the messages.
+fn write_mcap_with_attachment(
+    path: &Path,
+    spec: &McapSpec,
+    attachment_len: Option<usize>,
+) -> Expected {
     let mut options = ::mcap::WriteOptions::new()
         .compression(spec.compression)
         .use_chunks(spec.use_chunks)
@@ -89,6 +98,17 @@ fn write_mcap(path: &Path, spec: &McapSpec) -> Expected {
             .write_to_known_channel(&header, &data)
             .expect("write");
         expected.push((topic.to_string(), index * 1000, data));
+        if let Some(len) = attachment_len.filter(|_| index == spec.messages / 2) {
+            writer
+                .attach(&::mcap::Attachment {
+                    log_time: index * 1000,
+                    create_time: 0,
+                    name: "map.bin".into(),
+                    media_type: "application/octet-stream".into(),
+                    data: std::borrow::Cow::Owned((0..len).map(|i| (i % 251) as u8).collect()),
+                })
+                .expect("attach");
+        }
         if index == 5 {
             let header = ::mcap::records::MessageHeader {
                 channel_id: json,
@@ -403,8 +423,7 @@ fn mcap_unknown_compression_is_named_in_the_error() {
     let name_at = chunk + 9 + 28 + 4;
     assert_eq!(&bytes[name_at..name_at + 4], b"zstd");
     bytes[name_at..name_at + 4].copy_from_slice(b"brot");
-    std::fs::write(&path, &bytes).unwrap();
-    let error = read_all(&path).error.expect("an error").to_string();
+    let error = error_reading(&path, &bytes);
     assert!(
         error.contains("\"brot\"")
             && error.contains(&format!("byte offset {chunk}"))
@@ -420,6 +439,12 @@ fn mcap_record(opcode: u8, body: &[u8]) -> Vec<u8> {
     record
 }
 
+/// Writes `bytes` to `path` and returns the error that reading it ends with.
+fn error_reading(path: &Path, bytes: &[u8]) -> String {
+    std::fs::write(path, bytes).unwrap();
+    read_all(path).error.expect("an error").to_string()
+}
+
 #[test]
 fn mcap_message_on_an_undefined_channel_is_an_error() {
     let dir = temp_dir();
@@ -428,12 +453,93 @@ fn mcap_message_on_an_undefined_channel_is_an_error() {
     let mut body = 9u16.to_le_bytes().to_vec();
     body.extend_from_slice(&[0; 4 + 8 + 8]);
     bytes.extend(mcap_record(0x05, &body));
-    std::fs::write(&path, &bytes).unwrap();
-    let error = read_all(&path).error.expect("an error").to_string();
+    let error = error_reading(&path, &bytes);
     assert!(
         error.contains("channel 9") && error.contains("byte offset 8"),
         "{error}"
     );
+}
+
+#[test]
+fn a_malformed_or_oversized_mcap_record_is_an_error_naming_its_offset() {
+    let dir = temp_dir();
+    let path = dir.path().join("malformed.mcap");
+    // A schema whose name claims 1,000 bytes in a body of 12.
+    let mut body = 1u16.to_le_bytes().to_vec();
+    body.extend_from_slice(&1000u32.to_le_bytes());
+    body.extend_from_slice(b"pkg/Im");
+    let mut bytes = MCAP_MAGIC.to_vec();
+    bytes.extend(mcap_record(0x03, &body));
+    let error = error_reading(&path, &bytes);
+    assert!(
+        error.contains("malformed.mcap")
+            && error.contains("schema record does not parse")
+            && error.contains("field 'name'")
+            && error.contains("byte offset 8"),
+        "{error}"
+    );
+    // A message record that claims 2 GiB: refused before anything is read into memory.
+    let mut bytes = MCAP_MAGIC.to_vec();
+    bytes.push(0x05);
+    bytes.extend_from_slice(&(2u64 << 30).to_le_bytes());
+    bytes.extend_from_slice(&[0; 64]);
+    let error = error_reading(&path, &bytes);
+    assert!(
+        error.contains("claims 2147483648 bytes") && error.contains("byte offset 8"),
+        "{error}"
+    );
+}
+
+#[test]
+fn a_large_attachment_is_streamed_past_and_the_messages_after_it_are_read() {
+    let dir = temp_dir();
+    for (name, compression, use_chunks) in [
+        ("zstd", Some(::mcap::Compression::Zstd), true),
+        ("plain", None, false),
+    ] {
+        let path = dir.path().join(format!("attached-{name}.mcap"));
+        // Larger than one read, so that the reader streams past it instead of holding it.
+        let expected = write_mcap_with_attachment(
+            &path,
+            &McapSpec {
+                compression,
+                use_chunks,
+                summary: true,
+                messages: 90,
+            },
+            Some(3 << 20),
+        );
+        let outcome = read_all(&path);
+        assert!(outcome.error.is_none(), "{name}: {:?}", outcome.error);
+        assert_eq!(outcome.messages, expected, "{name}");
+        let mut source = open(&path).unwrap();
+        while source.next_message().is_some() {}
+        assert_eq!(
+            source.content_hash().unwrap(),
+            crate::pipeline::content_hash(&path).unwrap(),
+            "{name}"
+        );
+        // Cut inside the attachment: the messages before it, and a warning.
+        let bytes = std::fs::read(&path).unwrap();
+        let attachment = bytes
+            .windows(7)
+            .position(|w| w == b"map.bin")
+            .expect("the attachment's name");
+        let cut = dir.path().join(format!("attached-{name}-cut.mcap"));
+        std::fs::write(&cut, &bytes[..attachment + (1 << 20)]).unwrap();
+        let outcome = read_all(&cut);
+        assert!(outcome.error.is_none(), "{name}: {:?}", outcome.error);
+        assert!(
+            outcome.messages.len() >= 40 && is_prefix(&outcome.messages, &expected),
+            "{name}: {} messages",
+            outcome.messages.len()
+        );
+        assert!(
+            outcome.warnings.iter().any(|w| w.contains("cut off")),
+            "{name}: {:?}",
+            outcome.warnings
+        );
+    }
 }
 
 #[test]
