@@ -1,17 +1,18 @@
-//! Fast extraction of chosen numeric fields: the paths are compiled once into a plan that walks a
-//! message a single time, skips every field it does not need (fixed-size runs in one jump) and
-//! stops after the last requested field. This is the hot path for 400 Hz IMU streams.
+//! Fast extraction of chosen numeric fields: the paths are compiled once into a plan, and the plan
+//! into a flat program of steps in wire order, which walks a message a single time, skips every
+//! field it does not need (fixed-size runs in one jump, skipped nested structs field by field)
+//! and stops after the last requested field. This is the hot path for 400 Hz IMU streams.
 //!
 //! Also: the header stamp of a message and a view of image messages.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
-use super::msgdef::{ArrayKind, FieldKind, MessageLayout, MessageType, Primitive};
+use super::msgdef::{ArrayKind, FieldDef, FieldKind, MessageLayout, MessageType, Primitive};
 use super::value::{
     element_count, message_type_ref, out_of_bounds, skip_elements, skip_field, split_indices,
 };
-use super::wire::Cursor;
+use super::wire::{Cursor, OutOfBounds};
 use super::{decode, DecodeError, Value};
 use crate::source::MessageEncoding;
 
@@ -61,11 +62,213 @@ impl StructPlan {
     }
 }
 
+/// Where a step's field is: its type and its index in that type, for skipping it the general way
+/// and for naming it in errors.
+#[derive(Debug, Clone, Copy)]
+struct FieldAt {
+    type_index: usize,
+    field_index: usize,
+}
+
+impl FieldAt {
+    fn resolve<'l>(
+        &self,
+        layout: &'l MessageLayout,
+    ) -> Result<(&'l MessageType, &'l FieldDef), DecodeError> {
+        let message_type = message_type_ref(layout, self.type_index)?;
+        let field = message_type.fields.get(self.field_index).ok_or_else(|| {
+            DecodeError::InvalidDefinition {
+                type_name: layout.type_name().to_string(),
+                line: 0,
+                reason: format!("internal field index {} is out of range", self.field_index),
+            }
+        })?;
+        Ok((message_type, field))
+    }
+}
+
+/// One step of a [`Program`].
+#[derive(Debug, Clone)]
+enum Step {
+    /// `count` fixed-size primitives, skipped in one jump.
+    SkipFixed {
+        at: FieldAt,
+        primitive: Primitive,
+        size: usize,
+        count: usize,
+    },
+    /// A field skipped the general way (strings, dynamic arrays, arrays of structs).
+    Skip(FieldAt),
+    /// One primitive read into its output slots.
+    Read {
+        at: FieldAt,
+        primitive: Primitive,
+        targets: Vec<(Part, usize)>,
+    },
+    /// Chosen elements of an array field, walked by the plan interpreter (`covariance[35]`).
+    Elements {
+        at: FieldAt,
+        elements: BTreeMap<usize, ElementAction>,
+    },
+}
+
+/// A [`StructPlan`] flattened into steps in wire order, so that reading a message is one loop
+/// with no recursion and no map lookups. Reads exactly what the plan's interpreter reads (the
+/// rest of each nested struct that the plan enters is skipped, to stay in step), so results
+/// and errors are the same; a test holds the two together.
+#[derive(Debug, Clone)]
+pub(crate) struct Program {
+    steps: Vec<Step>,
+}
+
+impl Program {
+    fn compile(layout: &MessageLayout, plan: &StructPlan) -> Result<Program, DecodeError> {
+        let mut steps = Vec::new();
+        flatten(layout, plan, &mut steps)?;
+        Ok(Program { steps })
+    }
+
+    fn run(
+        &self,
+        layout: &MessageLayout,
+        cursor: &mut Cursor<'_>,
+        out: &mut [f64],
+    ) -> Result<(), DecodeError> {
+        let len = cursor.len();
+        let oob = |at: &FieldAt, error| match at.resolve(layout) {
+            Ok((message_type, field)) => out_of_bounds(error, message_type, field, len),
+            Err(internal) => internal,
+        };
+        for step in &self.steps {
+            match step {
+                Step::SkipFixed {
+                    at,
+                    primitive,
+                    size,
+                    count,
+                } => cursor
+                    .skip_primitives(*primitive, *size, *count)
+                    .map_err(|e| oob(at, e))?,
+                Step::Skip(at) => {
+                    let (message_type, field) = at.resolve(layout)?;
+                    skip_field(layout, message_type, field, cursor)?;
+                }
+                Step::Read {
+                    at,
+                    primitive,
+                    targets,
+                } => read_leaf(*primitive, targets, cursor, out).map_err(|e| oob(at, e))?,
+                Step::Elements { at, elements } => {
+                    let (message_type, field) = at.resolve(layout)?;
+                    run_elements(layout, message_type, field, elements, cursor, out)?;
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Appends the steps that walk `plan`'s struct up to its last needed field.
+fn flatten(
+    layout: &MessageLayout,
+    plan: &StructPlan,
+    steps: &mut Vec<Step>,
+) -> Result<(), DecodeError> {
+    let message_type = message_type_ref(layout, plan.type_index)?;
+    let Some((&last_needed, _)) = plan.fields.last_key_value() else {
+        return Ok(());
+    };
+    for (field_index, field) in message_type.fields.iter().enumerate().take(last_needed + 1) {
+        let at = FieldAt {
+            type_index: plan.type_index,
+            field_index,
+        };
+        match (plan.fields.get(&field_index), field.kind) {
+            (None, _) => skip_steps(layout, at, field, steps, 0)?,
+            (Some(FieldAction::Single(ElementAction::Nested(nested))), FieldKind::Message(_)) => {
+                flatten(layout, nested, steps)?;
+                let nested_type = message_type_ref(layout, nested.type_index)?;
+                let walked = nested.fields.last_key_value().map_or(0, |(&i, _)| i + 1);
+                for (index, nested_field) in nested_type.fields.iter().enumerate().skip(walked) {
+                    let at = FieldAt {
+                        type_index: nested.type_index,
+                        field_index: index,
+                    };
+                    skip_steps(layout, at, nested_field, steps, 0)?;
+                }
+            }
+            (
+                Some(FieldAction::Single(ElementAction::Leaf(leaf))),
+                FieldKind::Primitive(primitive),
+            ) => steps.push(Step::Read {
+                at,
+                primitive,
+                targets: leaf.targets.clone(),
+            }),
+            (Some(FieldAction::Elements(elements)), _) => steps.push(Step::Elements {
+                at,
+                elements: elements.clone(),
+            }),
+            _ => {
+                return Err(DecodeError::UnusableField {
+                    type_name: message_type.name.clone(),
+                    path: field.name.clone(),
+                    reason: "has an inconsistent plan".to_string(),
+                })
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Appends the steps that skip one field: one jump for fixed-size primitives, the fields of a
+/// single nested struct one by one, anything else the general way.
+fn skip_steps(
+    layout: &MessageLayout,
+    at: FieldAt,
+    field: &FieldDef,
+    steps: &mut Vec<Step>,
+    depth: usize,
+) -> Result<(), DecodeError> {
+    let count = match field.array {
+        ArrayKind::Single => Some(1),
+        ArrayKind::Fixed(n) => Some(n),
+        ArrayKind::Dynamic => None,
+    };
+    match (field.kind, count) {
+        (FieldKind::Primitive(primitive), Some(count)) => match primitive.fixed_size() {
+            Some(size) => steps.push(Step::SkipFixed {
+                at,
+                primitive,
+                size,
+                count,
+            }),
+            None => steps.push(Step::Skip(at)),
+        },
+        // Definitions cannot nest themselves (the compiler refuses cycles), but stay bounded.
+        (FieldKind::Message(index), Some(1)) if field.array == ArrayKind::Single && depth < 32 => {
+            let nested_type = message_type_ref(layout, index)?;
+            for (field_index, nested_field) in nested_type.fields.iter().enumerate() {
+                let at = FieldAt {
+                    type_index: index,
+                    field_index,
+                };
+                skip_steps(layout, at, nested_field, steps, depth + 1)?;
+            }
+        }
+        _ => steps.push(Step::Skip(at)),
+    }
+    Ok(())
+}
+
 /// Compiled numeric field paths for one message type; see [`MessageLayout::compile_paths`].
 #[derive(Debug, Clone)]
 pub struct FieldExtractor {
     layout: Arc<MessageLayout>,
+    /// The plan the program was compiled from, for the test that holds the two together.
+    #[cfg(test)]
     plan: StructPlan,
+    program: Program,
     paths: Vec<String>,
 }
 
@@ -80,6 +283,8 @@ impl MessageLayout {
         }
         Ok(FieldExtractor {
             layout: Arc::clone(self),
+            program: Program::compile(self, &plan)?,
+            #[cfg(test)]
             plan,
             paths: paths.iter().map(|p| p.to_string()).collect(),
         })
@@ -92,12 +297,12 @@ impl MessageLayout {
         data: &[u8],
         encoding: MessageEncoding,
     ) -> Result<Option<u64>, DecodeError> {
-        let Some(plan) = &self.stamp_plan else {
+        let Some(program) = &self.stamp_plan else {
             return Ok(None);
         };
         let mut parts = [0.0f64; 2];
         let mut cursor = Cursor::new(data, encoding, self.type_name())?;
-        run_struct(self, plan, &mut cursor, &mut parts)?;
+        program.run(self, &mut cursor, &mut parts)?;
         let (sec, nsec) = (parts[0], parts[1]);
         if sec < 0.0 || nsec < 0.0 || (sec == 0.0 && nsec == 0.0) {
             return Ok(None);
@@ -115,6 +320,20 @@ impl FieldExtractor {
     /// Reads the compiled fields into `out` (resized to one slot per path, in path order). A path
     /// that indexes past the end of a variable-length array yields NaN.
     pub fn extract(
+        &self,
+        data: &[u8],
+        encoding: MessageEncoding,
+        out: &mut Vec<f64>,
+    ) -> Result<(), DecodeError> {
+        out.clear();
+        out.resize(self.paths.len(), f64::NAN);
+        let mut cursor = Cursor::new(data, encoding, self.layout.type_name())?;
+        self.program.run(&self.layout, &mut cursor, out)
+    }
+
+    /// [`Self::extract`] through the plan's interpreter instead of the flat program.
+    #[cfg(test)]
+    pub(crate) fn extract_by_plan(
         &self,
         data: &[u8],
         encoding: MessageEncoding,
@@ -312,27 +531,39 @@ fn run_struct(
                 run_element(layout, message_type, field, element, cursor, out)?
             }
             Some(FieldAction::Elements(elements)) => {
-                let count = element_count(layout, cursor, message_type, field)?;
-                let mut next_index = 0;
-                for (&index, element) in elements {
-                    if index >= count {
-                        break;
-                    }
-                    skip_elements(layout, message_type, field, cursor, index - next_index)?;
-                    run_element(layout, message_type, field, element, cursor, out)?;
-                    next_index = index + 1;
-                }
-                skip_elements(
-                    layout,
-                    message_type,
-                    field,
-                    cursor,
-                    count.saturating_sub(next_index),
-                )?;
+                run_elements(layout, message_type, field, elements, cursor, out)?
             }
         }
     }
     Ok(())
+}
+
+/// Reads the chosen elements of an array field and skips the others.
+fn run_elements(
+    layout: &MessageLayout,
+    message_type: &MessageType,
+    field: &FieldDef,
+    elements: &BTreeMap<usize, ElementAction>,
+    cursor: &mut Cursor<'_>,
+    out: &mut [f64],
+) -> Result<(), DecodeError> {
+    let count = element_count(layout, cursor, message_type, field)?;
+    let mut next_index = 0;
+    for (&index, element) in elements {
+        if index >= count {
+            break;
+        }
+        skip_elements(layout, message_type, field, cursor, index - next_index)?;
+        run_element(layout, message_type, field, element, cursor, out)?;
+        next_index = index + 1;
+    }
+    skip_elements(
+        layout,
+        message_type,
+        field,
+        cursor,
+        count.saturating_sub(next_index),
+    )
 }
 
 fn run_element(
@@ -356,28 +587,8 @@ fn run_element(
             Ok(())
         }
         (ElementAction::Leaf(leaf), FieldKind::Primitive(primitive)) => {
-            let oob = |e| out_of_bounds(e, message_type, field, len);
-            if primitive.is_time() {
-                let (sec, nsec) = cursor.time(primitive).map_err(oob)?;
-                for &(part, slot) in &leaf.targets {
-                    let number = match part {
-                        Part::Whole => sec as f64 + nsec as f64 * 1e-9,
-                        Part::Seconds => sec as f64,
-                        Part::Nanoseconds => nsec as f64,
-                    };
-                    if let Some(target) = out.get_mut(slot) {
-                        *target = number;
-                    }
-                }
-            } else {
-                let number = cursor.number(primitive).map_err(oob)?;
-                for &(_, slot) in &leaf.targets {
-                    if let Some(target) = out.get_mut(slot) {
-                        *target = number;
-                    }
-                }
-            }
-            Ok(())
+            read_leaf(primitive, &leaf.targets, cursor, out)
+                .map_err(|e| out_of_bounds(e, message_type, field, len))
         }
         _ => Err(DecodeError::UnusableField {
             type_name: message_type.name.clone(),
@@ -387,9 +598,39 @@ fn run_element(
     }
 }
 
+/// Reads one primitive into its output slots (times as seconds, or as their parts).
+fn read_leaf(
+    primitive: Primitive,
+    targets: &[(Part, usize)],
+    cursor: &mut Cursor<'_>,
+    out: &mut [f64],
+) -> Result<(), OutOfBounds> {
+    if primitive.is_time() {
+        let (sec, nsec) = cursor.time(primitive)?;
+        for &(part, slot) in targets {
+            let number = match part {
+                Part::Whole => sec as f64 + nsec as f64 * 1e-9,
+                Part::Seconds => sec as f64,
+                Part::Nanoseconds => nsec as f64,
+            };
+            if let Some(target) = out.get_mut(slot) {
+                *target = number;
+            }
+        }
+    } else {
+        let number = cursor.number(primitive)?;
+        for &(_, slot) in targets {
+            if let Some(target) = out.get_mut(slot) {
+                *target = number;
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Plan reading `header.stamp.sec` into slot 0 and `.nsec` into slot 1, if the first field is a
 /// Header with a time `stamp`.
-pub(crate) fn header_stamp_plan(layout: &MessageLayout) -> Option<StructPlan> {
+pub(crate) fn header_stamp_plan(layout: &MessageLayout) -> Option<Program> {
     let first = layout.types.first()?.fields.first()?;
     let FieldKind::Message(header_index) = first.kind else {
         return None;
@@ -414,7 +655,7 @@ pub(crate) fn header_stamp_plan(layout: &MessageLayout) -> Option<StructPlan> {
     let mut root = StructPlan::new(0);
     root.fields
         .insert(0, FieldAction::Single(ElementAction::Nested(header_plan)));
-    Some(root)
+    Program::compile(layout, &root).ok()
 }
 
 /// The parts of a `sensor_msgs/Image` or `sensor_msgs/CompressedImage` a pipeline needs.

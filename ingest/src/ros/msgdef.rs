@@ -8,7 +8,7 @@
 use std::collections::HashMap;
 use std::sync::Arc;
 
-use super::extract::{self, StructPlan};
+use super::extract::{self, Program};
 use super::DecodeError;
 use crate::source::SchemaDef;
 
@@ -144,8 +144,9 @@ pub struct MessageType {
 pub struct MessageLayout {
     pub flavor: DefinitionFlavor,
     pub types: Vec<MessageType>,
-    /// Plan that reads `header.stamp.sec` and `header.stamp.nsec` when the first field is a Header.
-    pub(crate) stamp_plan: Option<StructPlan>,
+    /// Program that reads `header.stamp.sec` and `header.stamp.nsec` when the first field is a
+    /// Header.
+    pub(crate) stamp_plan: Option<Program>,
 }
 
 impl MessageLayout {

@@ -741,6 +741,19 @@ MSG: std_msgs/Vector3
 float32 a
 ";
 
+/// Numeric paths into [`KITCHEN_SINK`]: scalars after an odd-sized one, elements of dynamic
+/// arrays of structs, a time, a bool, an index past a dynamic array's end.
+const KITCHEN_SINK_PATHS: [&str; 8] = [
+    "u8",
+    "after_u8",
+    "points[1].x",
+    "points[0].tag",
+    "default_pkg.a",
+    "when",
+    "flag",
+    "dynamic[5]",
+];
+
 fn encode_kitchen_sink(enc: &mut Encoder) -> Vec<u8> {
     enc.u8(1).u8(0xFE).u8(b'A').u8(0x80).u8(200).f64(6.5);
     enc.u16(0xFFFF)
@@ -813,17 +826,7 @@ fn every_field_kind_decodes_in_every_wire_format() {
         assert_eq!(get("header_second.frame_id"), Value::Str("frame"));
         assert_eq!(get("default_pkg.a"), Value::F64(8.5));
 
-        let paths = [
-            "u8",
-            "after_u8",
-            "points[1].x",
-            "points[0].tag",
-            "default_pkg.a",
-            "when",
-            "flag",
-            "dynamic[5]",
-        ];
-        let extractor = layout.compile_paths(&paths).unwrap();
+        let extractor = layout.compile_paths(&KITCHEN_SINK_PATHS).unwrap();
         let mut out = Vec::new();
         extractor.extract(&bytes, encoding, &mut out).unwrap();
         assert_eq!(&out[..7], &[200.0, 6.5, 3.0, 5.0, 8.5, 11.000_000_012, 1.0]);
@@ -993,4 +996,96 @@ fn layout_cache_compiles_each_schema_once() {
     let broken = Arc::new(schema("pkg/Bad", "ros1msg", "Mystery m\n"));
     assert!(cache.get(&broken).is_err());
     assert!(cache.get(&broken).is_err(), "errors are cached too");
+}
+
+#[test]
+fn the_flat_program_reads_what_the_plan_reads_on_every_prefix_of_a_message() {
+    let imu_ros1 = ros1_layout("sensor_msgs/Imu", &ros1_imu_text());
+    let imu_ros2 = ros2_layout("sensor_msgs/msg/Imu", &ros2_imu_text());
+    let sink = ros1_layout("test_pkg/KitchenSink", KITCHEN_SINK);
+    let sink_paths: Vec<&str> = KITCHEN_SINK_PATHS
+        .iter()
+        .copied()
+        .chain(["how_long.nsec", "fixed[2]", "header_second.stamp.sec"])
+        .collect();
+    let mut cases = vec![
+        (
+            Arc::clone(&imu_ros1),
+            encode_imu(&mut Encoder::ros1(), "imu_link"),
+            &IMU_PATHS[..],
+        ),
+        (
+            Arc::clone(&imu_ros2),
+            encode_imu(&mut Encoder::cdr(false), "imu_link"),
+            &IMU_PATHS[..],
+        ),
+        (
+            imu_ros2,
+            encode_imu(&mut Encoder::cdr(true), "a"),
+            &["linear_acceleration.z"][..],
+        ),
+    ];
+    for mut enc in [Encoder::ros1(), Encoder::cdr(false), Encoder::cdr(true)] {
+        cases.push((
+            Arc::clone(&sink),
+            encode_kitchen_sink(&mut enc),
+            &sink_paths[..],
+        ));
+    }
+    let encoding_of = |layout: &MessageLayout| match layout.flavor {
+        super::msgdef::DefinitionFlavor::Ros1 => MessageEncoding::Ros1,
+        super::msgdef::DefinitionFlavor::Ros2 => MessageEncoding::Cdr,
+    };
+    for (case, (layout, bytes, paths)) in cases.iter().enumerate() {
+        // The kitchen sink is a ROS 1 definition encoded three ways.
+        let encoding = if case >= 3 {
+            [
+                MessageEncoding::Ros1,
+                MessageEncoding::Cdr,
+                MessageEncoding::Cdr,
+            ][case - 3]
+        } else {
+            encoding_of(layout)
+        };
+        let extractor = layout.compile_paths(paths).unwrap();
+        let mut walked = 0;
+        for cut in 0..=bytes.len() {
+            let prefix = &bytes[..cut];
+            let (mut by_program, mut by_plan) = (Vec::new(), Vec::new());
+            let program = extractor.extract(prefix, encoding, &mut by_program);
+            let plan = extractor.extract_by_plan(prefix, encoding, &mut by_plan);
+            let bits = |values: &[f64]| values.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+            match (program, plan) {
+                (Ok(()), Ok(())) => {
+                    assert_eq!(bits(&by_program), bits(&by_plan), "case {case}, cut {cut}");
+                    walked += 1;
+                }
+                (Err(a), Err(b)) => {
+                    assert_eq!(a.to_string(), b.to_string(), "case {case}, cut {cut}")
+                }
+                (a, b) => panic!("case {case}, cut {cut}: program {a:?}, plan {b:?}"),
+            }
+            if layout.has_header() {
+                let stamp = layout
+                    .compile_paths(&["header.stamp.sec", "header.stamp.nsec"])
+                    .unwrap();
+                let mut parts = Vec::new();
+                let by_plan = stamp
+                    .extract_by_plan(prefix, encoding, &mut parts)
+                    .map(|()| {
+                        let (sec, nsec) = (parts[0], parts[1]);
+                        let unset = sec < 0.0 || nsec < 0.0 || (sec == 0.0 && nsec == 0.0);
+                        (!unset).then(|| sec as u64 * 1_000_000_000 + nsec as u64)
+                    });
+                assert_eq!(
+                    layout
+                        .header_stamp_ns(prefix, encoding)
+                        .map_err(|e| e.to_string()),
+                    by_plan.map_err(|e| e.to_string()),
+                    "case {case}, cut {cut}"
+                );
+            }
+        }
+        assert!(walked >= 1, "case {case}: the whole message extracts");
+    }
 }
