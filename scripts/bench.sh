@@ -28,8 +28,9 @@ IMG="$OUT/logs-image-heavy"
 
 for kind in message-heavy image-heavy; do
   echo "== ingest ($kind logs): throughput over the mcap-crate read floor, --jobs 1 and --jobs 2"
-  "$MCRL" bench ingest "$OUT/logs-$kind" --jobs 2 --json > "$OUT/ingest-$kind.json"
-  "$MCRL" bench ingest "$OUT/logs-$kind" --jobs 2
+  # Five rounds, medians: single rounds vary by 10-20 % on a shared 2-core VM.
+  "$MCRL" bench ingest "$OUT/logs-$kind" --jobs 2 --rounds 5 --json > "$OUT/ingest-$kind.json"
+  "$MCRL" bench ingest "$OUT/logs-$kind" --jobs 2 --rounds 5
 done
 
 echo "== ingest: against the straightforward Python baseline (python mcap + numpy + Pillow + pyarrow), same files"

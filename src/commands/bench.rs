@@ -55,6 +55,10 @@ struct HashBench {
 /// It also prints how long the images (the observations) took in the one-job run, and a
 /// one-core ceiling: the floor's time over mcrl's own read plus those images. One core must do
 /// both, so that is as far as ingest could get were decoding, resampling and writing free.
+///
+/// Timings on a shared or virtual machine vary from run to run; --rounds 5 runs every floor and
+/// every ingest five times, round by round (so that a slow moment hits all of them alike), and
+/// reports each one's median.
 #[derive(Args)]
 #[command(verbatim_doc_comment)]
 struct IngestBench {
@@ -64,9 +68,23 @@ struct IngestBench {
     /// The parallel configuration to compare with one job (default: all cores).
     #[arg(long)]
     jobs: Option<usize>,
+    /// How many times to measure everything; each figure is the median of its rounds.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=100))]
+    rounds: u32,
     /// Print JSON on stdout.
     #[arg(long)]
     json: bool,
+}
+
+/// The median of a non-empty list of timings (NaN for an empty one).
+fn median(values: &[f64]) -> f64 {
+    let mut sorted = values.to_vec();
+    sorted.sort_by(f64::total_cmp);
+    match sorted.len() {
+        0 => f64::NAN,
+        n if n % 2 == 1 => sorted[n / 2],
+        n => (sorted[n / 2 - 1] + sorted[n / 2]) / 2.0,
+    }
 }
 
 pub fn run(args: BenchArgs) -> anyhow::Result<ExitCode> {
@@ -220,12 +238,12 @@ fn ingest(args: IngestBench) -> anyhow::Result<ExitCode> {
         ),
         (
             "mcap_linear",
-            "mcap::sans_io::LinearReader, streaming",
+            "mcap::sans_io::LinearReader, streaming, the crate decompressing serially",
             mcrl_ingest::bench::mcap_linear_floor,
         ),
         (
             "mcrl_reader",
-            "mcrl's reader (what ingest reads with), with the BLAKE3 it computes on the way",
+            "mcrl's reader (what ingest uses): LinearReader, chunks on the pool, BLAKE3 on the way",
             mcrl_ingest::bench::source_floor,
         ),
     ];
@@ -233,57 +251,82 @@ fn ingest(args: IngestBench) -> anyhow::Result<ExitCode> {
         .num_threads(1)
         .build()
         .context("one worker thread")?;
-    let mut floor_rows = Vec::new();
+    let configurations: Vec<usize> = if jobs == 1 { vec![1] } else { vec![1, jobs] };
+    let mut floor_seconds = vec![Vec::new(); floors.len()];
+    let mut ingest_seconds = vec![Vec::new(); configurations.len()];
+    let mut observation_seconds = vec![Vec::new(); configurations.len()];
+    let mut triplets = vec![0u64; configurations.len()];
     let (mut bytes, mut messages) = (0u64, 0u64);
-    for (key, what, floor) in floors {
-        let mut seconds = 0.0;
-        let (mut b, mut m) = (0u64, 0u64);
-        for f in &files {
-            let r = one_core.install(|| floor(f)).map_err(anyhow::Error::msg)?;
-            seconds += r.seconds;
-            b += std::fs::metadata(f)
-                .map(|m| m.len())
-                .unwrap_or(r.file_bytes);
-            m += r.messages;
+    for _ in 0..args.rounds {
+        for (index, (key, what, floor)) in floors.iter().enumerate() {
+            let mut seconds = 0.0;
+            let (mut b, mut m) = (0u64, 0u64);
+            for f in &files {
+                let r = one_core.install(|| floor(f)).map_err(anyhow::Error::msg)?;
+                seconds += r.seconds;
+                b += std::fs::metadata(f)
+                    .map(|m| m.len())
+                    .unwrap_or(r.file_bytes);
+                m += r.messages;
+            }
+            if *key == "mcap_stream" {
+                (bytes, messages) = (b, m);
+            } else if m != messages {
+                bail!("{what} read {m} messages, the mcap crate {messages}");
+            }
+            floor_seconds[index].push(seconds);
         }
-        if key == "mcap_stream" {
-            (bytes, messages) = (b, m);
-        } else if m != messages {
-            bail!("{what} read {m} messages, the mcap crate {messages}");
+        for (index, &j) in configurations.iter().enumerate() {
+            let dir = tempfile::tempdir().context("temp store")?;
+            let store = Store::open(dir.path())?;
+            let started = Instant::now();
+            let summary = mcrl_ingest::ingest_paths(
+                &store,
+                &files,
+                &IngestOptions::default(),
+                None,
+                j,
+                &|_| {},
+            )
+            .map_err(anyhow::Error::msg)?;
+            ingest_seconds[index].push(started.elapsed().as_secs_f64());
+            no_failed_log(&summary)?;
+            observation_seconds[index]
+                .push(summary.logs.iter().map(|l| l.observation_seconds).sum());
+            triplets[index] = summary.triplets;
         }
-        floor_rows.push(serde_json::json!({
-            "reader": key, "what": what, "seconds": seconds,
-            "mb_per_s": b as f64 / 1e6 / seconds, "messages_per_s": m as f64 / seconds,
-        }));
     }
-    let floor_s = floor_rows[0]["seconds"].as_f64().unwrap_or(f64::NAN);
-    let reader_s = floor_rows[2]["seconds"].as_f64().unwrap_or(f64::NAN);
+    let floor_rows: Vec<serde_json::Value> = floors
+        .iter()
+        .zip(&floor_seconds)
+        .map(|((key, what, _), rounds)| {
+            let seconds = median(rounds);
+            serde_json::json!({
+                "reader": key, "what": what, "seconds": seconds,
+                "mb_per_s": bytes as f64 / 1e6 / seconds, "messages_per_s": messages as f64 / seconds,
+            })
+        })
+        .collect();
+    let floor_s = median(&floor_seconds[0]);
+    let reader_s = median(&floor_seconds[2]);
     let floor_mb_s = bytes as f64 / 1e6 / floor_s;
-    let mut runs = Vec::new();
-    for j in [1, jobs] {
-        let dir = tempfile::tempdir().context("temp store")?;
-        let store = Store::open(dir.path())?;
-        let started = Instant::now();
-        let summary =
-            mcrl_ingest::ingest_paths(&store, &files, &IngestOptions::default(), None, j, &|_| {})
-                .map_err(anyhow::Error::msg)?;
-        let secs = started.elapsed().as_secs_f64();
-        no_failed_log(&summary)?;
-        let observation_s: f64 = summary.logs.iter().map(|l| l.observation_seconds).sum();
-        runs.push(serde_json::json!({
-            "jobs": j,
-            "seconds": secs,
-            "observation_seconds": observation_s,
-            "mb_per_s": bytes as f64 / 1e6 / secs,
-            "messages_per_s": messages as f64 / secs,
-            "triplets_per_s": summary.triplets as f64 / secs,
-            "triplets": summary.triplets,
-            "ratio_over_floor": floor_s / secs,
-        }));
-        if j == jobs {
-            break;
-        }
-    }
+    let runs: Vec<serde_json::Value> = configurations
+        .iter()
+        .enumerate()
+        .map(|(index, &j)| {
+            let secs = median(&ingest_seconds[index]);
+            serde_json::json!({
+                "jobs": j,
+                "seconds": secs,
+                "observation_seconds": median(&observation_seconds[index]),
+                "mb_per_s": bytes as f64 / 1e6 / secs,
+                "messages_per_s": messages as f64 / secs,
+                "triplets_per_s": triplets[index] as f64 / secs,
+                "triplets": triplets[index],
+                "ratio_over_floor": floor_s / secs,
+            })
+        })
+        .collect();
     let speedup = match runs.as_slice() {
         [one, many] => {
             one["seconds"].as_f64().unwrap_or(0.0) / many["seconds"].as_f64().unwrap_or(1.0)
@@ -296,6 +339,7 @@ fn ingest(args: IngestBench) -> anyhow::Result<ExitCode> {
     let observation_s = runs[0]["observation_seconds"].as_f64().unwrap_or(0.0);
     let ceiling = floor_s / (reader_s + observation_s);
     let report = serde_json::json!({
+        "rounds": args.rounds,
         "files": files.len(),
         "bytes": bytes,
         "messages": messages,
@@ -314,10 +358,15 @@ fn ingest(args: IngestBench) -> anyhow::Result<ExitCode> {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         println!(
-            "{} files, {:.1} MB, {} messages",
+            "{} files, {:.1} MB, {} messages{}",
             files.len(),
             bytes as f64 / 1e6,
-            messages
+            messages,
+            if args.rounds > 1 {
+                format!("; each figure the median of {} rounds", args.rounds)
+            } else {
+                String::new()
+            }
         );
         for r in report["floors"].as_array().into_iter().flatten() {
             println!(
@@ -355,4 +404,17 @@ fn ingest(args: IngestBench) -> anyhow::Result<ExitCode> {
         }
     }
     Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::median;
+
+    #[test]
+    fn the_median_is_the_middle_timing_or_the_mean_of_the_two_middle_ones() {
+        assert_eq!(median(&[0.3, 0.1, 0.2]), 0.2);
+        assert_eq!(median(&[0.4, 0.1, 0.3, 0.2]), 0.25);
+        assert_eq!(median(&[7.0]), 7.0);
+        assert!(median(&[]).is_nan());
+    }
 }

@@ -77,3 +77,46 @@ fn without_libtorch_the_training_commands_say_how_to_get_it() {
     assert!(!out.status.success());
     assert!(stderr(&out).contains("make build"), "{}", stderr(&out));
 }
+
+#[test]
+fn bench_ingest_reports_medians_of_its_rounds_as_ratios_over_the_floor() {
+    let log = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/e2e/golden/golden_10s.mcap"
+    );
+    let out = run_mcrl(&[
+        "bench", "ingest", log, "--jobs", "2", "--rounds", "2", "--json",
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let report: serde_json::Value = serde_json::from_str(&stdout(&out)).expect("JSON on stdout");
+    assert_eq!(report["rounds"], 2);
+    assert!(report["messages"].as_u64().unwrap_or(0) > 0, "{report}");
+    let floor_s = report["floor"]["seconds"]
+        .as_f64()
+        .expect("the floor's time");
+    let floors = report["floors"].as_array().expect("the floors");
+    assert_eq!(floors.len(), 3, "{report}");
+    assert!(floors
+        .iter()
+        .all(|f| f["seconds"].as_f64().unwrap_or(0.0) > 0.0));
+    let runs = report["ingest"].as_array().expect("the ingest runs");
+    assert_eq!(
+        runs.iter().map(|r| r["jobs"].as_u64()).collect::<Vec<_>>(),
+        [Some(1), Some(2)]
+    );
+    for run in runs {
+        let seconds = run["seconds"].as_f64().expect("a time");
+        let ratio = run["ratio_over_floor"].as_f64().expect("a ratio");
+        assert!((ratio - floor_s / seconds).abs() < 1e-9, "{run}");
+        assert_eq!(run["triplets"], runs[0]["triplets"]);
+    }
+    let ceiling = &report["one_core_ceiling"];
+    let expected = floor_s
+        / (ceiling["read_seconds"].as_f64().unwrap_or(f64::NAN)
+            + ceiling["observation_seconds"].as_f64().unwrap_or(f64::NAN));
+    assert!((ceiling["ratio_over_floor"].as_f64().unwrap_or(f64::NAN) - expected).abs() < 1e-9);
+    // Zero rounds is a usage error, not an empty report.
+    let out = run_mcrl(&["bench", "ingest", log, "--rounds", "0"]);
+    assert!(!out.status.success());
+    assert!(stderr(&out).contains("--rounds"), "{}", stderr(&out));
+}
