@@ -187,15 +187,8 @@ fn flatten(
             (None, _) => skip_steps(layout, at, field, steps, 0)?,
             (Some(FieldAction::Single(ElementAction::Nested(nested))), FieldKind::Message(_)) => {
                 flatten(layout, nested, steps)?;
-                let nested_type = message_type_ref(layout, nested.type_index)?;
                 let walked = nested.fields.last_key_value().map_or(0, |(&i, _)| i + 1);
-                for (index, nested_field) in nested_type.fields.iter().enumerate().skip(walked) {
-                    let at = FieldAt {
-                        type_index: nested.type_index,
-                        field_index: index,
-                    };
-                    skip_steps(layout, at, nested_field, steps, 0)?;
-                }
+                skip_fields_from(layout, nested.type_index, walked, steps, 0)?;
             }
             (
                 Some(FieldAction::Single(ElementAction::Leaf(leaf))),
@@ -247,16 +240,28 @@ fn skip_steps(
         },
         // Definitions cannot nest themselves (the compiler refuses cycles), but stay bounded.
         (FieldKind::Message(index), Some(1)) if field.array == ArrayKind::Single && depth < 32 => {
-            let nested_type = message_type_ref(layout, index)?;
-            for (field_index, nested_field) in nested_type.fields.iter().enumerate() {
-                let at = FieldAt {
-                    type_index: index,
-                    field_index,
-                };
-                skip_steps(layout, at, nested_field, steps, depth + 1)?;
-            }
+            skip_fields_from(layout, index, 0, steps, depth + 1)?
         }
         _ => steps.push(Step::Skip(at)),
+    }
+    Ok(())
+}
+
+/// Appends the steps that skip the fields of type `type_index` from field `from` on.
+fn skip_fields_from(
+    layout: &MessageLayout,
+    type_index: usize,
+    from: usize,
+    steps: &mut Vec<Step>,
+    depth: usize,
+) -> Result<(), DecodeError> {
+    let message_type = message_type_ref(layout, type_index)?;
+    for (field_index, field) in message_type.fields.iter().enumerate().skip(from) {
+        let at = FieldAt {
+            type_index,
+            field_index,
+        };
+        skip_steps(layout, at, field, steps, depth)?;
     }
     Ok(())
 }
