@@ -11,7 +11,7 @@ mkdir -p "$OUT"
 cd "$ROOT"
 # With the root package selected too, features unify as in `make build`: no second release
 # build of DataFusion and its dependencies, only the examples.
-cargo build --release -q -p mcrl -p mcrl-api --features mcrl/torch --example search_bench --example http_bench
+cargo build --release -q -p mcrl -p mcrl-search -p mcrl-api --features mcrl/torch --example search_bench --example http_bench
 export MCRL_PYTHON="${MCRL_PYTHON:-$ROOT/.venv/bin/python}"
 
 echo "== search: exact top-50 vs FAISS IndexFlatIP ($THREADS threads)"

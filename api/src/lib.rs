@@ -14,7 +14,7 @@ mod limits;
 mod metrics;
 mod openapi;
 mod predict;
-pub mod search;
+pub use mcrl_search as search;
 mod sql;
 mod state;
 mod store;

@@ -1,10 +1,10 @@
-//! `search_bench`: exact top-k search of `mcrl_api::search` over random unit 128-d vectors
+//! `search_bench`: exact top-k search of `mcrl_search` over random unit 128-d vectors
 //! (one query at a time, and batches), against FAISS `IndexFlatIP` on the same data files and
 //! thread count (`faiss_baseline.py`, run as a subprocess), plus HNSW recall@10 and speed-up
 //! over exact search at the largest size.
 //!
 //! ```text
-//! cargo run -p mcrl-api --example search_bench -- [--n 100000,1000000] [--threads N] [--k 50]
+//! cargo run -p mcrl-search --example search_bench -- [--n 100000,1000000] [--threads N] [--k 50]
 //!     [--batch 64] [--single 100] [--reps 5] [--no-faiss] [--hnsw-n 1000000] [--dir /tmp/x]
 //! ```
 //! Build with optimisation (`--release`, or the `--config` overrides in the README).
@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Instant;
 
-use mcrl_api::search::{self, HnswIndex, HnswParams, Matrix};
+use mcrl_search::{self as search, HnswIndex, HnswParams, Matrix};
 use rayon::prelude::*;
 
 const DIM: usize = 128;

@@ -4,6 +4,10 @@
 //! [`top_k`] and [`top_k_batch`] split the panels across rayon threads when no other scan is
 //! running (see [`ACTIVE_SCANS`]) and keep a small heap per query. [`HnswIndex`] is the
 //! approximate alternative for large stores.
+//!
+//! `mcrl serve` (the `mcrl-api` crate) is the only user. These loops are a crate of their own
+//! so that they build at opt-level 3 while the HTTP handlers and SQL gate around them build at
+//! a lower level, which is most of what a release build of the server costs (Cargo.toml).
 
 mod hnsw;
 mod kernel;
