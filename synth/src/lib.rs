@@ -267,12 +267,15 @@ fn validate(cfg: &SynthConfig) -> Result<(), SynthError> {
     Ok(())
 }
 
-/// Write `cfg.logs` logs into `out_dir` (created if missing). `progress` receives byte
+/// Write `cfg.logs` logs into `out_dir` (created if missing), several at a time on the rayon
+/// pool: each log is written serially (simulation, message encoding, chunk compression) but
+/// for its camera frames, so one log at a time left cores idle. Every log depends only on
+/// `cfg` and its index, so the files are the same at any thread count. `progress` receives byte
 /// increments about once per simulated second; over a log they sum to its file size.
 pub fn write_logs(
     out_dir: &Path,
     cfg: &SynthConfig,
-    progress: &dyn Fn(u64),
+    progress: &(dyn Fn(u64) + Sync),
 ) -> Result<Vec<SynthLog>, SynthError> {
     validate(cfg)?;
     std::fs::create_dir_all(out_dir).map_err(|source| SynthError::CreateDir {
@@ -284,6 +287,7 @@ pub fn write_logs(
         Format::Bag => "bag",
     };
     (0..cfg.logs)
+        .into_par_iter()
         .map(|i| {
             let path = out_dir.join(format!("{}.{ext}", log_name(cfg.seed, i)));
             write_log_inner(&path, cfg, i, progress)

@@ -251,10 +251,13 @@ fn mcap_ros1_jpeg_zstd_reads_back() {
         ImageMode::Jpeg,
         Compression::Zstd,
     );
-    let total = std::cell::Cell::new(0u64);
-    let logs = write_logs(dir.path(), &cfg, &|b| total.set(total.get() + b)).unwrap();
+    let total = std::sync::atomic::AtomicU64::new(0);
+    let logs = write_logs(dir.path(), &cfg, &|b| {
+        total.fetch_add(b, std::sync::atomic::Ordering::Relaxed);
+    })
+    .unwrap();
     assert_eq!(logs.len(), 1);
-    assert_eq!(total.get(), logs[0].bytes);
+    assert_eq!(total.into_inner(), logs[0].bytes);
     let (msgs, schemas) = read_mcap(&logs[0].path);
     assert_eq!(msgs.len() as u64, logs[0].messages);
     assert!(schemas
@@ -456,14 +459,22 @@ fn bags_parse_with_every_compression() {
 }
 
 #[test]
-fn same_seed_same_bytes_and_names() {
+fn same_seed_same_bytes_and_names_at_any_thread_count() {
+    let one_thread = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
     for format in [Format::Mcap, Format::Bag] {
         let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
         let mut cfg = small(format, Encoding::Ros1, ImageMode::Jpeg, Compression::Lz4);
-        cfg.logs = 2;
+        cfg.logs = 3;
         cfg.seconds = 2.0;
+        // Logs are written in parallel on the global pool; on one thread, one after another.
         let la = write_logs(a.path(), &cfg, &|_| {}).unwrap();
-        let lb = write_logs(b.path(), &cfg, &|_| {}).unwrap();
+        let lb = one_thread
+            .install(|| write_logs(b.path(), &cfg, &|_| {}))
+            .unwrap();
+        assert_eq!(la.len(), 3);
         for (x, y) in la.iter().zip(&lb) {
             assert_eq!(x.log_id, y.log_id);
             assert_eq!(
