@@ -51,6 +51,8 @@ parity-fixtures: parity-deps
 ## Release binaries: target/release/mcrl, and target/release/mcrl-train (libtorch), which mcrl
 ## runs for train/embed/eval/serve. `make build FEATURES=torch,ballista` adds `mcrl cluster` and
 ## `mcrl sql --cluster` (Ballista and its gRPC stack, which nearly double the build).
+## `cargo build --profile full --features torch` (target/full/, what the Docker images build)
+## runs SQL over large stores several times faster and takes 29 instead of 18 min on two cores.
 FEATURES ?= torch
 build: libtorch
 	cargo build --release --features $(FEATURES)

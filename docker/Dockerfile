@@ -9,14 +9,15 @@
 
 FROM rust:1.95-bookworm AS builder
 # Extra cargo features of mcrl: `--build-arg FEATURES=ballista` adds `mcrl cluster` and
-# `mcrl sql --cluster` (Apache DataFusion Ballista).
+# `mcrl sql --cluster` (Apache DataFusion Ballista). The `full` profile: SQL over large stores
+# runs several times faster than in `release`, which builds faster (Cargo.toml).
 ARG FEATURES=""
 WORKDIR /src
 COPY . .
 RUN --mount=type=cache,target=/usr/local/cargo/registry \
     --mount=type=cache,target=/src/target \
-    cargo build --release --locked -p mcrl --bin mcrl --features "${FEATURES}" \
-    && install -D -m 0755 target/release/mcrl /out/mcrl
+    cargo build --profile full --locked -p mcrl --bin mcrl --features "${FEATURES}" \
+    && install -D -m 0755 target/full/mcrl /out/mcrl
 
 FROM debian:bookworm-slim AS runtime
 RUN apt-get update \
