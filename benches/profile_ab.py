@@ -46,7 +46,9 @@ QUERIES = [
 
 def run(cmd):
     start = time.perf_counter()
-    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    done = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    if done.returncode != 0:
+        sys.exit(f"{' '.join(cmd)} exited with {done.returncode}:\n{done.stderr}")
     return time.perf_counter() - start
 
 
@@ -62,7 +64,6 @@ def main():
     commands = [(name, ["sql", sql, "--store", args.store]) for name, sql in QUERIES]
     scratch = tempfile.mkdtemp(prefix="profile-ab-")
     if args.logs:
-        # taskset: one core for both, as in `make bench`; a fresh store each time.
         commands.append(("ingest --jobs 1", ["ingest", args.logs, "--jobs", "1", "-q"]))
 
     for name, rest in commands:
@@ -72,6 +73,7 @@ def main():
                 binary = getattr(args, which)
                 cmd = [binary] + rest
                 if rest[0] == "ingest":
+                    # One core for both, as in `make bench`; a fresh store each time.
                     store = f"{scratch}/{which}"
                     shutil.rmtree(store, ignore_errors=True)
                     cmd = ["taskset", "-c", "0"] + cmd + ["--store", store]
