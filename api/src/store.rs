@@ -1,10 +1,11 @@
 //! The server's door to the store: every path, table and Parquet read goes through
-//! `mcrl-store` (its typed readers and its one SQL registration); this module only turns the
-//! store's errors into [`ApiError`]s and keeps the names the handlers use.
+//! `mcrl-store` (its typed readers) and `mcrl-sql` (its one SQL registration); this module only
+//! turns their errors into [`ApiError`]s and keeps the names the handlers use.
 
 use std::path::Path;
 
 use datafusion::prelude::SessionContext;
+use mcrl_sql::StoreTables;
 use mcrl_store::{Store, StoreError};
 
 use crate::error::ApiError;
@@ -36,5 +37,7 @@ pub fn read_window(path: &Path, row: u32) -> Result<WindowData> {
 /// Registers the store's tables on a DataFusion context exactly as `mcrl sql` does (the
 /// contract schemas; an empty or missing table answers with no rows). Returns their names.
 pub async fn register_tables(ctx: &SessionContext, root: &Path) -> Result<Vec<String>> {
-    Store::at(root).register_tables(ctx).map_err(store_err)
+    Store::at(root)
+        .register_tables(ctx)
+        .map_err(|e| ApiError::Store(e.to_string()))
 }

@@ -123,7 +123,7 @@ mod with_ballista {
     use datafusion::execution::runtime_env::RuntimeEnvBuilder;
     use datafusion::execution::session_state::SessionStateBuilder;
     use datafusion::prelude::SessionContext;
-    use mcrl_store::object_stores::EnvObjectStores;
+    use mcrl_sql::object_stores::EnvObjectStores;
     use mcrl_store::{Store, StoreUrl};
 
     use super::{ClusterArgs, ClusterCommand, ExecutorArgs, SchedulerArgs};
@@ -381,7 +381,7 @@ mod with_ballista {
             let ctx = SessionContext::remote(cluster)
                 .await
                 .with_context(|| format!("cannot open a Ballista session on {cluster}"))?;
-            mcrl_store::register_store_tables(&ctx, store)?;
+            mcrl_sql::register_store_tables(&ctx, store)?;
             let df = ctx.sql(sql).await?;
             let schema: SchemaRef = Arc::new(df.schema().as_arrow().clone());
             let batches = df.collect().await.with_context(|| {

@@ -124,14 +124,14 @@ pub fn keep_pulling(store: Store, remote: Remote, every: Duration) {
 }
 
 /// Runs one query: on the local folder, or directly on the bucket of an `s3://` store, with
-/// the tables registered by [`mcrl_store::register_store_tables`] (as `/v1/sql` and the
+/// the tables registered by [`mcrl_sql::register_store_tables`] (as `/v1/sql` and the
 /// Ballista client do).
 pub async fn query(url: &str, sql: &str) -> anyhow::Result<(SchemaRef, Vec<RecordBatch>)> {
     if let StoreUrl::Local(path) = StoreUrl::parse(url)? {
         // A typo in --store is an error here, not an empty store.
         Store::open_existing(path)?;
     }
-    Ok(mcrl_store::sql::query_store(url, sql).await?)
+    Ok(mcrl_sql::query_store(url, sql).await?)
 }
 
 /// A local copy of the store for the training commands (train, embed, eval), which are

@@ -343,8 +343,8 @@ pub(crate) mod tests {
         assert_eq!(store.catalog_entry("nope").unwrap(), None);
     }
 
-    #[tokio::test]
-    async fn catalogs_from_before_the_mtime_column_still_read() {
+    #[test]
+    fn catalogs_from_before_the_mtime_column_still_read() {
         let dir = tempfile::tempdir().unwrap();
         let store = Store::open(dir.path()).unwrap();
         let entry = sample_entry("old_log");
@@ -364,15 +364,7 @@ pub(crate) mod tests {
         let read = store.catalog_entry("old_log").unwrap().unwrap();
         assert_eq!(read.source_mtime_ns, None);
         assert_eq!(read.content_hash, entry.content_hash);
-        // SQL reads old and new rows side by side, the old one's mtime as null.
-        let new = sample_entry("new_log");
-        new.write(&store.catalog_file(&new.log_id)).unwrap();
-        let text = crate::sql::tests::query_text(
-            &store,
-            "SELECT count(*) AS n, count(source_mtime_ns) AS with_mtime FROM logs",
-        )
-        .await;
-        assert!(text.contains("| 2 | 1          |"), "{text}");
+        // SQL over old and new rows side by side: mcrl-sql's tests.
     }
 
     #[test]

@@ -22,8 +22,6 @@ pub enum StoreError {
         context: String,
         source: arrow::error::ArrowError,
     },
-    #[error("SQL error: {0}")]
-    Sql(#[from] datafusion::error::DataFusionError),
     #[error("{action} {url}: {source}")]
     Remote {
         action: &'static str,

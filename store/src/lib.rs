@@ -1,12 +1,13 @@
 //! The feature store: a Hive-partitioned Parquet tree under one root (SPEC §5).
 //!
-//! This crate is the only one that knows where every table lives and how it is registered for
-//! SQL: it writes Parquet the way the contract asks (zstd, key-value metadata, row groups sized
-//! for image columns), publishes folders atomically through a staging area, keeps the catalog
-//! of ingested logs, reads the tables back with typed readers (triplets for the trainer and
-//! the server, embeddings per log, model folders), and opens the tables for SQL with
-//! DataFusion. The `remote` module mirrors such a tree to and from S3-compatible object
-//! storage. It knows nothing of how logs are decoded or models trained.
+//! This crate is the only one that knows where every table lives: it writes Parquet the way
+//! the contract asks (zstd, key-value metadata, row groups sized for image columns), publishes
+//! folders atomically through a staging area, keeps the catalog of ingested logs, and reads the
+//! tables back with typed readers (triplets for the trainer and the server, embeddings per log,
+//! model folders). The `remote` module mirrors such a tree to and from S3-compatible object
+//! storage. It knows nothing of how logs are decoded or models trained, and nothing of SQL:
+//! `mcrl-sql` registers these tables with DataFusion, so that ingest does not build or link a
+//! query engine.
 
 pub mod catalog;
 pub mod dynamics;
@@ -16,11 +17,9 @@ pub mod fingerprint;
 pub mod frames;
 pub mod layout;
 pub mod models;
-pub mod object_stores;
 pub mod publish;
 pub mod read;
 pub mod remote;
-pub mod sql;
 pub mod triplets;
 pub mod url;
 pub mod writer;
@@ -34,7 +33,6 @@ pub use layout::{Store, TripletLog};
 pub use models::ModelFolder;
 pub use publish::{LogStaging, StagedDir};
 pub use remote::{prepare_local, Remote};
-pub use sql::register_store_tables;
 pub use triplets::{TrainingRow, TripletFile, TripletMeta};
 pub use url::StoreUrl;
 pub use writer::{ParquetSink, TableKind};

@@ -13,7 +13,7 @@
 //!   match what was downloaded before (serve, train, embed, eval read the cache).
 //! - [`Remote::push_dir`] replaces a remote folder (a log's embeddings, a model folder) by a
 //!   local one the same way: temporary prefix, final keys, then the old keys go.
-//! - [`Remote::session`] opens the tables for SQL directly on the bucket, with no download.
+//! - `mcrl-sql` opens the tables for SQL directly on the bucket, with no download.
 //!
 //! Credentials and endpoint come from the usual AWS environment variables
 //! (`AWS_ACCESS_KEY_ID`, `AWS_SECRET_ACCESS_KEY`, `AWS_SESSION_TOKEN`, `AWS_REGION`,
@@ -26,9 +26,6 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use ::url::Url;
-use arrow::array::RecordBatch;
-use arrow::datatypes::SchemaRef;
-use datafusion::prelude::SessionContext;
 use futures::{StreamExt, TryStreamExt};
 use mcrl_schemas::tables::{EMBEDDINGS, FRAMES, LOGS, MODELS, PART_LOG, TRIPLETS};
 use object_store::aws::AmazonS3Builder;
@@ -130,6 +127,12 @@ impl Remote {
     /// The object store (to list or read keys directly).
     pub fn object_store(&self) -> &Arc<dyn ObjectStore> {
         &self.store
+    }
+
+    /// The bucket's URL (`s3://bucket`), under which a DataFusion session registers
+    /// [`Remote::object_store`] to read the tables in place.
+    pub fn base_url(&self) -> &Url {
+        &self.base
     }
 
     /// `s3://bucket/prefix`.
@@ -572,29 +575,6 @@ impl Remote {
             .map(|m| m.location)
             .collect();
         self.delete_keys(stale).await
-    }
-
-    /// A DataFusion session with the store's tables registered on the bucket itself.
-    pub fn session(&self) -> Result<SessionContext, StoreError> {
-        let ctx = SessionContext::new_with_config(crate::sql::session_config());
-        self.register_tables(&ctx)?;
-        Ok(ctx)
-    }
-
-    /// Registers the bucket's object store and the store's tables on it in `ctx` (see
-    /// [`crate::sql::register_store_tables`]).
-    pub fn register_tables(&self, ctx: &SessionContext) -> Result<Vec<String>, StoreError> {
-        ctx.register_object_store(&self.base, self.store.clone());
-        crate::sql::register_tables_at(ctx, &self.url())
-    }
-
-    /// Runs one query on the bucket and collects its result.
-    pub async fn query(&self, sql: &str) -> Result<(SchemaRef, Vec<RecordBatch>), StoreError> {
-        let ctx = self.session()?;
-        let df = ctx.sql(sql).await?;
-        let schema: SchemaRef = Arc::new(df.schema().as_arrow().clone());
-        let batches = df.collect().await?;
-        Ok((schema, batches))
     }
 }
 

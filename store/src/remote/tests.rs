@@ -300,27 +300,14 @@ async fn push_dir_replaces_a_folder_and_large_files_go_in_parts() {
 }
 
 #[tokio::test]
-async fn sql_runs_on_the_bucket_and_stale_staging_is_swept() {
+async fn stale_staging_is_swept() {
     let dir = tempfile::tempdir().unwrap();
     let local = Store::open(dir.path()).unwrap();
     let (remote, _) = remote();
     for id in ["a", "b"] {
         local_log(&local, id, "train", id);
-        std::fs::remove_dir_all(local.triplets_dir("train", id)).unwrap();
-        std::fs::remove_dir_all(local.frames_dir(id)).unwrap();
         remote.push_log(&local, id).await.unwrap();
     }
-    let (_, batches) = remote
-        .query("SELECT count(*) AS n, min(log_id) AS first FROM logs")
-        .await
-        .unwrap();
-    let text = arrow::util::pretty::pretty_format_batches(&batches)
-        .unwrap()
-        .to_string();
-    assert!(text.contains("| 2 | a     |"), "{text}");
-    let (_, batches) = remote.query("SELECT count(*) FROM triplets").await.unwrap();
-    assert_eq!(batches[0].num_rows(), 1);
-
     remote
         .object_store()
         .put(
