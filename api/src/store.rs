@@ -5,8 +5,8 @@
 use std::path::Path;
 
 use datafusion::prelude::SessionContext;
-use mcrl_sql::StoreTables;
-use mcrl_store::{Store, StoreError};
+use mcrl_sql::{SqlError, StoreTables};
+use mcrl_store::Store;
 
 use crate::error::ApiError;
 
@@ -14,8 +14,10 @@ pub use mcrl_store::triplets::{TripletMeta, WindowData};
 
 type Result<T> = std::result::Result<T, ApiError>;
 
-pub(crate) fn store_err(e: StoreError) -> ApiError {
-    ApiError::Store(e.to_string())
+/// A store or SQL-registration error as the server reports it (a `StoreError` reads the same
+/// through `SqlError`, which wraps it transparently).
+pub(crate) fn store_err(e: impl Into<SqlError>) -> ApiError {
+    ApiError::Store(e.into().to_string())
 }
 
 /// A fingerprint of the embeddings and triplets folders; it changes whenever a file is added,
@@ -37,7 +39,5 @@ pub fn read_window(path: &Path, row: u32) -> Result<WindowData> {
 /// Registers the store's tables on a DataFusion context exactly as `mcrl sql` does (the
 /// contract schemas; an empty or missing table answers with no rows). Returns their names.
 pub async fn register_tables(ctx: &SessionContext, root: &Path) -> Result<Vec<String>> {
-    Store::at(root)
-        .register_tables(ctx)
-        .map_err(|e| ApiError::Store(e.to_string()))
+    Store::at(root).register_tables(ctx).map_err(store_err)
 }
