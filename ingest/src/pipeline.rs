@@ -30,7 +30,9 @@ use crate::ros::{image_view, FieldExtractor, MessageLayout};
 use crate::source::{self, LogFormat, MessageEncoding, RawMessage};
 use crate::split::SplitRule;
 use crate::sync::{Frame, Resampler, StreamSpec, SyncParams};
-use crate::triplets::{triplets_batch, TripletRow, Window, WindowAssembler, WindowCounts};
+use crate::triplets::{
+    triplets_batch, CompleteWindow, TripletRow, Window, WindowAssembler, WindowCounts,
+};
 
 /// Everything that shapes an ingest.
 #[derive(Clone, Debug)]
@@ -273,6 +275,14 @@ struct Pending {
     values: Vec<f64>,
 }
 
+/// A complete window whose observation is being made. Its camera frame went to the task and
+/// is dropped with it, not kept with the window until a batch of triplets is written.
+struct Observing {
+    window: Window,
+    image_t_ns: i64,
+    task: Background<TimedObservation>,
+}
+
 /// An observation, or why the camera frame gave none, and how long making it took.
 type TimedObservation = (Result<Observation, ObservationError>, Duration);
 
@@ -288,7 +298,7 @@ struct LogIngest<'a> {
     resampler: Option<Resampler>,
     windows: WindowAssembler,
     /// Complete windows, in order, whose observations are being made on the pool.
-    observing: VecDeque<(Window, Background<TimedObservation>)>,
+    observing: VecDeque<Observing>,
     /// Triplets whose observation is made, not yet written.
     triplet_rows: Vec<TripletRow>,
     frames: FramesBatcher,
@@ -610,17 +620,22 @@ impl<'a> LogIngest<'a> {
 
     /// Hands a complete window's camera frame to the pool, so that its observation is made
     /// while later messages are read, and takes in the observations already made.
-    fn observe(&mut self, window: Window) -> Result<(), IngestError> {
+    fn observe(&mut self, complete: CompleteWindow) -> Result<(), IngestError> {
         let (w, h) = (self.opts.params.image_width, self.opts.params.image_height);
-        let camera = Arc::clone(&window.camera);
+        let CompleteWindow { window, camera } = complete;
+        let image_t_ns = camera.stamp_ns;
         let task = Background::spawn(move || {
             let started = Instant::now();
             let obs = make_observation(&camera, w, h);
             (obs, started.elapsed())
         });
-        self.observing.push_back((window, task));
+        self.observing.push_back(Observing {
+            window,
+            image_t_ns,
+            task,
+        });
         let cap = OBSERVING_PER_THREAD * rayon::current_num_threads();
-        while let Some((_, task)) = self.observing.front_mut() {
+        while let Some(Observing { task, .. }) = self.observing.front_mut() {
             if !task.is_ready() && self.observing.len() <= cap {
                 break;
             }
@@ -635,7 +650,12 @@ impl<'a> LogIngest<'a> {
     /// The oldest window's observation (waited for, or made here): a triplet row, or a
     /// dropped window with a warning when its camera frame cannot be decoded.
     fn take_observation(&mut self) -> Result<(), IngestError> {
-        let Some((window, task)) = self.observing.pop_front() else {
+        let Some(Observing {
+            window,
+            image_t_ns,
+            task,
+        }) = self.observing.pop_front()
+        else {
             return Ok(());
         };
         let (obs, took) = task.wait().map_err(|message| IngestError::Panic {
@@ -648,7 +668,7 @@ impl<'a> LogIngest<'a> {
         self.report.observation_seconds += took.as_secs_f64();
         match obs {
             Ok(obs) => self.triplet_rows.push(TripletRow {
-                image_t_ns: window.camera.stamp_ns,
+                image_t_ns,
                 window,
                 jpeg: obs.jpeg,
                 width: obs.width,

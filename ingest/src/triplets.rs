@@ -23,7 +23,8 @@ use mcrl_schemas::tables::{triplet_id, triplets_schema, SUMMARY_COLUMNS};
 use crate::observation::CameraFrame;
 use crate::sync::{Frame, SyncMode, SyncParams};
 
-/// A complete window with its chosen camera frame, before the image is processed.
+/// A complete window: its place in the log and its frames, what its triplet row stores
+/// besides the image.
 pub struct Window {
     pub index: u64,
     pub start_frame: u64,
@@ -31,9 +32,18 @@ pub struct Window {
     /// The last frame's stamp plus one frame period.
     pub t_end_ns: i64,
     pub image_target_ns: i64,
-    pub camera: Arc<CameraFrame>,
     /// `window_frames × 27` values, frame-major.
     pub values: Vec<f32>,
+}
+
+/// A complete window and the camera frame chosen for it, before the image is made.
+///
+/// They part once the image is made: the frame's bytes are a slice of a decompressed chunk
+/// of about 1 MB, which stays in memory as long as any slice of it does, and a triplet row
+/// waits for a batch of 32.
+pub struct CompleteWindow {
+    pub window: Window,
+    pub camera: Arc<CameraFrame>,
 }
 
 /// Counts of what the assembler dropped.
@@ -160,7 +170,7 @@ impl WindowAssembler {
     }
 
     /// Adds the next frame; returns the window it completes, if any.
-    pub fn push_frame(&mut self, frame: Frame) -> Option<Window> {
+    pub fn push_frame(&mut self, frame: Frame) -> Option<CompleteWindow> {
         if self.frames.len() == self.window {
             self.frames.pop_front();
         }
@@ -205,21 +215,21 @@ impl WindowAssembler {
         start_frame: u64,
         image_target_ns: i64,
         camera: Arc<CameraFrame>,
-    ) -> Window {
+    ) -> CompleteWindow {
         let mut values = Vec::with_capacity(self.window * N_CHANNELS);
         for f in &self.frames {
             values.extend_from_slice(&f.values);
         }
         self.counts.complete += 1;
-        Window {
+        let window = Window {
             index,
             start_frame,
             t_start_ns: self.frames[0].t_ns,
             t_end_ns: self.frames[self.frames.len() - 1].t_ns + FRAME_STEP_NS,
             image_target_ns,
-            camera,
             values,
-        }
+        };
+        CompleteWindow { window, camera }
     }
 
     /// Camera frames no open window can still choose under the reference sync: stamps below
@@ -238,7 +248,7 @@ impl WindowAssembler {
 
     /// A complete window under the reference sync: its image is the camera frame aligned to
     /// its frame at the image offset.
-    fn window_by_stamp(&mut self, w: u64, start_frame: u64) -> Option<Window> {
+    fn window_by_stamp(&mut self, w: u64, start_frame: u64) -> Option<CompleteWindow> {
         let wanted = self
             .frames
             .get(self.offset_frames)
@@ -422,11 +432,11 @@ mod tests {
             windows.extend(a.push_frame(frame(f, true)));
         }
         assert_eq!(windows.len(), 4);
-        assert_eq!(windows[1].start_frame, 80);
-        assert_eq!(windows[1].t_start_ns, 80 * FRAME_STEP_NS);
+        assert_eq!(windows[1].window.start_frame, 80);
+        assert_eq!(windows[1].window.t_start_ns, 80 * FRAME_STEP_NS);
         // Window 1 starts at 2.0 s; the first camera stamp ≥ 2.0 s is 2.03 s.
         assert_eq!(windows[1].camera.stamp_ns, 2_030_000_000);
-        let s = summarize(&windows[0].values, 240);
+        let s = summarize(&windows[0].window.values, 240);
         assert!((s[0] - 1.0).abs() < 1e-3, "speed {}", s[0]);
         assert!((s[5] - 0.5).abs() < 1e-6);
     }
@@ -471,9 +481,9 @@ mod tests {
         }
         // Windows at 0, 10, …, 60 (ending at 239 … 299).
         assert_eq!(windows.len(), 7);
-        for w in &windows {
+        for CompleteWindow { window: w, camera } in &windows {
             assert_eq!(
-                w.camera.stamp_ns,
+                camera.stamp_ns,
                 cam(w.start_frame + 160),
                 "window {}",
                 w.index
@@ -495,7 +505,7 @@ mod tests {
             window = window.or(a.push_frame(frame(f, true)));
         }
         let row = TripletRow {
-            window: window.unwrap(),
+            window: window.unwrap().window,
             image_t_ns: 0,
             jpeg: vec![1, 2, 3],
             width: 448,
