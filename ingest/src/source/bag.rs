@@ -14,6 +14,7 @@ use std::sync::Arc;
 
 use bytes::Bytes;
 
+use super::buffers::CHUNKS;
 use super::bytes_reader::FieldReader;
 use super::chunks::{ChunkJob, Compression, PendingChunk, MAX_RECORD_LEN};
 use super::read_ahead::{self, Queued, ReadAhead, RecordFormat};
@@ -151,7 +152,8 @@ fn read_part(
             "a record {what} claims {length} bytes, more than the {MAX_RECORD_LEN} bytes this reader accepts"
         )));
     }
-    let mut buffer = vec![0u8; wanted as usize];
+    let mut buffer = CHUNKS.take(wanted as usize);
+    buffer.resize(wanted as usize, 0);
     let got = read_up_to(reader, &mut buffer)?;
     *consumed += got as u64;
     buffer.truncate(got);
@@ -160,10 +162,10 @@ fn read_part(
             description: format!(
                 "is cut off inside a record {what} that needs {length} bytes but only {got} remain"
             ),
-            partial: Some(Bytes::from(buffer)),
+            partial: Some(CHUNKS.shared(buffer)),
         });
     }
-    Ok(Part::Complete(Bytes::from(buffer)))
+    Ok(Part::Complete(CHUNKS.shared(buffer)))
 }
 
 /// Reads one record from `reader`, never reading more than `available` bytes.

@@ -8,6 +8,7 @@ use std::sync::Arc;
 
 use bytes::Bytes;
 
+use super::buffers::CHUNKS;
 use super::SourceError;
 use crate::background::Background;
 
@@ -72,7 +73,7 @@ pub(crate) fn decompress(job: &ChunkJob) -> Result<Bytes, SourceError> {
         // precisely what is wrong.
         Compression::Zstd if !job.partial && job.uncompressed_size <= MAX_UPFRONT_RESERVATION => {
             match zstd_whole(job) {
-                Some(output) => Bytes::from(output),
+                Some(output) => CHUNKS.shared(output),
                 None => stream_decompress(job)?,
             }
         }
@@ -132,7 +133,7 @@ fn stream_decompress(job: &ChunkJob) -> Result<Bytes, SourceError> {
             };
             // Read one byte more than promised so an over-long stream is noticed.
             let mut output =
-                Vec::with_capacity(job.uncompressed_size.min(MAX_UPFRONT_RESERVATION) as usize);
+                CHUNKS.take(job.uncompressed_size.min(MAX_UPFRONT_RESERVATION) as usize);
             let outcome = decoder
                 .by_ref()
                 .take(job.uncompressed_size.saturating_add(1))
@@ -143,7 +144,7 @@ fn stream_decompress(job: &ChunkJob) -> Result<Bytes, SourceError> {
                 Err(_) if job.partial => {}
                 Err(e) => return Err(decompress_error(e.to_string())),
             }
-            Bytes::from(output)
+            CHUNKS.shared(output)
         }
     };
     Ok(data)
@@ -168,7 +169,7 @@ fn zstd_whole(job: &ChunkJob) -> Option<Vec<u8>> {
         };
         // Room for one byte beyond the promise, so that an over-long stream is noticed rather
         // than cut to fit.
-        let mut output = Vec::with_capacity(job.uncompressed_size as usize + 1);
+        let mut output = CHUNKS.take(job.uncompressed_size as usize + 1);
         decompressor
             .decompress_to_buffer(&job.compressed[..], &mut output)
             .ok()?;

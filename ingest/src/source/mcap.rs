@@ -24,6 +24,7 @@ use ::mcap::sans_io::{
 use ::mcap::McapError;
 use bytes::Bytes;
 
+use super::buffers::CHUNKS;
 use super::bytes_reader::FieldReader;
 use super::chunks::{ChunkJob, Compression, PendingChunk, MAX_RECORD_LEN};
 use super::read_ahead::{self, Queued, ReadAhead, RecordFormat};
@@ -181,7 +182,7 @@ impl McapSource {
                 op::CHUNK => {
                     let chunk = match ::mcap::parse_record(op::CHUNK, data) {
                         Ok(McapRecord::Chunk { header, data }) => {
-                            Ok((header, Bytes::copy_from_slice(&data)))
+                            Ok((header, CHUNKS.copy_of(&data)))
                         }
                         Ok(_) => Err("the chunk record parses as another kind of record".into()),
                         Err(error) => Err(format!(

@@ -7,6 +7,7 @@
 //! mid-write) yield every message before the cut and then record a warning instead of failing.
 
 mod bag;
+mod buffers;
 mod bytes_reader;
 mod chunks;
 mod mcap;
