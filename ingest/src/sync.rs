@@ -121,7 +121,39 @@ pub struct Frame {
 
 struct Sample {
     t_ns: i64,
-    values: Vec<f64>,
+    values: Values,
+}
+
+/// A sample's values (as many as its stream has channels), held inline: a heap vector was an
+/// allocation and a free per message, and another per grid point for quaternions.
+#[derive(Clone, Copy)]
+struct Values {
+    len: usize,
+    data: [f64; N_CHANNELS],
+}
+
+impl Values {
+    /// The first `N_CHANNELS` of `values`: a stream's channels are distinct channels of the
+    /// frame, so it has no more.
+    fn new(values: &[f64]) -> Values {
+        let len = values.len().min(N_CHANNELS);
+        let mut data = [0.0; N_CHANNELS];
+        data[..len].copy_from_slice(&values[..len]);
+        Values { len, data }
+    }
+}
+
+impl std::ops::Deref for Values {
+    type Target = [f64];
+    fn deref(&self) -> &[f64] {
+        &self.data[..self.len]
+    }
+}
+
+impl std::ops::DerefMut for Values {
+    fn deref_mut(&mut self) -> &mut [f64] {
+        &mut self.data[..self.len]
+    }
 }
 
 /// A sample is refused when a value is not finite or its stamp does not follow the stream's
@@ -159,7 +191,7 @@ pub(crate) fn check_sample(
 struct Stream {
     spec: StreamSpec,
     samples: VecDeque<Sample>,
-    first: Option<Vec<f64>>,
+    first: Option<Values>,
     first_t: Option<i64>,
     last_t: Option<i64>,
     count: u64,
@@ -343,9 +375,9 @@ impl AveragingResampler {
     ) -> Result<(), SampleError> {
         self.check(stream, t_ns, values)?;
         let s = &mut self.streams[stream];
-        let mut values = values.to_vec();
+        let mut values = Values::new(values);
         if s.spec.relative {
-            let first = s.first.get_or_insert_with(|| values.clone());
+            let first = s.first.get_or_insert(values);
             for (v, f) in values.iter_mut().zip(first.iter()) {
                 *v -= f;
             }
@@ -354,7 +386,12 @@ impl AveragingResampler {
             if let Some(prev) = s.samples.back() {
                 // q and -q are one rotation; keep the stream on one hemisphere so that
                 // interpolation and averaging take the short way.
-                let dot: f64 = prev.values.iter().zip(&values).map(|(a, b)| a * b).sum();
+                let dot: f64 = prev
+                    .values
+                    .iter()
+                    .zip(values.iter())
+                    .map(|(a, b)| a * b)
+                    .sum();
                 if dot < 0.0 {
                     values.iter_mut().for_each(|v| *v = -*v);
                 }
@@ -483,12 +520,10 @@ impl Stream {
                 }
             }
             Upsampling::Nlerp => {
-                let mut q: Vec<f64> = a
-                    .values
-                    .iter()
-                    .zip(&b.values)
-                    .map(|(x, y)| x + (y - x) * frac)
-                    .collect();
+                let mut q = a.values;
+                for (x, y) in q.iter_mut().zip(b.values.iter()) {
+                    *x += (y - *x) * frac;
+                }
                 let norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
                 if norm > 0.0 {
                     q.iter_mut().for_each(|v| *v /= norm);
