@@ -4,8 +4,8 @@
 //!
 //! This is the hot part of an ingest that is not reading, so it works at memory speed: JPEGs
 //! are decoded by `zune-jpeg` into a buffer each thread reuses; raw images are read in place
-//! (only the rows of the lower half are touched, and 3- and 1-channel layouts are resized as
-//! they are, the channel order fixed on the small result); the resize is `fast_image_resize`'s
+//! (only the rows of the lower half are touched; rgb8, bgr8 and mono8 are resized as they are,
+//! and the encoder reads BGR itself); the resize is `fast_image_resize`'s
 //! SIMD convolution with the same triangle filter as before, and the encoder `jpeg-encoder`
 //! (AVX2) at quality 90 with 4:4:4 sampling, like the `image` encoder it replaced. The images
 //! differ from that encoder's only by rounding: the tests hold them to ≥ 40 dB PSNR of it.
@@ -61,7 +61,7 @@ struct Scratch {
     pixels: Vec<u8>,
     /// The resized image, before any channel reordering.
     resized: Vec<u8>,
-    /// The resized image as RGB, when `resized` is not RGB already.
+    /// A resized grey image as RGB.
     rgb: Vec<u8>,
     resizer: Option<Resizer>,
 }
@@ -121,20 +121,17 @@ pub fn make_observation(
             (w, h - h / 2, Layout::Rgb, &pixels[top..])
         };
         resize(resizer, source, w, rows, layout, width, height, resized)?;
-        let out: &[u8] = match layout {
-            Layout::Rgb => resized,
-            Layout::Bgr => {
-                rgb.clear();
-                rgb.extend(resized.chunks_exact(3).flat_map(|p| [p[2], p[1], p[0]]));
-                rgb
-            }
+        let (out, color): (&[u8], _) = match layout {
+            Layout::Rgb => (resized, jpeg_encoder::ColorType::Rgb),
+            Layout::Bgr => (resized, jpeg_encoder::ColorType::Bgr),
             Layout::Gray => {
+                // Stored as a three-component JPEG like every other observation.
                 rgb.clear();
                 rgb.extend(resized.iter().flat_map(|&v| [v, v, v]));
-                rgb
+                (rgb, jpeg_encoder::ColorType::Rgb)
             }
         };
-        let jpeg = encode_jpeg(out, width, height)?;
+        let jpeg = encode_jpeg(out, color, width, height)?;
         Ok(Observation {
             jpeg,
             width,
@@ -172,22 +169,31 @@ fn resize(
         .map_err(|e| ObservationError::Encode(format!("cannot resize the lower half: {e}")))
 }
 
-fn encode_jpeg(rgb: &[u8], width: u32, height: u32) -> Result<Vec<u8>, ObservationError> {
+fn encode_jpeg(
+    pixels: &[u8],
+    color: jpeg_encoder::ColorType,
+    width: u32,
+    height: u32,
+) -> Result<Vec<u8>, ObservationError> {
     let (Ok(w), Ok(h)) = (u16::try_from(width), u16::try_from(height)) else {
         return Err(ObservationError::Encode(format!(
             "{width}×{height} is larger than a JPEG can hold"
         )));
     };
-    let mut jpeg = Vec::with_capacity(rgb.len() / 4);
+    let mut jpeg = Vec::with_capacity(pixels.len() / 4);
     let mut encoder = jpeg_encoder::Encoder::new(&mut jpeg, JPEG_QUALITY);
     encoder.set_sampling_factor(jpeg_encoder::SamplingFactor::F_1_1);
     encoder
-        .encode(rgb, w, h, jpeg_encoder::ColorType::Rgb)
+        .encode(pixels, w, h, color)
         .map_err(|e| ObservationError::Encode(e.to_string()))?;
     Ok(jpeg)
 }
 
 /// Decodes a compressed image into `pixels` as RGB; returns its width and height.
+///
+/// A JPEG could be decoded, resized and encoded in its own YCbCr instead, without the two
+/// conversions to RGB and back; measured, it was slower (1.79 against 1.64 ms an observation
+/// of a 512×272 frame): those conversions are AVX2 code in both codecs, the YCbCr paths not.
 fn decode_compressed(
     frame: &CameraFrame,
     pixels: &mut Vec<u8>,
@@ -567,6 +573,23 @@ mod tests {
                 frame.height.unwrap_or(0)
             );
         }
+    }
+
+    #[test]
+    fn bgr8_is_encoded_as_the_same_jpeg_as_rgb8_of_the_same_pixels() {
+        let (w, h) = (512, 272);
+        let bgr = rendered_bgr(4, w, h);
+        let as_bgr = raw("bgr8", w, h, 3, |x, y| {
+            let i = (y * w + x) as usize * 3;
+            bgr[i..i + 3].to_vec()
+        });
+        let as_rgb = raw("rgb8", w, h, 3, |x, y| {
+            let i = (y * w + x) as usize * 3;
+            vec![bgr[i + 2], bgr[i + 1], bgr[i]]
+        });
+        let a = make_observation(&as_bgr, 448, 112).unwrap();
+        let b = make_observation(&as_rgb, 448, 112).unwrap();
+        assert_eq!(a.jpeg, b.jpeg);
     }
 
     #[test]
