@@ -155,6 +155,7 @@ pub fn ingest_paths(
             .map(|(path, _)| ingest_log(store, path, opts, progress))
             .collect()
     });
+    source::release_idle_buffers();
     let count = |s: LogStatus| logs.iter().filter(|l| l.status == s).count();
     let bytes: u64 = logs.iter().map(|l| l.bytes).sum();
     let seconds = started.elapsed().as_secs_f64();

@@ -97,6 +97,12 @@ impl BufferPool {
         Bytes::from_owner(Pooled { buffer, pool: self })
     }
 
+    /// Frees the idle buffers, so that a long-running process (`--watch`, `mcrl serve`) does
+    /// not keep them between batches. Buffers still in use come back as before.
+    pub(crate) fn release_idle(&self) {
+        self.free().clear();
+    }
+
     fn give_back(&self, buffer: Vec<u8>) {
         if !(MIN_POOLED_CAPACITY..=MAX_POOLED_CAPACITY).contains(&buffer.capacity()) {
             return;
@@ -205,9 +211,20 @@ mod tests {
         for _ in 0..2 * MAX_POOLED {
             drop(pool.shared(Vec::with_capacity(1 << 20)));
         }
-        let free = pool.free();
-        assert_eq!(free.len(), MAX_POOLED);
-        // Full, it kept the 8 MB buffer over the many 1 MB ones.
-        assert!(free.iter().any(|kept| kept.capacity() >= 8 << 20));
+        {
+            let free = pool.free();
+            assert_eq!(free.len(), MAX_POOLED);
+            // Full, it kept the 8 MB buffer over the many 1 MB ones.
+            assert!(free.iter().any(|kept| kept.capacity() >= 8 << 20));
+        }
+        let in_use = pool.shared(pool.take(1 << 20));
+        pool.release_idle();
+        assert!(pool.free().is_empty());
+        drop(in_use);
+        assert_eq!(
+            pool.free().len(),
+            1,
+            "a buffer in use at the release still comes back"
+        );
     }
 }
