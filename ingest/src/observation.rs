@@ -59,7 +59,7 @@ pub const JPEG_QUALITY: u8 = 90;
 struct Scratch {
     /// A decoded compressed image, or the lower half of a raw image converted to RGB.
     pixels: Vec<u8>,
-    /// The resized image, before any channel reordering.
+    /// The resized image, in its source's channel order (the encoder reads RGB and BGR).
     resized: Vec<u8>,
     /// A resized grey image as RGB.
     rgb: Vec<u8>,

@@ -31,7 +31,7 @@ fn size_class(capacity: usize) -> usize {
     if capacity <= MIN_POOLED_CAPACITY {
         return capacity;
     }
-    let step = (capacity.next_power_of_two() / 8).max(1);
+    let step = capacity.next_power_of_two() / 8;
     capacity.div_ceil(step).saturating_mul(step)
 }
 

@@ -22,12 +22,12 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 pub use bag::BagSource;
+pub use mcap::McapSource;
 
 /// Frees the chunk buffers kept for reuse (see `buffers.rs`); the end of a batch calls it.
 pub(crate) fn release_idle_buffers() {
     buffers::CHUNKS.release_idle();
 }
-pub use mcap::McapSource;
 
 /// How a message's bytes are serialized.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
