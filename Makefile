@@ -13,18 +13,23 @@ export MCRL_TORCH_PYTHONPATH := $(ROOT)/.cache/torch-py-2.11
 export CARGO_TERM_COLOR ?= never
 DEMO := $(ROOT)/demo
 MCRL := $(ROOT)/target/release/mcrl
+APT_BUILD_PACKAGES := cmake nasm
 APT_PACKAGES := chromium
 
-.PHONY: demo test build bench deps apt venv libtorch lint clean-demo parity-deps parity-fixtures
+.PHONY: demo test build bench deps apt apt-build venv libtorch lint clean-demo parity-deps parity-fixtures
 
-## Debian packages (headless Chromium for the page test).
-apt:
-	@missing=""; for p in $(APT_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+## Debian packages: CMake and NASM build ingest's JPEG codec (libjpeg-turbo, from the source
+## that turbojpeg-sys bundles, with its SIMD code); headless Chromium runs the page test.
+install_missing = missing=""; for p in $(1); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
 	if [ -n "$$missing" ]; then \
 	  echo "installing Debian packages:$$missing"; \
 	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
 	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq --no-install-recommends $$missing >/dev/null; \
 	fi
+apt-build:
+	@$(call install_missing,$(APT_BUILD_PACKAGES))
+apt: apt-build
+	@$(call install_missing,$(APT_PACKAGES))
 
 ## Python venv with the independent MCAP/bag writers used by the tests.
 venv: $(VENV)/.installed
@@ -54,7 +59,7 @@ parity-fixtures: parity-deps
 ## `cargo build --profile full --features torch` (target/full/, what the Docker images build)
 ## runs SQL over large stores several times faster and takes 29 instead of 18 min on two cores.
 FEATURES ?= torch
-build: libtorch
+build: apt-build libtorch
 	cargo build --release --features $(FEATURES)
 	@echo "built $(MCRL) and $(MCRL)-train"
 
@@ -67,7 +72,7 @@ test: export CARGO_INCREMENTAL ?= 0
 test: deps parity-deps
 	cargo test --workspace --features mcrl/torch,mcrl/ballista
 
-lint:
+lint: apt-build
 	cargo fmt --all -- --check
 	cargo clippy --workspace --all-targets --features mcrl/torch,mcrl/ballista -- -D warnings
 

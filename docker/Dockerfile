@@ -12,6 +12,10 @@ FROM rust:1.95-bookworm AS builder
 # `mcrl sql --cluster` (Apache DataFusion Ballista). The `full` profile: SQL over large stores
 # runs several times faster than in `release`, which builds faster (Cargo.toml).
 ARG FEATURES=""
+# CMake and NASM build libjpeg-turbo, ingest's JPEG codec (turbojpeg-sys, with its SIMD code).
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends cmake nasm \
+    && rm -rf /var/lib/apt/lists/*
 WORKDIR /src
 COPY . .
 RUN --mount=type=cache,target=/usr/local/cargo/registry \

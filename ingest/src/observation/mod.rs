@@ -2,19 +2,23 @@
 //! the common pixel encodings, or a JPEG/PNG `CompressedImage` — its lower half kept, resized
 //! to the stored size and encoded as JPEG. Only frames chosen for a triplet come here.
 //!
-//! This is the hot part of an ingest that is not reading, so it works at memory speed: JPEGs
-//! are decoded by `zune-jpeg` into a buffer each thread reuses; raw images are read in place
-//! (only the rows of the lower half are touched; rgb8, bgr8 and mono8 are resized as they are,
-//! and the encoder reads BGR itself); the resize is `fast_image_resize`'s
-//! SIMD convolution with the same triangle filter as before, and the encoder `jpeg-encoder`
-//! (AVX2) at quality 90 with 4:4:4 sampling, like the `image` encoder it replaced. The images
-//! differ from that encoder's only by rounding: the tests hold them to ≥ 40 dB PSNR of it.
+//! This is the hot part of an ingest that is not reading, so it works at memory speed: a JPEG
+//! is decoded by libjpeg-turbo, and only its lower half (`turbo.rs`), into a buffer each thread
+//! reuses; raw images are read in place (only the rows of the lower half are touched; rgb8,
+//! bgr8 and mono8 are resized as they are, and the encoder reads BGR itself); the resize is
+//! `fast_image_resize`'s SIMD convolution with the same triangle filter as before, and the
+//! encoder libjpeg-turbo's at quality 90 with 4:4:4 sampling, like the `image` encoder of the
+//! first version. The images differ from that encoder's only by rounding: the tests hold them
+//! to ≥ 40 dB PSNR of it.
 
 use std::cell::RefCell;
 
 use fast_image_resize::images::{Image, ImageRef};
 use fast_image_resize::{FilterType, PixelType, ResizeAlg, ResizeOptions, Resizer};
 use image::{DynamicImage, ImageBuffer, Luma};
+
+mod turbo;
+use turbo::PixelFormat;
 
 /// A camera frame as read from the log, kept undecoded until a window chooses it.
 #[derive(Clone, Debug)]
@@ -64,6 +68,8 @@ struct Scratch {
     /// A resized grey image as RGB.
     rgb: Vec<u8>,
     resizer: Option<Resizer>,
+    decoder: Option<turbo::Decoder>,
+    encoder: Option<turbo::Encoder>,
 }
 
 thread_local! {
@@ -105,8 +111,16 @@ pub fn make_observation(
             resized,
             rgb,
             resizer,
+            decoder,
+            encoder,
         } = &mut *scratch;
         let resizer = resizer.get_or_insert_with(Resizer::new);
+        let encoder = match encoder {
+            Some(encoder) => encoder,
+            None => {
+                encoder.insert(turbo::Encoder::new(JPEG_QUALITY).map_err(ObservationError::Encode)?)
+            }
+        };
         let raw = frame.encoding.is_some() && frame.format.is_none();
         let (w, rows, layout, source): (u32, u32, Layout, &[u8]) = if raw {
             let (w, rows, layout, in_place) = lower_half_raw(frame, pixels)?;
@@ -116,22 +130,23 @@ pub fn make_observation(
             };
             (w, rows, layout, source)
         } else {
-            let (w, h) = decode_compressed(frame, pixels)?;
-            let top = (h / 2) as usize * w as usize * 3;
-            (w, h - h / 2, Layout::Rgb, &pixels[top..])
+            let (w, rows) = decode_compressed(frame, decoder, pixels)?;
+            (w, rows, Layout::Rgb, &pixels[..])
         };
         resize(resizer, source, w, rows, layout, width, height, resized)?;
-        let (out, color): (&[u8], _) = match layout {
-            Layout::Rgb => (resized, jpeg_encoder::ColorType::Rgb),
-            Layout::Bgr => (resized, jpeg_encoder::ColorType::Bgr),
+        let (out, format): (&[u8], _) = match layout {
+            Layout::Rgb => (resized, PixelFormat::Rgb),
+            Layout::Bgr => (resized, PixelFormat::Bgr),
             Layout::Gray => {
                 // Stored as a three-component JPEG like every other observation.
                 rgb.clear();
                 rgb.extend(resized.iter().flat_map(|&v| [v, v, v]));
-                (rgb, jpeg_encoder::ColorType::Rgb)
+                (rgb, PixelFormat::Rgb)
             }
         };
-        let jpeg = encode_jpeg(out, color, width, height)?;
+        let jpeg = encoder
+            .encode(out, width, height, format)
+            .map_err(ObservationError::Encode)?;
         Ok(Observation {
             jpeg,
             width,
@@ -169,77 +184,48 @@ fn resize(
         .map_err(|e| ObservationError::Encode(format!("cannot resize the lower half: {e}")))
 }
 
-fn encode_jpeg(
-    pixels: &[u8],
-    color: jpeg_encoder::ColorType,
-    width: u32,
-    height: u32,
-) -> Result<Vec<u8>, ObservationError> {
-    let (Ok(w), Ok(h)) = (u16::try_from(width), u16::try_from(height)) else {
-        return Err(ObservationError::Encode(format!(
-            "{width}×{height} is larger than a JPEG can hold"
-        )));
-    };
-    let mut jpeg = Vec::with_capacity(pixels.len() / 4);
-    let mut encoder = jpeg_encoder::Encoder::new(&mut jpeg, JPEG_QUALITY);
-    encoder.set_sampling_factor(jpeg_encoder::SamplingFactor::F_1_1);
-    encoder
-        .encode(pixels, w, h, color)
-        .map_err(|e| ObservationError::Encode(e.to_string()))?;
-    Ok(jpeg)
-}
-
-/// Decodes a compressed image into `pixels` as RGB; returns its width and height.
+/// Decodes the lower half of a compressed image into `pixels` as RGB, rows contiguous;
+/// returns its width and the number of rows.
 ///
-/// A JPEG could be decoded, resized and encoded in its own YCbCr instead, without the two
-/// conversions to RGB and back; measured, it was slower (1.79 against 1.64 ms an observation
-/// of a 512×272 frame): those conversions are AVX2 code in both codecs, the YCbCr paths not.
+/// A JPEG goes to libjpeg-turbo. What it refuses (a CMYK or 12-bit JPEG, say) and every other
+/// format (PNG, ...) is decoded whole by the `image` crate: rare, so not tuned.
 fn decode_compressed(
     frame: &CameraFrame,
+    decoder: &mut Option<turbo::Decoder>,
     pixels: &mut Vec<u8>,
 ) -> Result<(u32, u32), ObservationError> {
     let decode_err = |reason: String| ObservationError::Decode {
         offset: frame.offset,
         reason,
     };
-    let (w, h) = if frame.data.starts_with(&[0xFF, 0xD8]) {
-        let options = zune_jpeg::zune_core::options::DecoderOptions::default()
-            .jpeg_set_out_colorspace(zune_jpeg::zune_core::colorspace::ColorSpace::RGB);
-        let mut decoder = zune_jpeg::JpegDecoder::new_with_options(
-            zune_jpeg::zune_core::bytestream::ZCursor::new(&frame.data[..]),
-            options,
-        );
-        decoder
-            .decode_headers()
-            .map_err(|e| decode_err(e.to_string()))?;
-        let (w, h) = decoder
-            .dimensions()
-            .ok_or_else(|| decode_err("the JPEG has no frame header".into()))?;
-        let size = decoder
-            .output_buffer_size()
-            .ok_or_else(|| decode_err("the JPEG has no frame header".into()))?;
-        pixels.clear();
-        pixels.resize(size, 0);
-        decoder
-            .decode_into(pixels)
-            .map_err(|e| decode_err(e.to_string()))?;
-        (w as u32, h as u32)
-    } else {
-        // PNG and anything else the `image` crate knows: rare, so not tuned.
-        let decoded = image::load_from_memory(&frame.data)
-            .map_err(|e| decode_err(e.to_string()))?
-            .into_rgb8();
-        let (w, h) = decoded.dimensions();
-        *pixels = decoded.into_raw();
-        (w, h)
+    let mut turbo_refused = None;
+    if frame.data.starts_with(&[0xFF, 0xD8]) {
+        let decoder = match decoder {
+            Some(decoder) => decoder,
+            None => decoder.insert(turbo::Decoder::new().map_err(decode_err)?),
+        };
+        match decoder.decode_lower_half(&frame.data, PixelFormat::Rgb, pixels) {
+            Ok(band) => return Ok((band.width, band.rows)),
+            Err(reason) => turbo_refused = Some(reason),
+        }
+    }
+    let decoded = match image::load_from_memory(&frame.data) {
+        Ok(decoded) => decoded,
+        // libjpeg-turbo's reason reads better than a second decoder's about the same bytes.
+        Err(e) => return Err(decode_err(turbo_refused.unwrap_or_else(|| e.to_string()))),
     };
-    if w == 0 || h < 2 || pixels.len() < w as usize * h as usize * 3 {
+    let (w, h) = (decoded.width(), decoded.height());
+    if w == 0 || h < 2 {
         return Err(ObservationError::Shape {
             offset: frame.offset,
             reason: format!("image of {w}×{h} pixels is too small"),
         });
     }
-    Ok((w, h))
+    *pixels = decoded
+        .crop_imm(0, h / 2, w, h - h / 2)
+        .into_rgb8()
+        .into_raw();
+    Ok((w, h - h / 2))
 }
 
 /// Width, height, pixel layout and, when the pixels are read in place, their byte range.
@@ -411,6 +397,23 @@ mod tests {
         };
         let obs = make_observation(&frame, 20, 10).unwrap();
         assert_eq!(obs.width, 20);
+        // A PNG goes to the `image` crate, and only its lower half is kept.
+        let img = image::RgbImage::from_fn(30, 20, |_, y| {
+            image::Rgb(if y < 10 { [0, 0, 255] } else { [255, 0, 0] })
+        });
+        let mut png = std::io::Cursor::new(Vec::new());
+        img.write_to(&mut png, image::ImageFormat::Png).unwrap();
+        let frame = CameraFrame {
+            format: Some("png".into()),
+            data: png.into_inner().into(),
+            ..frame
+        };
+        let obs = make_observation(&frame, 15, 5).unwrap();
+        let px = *image::load_from_memory(&obs.jpeg)
+            .unwrap()
+            .to_rgb8()
+            .get_pixel(7, 2);
+        assert!(px[0] > 200 && px[2] < 60, "{px:?}");
     }
 
     #[test]
