@@ -34,23 +34,32 @@ for kind in message-heavy image-heavy; do
 done
 
 echo "== ingest: against the straightforward Python baseline (python mcap + numpy + Pillow + pyarrow), same files"
-# Both pinned to one core: Python is single-threaded.
+# Both pinned to one core (Python is single-threaded), in alternation for three rounds, each
+# figure the median of its three: one run of either varied by up to 2x on the shared VM.
 for kind in message-heavy image-heavy; do
-  rm -rf "$OUT/py-ingest" "$OUT/rs-ingest"
-  taskset -c 0 "$PY" "$ROOT/benches/ingest/python_baseline.py" "$OUT/py-ingest" "$OUT/logs-$kind"/*.mcap > "$OUT/python-ingest-$kind.json"
-  start=$(date +%s.%N)
-  taskset -c 0 "$MCRL" ingest "$OUT/logs-$kind" --store "$OUT/rs-ingest" --jobs 1 -q
-  end=$(date +%s.%N)
-  "$PY" - "$OUT/python-ingest-$kind.json" "$start" "$end" "$kind" "$OUT/ingest-$kind.json" <<'PY'
-import json, sys
-py = json.load(open(sys.argv[1]))
-rs = float(sys.argv[3]) - float(sys.argv[2])
-print(f"{sys.argv[4]}: python baseline {py['seconds']:.2f} s; mcrl ingest --jobs 1 {rs:.2f} s (whole process, both on one core); speed-up {py['seconds'] / rs:.1f}x")
+  : > "$OUT/python-vs-mcrl-$kind.txt"
+  for round in 1 2 3; do
+    rm -rf "$OUT/py-ingest" "$OUT/rs-ingest"
+    taskset -c 0 "$PY" "$ROOT/benches/ingest/python_baseline.py" "$OUT/py-ingest" "$OUT/logs-$kind"/*.mcap > "$OUT/python-ingest-$kind.json"
+    start=$(date +%s.%N)
+    taskset -c 0 "$MCRL" ingest "$OUT/logs-$kind" --store "$OUT/rs-ingest" --jobs 1 -q > /dev/null 2>&1
+    end=$(date +%s.%N)
+    echo "$("$PY" -c 'import json,sys; print(json.load(open(sys.argv[1]))["seconds"])' "$OUT/python-ingest-$kind.json") $start $end" >> "$OUT/python-vs-mcrl-$kind.txt"
+  done
+  "$PY" - "$OUT/python-vs-mcrl-$kind.txt" "$kind" "$OUT/ingest-$kind.json" <<'PY'
+import json, statistics, sys
+rounds = [tuple(map(float, line.split())) for line in open(sys.argv[1]) if line.strip()]
+py = [r[0] for r in rounds]
+rs = [r[2] - r[1] for r in rounds]
+p, r = statistics.median(py), statistics.median(rs)
+print(f"{sys.argv[2]}: python baseline {p:.2f} s (rounds {', '.join(f'{x:.2f}' for x in py)}); "
+      f"mcrl ingest --jobs 1 {r:.2f} s ({', '.join(f'{x:.2f}' for x in rs)}; whole process, both on one core); "
+      f"speed-up {p / r:.1f}x (per round {', '.join(f'{a / b:.1f}' for a, b in zip(py, rs))})")
 # The same ceiling as `mcrl bench ingest` prints: reading and the observations alone, from its
 # --jobs 1 run above.
-c = json.load(open(sys.argv[5]))["one_core_ceiling"]
+c = json.load(open(sys.argv[3]))["one_core_ceiling"]
 least = c["read_seconds"] + c["observation_seconds"]
-print(f"  ceiling: mcrl's read {c['read_seconds']:.2f} s + the observations {c['observation_seconds']:.2f} s = {least:.2f} s; at most {py['seconds'] / least:.1f}x were the rest free")
+print(f"  ceiling: mcrl's read {c['read_seconds']:.2f} s + the observations {c['observation_seconds']:.2f} s = {least:.2f} s; at most {p / least:.1f}x were the rest free")
 PY
 done
 
