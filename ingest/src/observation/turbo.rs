@@ -285,13 +285,17 @@ mod tests {
             .collect()
     }
 
+    fn gradient_jpeg(width: u32, height: u32) -> Vec<u8> {
+        Encoder::new(90)
+            .unwrap()
+            .encode(&gradient(width, height), width, height, PixelFormat::Rgb)
+            .unwrap()
+    }
+
     #[test]
     fn the_lower_half_decodes_as_the_rows_of_the_whole_image() {
         let (w, h) = (96, 61);
-        let jpeg = Encoder::new(90)
-            .unwrap()
-            .encode(&gradient(w, h), w, h, PixelFormat::Rgb)
-            .unwrap();
+        let jpeg = gradient_jpeg(w, h);
         let mut decoder = Decoder::new().unwrap();
         let mut whole = Vec::new();
         let all = decoder
@@ -327,10 +331,7 @@ mod tests {
     #[test]
     fn bgr_output_is_rgb_with_its_channels_swapped() {
         let (w, h) = (40, 24);
-        let jpeg = Encoder::new(90)
-            .unwrap()
-            .encode(&gradient(w, h), w, h, PixelFormat::Rgb)
-            .unwrap();
+        let jpeg = gradient_jpeg(w, h);
         let mut decoder = Decoder::new().unwrap();
         let (mut rgb, mut bgr) = (Vec::new(), Vec::new());
         decoder
@@ -352,10 +353,7 @@ mod tests {
             .unwrap_err();
         assert!(!err.is_empty());
         // A header that declares 60000×60000 pixels is refused before anything is allocated.
-        let mut jpeg = Encoder::new(90)
-            .unwrap()
-            .encode(&gradient(16, 16), 16, 16, PixelFormat::Rgb)
-            .unwrap();
+        let mut jpeg = gradient_jpeg(16, 16);
         let sof = jpeg.windows(2).position(|m| m == [0xFF, 0xC0]).unwrap();
         jpeg[sof + 5..sof + 9].copy_from_slice(&[0xEA, 0x60, 0xEA, 0x60]);
         let err = decoder
@@ -364,10 +362,7 @@ mod tests {
         assert!(err.contains("60000×60000"), "{err}");
         assert!(out.capacity() < 1 << 20);
         // The decoder still works after the errors.
-        let good = Encoder::new(90)
-            .unwrap()
-            .encode(&gradient(16, 16), 16, 16, PixelFormat::Rgb)
-            .unwrap();
+        let good = gradient_jpeg(16, 16);
         assert!(decoder
             .decode_lower_half(&good, PixelFormat::Rgb, &mut out)
             .is_ok());
@@ -376,10 +371,7 @@ mod tests {
     #[test]
     fn a_jpeg_cut_short_still_decodes() {
         let (w, h) = (64, 64);
-        let jpeg = Encoder::new(90)
-            .unwrap()
-            .encode(&gradient(w, h), w, h, PixelFormat::Rgb)
-            .unwrap();
+        let jpeg = gradient_jpeg(w, h);
         let mut out = Vec::new();
         let band = Decoder::new()
             .unwrap()
