@@ -209,10 +209,10 @@ fn decode_compressed(
             Err(reason) => turbo_refused = Some(reason),
         }
     }
-    let decoded = match image::load_from_memory(&frame.data) {
+    let decoded = match decode_whole(&frame.data) {
         Ok(decoded) => decoded,
         // libjpeg-turbo's reason reads better than a second decoder's about the same bytes.
-        Err(e) => return Err(decode_err(turbo_refused.unwrap_or_else(|| e.to_string()))),
+        Err(e) => return Err(decode_err(turbo_refused.unwrap_or(e))),
     };
     let (w, h) = (decoded.width(), decoded.height());
     if w == 0 || h < 2 {
@@ -226,6 +226,29 @@ fn decode_compressed(
         .into_rgb8()
         .into_raw();
     Ok((w, h - h / 2))
+}
+
+/// A whole image decoded by the `image` crate, held to libjpeg-turbo's cap of `MAX_PIXELS`:
+/// the header's size is checked before decoding (its memory limit alone is not enough, as
+/// some of its decoders ignore it), and the decoder's allocations are limited as well.
+fn decode_whole(data: &[u8]) -> Result<DynamicImage, String> {
+    let reader = || {
+        image::ImageReader::new(std::io::Cursor::new(data))
+            .with_guessed_format()
+            .map_err(|e| e.to_string())
+    };
+    let (w, h) = reader()?.into_dimensions().map_err(|e| e.to_string())?;
+    if u64::from(w) * u64::from(h) > turbo::MAX_PIXELS {
+        return Err(format!(
+            "the image declares {w}×{h} pixels, more than the {} a camera frame may have",
+            turbo::MAX_PIXELS
+        ));
+    }
+    let mut reader = reader()?;
+    let mut limits = image::Limits::default();
+    limits.max_alloc = Some(turbo::MAX_PIXELS * 3);
+    reader.limits(limits);
+    reader.decode().map_err(|e| e.to_string())
 }
 
 /// Width, height, pixel layout and, when the pixels are read in place, their byte range.
@@ -440,6 +463,36 @@ mod tests {
             Err(ObservationError::Decode { .. })
         ));
     }
+    #[test]
+    fn frames_declaring_more_than_the_pixel_cap_are_refused() {
+        // A PNG whose header says 10000×10000 (300 MB as RGB, within the `image` crate's default
+        // limit of 512 MiB), with a valid header checksum.
+        let mut png = std::io::Cursor::new(Vec::new());
+        image::RgbImage::new(1, 1)
+            .write_to(&mut png, image::ImageFormat::Png)
+            .unwrap();
+        let mut png = png.into_inner();
+        png[16..24].copy_from_slice(&[0, 0, 0x27, 0x10, 0, 0, 0x27, 0x10]);
+        let crc = crc32fast::hash(&png[12..29]);
+        png[29..33].copy_from_slice(&crc.to_be_bytes());
+        // The same for a JPEG: libjpeg-turbo refuses it, and so does the fallback after it (which,
+        // unchecked, decoded it into a 300 MB image).
+        let mut jpeg = solid_jpeg(16, 16, 90);
+        let sof = jpeg.windows(2).position(|m| m == [0xFF, 0xC0]).unwrap();
+        jpeg[sof + 5..sof + 9].copy_from_slice(&[0x27, 0x10, 0x27, 0x10]);
+        for data in [png, jpeg] {
+            let frame = CameraFrame {
+                encoding: None,
+                format: Some("png".into()),
+                data: data.into(),
+                ..raw("rgb8", 1, 2, 3, |_, _| vec![0; 3])
+            };
+            let err = make_observation(&frame, 8, 4).unwrap_err();
+            assert!(matches!(err, ObservationError::Decode { .. }), "{err}");
+            assert!(err.to_string().contains("10000×10000"), "{err}");
+        }
+    }
+
     /// The observation path as it was before the SIMD one (the `image` crate's triangle resize
     /// and baseline JPEG encoder at quality 90), for the PSNR bound.
     fn reference_observation(frame: &CameraFrame, width: u32, height: u32) -> image::RgbImage {
