@@ -382,6 +382,16 @@ mod tests {
         }
     }
 
+    /// A `CompressedImage` frame of the given format.
+    fn compressed(format: &str, data: impl Into<bytes::Bytes>) -> CameraFrame {
+        CameraFrame {
+            encoding: None,
+            format: Some(format.into()),
+            data: data.into(),
+            ..raw("rgb8", 1, 2, 3, |_, _| vec![0; 3])
+        }
+    }
+
     #[test]
     fn keeps_the_lower_half_and_swaps_bgr() {
         // Top half blue, bottom half red, in bgr8.
@@ -412,12 +422,7 @@ mod tests {
             assert!(make_observation(&frame, 8, 4).is_ok(), "{enc}");
         }
         let jpeg = solid_jpeg(40, 20, 200);
-        let frame = CameraFrame {
-            encoding: None,
-            format: Some("jpeg".into()),
-            data: jpeg.into(),
-            ..raw("rgb8", 1, 2, 3, |_, _| vec![0; 3])
-        };
+        let frame = compressed("jpeg", jpeg);
         let obs = make_observation(&frame, 20, 10).unwrap();
         assert_eq!(obs.width, 20);
         // A PNG goes to the `image` crate, and only its lower half is kept.
@@ -426,11 +431,7 @@ mod tests {
         });
         let mut png = std::io::Cursor::new(Vec::new());
         img.write_to(&mut png, image::ImageFormat::Png).unwrap();
-        let frame = CameraFrame {
-            format: Some("png".into()),
-            data: png.into_inner().into(),
-            ..frame
-        };
+        let frame = compressed("png", png.into_inner());
         let obs = make_observation(&frame, 15, 5).unwrap();
         let px = *image::load_from_memory(&obs.jpeg)
             .unwrap()
@@ -452,12 +453,7 @@ mod tests {
             make_observation(&frame, 8, 4),
             Err(ObservationError::Encoding { .. })
         ));
-        let frame = CameraFrame {
-            format: Some("jpeg".into()),
-            encoding: None,
-            data: vec![1, 2, 3].into(),
-            ..raw("rgb8", 1, 2, 3, |_, _| vec![0; 3])
-        };
+        let frame = compressed("jpeg", vec![1, 2, 3]);
         assert!(matches!(
             make_observation(&frame, 8, 4),
             Err(ObservationError::Decode { .. })
@@ -481,12 +477,7 @@ mod tests {
         let sof = jpeg.windows(2).position(|m| m == [0xFF, 0xC0]).unwrap();
         jpeg[sof + 5..sof + 9].copy_from_slice(&[0x27, 0x10, 0x27, 0x10]);
         for data in [png, jpeg] {
-            let frame = CameraFrame {
-                encoding: None,
-                format: Some("png".into()),
-                data: data.into(),
-                ..raw("rgb8", 1, 2, 3, |_, _| vec![0; 3])
-            };
+            let frame = compressed("png", data);
             let err = make_observation(&frame, 8, 4).unwrap_err();
             assert!(matches!(err, ObservationError::Decode { .. }), "{err}");
             assert!(err.to_string().contains("10000×10000"), "{err}");
@@ -584,12 +575,7 @@ mod tests {
                 let i = (y * w + x) as usize * 3;
                 bgr[i..i + 3].to_vec()
             }));
-            frames.push(CameraFrame {
-                encoding: None,
-                format: Some("jpeg".into()),
-                data: jpeg_of(&rgb, w, h).into(),
-                ..raw("rgb8", 1, 2, 3, |_, _| vec![0; 3])
-            });
+            frames.push(compressed("jpeg", jpeg_of(&rgb, w, h)));
         }
         let mut state = 0x2545F4914F6CDD1Du64;
         let mut noise = || {
