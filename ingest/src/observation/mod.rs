@@ -238,12 +238,7 @@ fn decode_whole(data: &[u8]) -> Result<DynamicImage, String> {
             .map_err(|e| e.to_string())
     };
     let (w, h) = reader()?.into_dimensions().map_err(|e| e.to_string())?;
-    if u64::from(w) * u64::from(h) > turbo::MAX_PIXELS {
-        return Err(format!(
-            "the image declares {w}×{h} pixels, more than the {} a camera frame may have",
-            turbo::MAX_PIXELS
-        ));
-    }
+    turbo::within_pixel_cap("the image", w, h)?;
     let mut reader = reader()?;
     let mut limits = image::Limits::default();
     limits.max_alloc = Some(turbo::MAX_PIXELS * 3);

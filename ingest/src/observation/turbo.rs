@@ -17,6 +17,18 @@ use turbojpeg_sys as tj;
 /// decides how much memory the decoder takes, and a corrupt or hostile one must not decide it.
 pub const MAX_PIXELS: u64 = 1 << 26;
 
+/// Refuses an image whose header (`what`) declares more than `MAX_PIXELS`: for this decoder and
+/// for the `image` crate's, which decodes what this one refuses.
+pub(super) fn within_pixel_cap(what: &str, width: u32, height: u32) -> Result<(), String> {
+    if u64::from(width) * u64::from(height) > MAX_PIXELS {
+        return Err(format!(
+            "{what} declares {width}×{height} pixels, more than the {MAX_PIXELS} a camera frame \
+             may have"
+        ));
+    }
+    Ok(())
+}
+
 /// Packed 8-bit pixel layouts the codec reads and writes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum PixelFormat {
@@ -137,12 +149,7 @@ impl Decoder {
         if width == 0 || height < 2 {
             return Err(format!("image of {width}×{height} pixels is too small"));
         }
-        if u64::from(width) * u64::from(height) > MAX_PIXELS {
-            return Err(format!(
-                "the JPEG declares {width}×{height} pixels, more than the {MAX_PIXELS} a camera \
-                 frame may have"
-            ));
-        }
+        within_pixel_cap("the JPEG", width, height)?;
         let top = first_row(height).min(height - 1);
         let rows = height - top;
         let pitch = width as usize * 3;
