@@ -388,6 +388,104 @@ mod tests {
         assert_eq!(out.len(), 64 * 32 * 3);
     }
 
+    /// A JPEG of the gradient in any sampling and coding mode libjpeg-turbo writes.
+    fn jpeg_with(
+        width: u32,
+        height: u32,
+        subsampling: tj::TJSAMP,
+        progressive: bool,
+        arithmetic: bool,
+        restart_rows: i32,
+    ) -> Vec<u8> {
+        let mut handle = Handle::new(tj::TJINIT_TJINIT_COMPRESS).unwrap();
+        handle.set(tj::TJPARAM_TJPARAM_QUALITY, 85).unwrap();
+        handle
+            .set(tj::TJPARAM_TJPARAM_SUBSAMP, subsampling as libc::c_int)
+            .unwrap();
+        handle
+            .set(tj::TJPARAM_TJPARAM_PROGRESSIVE, progressive as libc::c_int)
+            .unwrap();
+        handle
+            .set(tj::TJPARAM_TJPARAM_ARITHMETIC, arithmetic as libc::c_int)
+            .unwrap();
+        handle
+            .set(tj::TJPARAM_TJPARAM_RESTARTROWS, restart_rows)
+            .unwrap();
+        let pixels = gradient(width, height);
+        let mut destination: *mut u8 = std::ptr::null_mut();
+        let mut size: tj::size_t = 0;
+        // SAFETY: `pixels` holds `height` rows of `width` RGB pixels; libjpeg-turbo allocates
+        // the output, which is copied and then freed with tj3Free.
+        unsafe {
+            let status = tj::tj3Compress8(
+                handle.0,
+                pixels.as_ptr(),
+                width as libc::c_int,
+                0,
+                height as libc::c_int,
+                tj::TJPF_TJPF_RGB,
+                &mut destination,
+                &mut size,
+            );
+            assert_eq!(status, 0, "{}", handle.error());
+            let jpeg = std::slice::from_raw_parts(destination, size as usize).to_vec();
+            tj::tj3Free(destination.cast());
+            jpeg
+        }
+    }
+
+    /// Cameras write 4:2:0 and 4:2:2 JPEGs, some progressive or with restart markers. Where the
+    /// crop starts inside a chroma block, the upsampling needs the rows above it: an error there
+    /// would show as a first row (or more) that differs from the whole image's.
+    #[test]
+    fn the_cropped_decode_is_exact_in_every_sampling_and_coding_mode() {
+        let mut decoder = Decoder::new().unwrap();
+        let mut bad = Vec::new();
+        for subsampling in [
+            tj::TJSAMP_TJSAMP_444,
+            tj::TJSAMP_TJSAMP_422,
+            tj::TJSAMP_TJSAMP_420,
+            tj::TJSAMP_TJSAMP_440,
+            tj::TJSAMP_TJSAMP_411,
+            tj::TJSAMP_TJSAMP_441,
+            tj::TJSAMP_TJSAMP_GRAY,
+        ] {
+            for (progressive, arithmetic, restart_rows) in [
+                (false, false, 0),
+                (true, false, 0),
+                (false, true, 0),
+                (false, false, 1),
+                (true, true, 0),
+            ] {
+                for (w, h) in [(97, 61), (64, 2), (9, 3), (40, 33), (130, 17)] {
+                    let jpeg = jpeg_with(w, h, subsampling, progressive, arithmetic, restart_rows);
+                    let (mut whole, mut lower) = (Vec::new(), Vec::new());
+                    decoder
+                        .decode_rows(&jpeg, PixelFormat::Rgb, &mut whole, |_| 0)
+                        .unwrap();
+                    let band = decoder
+                        .decode_lower_half(&jpeg, PixelFormat::Rgb, &mut lower)
+                        .unwrap();
+                    let top = (h / 2) as usize * w as usize * 3;
+                    if band.rows != h - h / 2 || lower != whole[top..] {
+                        let worst = lower
+                            .iter()
+                            .zip(&whole[top..])
+                            .map(|(a, b)| a.abs_diff(*b))
+                            .max();
+                        bad.push(format!(
+                            "{w}x{h}, sampling {subsampling}, progressive {progressive}, \
+                             arithmetic {arithmetic}, restart every {restart_rows} rows: \
+                             {} rows, differing by up to {worst:?}",
+                            band.rows
+                        ));
+                    }
+                }
+            }
+        }
+        assert!(bad.is_empty(), "{}", bad.join("\n"));
+    }
+
     #[test]
     fn encoding_checks_its_input_size() {
         let mut encoder = Encoder::new(90).unwrap();
