@@ -411,11 +411,17 @@ mod tests {
         handle
             .set(tj::TJPARAM_TJPARAM_RESTARTROWS, restart_rows)
             .unwrap();
-        let pixels = gradient(width, height);
+        compress(&handle, &gradient(width, height), width, height)
+    }
+
+    /// `width`×`height` RGB pixels compressed by `handle` as it is set up, into a buffer
+    /// libjpeg-turbo allocates (unlike [`Encoder`]'s), copied out and freed.
+    fn compress(handle: &Handle, pixels: &[u8], width: u32, height: u32) -> Vec<u8> {
+        assert!(pixels.len() >= width as usize * height as usize * 3);
         let mut destination: *mut u8 = std::ptr::null_mut();
         let mut size: tj::size_t = 0;
-        // SAFETY: `pixels` holds `height` rows of `width` RGB pixels; libjpeg-turbo allocates
-        // the output, which is copied and then freed with tj3Free.
+        // SAFETY: `pixels` holds `height` rows of `width` RGB pixels (asserted); the output
+        // buffer is libjpeg-turbo's, read once and freed with tj3Free.
         unsafe {
             let status = tj::tj3Compress8(
                 handle.0,
@@ -484,6 +490,30 @@ mod tests {
             }
         }
         assert!(bad.is_empty(), "{}", bad.join("\n"));
+    }
+
+    /// A lossless JPEG cannot be cropped, so it takes the other branch: decoded whole, its upper
+    /// half dropped. Stored in RGB with no colour conversion, it gives back the pixels exactly.
+    #[test]
+    fn a_lossless_jpeg_gives_the_lower_half_of_its_pixels_exactly() {
+        let (w, h) = (37, 23);
+        let mut handle = Handle::new(tj::TJINIT_TJINIT_COMPRESS).unwrap();
+        handle.set(tj::TJPARAM_TJPARAM_LOSSLESS, 1).unwrap();
+        handle
+            .set(
+                tj::TJPARAM_TJPARAM_COLORSPACE,
+                tj::TJCS_TJCS_RGB as libc::c_int,
+            )
+            .unwrap();
+        let pixels = gradient(w, h);
+        let jpeg = compress(&handle, &pixels, w, h);
+        let mut decoder = Decoder::new().unwrap();
+        let mut lower = Vec::new();
+        let band = decoder
+            .decode_lower_half(&jpeg, PixelFormat::Rgb, &mut lower)
+            .unwrap();
+        assert_eq!(band.rows, h - h / 2);
+        assert_eq!(lower, pixels[(h / 2) as usize * w as usize * 3..]);
     }
 
     #[test]
