@@ -214,18 +214,23 @@ fn decode_compressed(
         // libjpeg-turbo's reason reads better than a second decoder's about the same bytes.
         Err(e) => return Err(decode_err(turbo_refused.unwrap_or(e))),
     };
-    let (w, h) = (decoded.width(), decoded.height());
-    if w == 0 || h < 2 {
-        return Err(ObservationError::Shape {
+    let w = decoded.width();
+    let (top, rows) =
+        lower_half(w, decoded.height()).map_err(|reason| ObservationError::Shape {
             offset: frame.offset,
-            reason: format!("image of {w}×{h} pixels is too small"),
-        });
+            reason,
+        })?;
+    *pixels = decoded.crop_imm(0, top, w, rows).into_rgb8().into_raw();
+    Ok((w, rows))
+}
+
+/// The first row and the number of rows of an image's lower half (rows `height / 2 ..`), or
+/// why it has none: one rule for raw images and for both decoders of compressed ones.
+fn lower_half(width: u32, height: u32) -> Result<(u32, u32), String> {
+    if width == 0 || height < 2 {
+        return Err(format!("image of {width}×{height} pixels is too small"));
     }
-    *pixels = decoded
-        .crop_imm(0, h / 2, w, h - h / 2)
-        .into_rgb8()
-        .into_raw();
-    Ok((w, h - h / 2))
+    Ok((height / 2, height - height / 2))
 }
 
 /// A whole image decoded by the `image` crate, held to libjpeg-turbo's cap of `MAX_PIXELS`:
@@ -275,9 +280,7 @@ fn lower_half_raw(
             })
         }
     };
-    if w == 0 || h < 2 {
-        return Err(shape_err(format!("image of {w}×{h} pixels is too small")));
-    }
+    let (top, rows) = lower_half(w, h).map_err(shape_err)?;
     let row_len = w as usize * bytes_per_pixel as usize;
     let step = frame.step.map_or(row_len, |s| s as usize);
     if step < row_len {
@@ -294,9 +297,8 @@ fn lower_half_raw(
             frame.data.len()
         )));
     }
-    let top = (h / 2) as usize;
-    let rows = h - h / 2;
-    let lower = &frame.data[top * step..needed];
+    let start = top as usize * step;
+    let lower = &frame.data[start..needed];
     let direct = match encoding {
         "rgb8" | "8UC3" => Some(Layout::Rgb),
         "bgr8" => Some(Layout::Bgr),
@@ -305,7 +307,7 @@ fn lower_half_raw(
     };
     if let Some(layout) = direct {
         if step == row_len {
-            return Ok((w, rows, layout, Some(top * step..needed)));
+            return Ok((w, rows, layout, Some(start..needed)));
         }
         // Padded rows: pack them.
         pixels.clear();

@@ -146,9 +146,7 @@ impl Decoder {
         let (Ok(width), Ok(height)) = (u32::try_from(width), u32::try_from(height)) else {
             return Err(format!("the JPEG declares a {width}×{height} image"));
         };
-        if width == 0 || height < 2 {
-            return Err(format!("image of {width}×{height} pixels is too small"));
-        }
+        super::lower_half(width, height)?;
         within_pixel_cap("the JPEG", width, height)?;
         let top = first_row(height).min(height - 1);
         let rows = height - top;
