@@ -2,3 +2,7 @@
 //! test targets, which link libtorch through tch.
 
 include!("../trainer/link_libtorch.rs");
+
+fn main() {
+    link_libtorch();
+}

@@ -108,3 +108,4 @@ echo "load average after: $(cut -d' ' -f1-3 /proc/loadavg)"
 [ "${BENCH_ONLY:-}" = ingest ] && exit 0
 if [ -x "$ROOT/scripts/bench-api.sh" ]; then bash "$ROOT/scripts/bench-api.sh"; fi
 if [ -x "$ROOT/scripts/bench-trainer.sh" ]; then bash "$ROOT/scripts/bench-trainer.sh"; fi
+if [ -x "$ROOT/scripts/bench-ddp.sh" ]; then bash "$ROOT/scripts/bench-ddp.sh"; fi

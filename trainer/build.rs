@@ -1,6 +1,41 @@
-//! Link settings that torch-sys leaves to its users: an rpath to libtorch so that test and
-//! binary targets load `libtorch_cpu.so` without `LD_LIBRARY_PATH`, and, for a CUDA build
-//! (`TCH_FORCE_CUDA=1`), forcing `libtorch_cuda.so` into the binary, which `--as-needed` would
-//! otherwise drop because no symbol of it is referenced directly.
+//! Link settings that torch-sys leaves to its users (an rpath to libtorch so that test and
+//! binary targets load `libtorch_cpu.so` without `LD_LIBRARY_PATH`; for a CUDA build,
+//! `TCH_FORCE_CUDA=1`, `libtorch_cuda.so` forced into the binary), and the C++ shim over
+//! libtorch's c10d (`src/dist/c10d_shim.cpp`), compiled against the same libtorch headers as
+//! torch-sys compiles its own C++ API, with torch-sys's flags.
 
 include!("link_libtorch.rs");
+
+fn main() {
+    link_libtorch();
+    compile_c10d_shim();
+}
+
+fn compile_c10d_shim() {
+    println!("cargo:rerun-if-changed=src/dist/c10d_shim.cpp");
+    println!("cargo:rerun-if-changed=src/dist/gloo_decls");
+    // torch-sys (`links = "tch"`) prints `cargo:libtorch_lib=<libtorch>/lib`.
+    let Ok(lib) = std::env::var("DEP_TCH_LIBTORCH_LIB") else {
+        panic!("torch-sys did not say where libtorch is (DEP_TCH_LIBTORCH_LIB); set LIBTORCH");
+    };
+    let root = std::path::Path::new(&lib)
+        .parent()
+        .map(std::path::Path::to_path_buf)
+        .unwrap_or_default();
+    let include = root.join("include");
+    let abi = std::env::var("LIBTORCH_CXX11_ABI").unwrap_or_else(|_| "1".into());
+    println!("cargo:rerun-if-env-changed=LIBTORCH_CXX11_ABI");
+    cc::Build::new()
+        .cpp(true)
+        .pic(true)
+        .warnings(false)
+        .include("src/dist/gloo_decls")
+        .include(&include)
+        .include(include.join("torch/csrc/api/include"))
+        .flag("-std=c++17")
+        .flag(format!("-D_GLIBCXX_USE_CXX11_ABI={abi}"))
+        .flag("-DGLOG_USE_GLOG_EXPORT")
+        .define("USE_C10D_GLOO", None)
+        .file("src/dist/c10d_shim.cpp")
+        .compile("mcrl_c10d");
+}

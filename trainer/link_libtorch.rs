@@ -1,10 +1,10 @@
-// Shared by trainer/build.rs and the root build.rs (include!d, so no inner doc comments).
+// Shared by trainer/build.rs and dynamics/build.rs (include!d, so no inner doc comments).
 // Link settings that torch-sys leaves to its users: an rpath to libtorch so that test and
 // binary targets load `libtorch_cpu.so` without `LD_LIBRARY_PATH`, and, for a CUDA build
 // (`TCH_FORCE_CUDA=1`), forcing `libtorch_cuda.so` into the binary, which `--as-needed` would
 // otherwise drop because no symbol of it is referenced directly.
 
-fn main() {
+fn link_libtorch() {
     println!("cargo:rerun-if-env-changed=TCH_FORCE_CUDA");
     println!("cargo:rerun-if-env-changed=DEP_TCH_LIBTORCH_LIB");
     // torch-sys has `links = "tch"` and prints `cargo:libtorch_lib=<dir>`.

@@ -6,6 +6,11 @@ symmetric InfoNCE, backward and torch.optim.Adam, without gradient clipping unle
 --grad-clip is given (as `mcrl train`). Random inputs already on the device; prints one JSON
 line.
 
+Under torchrun (WORLD_SIZE > 1) each process is one DDP rank over Gloo (`--batch` per rank,
+DDP's default buckets): `--negatives local` (default) is plain DDP, each rank's InfoNCE over
+its own batch; `--negatives global` all-gathers the embeddings with gradients
+(torch.distributed.nn.all_gather) as CLIP does. Rank 0 prints samples/s over all ranks.
+
     PYTHONPATH=.cache/torch-py-2.11 .venv/bin/python benches/trainer/torch_baseline.py \
         --arch paper --preset swin-micro --batch 16 --threads 2
 """
@@ -37,21 +42,39 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--grad-clip", type=float, default=None)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--negatives", default="local", choices=["local", "global"])
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
     cfg, (h, w) = PRESETS[a.preset]
     dev = torch.device(a.device)
     model = (m.Paper if a.arch == "paper" else m.Clip4orRef)(d=128, swin_cfg=cfg).to(dev).train()
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    core = model
+    if world > 1:
+        import torch.distributed as dist
+        import torch.distributed.nn as dist_nn
+
+        dist.init_process_group("gloo")
+        model = torch.nn.parallel.DistributedDataParallel(core)
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+
+    def gathered(x):
+        if world > 1 and a.negatives == "global":
+            return torch.cat(dist_nn.all_gather(x), 0)
+        return x
     img = torch.randint(0, 256, (a.batch, h, w, 3), dtype=torch.uint8, device=dev)
     state = torch.randn(a.batch, 240, 25, device=dev)
     action = torch.randn(a.batch, 240, 2, device=dev)
 
+    # DDP hooks the gradients of what its forward() returns: run `embed` through it.
+    if world > 1:
+        core.forward = core.embed
+
     def embed():
         if a.arch == "reference":
-            return model.embed(*m.ref_preprocess(img, state, action))
-        return model.embed(img, state, action)
+            return model(*m.ref_preprocess(img, state, action))
+        return model(img, state, action)
 
     sync = (lambda: torch.cuda.synchronize()) if dev.type == "cuda" else (lambda: None)
     phases = [0.0, 0.0, 0.0]  # forward with the loss, backward, optimiser (seconds)
@@ -62,7 +85,7 @@ def main():
             phases = [0.0, 0.0, 0.0]
         tp = time.perf_counter()
         loc, scene, _ = embed()
-        loss = m.info_nce(loc, scene, model.logit_scale)
+        loss = m.info_nce(gathered(loc), gathered(scene), core.logit_scale)
         sync()
         phases[0] += time.perf_counter() - tp
         tp = time.perf_counter()
@@ -78,11 +101,14 @@ def main():
         phases[2] += time.perf_counter() - tp
     sync()
     secs = time.perf_counter() - t0
+    if world > 1 and int(os.environ.get("RANK", "0")) != 0:
+        return
     print(json.dumps({
         "impl": "pytorch", "version": torch.__version__, "arch": a.arch, "preset": a.preset,
         "batch": a.batch, "threads": a.threads, "device": a.device, "grad_clip": a.grad_clip,
-        "parameters": sum(q.numel() for q in model.parameters()),
-        "steps": a.steps, "step_samples_per_s": a.steps * a.batch / secs, "last_loss": last,
+        "parameters": sum(q.numel() for q in core.parameters()),
+        "world_size": world, "negatives": a.negatives if world > 1 else None,
+        "steps": a.steps, "step_samples_per_s": a.steps * a.batch * world / secs, "last_loss": last,
         "phase_ms": {k: 1e3 * v / a.steps for k, v in zip(("forward", "backward", "optimizer"), phases)},
     }))
 

@@ -1,4 +1,4 @@
-# Training on one GPU (tch has no collective communication: one GPU per run). The store is
+# Training on one GPU (several: train-ddp.yaml). The store is
 # pulled into the pod, the model trained there, and the model folder and embeddings pushed back
 # to s3://mcrl-fleet/store.
 #

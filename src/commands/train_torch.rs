@@ -5,7 +5,8 @@ use std::process::ExitCode;
 
 use crate::commands::remote::Mirrored;
 use clap::{Args, Subcommand};
-use mcrl_trainer::{Arch, Shuffle, TrainConfig, VisionPreset};
+use mcrl_trainer::launch::{launch, strip_nproc, LaunchSpec};
+use mcrl_trainer::{Arch, Negatives, RankEnv, Shuffle, TrainConfig, VisionPreset};
 
 /// `--store` and `--work-dir`, shared by train, embed and eval.
 #[derive(Args)]
@@ -40,6 +41,14 @@ impl StoreArgs {
 ///   mcrl train --store store/ --model-id m1-mask-a --mask-action      # the "mask a" baseline
 ///
 ///   mcrl train --store store/ --model-id ref --arch reference --protocol table1  # Table 1 setup
+///
+/// Data-parallel (SPEC §10, docs/distributed.md): --nproc-per-node N starts N ranks here (one
+/// per GPU with --device cuda); under torchrun's environment (RANK, WORLD_SIZE, MASTER_ADDR,
+/// MASTER_PORT) the process is one rank of that group. --batch-size is per rank.
+///
+///   mcrl train --store store/ --model-id m1 --nproc-per-node 2 --torch-threads 1
+///
+///   torchrun --nnodes 2 --nproc-per-node 8 --no-python mcrl-train train --store s3://b/s --model-id m1
 #[derive(Args)]
 #[command(verbatim_doc_comment)]
 pub struct TrainArgs {
@@ -126,6 +135,19 @@ pub struct TrainArgs {
     json: bool,
     #[arg(long, short = 'q')]
     quiet: bool,
+    /// Start N ranks on this machine that train one model together (one per GPU with
+    /// --device cuda, N CPU processes otherwise); each rank's lines are prefixed `[rank R]`.
+    #[arg(long, value_name = "N")]
+    nproc_per_node: Option<usize>,
+    /// With several ranks: global (every rank's embeddings are negatives, so W ranks of B train
+    /// the model one process of W·B would) or local (each rank contrasts its own batch, as the
+    /// authors' DDP). Default: global for --arch paper, local for --arch reference.
+    #[arg(long)]
+    negatives: Option<Negatives>,
+    /// Seconds a rank waits for the others (rendezvous, each collective) before it stops with
+    /// an error that names the lost rank.
+    #[arg(long, default_value_t = 300, value_name = "S")]
+    dist_timeout_s: u64,
 }
 
 /// Settings of a published evaluation protocol.
@@ -182,6 +204,10 @@ pub struct EmbedArgs {
     /// Print the report as JSON on stdout.
     #[arg(long)]
     json: bool,
+    /// Start N processes here that split the logs (as --shard R/N each; one per GPU with
+    /// --device cuda). Under torchrun's environment, RANK/WORLD_SIZE pick the share.
+    #[arg(long, value_name = "N", conflicts_with = "shard")]
+    nproc_per_node: Option<usize>,
 }
 
 #[derive(Args)]
@@ -261,13 +287,48 @@ fn train_config(a: &TrainArgs, root: &std::path::Path) -> anyhow::Result<TrainCo
     cfg.max_steps = a.max_steps;
     cfg.progress = !a.quiet && !a.json;
     cfg.embed_after = !a.no_embed;
+    cfg.negatives = a.negatives;
+    cfg.dist_timeout_s = a.dist_timeout_s;
     Ok(cfg)
 }
 
+/// Runs this very command as `nproc` ranks (without `--nproc-per-node`) and waits for them.
+fn launch_ranks(nproc: usize, json: bool, grace_s: u64) -> anyhow::Result<ExitCode> {
+    if std::env::var_os("WORLD_SIZE").is_some() {
+        anyhow::bail!("--nproc-per-node starts ranks itself; it cannot run inside a launcher that already set WORLD_SIZE (drop one of the two)");
+    }
+    let program = std::env::current_exe()?;
+    let args: Vec<std::ffi::OsString> = std::env::args_os().skip(1).collect();
+    let spec = LaunchSpec {
+        program,
+        args: strip_nproc(&args),
+        nproc,
+        raw_rank0_stdout: json,
+        grace: std::time::Duration::from_secs(grace_s + 10),
+    };
+    let outcome = launch(&spec)?;
+    Ok(if outcome.success() {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::FAILURE
+    })
+}
+
+/// Whether this process publishes results (rank 0, or a run without a launcher).
+fn is_rank_zero() -> anyhow::Result<bool> {
+    Ok(RankEnv::from_env()?.is_none_or(|e| e.rank == 0))
+}
+
 pub fn run_train(a: TrainArgs) -> anyhow::Result<ExitCode> {
+    if let Some(n) = a.nproc_per_node {
+        return launch_ranks(n, a.json, a.dist_timeout_s);
+    }
     let store = a.store.open()?;
     let cfg = train_config(&a, store.root())?;
     let report = mcrl_trainer::train(&cfg)?;
+    if !is_rank_zero()? {
+        return Ok(ExitCode::SUCCESS);
+    }
     store.push_model(&a.model_id)?;
     if let Some(e) = &report.embed {
         let mut changed = e.logs.clone();
@@ -277,8 +338,20 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<ExitCode> {
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
+        let ranks = if report.world_size > 1 {
+            format!(
+                " × {} ranks ({} negatives, batch {} per rank, {} in all; {} triplets an epoch left out)",
+                report.world_size,
+                report.negatives.name(),
+                report.global_batch / report.world_size,
+                report.global_batch,
+                report.dropped_per_epoch
+            )
+        } else {
+            String::new()
+        };
         eprintln!(
-            "trained {} on {}: {} epochs, {} steps, {:.1} samples/s, {} parameters → {}",
+            "trained {} on {}{ranks}: {} epochs, {} steps, {:.1} samples/s, {} parameters → {}",
             report.model_id,
             report.device,
             report.epochs_done,
@@ -295,11 +368,21 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<ExitCode> {
 }
 
 pub fn run_embed(a: EmbedArgs) -> anyhow::Result<ExitCode> {
+    if let Some(n) = a.nproc_per_node {
+        return launch_ranks(n, a.json, 0);
+    }
     let store = a.store.open()?;
+    let env = RankEnv::from_env()?;
+    let shard = match (a.shard, &env) {
+        (Some(s), _) => Some((s.index, s.count)),
+        (None, Some(e)) if e.world_size > 1 => Some((e.rank as u64, e.world_size as u64)),
+        _ => None,
+    };
+    let device = mcrl_trainer::rank_device_spec(&a.device, env.as_ref())?;
     let opts = mcrl_trainer::EmbedOptions {
-        device: a.device.clone(),
+        device,
         all: a.all,
-        shard: a.shard.map(|s| (s.index, s.count)),
+        shard,
         logs: a.logs.clone(),
     };
     let report = mcrl_trainer::embed_with(store.root(), &a.model_id, &opts)?;

@@ -210,4 +210,43 @@ fn kubernetes_manifests_shard_ingest_probe_healthz_and_request_a_gpu() {
     assert!(get(c, "image")
         .as_str()
         .is_some_and(|i| i.contains("trainer")));
+
+    // Two nodes, one rank each: torchrun's variables from the completion index and a headless
+    // Service naming pod 0, the same image and command as the one-GPU Job.
+    let ddp = yaml_docs("k8s/train-ddp.yaml");
+    let service = ddp
+        .iter()
+        .find(|d| get(d, "kind").as_str() == Some("Service"))
+        .expect("a headless Service");
+    assert_eq!(get(service, "spec.clusterIP").as_str(), Some("None"));
+    let job = ddp
+        .iter()
+        .find(|d| get(d, "kind").as_str() == Some("Job"))
+        .expect("a Job");
+    assert_eq!(get(job, "spec.completionMode").as_str(), Some("Indexed"));
+    assert_eq!(get(job, "spec.completions").as_u64(), Some(2));
+    let c = &containers(job)[0];
+    assert_eq!(strings(get(c, "args"))[0], "train");
+    let env = get(c, "env").as_sequence().cloned().unwrap_or_default();
+    let var = |name: &str| {
+        env.iter()
+            .find(|e| e["name"].as_str() == Some(name))
+            .unwrap_or_else(|| panic!("{name} is not set"))
+            .clone()
+    };
+    assert_eq!(var("WORLD_SIZE")["value"].as_str(), Some("2"));
+    assert!(var("RANK")["valueFrom"]["fieldRef"]["fieldPath"]
+        .as_str()
+        .is_some_and(|p| p.contains("job-completion-index")));
+    let master = var("MASTER_ADDR")["value"]
+        .as_str()
+        .unwrap_or("")
+        .to_string();
+    let service_name = get(service, "metadata.name").as_str().unwrap_or("");
+    assert!(master.ends_with(&format!(".{service_name}")), "{master}");
+    assert_eq!(
+        get(job, "spec.template.spec.subdomain").as_str(),
+        Some(service_name)
+    );
+    assert_eq!(get(c, "image"), get(&containers(&train[0])[0], "image"));
 }

@@ -8,6 +8,8 @@ mod cli;
 mod cluster;
 mod common;
 mod containers;
+#[cfg(feature = "torch")]
+mod distributed;
 mod dynamics;
 mod golden;
 mod independent_writers;

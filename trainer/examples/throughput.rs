@@ -1,5 +1,10 @@
 //! Training-step and loader throughput, to compare with `benches/trainer/torch_baseline.py`.
 //!
+//! Under torchrun's environment (`WORLD_SIZE` > 1) it is one rank of a data-parallel group
+//! (`mcrl_trainer::DataParallel`, the step `mcrl train` takes with several ranks; `--negatives
+//! local|global`, default local as PyTorch DDP), `--batch` is per rank, and rank 0 prints the
+//! samples/s of all ranks together.
+//!
 //! ```text
 //! cargo run -p mcrl-trainer --example throughput -- \
 //!     [--preset swin-nano|swin-micro|swin-t] [--arch paper|reference] [--batch 16] \
@@ -24,7 +29,7 @@ use mcrl_trainer::data::{triplet_files, Loader, LoaderConfig};
 use mcrl_trainer::memory::keep_freed_tensor_memory;
 use mcrl_trainer::model::{Arch, Mcrl, ModelConfig, VisionPreset};
 use mcrl_trainer::optim::Adam;
-use mcrl_trainer::parse_device;
+use mcrl_trainer::{parse_device, DataParallel, Negatives, RankEnv};
 use tch::{nn, Kind, Tensor};
 
 fn arg(args: &[String], name: &str) -> Option<String> {
@@ -59,6 +64,18 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let kept_memory = !args.iter().any(|a| a == "--glibc-defaults") && keep_freed_tensor_memory();
     tch::set_num_threads(threads);
     tch::manual_seed(0);
+    let negatives: Negatives = arg(&args, "--negatives")
+        .unwrap_or_else(|| "local".into())
+        .parse()?;
+    let mut dp = match RankEnv::from_env()? {
+        Some(env) if env.world_size > 1 => Some(DataParallel::join(
+            &env,
+            std::time::Duration::from_secs(300),
+            negatives,
+        )?),
+        _ => None,
+    };
+    let world = dp.as_ref().map_or(1, DataParallel::world);
 
     // Any preset for either arch here: the benchmark compares equal networks, and the
     // authors' module with a smaller Swin is the same code path as with swin-t.
@@ -92,6 +109,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
         let tp = Instant::now();
         let e = model.forward(&images, &state, &action, true);
+        if let Some(dp) = dp.as_mut() {
+            // The whole synced step (gather, loss, backward, all-reduce, Adam) in one phase.
+            let loss = dp.loss(&model, &e)?;
+            let stepped = dp.step(&mut opt, &loss, grad_clip)?;
+            last = stepped.map_or(f64::NAN, |(lv, _)| lv);
+            sync();
+            phases[0] += tp.elapsed().as_secs_f64();
+            continue;
+        }
         let loss = model.loss(&e);
         sync();
         phases[0] += tp.elapsed().as_secs_f64();
@@ -111,7 +137,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     sync();
     let secs = t0.elapsed().as_secs_f64();
     let ms = |s: f64| 1e3 * s / steps.max(1) as f64;
-    let step_sps = (steps as f64 * batch as f64) / secs;
+    let step_sps = (steps as f64 * batch as f64 * world as f64) / secs;
+    if dp.as_ref().is_some_and(|d| d.rank() != 0) {
+        return Ok(());
+    }
 
     let mut store = arg(&args, "--store");
     if let Some(root) = arg(&args, "--make-store") {
@@ -139,6 +168,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 prefetch: 4,
                 image_height: h as u32,
                 image_width: w as u32,
+                share: mcrl_trainer::data::Share::WHOLE,
+                share_len: None,
             },
         )? {
             n += b?.len();
@@ -154,6 +185,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             "arch": arch.name(),
             "grad_clip": grad_clip,
             "batch": batch,
+            "world_size": world,
+            "negatives": dp.as_ref().map(|d| d.negatives().name()),
             "threads": threads,
             "device": format!("{device:?}"),
             "parameters": params,

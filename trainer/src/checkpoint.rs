@@ -40,6 +40,9 @@ pub struct EpochMetrics {
     pub samples_per_s: f64,
     /// Seconds the training step waited for the loader.
     pub loader_wait_s: f64,
+    /// The loss of every step (averaged over ranks), in order.
+    #[serde(default)]
+    pub losses: Vec<f64>,
 }
 
 /// `ckpt/state.json`.

@@ -143,6 +143,30 @@ pub fn load_all(files: &[TripletFile]) -> Result<Vec<RawTriplet>, TrainError> {
     Ok(out)
 }
 
+/// Which part of each epoch's sample order this process trains on: DistributedSampler's rule,
+/// positions `rank, rank + world, …` of the order cut to a multiple of `world`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Share {
+    pub rank: usize,
+    pub world: usize,
+}
+
+impl Share {
+    /// One process, every sample.
+    pub const WHOLE: Share = Share { rank: 0, world: 1 };
+
+    /// The share of `order`, given `total` samples in all (the order cut to ⌊total/world⌋·world).
+    pub fn of<T: Copy>(self, order: &[T]) -> Vec<T> {
+        let kept = order.len() / self.world * self.world;
+        order[..kept]
+            .iter()
+            .skip(self.rank)
+            .step_by(self.world)
+            .copied()
+            .collect()
+    }
+}
+
 /// How one pass over the shards is read.
 #[derive(Clone, Debug)]
 pub struct LoaderConfig {
@@ -158,6 +182,11 @@ pub struct LoaderConfig {
     pub prefetch: usize,
     pub image_height: u32,
     pub image_width: u32,
+    /// This rank's share of the samples.
+    pub share: Share,
+    /// Samples this rank takes from a streamed epoch (⌊N/world⌋, so that every rank takes as
+    /// many steps); None: all it is given.
+    pub share_len: Option<usize>,
 }
 
 /// The background loader of one epoch; iterate it for batches.
@@ -186,6 +215,7 @@ impl Loader {
         Self::spawn(cfg, move |cfg, tx| {
             let mut order: Vec<usize> = (0..data.len()).collect();
             order.shuffle(&mut epoch_rng(cfg.seed, cfg.epoch));
+            let order = cfg.share.of(&order);
             for chunk in order.chunks(cfg.batch_size) {
                 if chunk.len() < cfg.batch_size && cfg.drop_last {
                     break;
@@ -261,6 +291,16 @@ fn run_loader(
         files.shuffle(&mut rng);
     }
     let mut buffer: Vec<RawTriplet> = Vec::with_capacity(cfg.shuffle_buffer);
+    // This rank's share of the stream: every world-th sample from its rank on, as many as
+    // every rank takes.
+    let (mut position, mut taken) = (0usize, 0usize);
+    let mut mine = move || {
+        let keep =
+            position % cfg.share.world == cfg.share.rank && cfg.share_len.is_none_or(|n| taken < n);
+        position += 1;
+        taken += usize::from(keep);
+        keep
+    };
     let mut pending: Vec<RawTriplet> = Vec::with_capacity(cfg.batch_size);
     let mut flush = |pending: &mut Vec<RawTriplet>| -> Result<Option<Stop>, TrainError> {
         let raw = std::mem::replace(pending, Vec::with_capacity(cfg.batch_size));
@@ -287,6 +327,9 @@ fn run_loader(
                 } else {
                     t
                 };
+                if !mine() {
+                    continue;
+                }
                 pending.push(out);
                 if pending.len() == cfg.batch_size && flush(&mut pending)?.is_some() {
                     stopped = true;
@@ -311,6 +354,9 @@ fn run_loader(
     }
     buffer.shuffle(&mut rng);
     for t in buffer {
+        if !mine() {
+            continue;
+        }
         pending.push(t);
         if pending.len() == cfg.batch_size && flush(&mut pending)?.is_some() {
             return Ok(());

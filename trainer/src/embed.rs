@@ -276,6 +276,8 @@ pub fn embed_with(
                 prefetch: 2,
                 image_height: cfg.vision.image_height as u32,
                 image_width: cfg.vision.image_width as u32,
+                share: crate::data::Share::WHOLE,
+                share_len: None,
             },
         )?;
         let mut out = EmbeddingsWriter::create(&st, model_id, &log.log_id, &stamp)?;

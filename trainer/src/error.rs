@@ -43,6 +43,12 @@ pub enum TrainError {
         value: f64,
         last_good: Option<usize>,
     },
+    #[error("rank {rank} of {world}: {reason}")]
+    Distributed {
+        rank: usize,
+        world: usize,
+        reason: String,
+    },
     #[error("model `{model_id}` has no checkpoint under {dir}: train it first")]
     NoCheckpoint { model_id: String, dir: PathBuf },
     #[error("model `{model_id}`'s checkpoint is unusable: {reason}")]

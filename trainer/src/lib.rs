@@ -12,10 +12,13 @@
 //! - [`QueryEncoder`]: the API's query path.
 //! - [`StateEncoder`]: the frozen locomotion encoder of a trained model, for downstream tasks.
 //!
+//! - `dist`: data-parallel training on libtorch's c10d (SPEC §10), `--nproc-per-node`.
+//!
 //! Nothing here needs a GPU; `device = "auto"` uses CUDA when the build and machine have it.
 
 pub mod checkpoint;
 pub mod data;
+mod dist;
 pub mod embed;
 pub mod error;
 pub mod eval;
@@ -29,10 +32,11 @@ pub mod synthetic;
 pub mod train;
 
 pub use checkpoint::{EpochMetrics, TrainerState};
+pub use dist::{launch, DataParallel, Negatives, ProcessGroup, RankEnv};
 pub use embed::{embed, embed_with, read_embeddings, EmbedOptions, EmbedReport, StoredEmbeddings};
 pub use error::TrainError;
 pub use eval::{eval_retrieval, RetrievalReport};
 pub use model::{Arch, ModelConfig, VisionPreset};
 pub use query::QueryEncoder;
 pub use state_encoder::StateEncoder;
-pub use train::{parse_device, train, Shuffle, TrainConfig, TrainReport};
+pub use train::{parse_device, rank_device_spec, train, Shuffle, TrainConfig, TrainReport};

@@ -53,6 +53,11 @@ impl Adam {
         }
     }
 
+    /// The optimised variables with their names, in name order.
+    pub fn params(&self) -> &[(String, Tensor)] {
+        &self.params
+    }
+
     pub fn zero_grad(&mut self) {
         for (_, p) in &mut self.params {
             p.zero_grad();

@@ -6,6 +6,12 @@
 //! moments and step, data order and torch RNG seeded per epoch), metrics per epoch, a progress
 //! bar, and the model exported as PyTorch state dicts at the end.
 //!
+//! Under torchrun's environment (`WORLD_SIZE` > 1, SPEC §10) the run is one rank of a
+//! data-parallel group ([`crate::dist`]): `batch_size` is per rank, each epoch's permutation is
+//! split into equal disjoint shares, gradients are all-reduced, the loss contrasts every rank's
+//! embeddings (global negatives) or each rank's own (local, the authors' DDP), the ranks'
+//! parameters are compared every epoch, and rank 0 alone writes the model folder.
+//!
 //! The torch RNG is libtorch's process-wide generator: two trainings running at once in one
 //! process draw from it in turn, and neither is then reproducible (one run per process is).
 
@@ -21,7 +27,8 @@ use crate::checkpoint::{
     self, find_checkpoint, load_weights, model_dir, save_checkpoint, write_json, EpochMetrics,
     ModelFile, TrainerState,
 };
-use crate::data::{load_all, Loader, LoaderConfig};
+use crate::data::{load_all, Loader, LoaderConfig, Share};
+use crate::dist::{DataParallel, Negatives, RankEnv};
 use crate::embed::{embed, EmbedReport};
 use crate::error::TrainError;
 use crate::model::{export, swin, Arch, Mcrl, ModelConfig, VisionPreset};
@@ -93,6 +100,17 @@ pub struct TrainConfig {
     pub progress: bool,
     /// Write `embeddings/model=<id>/` for every triplet after training.
     pub embed_after: bool,
+    /// Negatives of the contrastive loss when several ranks train (None: global for the
+    /// paper's architecture, local for the reference, as the authors ran DDP).
+    #[serde(default)]
+    pub negatives: Option<Negatives>,
+    /// How long a rank waits for the others (rendezvous, each collective) before it gives up.
+    #[serde(default = "default_dist_timeout_s")]
+    pub dist_timeout_s: u64,
+}
+
+fn default_dist_timeout_s() -> u64 {
+    300
 }
 
 impl TrainConfig {
@@ -124,7 +142,17 @@ impl TrainConfig {
             max_steps: None,
             progress: true,
             embed_after: true,
+            negatives: None,
+            dist_timeout_s: default_dist_timeout_s(),
         }
+    }
+
+    /// The negatives a data-parallel run uses.
+    pub fn negatives(&self) -> Negatives {
+        self.negatives.unwrap_or(match self.arch {
+            Arch::Paper => Negatives::Global,
+            Arch::Reference => Negatives::Local,
+        })
     }
 
     /// The settings of `arch`: the paper's, or for `Arch::Reference` what the authors' code
@@ -192,6 +220,9 @@ impl TrainConfig {
         if self.grad_clip.is_some_and(|c| c.is_nan() || c <= 0.0) {
             return bad("the gradient clip must be a positive norm");
         }
+        if self.dist_timeout_s == 0 {
+            return bad("the distributed timeout must be at least 1 s");
+        }
         Ok(())
     }
 }
@@ -208,8 +239,18 @@ pub struct TrainReport {
     pub global_step: u64,
     /// Metrics of every finished epoch of the model (resumed ones included).
     pub metrics: Vec<EpochMetrics>,
+    /// Samples per second over all ranks.
     pub samples_per_s: f64,
     pub parameters: i64,
+    /// Ranks that trained (1 without a launcher).
+    pub world_size: usize,
+    /// `batch_size` is per rank; one optimiser step takes `world_size × batch_size` triplets.
+    pub global_batch: usize,
+    /// `global` or `local` (SPEC §10); global when one process trains alone.
+    pub negatives: Negatives,
+    /// Training triplets left out of every epoch: the share remainder and the last
+    /// incomplete batch of each rank.
+    pub dropped_per_epoch: u64,
     pub embed: Option<EmbedReport>,
 }
 
@@ -230,6 +271,26 @@ pub fn parse_device(s: &str) -> Result<Device, TrainError> {
             Some(Ok(i)) => cuda(i),
             _ => Err(TrainError::Device(s.to_string())),
         },
+    }
+}
+
+/// The device of one rank: with several ranks on a node, `auto` and `cuda` mean the rank's own
+/// GPU (`cuda:LOCAL_RANK`), as torchrun's scripts pick it.
+fn rank_device(spec: &str, env: Option<&RankEnv>) -> Result<Device, TrainError> {
+    let device = parse_device(spec)?;
+    match (device, env) {
+        (Device::Cuda(0), Some(e)) if e.world_size > 1 && (spec == "auto" || spec == "cuda") => {
+            parse_device(&format!("cuda:{}", e.local_rank))
+        }
+        _ => Ok(device),
+    }
+}
+
+/// [`rank_device`] as a device name (`cuda:LOCAL_RANK`, or `spec` as given).
+pub fn rank_device_spec(spec: &str, env: Option<&RankEnv>) -> Result<String, TrainError> {
+    match rank_device(spec, env)? {
+        Device::Cuda(i) if spec == "auto" || spec == "cuda" => Ok(format!("cuda:{i}")),
+        _ => Ok(spec.to_string()),
     }
 }
 
@@ -277,20 +338,21 @@ fn total_rows(files: &[crate::data::TripletFile]) -> Result<u64, TrainError> {
     files.iter().map(selected_rows).sum()
 }
 
-/// Trains `cfg.model_id` on the store's triplets; see the module doc.
-pub fn train(cfg: &TrainConfig) -> Result<TrainReport, TrainError> {
-    cfg.validate()?;
-    let device = parse_device(&cfg.device)?;
-    if let Some(n) = cfg.torch_threads {
-        tch::set_num_threads(n as i32);
-    }
-    let files = select_triplets(&cfg.store, &cfg.splits)?;
-    if files.is_empty() {
-        return Err(TrainError::NoTriplets {
-            root: cfg.store.clone(),
-            splits: cfg.splits.clone(),
-        });
-    }
+/// The model, optimiser and progress of a run, as they stand before its next epoch.
+struct Run {
+    vs: VarStore,
+    model: Mcrl,
+    opt: Adam,
+    state: TrainerState,
+    mcfg: ModelConfig,
+    device: Device,
+    dir: PathBuf,
+    /// Whether this process writes the model folder (rank 0, or the only process).
+    writer: bool,
+}
+
+/// Opens (or resumes) the model of `cfg` on `device`; only the writer touches the folder.
+fn open_run(cfg: &TrainConfig, device: Device, writer: bool) -> Result<Run, TrainError> {
     let dir = model_dir(&cfg.store, &cfg.model_id);
     let existing = find_checkpoint(&dir);
     let mcfg = cfg.model_config();
@@ -301,8 +363,6 @@ pub fn train(cfg: &TrainConfig) -> Result<TrainReport, TrainError> {
             dir.display()
         )));
     }
-    std::fs::create_dir_all(&dir).map_err(TrainError::io("create", &dir))?;
-
     tch::manual_seed(cfg.seed as i64);
     let mut vs = VarStore::new(device);
     let model = Mcrl::new(&vs.root(), &mcfg);
@@ -334,23 +394,86 @@ pub fn train(cfg: &TrainConfig) -> Result<TrainReport, TrainError> {
         let n = swin::load_torchvision(&vs, mcfg.arch.backbone_prefix(), path)?;
         tracing::info!(tensors = n, path = %path.display(), "loaded ImageNet Swin-T weights");
     }
-    write_json(
-        &dir.join("config.json"),
-        &ModelFile {
-            model: mcfg.clone(),
-            train: serde_json::to_value(cfg).map_err(|source| TrainError::Json {
-                what: "the training configuration".into(),
-                source,
-            })?,
-        },
-    )?;
+    if writer {
+        std::fs::create_dir_all(&dir).map_err(TrainError::io("create", &dir))?;
+        write_json(
+            &dir.join("config.json"),
+            &ModelFile {
+                model: mcfg.clone(),
+                train: serde_json::to_value(cfg).map_err(|source| TrainError::Json {
+                    what: "the training configuration".into(),
+                    source,
+                })?,
+            },
+        )?;
+    }
+    Ok(Run {
+        vs,
+        model,
+        opt,
+        state,
+        mcfg,
+        device,
+        dir,
+        writer,
+    })
+}
 
-    let parameters: i64 = vs
+/// Test hook for the parameter check (SPEC §10): `MCRL_TEST_PERTURB_RANK=R` makes rank R
+/// nudge one weight before the first epoch's check, which must then stop the run.
+fn perturb_for_test(vs: &VarStore, rank: usize, epoch: usize) {
+    let wanted = std::env::var("MCRL_TEST_PERTURB_RANK")
+        .ok()
+        .and_then(|v| v.parse::<usize>().ok());
+    if epoch != 0 || wanted != Some(rank) {
+        return;
+    }
+    let _g = tch::no_grad_guard();
+    if let Some((_, mut t)) = vs
+        .variables()
+        .into_iter()
+        .filter(|(_, t)| t.requires_grad())
+        .min_by(|a, b| a.0.cmp(&b.0))
+    {
+        let _ = t.f_add_scalar_(1e-3);
+    }
+}
+
+/// Trains `cfg.model_id` on the store's triplets; see the module doc.
+pub fn train(cfg: &TrainConfig) -> Result<TrainReport, TrainError> {
+    cfg.validate()?;
+    let env = RankEnv::from_env()?;
+    let device = rank_device(&cfg.device, env.as_ref())?;
+    if let Some(n) = cfg.torch_threads {
+        tch::set_num_threads(n as i32);
+    }
+    let files = select_triplets(&cfg.store, &cfg.splits)?;
+    if files.is_empty() {
+        return Err(TrainError::NoTriplets {
+            root: cfg.store.clone(),
+            splits: cfg.splits.clone(),
+        });
+    }
+    let timeout = std::time::Duration::from_secs(cfg.dist_timeout_s);
+    let mut dp = match &env {
+        Some(e) if e.world_size > 1 => Some(DataParallel::join(e, timeout, cfg.negatives())?),
+        _ => None,
+    };
+    let share = dp.as_ref().map_or(Share::WHOLE, |d| Share {
+        rank: d.rank(),
+        world: d.world(),
+    });
+    let mut run = open_run(cfg, device, share.rank == 0)?;
+    if let Some(dp) = dp.as_mut() {
+        dp.broadcast_variables(&run.vs)?;
+    }
+    let parameters: i64 = run
+        .vs
         .trainable_variables()
         .iter()
         .map(|t| t.numel() as i64)
         .sum();
-    let start_epoch = state.epochs_done;
+    let start_epoch = run.state.epochs_done;
     let memory = match cfg.shuffle {
         Shuffle::Full => Some(Arc::new(load_all(&files)?)),
         Shuffle::Buffer => None,
@@ -359,21 +482,32 @@ pub fn train(cfg: &TrainConfig) -> Result<TrainReport, TrainError> {
         Some(m) => m.len() as u64,
         None => total_rows(&files)?,
     };
-    let steps_per_epoch = rows / cfg.batch_size as u64;
-    let (h, w) = (
-        mcfg.vision.image_height as u32,
-        mcfg.vision.image_width as u32,
-    );
+    let per_rank = rows / share.world as u64;
+    let steps_per_epoch = per_rank / cfg.batch_size as u64;
+    if steps_per_epoch == 0 {
+        return Err(TrainError::Config(format!(
+            "split(s) {:?} hold {rows} triplets, fewer than one batch of {} for each of {} rank(s)",
+            cfg.splits, cfg.batch_size, share.world
+        )));
+    }
+    let global_batch = cfg.batch_size * share.world;
+    let dropped_per_epoch = rows - steps_per_epoch * global_batch as u64;
+    if share.rank == 0 && share.world > 1 {
+        tracing::info!(
+            world_size = share.world,
+            batch_per_rank = cfg.batch_size,
+            global_batch,
+            negatives = cfg.negatives().name(),
+            dropped_per_epoch,
+            "data-parallel training"
+        );
+    }
     let mut run_samples = 0u64;
     let mut run_seconds = 0f64;
-    let last_good = |s: &TrainerState| s.epochs_done.checked_sub(1);
-
     for epoch in start_epoch..cfg.epochs {
-        if cfg.max_steps.is_some_and(|m| state.global_step >= m) {
+        if cfg.max_steps.is_some_and(|m| run.state.global_step >= m) {
             break;
         }
-        opt.lr = cfg.lr_at(epoch);
-        tch::manual_seed(cfg.seed.wrapping_add(1 + epoch as u64) as i64);
         let lcfg = LoaderConfig {
             batch_size: cfg.batch_size,
             shuffle_buffer: cfg.shuffle_buffer,
@@ -382,104 +516,49 @@ pub fn train(cfg: &TrainConfig) -> Result<TrainReport, TrainError> {
             drop_last: true,
             threads: cfg.loader_threads,
             prefetch: cfg.prefetch,
-            image_height: h,
-            image_width: w,
+            image_height: run.mcfg.vision.image_height as u32,
+            image_width: run.mcfg.vision.image_width as u32,
+            share,
+            share_len: Some(per_rank as usize),
         };
         let loader = match &memory {
             Some(m) => Loader::from_memory(Arc::clone(m), lcfg)?,
             None => Loader::start(files.clone(), lcfg)?,
         };
-        let pb = progress_bar(cfg.progress, steps_per_epoch, epoch, cfg.epochs);
-        let t0 = Instant::now();
-        let mut wait = 0f64;
-        let (mut steps, mut samples, mut loss_sum, mut loss_last, mut gn_sum) =
-            (0u64, 0u64, 0f64, f64::NAN, 0f64);
-        let mut tw = Instant::now();
-        for batch in loader {
-            let batch = batch?;
-            wait += tw.elapsed().as_secs_f64();
-            let n = batch.len() as u64;
-            let images = batch.images.to_device(device);
-            let st = batch.state.to_device(device);
-            let ac = batch.action.to_device(device);
-            let e = model.forward(&images, &st, &ac, true);
-            let loss = model.loss(&e);
-            let (lv, gn) =
-                opt.guarded_step(&loss, cfg.grad_clip)
-                    .map_err(|d| TrainError::NonFinite {
-                        epoch,
-                        step: state.global_step,
-                        what: d.what,
-                        value: d.value,
-                        last_good: last_good(&state),
-                    })?;
-            state.global_step += 1;
-            steps += 1;
-            samples += n;
-            loss_sum += lv;
-            loss_last = lv;
-            gn_sum += gn;
-            let el = t0.elapsed().as_secs_f64();
-            pb.set_message(format!(
-                "loss {lv:.4} T {:.4} {:.1} samples/s",
-                model.temperature(),
-                samples as f64 / el.max(1e-9)
-            ));
-            pb.inc(1);
-            if cfg.max_steps.is_some_and(|m| state.global_step >= m) {
-                break;
-            }
-            tw = Instant::now();
+        let m = run_epoch(cfg, &mut run, loader, dp.as_mut(), epoch, steps_per_epoch)?;
+        if let Some(dp) = dp.as_mut() {
+            perturb_for_test(&run.vs, share.rank, epoch);
+            dp.check_parameters(&run.vs, epoch)?;
         }
-        pb.finish_and_clear();
-        if steps == 0 {
-            return Err(TrainError::Config(format!(
-                "split(s) {:?} hold {rows} triplets, fewer than one batch of {}",
-                cfg.splits, cfg.batch_size
-            )));
+        run_samples += m.samples;
+        run_seconds += m.seconds;
+        run.state.metrics.push(m);
+        run.state.epochs_done = epoch + 1;
+        run.state.adam_step = run.opt.step;
+        if run.writer {
+            save_checkpoint(&run.dir, &run.vs, &run.opt, &run.state)?;
+            write_metrics(&run.dir, &run.state.metrics)?;
         }
-        if !all_finite(&vs) {
-            return Err(TrainError::NonFinite {
-                epoch,
-                step: state.global_step,
-                what: "model weights",
-                value: f64::NAN,
-                last_good: last_good(&state),
-            });
-        }
-        let seconds = t0.elapsed().as_secs_f64();
-        run_samples += samples;
-        run_seconds += seconds;
-        let m = EpochMetrics {
-            epoch,
-            steps,
-            samples,
-            loss_mean: loss_sum / steps as f64,
-            loss_last,
-            temperature: model.temperature(),
-            lr: opt.lr,
-            grad_norm_mean: gn_sum / steps as f64,
-            seconds,
-            samples_per_s: samples as f64 / seconds.max(1e-9),
-            loader_wait_s: wait,
-        };
-        tracing::info!(
-            epoch,
-            loss = m.loss_mean,
-            temperature = m.temperature,
-            samples_per_s = m.samples_per_s,
-            "epoch done"
-        );
-        state.metrics.push(m);
-        state.epochs_done = epoch + 1;
-        state.adam_step = opt.step;
-        save_checkpoint(&dir, &vs, &opt, &state)?;
-        write_metrics(&dir, &state.metrics)?;
     }
-    export::export(&dir, &vs, &mcfg, state.global_step as i64)?;
+    if run.writer {
+        export::export(&run.dir, &run.vs, &run.mcfg, run.state.global_step as i64)?;
+    }
+    let Run {
+        vs,
+        model,
+        state,
+        dir,
+        writer,
+        ..
+    } = run;
     drop(model);
     drop(vs);
-    let embed = if cfg.embed_after {
+    // The others must not exit (and close their sockets) while rank 0 still publishes.
+    if let Some(dp) = dp.as_mut() {
+        dp.barrier()?;
+    }
+    drop(dp);
+    let embed = if cfg.embed_after && writer {
         Some(embed(&cfg.store, &cfg.model_id, &cfg.device)?)
     } else {
         None
@@ -494,8 +573,131 @@ pub fn train(cfg: &TrainConfig) -> Result<TrainReport, TrainError> {
         metrics: state.metrics,
         samples_per_s: run_samples as f64 / run_seconds.max(1e-9),
         parameters,
+        world_size: share.world,
+        global_batch,
+        negatives: if share.world > 1 {
+            cfg.negatives()
+        } else {
+            Negatives::Global
+        },
+        dropped_per_epoch,
         embed,
     })
+}
+
+/// One epoch of `run` over `loader`'s batches; returns its metrics (samples over all ranks).
+fn run_epoch(
+    cfg: &TrainConfig,
+    run: &mut Run,
+    loader: Loader,
+    mut dp: Option<&mut DataParallel>,
+    epoch: usize,
+    steps_per_epoch: u64,
+) -> Result<EpochMetrics, TrainError> {
+    let world = dp.as_ref().map_or(1, |d| d.world()) as u64;
+    run.opt.lr = cfg.lr_at(epoch);
+    let rank = dp.as_ref().map_or(0, |d| d.rank());
+    tch::manual_seed(
+        cfg.seed
+            .wrapping_add(1 + epoch as u64)
+            .wrapping_add(rank as u64 * 1_000_003) as i64,
+    );
+    let pb = progress_bar(
+        cfg.progress && rank == 0,
+        steps_per_epoch,
+        epoch,
+        cfg.epochs,
+    );
+    let t0 = Instant::now();
+    let mut wait = 0f64;
+    let (mut steps, mut samples, mut loss_sum, mut loss_last, mut gn_sum) =
+        (0u64, 0u64, 0f64, f64::NAN, 0f64);
+    let mut losses = Vec::with_capacity(steps_per_epoch as usize);
+    let last_good = run.state.epochs_done.checked_sub(1);
+    let mut tw = Instant::now();
+    for batch in loader {
+        let batch = batch?;
+        wait += tw.elapsed().as_secs_f64();
+        let n = batch.len() as u64 * world;
+        if let Some(dp) = dp.as_deref_mut() {
+            dp.broadcast_buffers(&run.vs)?;
+        }
+        let images = batch.images.to_device(run.device);
+        let st = batch.state.to_device(run.device);
+        let ac = batch.action.to_device(run.device);
+        let e = run.model.forward(&images, &st, &ac, true);
+        let stepped = match dp.as_deref_mut() {
+            Some(dp) => {
+                let loss = dp.loss(&run.model, &e)?;
+                dp.step(&mut run.opt, &loss, cfg.grad_clip)?
+            }
+            None => run.opt.guarded_step(&run.model.loss(&e), cfg.grad_clip),
+        };
+        let (lv, gn) = stepped.map_err(|d| TrainError::NonFinite {
+            epoch,
+            step: run.state.global_step,
+            what: d.what,
+            value: d.value,
+            last_good,
+        })?;
+        run.state.global_step += 1;
+        steps += 1;
+        samples += n;
+        loss_sum += lv;
+        loss_last = lv;
+        gn_sum += gn;
+        losses.push(lv);
+        let el = t0.elapsed().as_secs_f64();
+        pb.set_message(format!(
+            "loss {lv:.4} T {:.4} {:.1} samples/s",
+            run.model.temperature(),
+            samples as f64 / el.max(1e-9)
+        ));
+        pb.inc(1);
+        if cfg.max_steps.is_some_and(|m| run.state.global_step >= m) || steps == steps_per_epoch {
+            break;
+        }
+        tw = Instant::now();
+    }
+    pb.finish_and_clear();
+    if steps == 0 {
+        return Err(TrainError::Config(format!(
+            "split(s) {:?} gave no full batch of {} this epoch",
+            cfg.splits, cfg.batch_size
+        )));
+    }
+    if !all_finite(&run.vs) {
+        return Err(TrainError::NonFinite {
+            epoch,
+            step: run.state.global_step,
+            what: "model weights",
+            value: f64::NAN,
+            last_good,
+        });
+    }
+    let seconds = t0.elapsed().as_secs_f64();
+    let m = EpochMetrics {
+        epoch,
+        steps,
+        samples,
+        loss_mean: loss_sum / steps as f64,
+        loss_last,
+        temperature: run.model.temperature(),
+        lr: run.opt.lr,
+        grad_norm_mean: gn_sum / steps as f64,
+        seconds,
+        samples_per_s: samples as f64 / seconds.max(1e-9),
+        loader_wait_s: wait,
+        losses,
+    };
+    tracing::info!(
+        epoch,
+        loss = m.loss_mean,
+        temperature = m.temperature,
+        samples_per_s = m.samples_per_s,
+        "epoch done"
+    );
+    Ok(m)
 }
 
 fn progress_bar(on: bool, steps: u64, epoch: usize, epochs: usize) -> indicatif::ProgressBar {

@@ -1,0 +1,2 @@
+// Declarations only (see ../rendezvous/store.h for why this folder exists).
+#pragma once

@@ -1,0 +1,300 @@
+//! Data-parallel training on libtorch's own c10d (SPEC §10): one process per rank, the
+//! rendezvous and collectives of `torchrun` and DDP (TCPStore, ProcessGroupGloo), bound through
+//! the small C++ shim `c10d_shim.cpp` that build.rs compiles against the same libtorch.
+//!
+//! - [`RankEnv`]: which rank this process is (torchrun's environment).
+//! - [`ProcessGroup`]: the collectives, with errors that name a lost rank.
+//! - [`DataParallel`]: what training does with them: the start-up broadcast of rank 0's
+//!   variables, the all-gather of embeddings for global negatives, the bucketed gradient
+//!   all-reduce, and the per-epoch check that every rank holds the same parameters.
+//! - [`launch`]: `--nproc-per-node N`, N ranks on this machine under one supervisor.
+//!
+//! The gradient all-reduce runs after backward, bucket by bucket; tch gives no autograd hooks
+//! to start a bucket while backward is still running, as DDP's reducer does.
+
+mod env;
+mod group;
+pub mod launch;
+
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+use tch::nn::VarStore;
+use tch::{Device, Kind, Tensor};
+
+use crate::error::TrainError;
+use crate::model::{info_nce, Embeddings, Mcrl};
+use crate::optim::{Adam, Divergence};
+
+pub use env::RankEnv;
+pub use group::ProcessGroup;
+
+/// Which embeddings the contrastive loss contrasts with when several ranks train.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Negatives {
+    /// Every rank's embeddings (all-gathered; gradients reach the local ones), so that W ranks
+    /// of B train the model one process of W·B would (CLIP's gather-with-gradient).
+    Global,
+    /// Each rank's own batch, as the authors ran DDP.
+    Local,
+}
+
+impl Negatives {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Global => "global",
+            Self::Local => "local",
+        }
+    }
+}
+
+impl std::str::FromStr for Negatives {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "global" => Ok(Self::Global),
+            "local" => Ok(Self::Local),
+            o => Err(format!(
+                "unknown negatives `{o}` (expected global or local)"
+            )),
+        }
+    }
+}
+
+/// DDP's default bucket size.
+const BUCKET_BYTES: i64 = 25 << 20;
+
+/// The variable whose gradient every rank computes whole under global negatives: the
+/// temperature enters every logit, and every rank computes every logit.
+const REPLICATED_GRADIENT: &str = "logit_scale";
+
+/// One rank's share of data-parallel training.
+pub struct DataParallel {
+    group: ProcessGroup,
+    negatives: Negatives,
+}
+
+impl DataParallel {
+    pub fn join(
+        env: &RankEnv,
+        timeout: Duration,
+        negatives: Negatives,
+    ) -> Result<Self, TrainError> {
+        Ok(Self {
+            group: ProcessGroup::join(env, timeout)?,
+            negatives,
+        })
+    }
+
+    pub fn rank(&self) -> usize {
+        self.group.rank()
+    }
+
+    pub fn world(&self) -> usize {
+        self.group.world()
+    }
+
+    pub fn negatives(&self) -> Negatives {
+        self.negatives
+    }
+
+    /// Every variable of `vs` (weights and buffers) becomes rank 0's, as DDP does at its start.
+    pub fn broadcast_variables(&mut self, vs: &VarStore) -> Result<(), TrainError> {
+        self.broadcast_where(vs, |_| true)
+    }
+
+    /// The buffers (BatchNorm's running statistics) become rank 0's, as DDP's
+    /// `broadcast_buffers` does before every forward. Nothing to do for a model without any.
+    pub fn broadcast_buffers(&mut self, vs: &VarStore) -> Result<(), TrainError> {
+        self.broadcast_where(vs, |t| !t.requires_grad())
+    }
+
+    fn broadcast_where(
+        &mut self,
+        vs: &VarStore,
+        select: impl Fn(&Tensor) -> bool,
+    ) -> Result<(), TrainError> {
+        let _g = tch::no_grad_guard();
+        let mut vars: Vec<(String, Tensor)> = vs
+            .variables()
+            .into_iter()
+            .filter(|(_, t)| select(t))
+            .collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        for (_, mut t) in vars {
+            let mut c = t.contiguous();
+            self.group.broadcast(&mut c, 0)?;
+            t.copy_(&c);
+        }
+        Ok(())
+    }
+
+    /// Every rank's `local` (B, d) concatenated in rank order, with this rank's rows the live
+    /// `local` (its gradient flows back) and the others' detached copies.
+    pub fn gather_with_grad(&mut self, local: &Tensor) -> Result<Tensor, TrainError> {
+        let gathered = self.group.all_gather(&local.detach())?;
+        let rank = self.rank();
+        let parts: Vec<Tensor> = gathered
+            .into_iter()
+            .enumerate()
+            .map(|(r, t)| if r == rank { local.shallow_clone() } else { t })
+            .collect();
+        Ok(Tensor::cat(&parts, 0))
+    }
+
+    /// The contrastive loss of a batch: over every rank's embeddings with global negatives,
+    /// over this rank's own otherwise.
+    pub fn loss(&mut self, model: &Mcrl, e: &Embeddings) -> Result<Tensor, TrainError> {
+        match self.negatives {
+            Negatives::Global => {
+                let locomotion = self.gather_with_grad(&e.locomotion)?;
+                let scene = self.gather_with_grad(&e.scene)?;
+                Ok(info_nce(&locomotion, &scene, &model.logit_scale))
+            }
+            Negatives::Local => Ok(model.loss(e)),
+        }
+    }
+
+    /// One optimiser step on `loss`: every rank backpropagates (even a non-finite loss: the
+    /// all-reduce needs everyone), the gradients and the loss are reduced, and the NaN guard
+    /// judges the reduced values, so that all ranks refuse, or take, the same step. Returns
+    /// the loss averaged over ranks and the gradient norm (before clipping).
+    pub fn step(
+        &mut self,
+        opt: &mut Adam,
+        loss: &Tensor,
+        clip: Option<f64>,
+    ) -> Result<Result<(f64, f64), Divergence>, TrainError> {
+        let local = loss.double_value(&[]);
+        opt.zero_grad();
+        loss.backward();
+        let lv = self.reduce_gradients(opt.params(), local)?;
+        if !lv.is_finite() {
+            return Ok(Err(Divergence {
+                what: "loss",
+                value: lv,
+            }));
+        }
+        let gn = opt.clip_grad_norm(clip);
+        if !gn.is_finite() {
+            return Ok(Err(Divergence {
+                what: "gradient norm",
+                value: gn,
+            }));
+        }
+        opt.step();
+        Ok(Ok((lv, gn)))
+    }
+
+    /// After backward: every rank's gradients of `params` become the gradient of the one
+    /// model, in buckets of up to 25 MiB, with `loss` carried in the last bucket. Local
+    /// negatives average them (DDP); global negatives sum them, since each rank's backward
+    /// gave the part of the global loss's gradient that flows through its own embeddings,
+    /// except for the temperature's, which each rank computed whole. Returns the loss
+    /// averaged over ranks.
+    pub fn reduce_gradients(
+        &mut self,
+        params: &[(String, Tensor)],
+        loss: f64,
+    ) -> Result<f64, TrainError> {
+        let _g = tch::no_grad_guard();
+        let world = self.world() as f64;
+        let grads: Vec<(&str, Tensor)> = params
+            .iter()
+            .map(|(n, p)| (n.as_str(), p.grad()))
+            .filter(|(_, g)| g.defined())
+            .collect();
+        let device = grads.first().map_or(Device::Cpu, |(_, g)| g.device());
+        let mut buckets: Vec<Vec<usize>> = vec![Vec::new()];
+        let mut bytes = 0i64;
+        for (i, (_, g)) in grads.iter().enumerate() {
+            let size = g.numel() as i64 * 4;
+            if bytes > 0 && bytes + size > BUCKET_BYTES {
+                buckets.push(Vec::new());
+                bytes = 0;
+            }
+            bytes += size;
+            if let Some(last) = buckets.last_mut() {
+                last.push(i);
+            }
+        }
+        let mut mean_loss = loss;
+        let count = buckets.len();
+        for (b, members) in buckets.into_iter().enumerate() {
+            let mut parts: Vec<Tensor> = members
+                .iter()
+                .map(|&i| grads[i].1.to_kind(Kind::Float).reshape([-1]))
+                .collect();
+            let last = b + 1 == count;
+            if last {
+                parts.push(Tensor::from_slice(&[loss as f32]).to_device(device));
+            }
+            let mut flat = Tensor::cat(&parts, 0);
+            self.group.all_reduce_sum(&mut flat)?;
+            let mut offset = 0i64;
+            for &i in &members {
+                let (name, g) = &grads[i];
+                let n = g.numel() as i64;
+                let scale = match self.negatives {
+                    Negatives::Local => 1.0 / world,
+                    Negatives::Global if *name == REPLICATED_GRADIENT => 1.0 / world,
+                    Negatives::Global => 1.0,
+                };
+                let reduced = flat.narrow(0, offset, n).view_as(g) * scale;
+                g.shallow_clone().copy_(&reduced);
+                offset += n;
+            }
+            if last {
+                mean_loss = flat.double_value(&[offset]) / world;
+            }
+        }
+        Ok(mean_loss)
+    }
+
+    /// Stops the run when any rank's trainable parameters differ from rank 0's: a checksum
+    /// (Σp and Σp² of every parameter, in double) is all-gathered and compared exactly.
+    pub fn check_parameters(&mut self, vs: &VarStore, epoch: usize) -> Result<(), TrainError> {
+        let _g = tch::no_grad_guard();
+        let mut vars: Vec<(String, Tensor)> = vs
+            .variables()
+            .into_iter()
+            .filter(|(_, t)| t.requires_grad())
+            .collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        let mut sums = Vec::with_capacity(2 * vars.len());
+        for (_, t) in &vars {
+            let d = t.to_kind(Kind::Double);
+            sums.push(d.sum(Kind::Double).to_device(Device::Cpu).reshape([1]));
+            sums.push(
+                d.square()
+                    .sum(Kind::Double)
+                    .to_device(Device::Cpu)
+                    .reshape([1]),
+            );
+        }
+        let mine = Tensor::cat(&sums, 0);
+        let all = self.group.all_gather(&mine)?;
+        let reference: Vec<f64> = Vec::try_from(&all[0]).unwrap_or_default();
+        for (r, theirs) in all.iter().enumerate().skip(1) {
+            let theirs: Vec<f64> = Vec::try_from(theirs).unwrap_or_default();
+            if let Some(i) = (0..reference.len())
+                .find(|&i| theirs.get(i).map(|v| v.to_bits()) != Some(reference[i].to_bits()))
+            {
+                return Err(TrainError::Distributed {
+                    rank: self.rank(),
+                    world: self.world(),
+                    reason: format!(
+                        "after epoch {epoch}, rank {r}'s parameters differ from rank 0's (first `{}`): the ranks no longer train one model",
+                        vars[i / 2].0
+                    ),
+                });
+            }
+        }
+        Ok(())
+    }
+
+    pub fn barrier(&mut self) -> Result<(), TrainError> {
+        self.group.barrier()
+    }
+}

@@ -1,0 +1,205 @@
+//! Data-parallel training steps on libtorch's c10d (SPEC §10), two ranks as two threads of this
+//! process, each a member of a real Gloo group over loopback, against one process that trains
+//! the same model on the same samples. The CLI's launch, torchrun, faults and resume are tested
+//! end to end in the root package's `tests/e2e/distributed.rs`.
+
+use std::net::TcpListener;
+use std::time::Duration;
+
+use tch::nn::VarStore;
+use tch::{Device, Kind, Tensor};
+
+use mcrl_trainer::model::{Mcrl, ModelConfig};
+use mcrl_trainer::optim::Adam;
+use mcrl_trainer::{Arch, DataParallel, Negatives, RankEnv, VisionPreset};
+
+const STEPS: usize = 3;
+
+/// libtorch's random generator is process-wide and cargo runs tests on threads: each test
+/// here seeds it, so they take turns.
+static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn torch_rng_alone() -> std::sync::MutexGuard<'static, ()> {
+    TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner())
+}
+const BATCH_PER_RANK: i64 = 6;
+
+fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map(|a| a.port())
+        .expect("a free port")
+}
+
+fn rank_env(rank: usize, port: u16) -> RankEnv {
+    RankEnv {
+        rank,
+        world_size: 2,
+        local_rank: rank,
+        master_addr: "127.0.0.1".into(),
+        master_port: port,
+        agent_store: false,
+        attempt: 0,
+    }
+}
+
+/// `STEPS` batches of 2 × BATCH_PER_RANK triplets: images (u8), states and actions.
+fn batches() -> Vec<(Tensor, Tensor, Tensor)> {
+    tch::manual_seed(11);
+    let b = 2 * BATCH_PER_RANK;
+    (0..STEPS)
+        .map(|_| {
+            (
+                Tensor::randint(255, [b, 28, 112, 3], (Kind::Uint8, Device::Cpu)),
+                Tensor::randn([b, 240, 25], (Kind::Float, Device::Cpu)),
+                Tensor::randn([b, 240, 2], (Kind::Float, Device::Cpu)),
+            )
+        })
+        .collect()
+}
+
+fn model(arch: Arch) -> (VarStore, Mcrl, Adam) {
+    tch::manual_seed(5);
+    let vs = VarStore::new(Device::Cpu);
+    let m = Mcrl::new(
+        &vs.root(),
+        &ModelConfig::new(arch, VisionPreset::SwinNano, false),
+    );
+    let mut opt = Adam::new(&vs, 1e-3);
+    // Adam's ε is raised from 1e-8 so that the weights can be compared tightly: a gradient
+    // component of 1e-10, whose float32 value the two summation orders (one backward over 2B
+    // against two over B, summed) give as -4.3e-10 and -3.5e-10, moves its weight by
+    // lr·g/(|g| + ε), which with ε = 1e-8 differs by 7e-6, the same size as a real error.
+    // With ε = 1e-4 the update is linear in such gradients and any difference beyond float
+    // noise (a wrong scale, a missing rank) stands out. The losses need no such help.
+    opt.eps = 1e-4;
+    (vs, m, opt)
+}
+
+fn half(t: &Tensor, rank: usize) -> Tensor {
+    t.narrow(0, rank as i64 * BATCH_PER_RANK, BATCH_PER_RANK)
+}
+
+fn trainable(vs: &VarStore) -> Vec<(String, Tensor)> {
+    let mut v: Vec<(String, Tensor)> = vs
+        .variables()
+        .into_iter()
+        .filter(|(_, t)| t.requires_grad())
+        .map(|(n, t)| (n, t.detach().copy()))
+        .collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+/// Per-step losses and final weights of two ranks, each on its half of every batch.
+fn two_ranks(arch: Arch, negatives: Negatives) -> Vec<(Vec<f64>, Vec<(String, Tensor)>)> {
+    let data = batches();
+    let port = free_port();
+    let models: Vec<_> = (0..2).map(|_| model(arch)).collect();
+    let handles: Vec<_> = models
+        .into_iter()
+        .enumerate()
+        .map(|(rank, (vs, m, mut opt))| {
+            let data: Vec<_> = data
+                .iter()
+                .map(|(i, s, a)| (half(i, rank), half(s, rank), half(a, rank)))
+                .collect();
+            std::thread::spawn(move || {
+                let mut dp =
+                    DataParallel::join(&rank_env(rank, port), Duration::from_secs(60), negatives)
+                        .expect("join the group");
+                dp.broadcast_variables(&vs).expect("broadcast");
+                let mut losses = Vec::new();
+                for (images, state, action) in &data {
+                    dp.broadcast_buffers(&vs).expect("buffers");
+                    let e = m.forward(images, state, action, true);
+                    let loss = dp.loss(&m, &e).expect("loss");
+                    let (lv, _) = dp
+                        .step(&mut opt, &loss, None)
+                        .expect("collectives")
+                        .expect("a finite step");
+                    losses.push(lv);
+                }
+                dp.check_parameters(&vs, 0).expect("the ranks agree");
+                (losses, trainable(&vs))
+            })
+        })
+        .collect();
+    handles
+        .into_iter()
+        .map(|h| h.join().expect("rank thread"))
+        .collect()
+}
+
+fn assert_close(what: &str, a: f64, b: f64) {
+    let rel = (a - b).abs() / a.abs().max(b.abs()).max(1e-12);
+    assert!(rel <= 1e-5, "{what}: {a} vs {b} (relative {rel:.2e})");
+}
+
+/// Every weight as `numpy.allclose(a, b, rtol=1e-5, atol=1e-6)` judges: within 1e-5 relative,
+/// with an absolute floor of 1e-6 for weights near zero (where Adam's normalised update turns
+/// the float noise of a different summation order into a relative error of any size).
+fn assert_weights_close(a: &[(String, Tensor)], b: &[(String, Tensor)]) {
+    assert_eq!(a.len(), b.len());
+    for ((na, ta), (nb, tb)) in a.iter().zip(b) {
+        assert_eq!(na, nb);
+        let excess = ((ta - tb).abs() - (tb.abs() * 1e-5 + 1e-6))
+            .max()
+            .double_value(&[]);
+        let diff = (ta - tb).abs().max().double_value(&[]);
+        assert!(
+            excess <= 0.0,
+            "{na}: max difference {diff:.3e} is outside rtol 1e-5, atol 1e-6"
+        );
+    }
+}
+
+#[test]
+fn two_ranks_with_global_negatives_train_the_model_of_one_process_with_twice_the_batch() {
+    let _rng = torch_rng_alone();
+    let ranks = two_ranks(Arch::Paper, Negatives::Global);
+    let (vs, m, mut opt) = model(Arch::Paper);
+    let mut losses = Vec::new();
+    for (images, state, action) in batches() {
+        let e = m.forward(&images, &state, &action, true);
+        let (lv, _) = opt.guarded_step(&m.loss(&e), None).expect("finite");
+        losses.push(lv);
+    }
+    for (rank_losses, rank_weights) in &ranks {
+        for (step, (a, b)) in losses.iter().zip(rank_losses).enumerate() {
+            assert_close(&format!("loss of step {step}"), *a, *b);
+        }
+        assert_weights_close(&trainable(&vs), rank_weights);
+    }
+}
+
+#[test]
+fn local_negatives_with_per_rank_batchnorm_equal_one_process_with_a_loss_per_half() {
+    let _rng = torch_rng_alone();
+    // The reference architecture has BatchNorm in its projectors: each rank normalises its own
+    // half, and DDP averages the halves' gradients; one process computing the loss and the
+    // BatchNorm statistics per half and averaging the two losses is the same objective.
+    let ranks = two_ranks(Arch::Reference, Negatives::Local);
+    let (vs, m, mut opt) = model(Arch::Reference);
+    let mut losses = Vec::new();
+    for (images, state, action) in batches() {
+        let per_half: Vec<Tensor> = (0..2)
+            .map(|r| {
+                let e = m.forward(&half(&images, r), &half(&state, r), &half(&action, r), true);
+                m.loss(&e)
+            })
+            .collect();
+        let loss = (&per_half[0] + &per_half[1]) / 2.0;
+        let (lv, _) = opt.guarded_step(&loss, None).expect("finite");
+        losses.push(lv);
+    }
+    for (rank_losses, rank_weights) in &ranks {
+        for (step, (a, b)) in losses.iter().zip(rank_losses).enumerate() {
+            assert_close(&format!("loss of step {step}"), *a, *b);
+        }
+        assert_weights_close(&trainable(&vs), rank_weights);
+    }
+    // Local negatives contrast less: the global objective differs from it.
+    let global = two_ranks(Arch::Reference, Negatives::Global);
+    assert!((global[0].0[0] - losses[0]).abs() > 1e-3);
+}
