@@ -148,6 +148,10 @@ pub struct TrainArgs {
     /// an error that names the lost rank.
     #[arg(long, default_value_t = 300, value_name = "S")]
     dist_timeout_s: u64,
+    /// With several ranks and --arch reference: BatchNorm statistics over the whole global
+    /// batch, forward and backward (PyTorch's SyncBatchNorm), instead of per rank.
+    #[arg(long)]
+    sync_bn: bool,
 }
 
 /// Settings of a published evaluation protocol.
@@ -289,6 +293,7 @@ fn train_config(a: &TrainArgs, root: &std::path::Path) -> anyhow::Result<TrainCo
     cfg.embed_after = !a.no_embed;
     cfg.negatives = a.negatives;
     cfg.dist_timeout_s = a.dist_timeout_s;
+    cfg.sync_bn = a.sync_bn;
     Ok(cfg)
 }
 

@@ -345,6 +345,14 @@ fn an_injected_parameter_mismatch_stops_the_run() {
     );
     // Nothing was published for the epoch whose parameters disagreed.
     assert!(!root.join("models/m/ckpt/state.json").exists());
+    // --sync-bn is refused where there is no BatchNorm to synchronise.
+    let refused = run(&train_args(&root, "bn", 8, &["--epochs", "1", "--sync-bn"]));
+    assert!(!refused.status.success());
+    assert!(
+        stderr(&refused).contains("no BatchNorm"),
+        "{}",
+        stderr(&refused)
+    );
 }
 
 #[test]

@@ -108,16 +108,17 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             phases = [0.0; 3];
         }
         let tp = Instant::now();
-        let e = model.forward(&images, &state, &action, true);
         if let Some(dp) = dp.as_mut() {
-            // The whole synced step (gather, loss, backward, all-reduce, Adam) in one phase.
-            let loss = dp.loss(&model, &e)?;
+            // The whole synced step (forward, gather, loss, backward, all-reduce, Adam) in one
+            // phase.
+            let loss = dp.batch_loss(&model, &images, &state, &action)?;
             let stepped = dp.step(&mut opt, &loss, grad_clip)?;
             last = stepped.map_or(f64::NAN, |(lv, _)| lv);
             sync();
             phases[0] += tp.elapsed().as_secs_f64();
             continue;
         }
+        let e = model.forward(&images, &state, &action, true);
         let loss = model.loss(&e);
         sync();
         phases[0] += tp.elapsed().as_secs_f64();

@@ -107,6 +107,9 @@ pub struct TrainConfig {
     /// How long a rank waits for the others (rendezvous, each collective) before it gives up.
     #[serde(default = "default_dist_timeout_s")]
     pub dist_timeout_s: u64,
+    /// Synchronise BatchNorm across ranks (the reference architecture's projectors).
+    #[serde(default)]
+    pub sync_bn: bool,
 }
 
 fn default_dist_timeout_s() -> u64 {
@@ -144,6 +147,7 @@ impl TrainConfig {
             embed_after: true,
             negatives: None,
             dist_timeout_s: default_dist_timeout_s(),
+            sync_bn: false,
         }
     }
 
@@ -219,6 +223,9 @@ impl TrainConfig {
         }
         if self.grad_clip.is_some_and(|c| c.is_nan() || c <= 0.0) {
             return bad("the gradient clip must be a positive norm");
+        }
+        if self.sync_bn && self.arch == Arch::Paper {
+            return bad("--sync-bn applies to --arch reference: the paper's architecture has no BatchNorm (its encoders use GroupNorm and instance norm)");
         }
         if self.dist_timeout_s == 0 {
             return bad("the distributed timeout must be at least 1 s");
@@ -456,7 +463,9 @@ pub fn train(cfg: &TrainConfig) -> Result<TrainReport, TrainError> {
     }
     let timeout = std::time::Duration::from_secs(cfg.dist_timeout_s);
     let mut dp = match &env {
-        Some(e) if e.world_size > 1 => Some(DataParallel::join(e, timeout, cfg.negatives())?),
+        Some(e) if e.world_size > 1 => {
+            Some(DataParallel::join(e, timeout, cfg.negatives())?.with_sync_bn(cfg.sync_bn))
+        }
         _ => None,
     };
     let share = dp.as_ref().map_or(Share::WHOLE, |d| Share {
@@ -625,13 +634,15 @@ fn run_epoch(
         let images = batch.images.to_device(run.device);
         let st = batch.state.to_device(run.device);
         let ac = batch.action.to_device(run.device);
-        let e = run.model.forward(&images, &st, &ac, true);
         let stepped = match dp.as_deref_mut() {
             Some(dp) => {
-                let loss = dp.loss(&run.model, &e)?;
+                let loss = dp.batch_loss(&run.model, &images, &st, &ac)?;
                 dp.step(&mut run.opt, &loss, cfg.grad_clip)?
             }
-            None => run.opt.guarded_step(&run.model.loss(&e), cfg.grad_clip),
+            None => {
+                let e = run.model.forward(&images, &st, &ac, true);
+                run.opt.guarded_step(&run.model.loss(&e), cfg.grad_clip)
+            }
         };
         let (lv, gn) = stepped.map_err(|d| TrainError::NonFinite {
             epoch,

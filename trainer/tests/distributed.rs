@@ -66,19 +66,24 @@ fn model(arch: Arch) -> (VarStore, Mcrl, Adam) {
         &ModelConfig::new(arch, VisionPreset::SwinNano, false),
     );
     let mut opt = Adam::new(&vs, 1e-3);
-    // Adam's ε is raised from 1e-8 so that the weights can be compared tightly: a gradient
-    // component of 1e-10, whose float32 value the two summation orders (one backward over 2B
-    // against two over B, summed) give as -4.3e-10 and -3.5e-10, moves its weight by
-    // lr·g/(|g| + ε), which with ε = 1e-8 differs by 7e-6, the same size as a real error.
-    // With ε = 1e-4 the update is linear in such gradients and any difference beyond float
-    // noise (a wrong scale, a missing rank) stands out. The losses need no such help.
-    opt.eps = 1e-4;
+    // Adam's ε is raised from 1e-8 so that the weights can be compared tightly. Adam divides
+    // each gradient component by its own magnitude, so float32 noise in a component near
+    // zero becomes an update of any size up to lr: a component of 1e-10, which the two
+    // summation orders (one backward over 2B against two over B, summed) give as -4.3e-10 and
+    // -3.5e-10, moves its weight by 7e-6 with ε = 1e-8, and a Linear's bias just before a
+    // BatchNorm has a gradient that is zero but for that noise. With ε = 1e-2 the update is
+    // 0.1 · lr · g for such components, and any difference beyond float noise (a wrong scale,
+    // a missing rank, the wrong statistics) still stands out. The losses need no such help.
+    opt.eps = 1e-2;
     (vs, m, opt)
 }
 
 fn half(t: &Tensor, rank: usize) -> Tensor {
     t.narrow(0, rank as i64 * BATCH_PER_RANK, BATCH_PER_RANK)
 }
+
+/// What a run gives: the loss of every step, and the trainable weights after the last.
+type Trained = (Vec<f64>, Vec<(String, Tensor)>);
 
 fn trainable(vs: &VarStore) -> Vec<(String, Tensor)> {
     let mut v: Vec<(String, Tensor)> = vs
@@ -92,7 +97,7 @@ fn trainable(vs: &VarStore) -> Vec<(String, Tensor)> {
 }
 
 /// Per-step losses and final weights of two ranks, each on its half of every batch.
-fn two_ranks(arch: Arch, negatives: Negatives) -> Vec<(Vec<f64>, Vec<(String, Tensor)>)> {
+fn two_ranks(arch: Arch, negatives: Negatives, sync_bn: bool) -> Vec<Trained> {
     let data = batches();
     let port = free_port();
     let models: Vec<_> = (0..2).map(|_| model(arch)).collect();
@@ -107,13 +112,13 @@ fn two_ranks(arch: Arch, negatives: Negatives) -> Vec<(Vec<f64>, Vec<(String, Te
             std::thread::spawn(move || {
                 let mut dp =
                     DataParallel::join(&rank_env(rank, port), Duration::from_secs(60), negatives)
-                        .expect("join the group");
+                        .expect("join the group")
+                        .with_sync_bn(sync_bn);
                 dp.broadcast_variables(&vs).expect("broadcast");
                 let mut losses = Vec::new();
                 for (images, state, action) in &data {
                     dp.broadcast_buffers(&vs).expect("buffers");
-                    let e = m.forward(images, state, action, true);
-                    let loss = dp.loss(&m, &e).expect("loss");
+                    let loss = dp.batch_loss(&m, images, state, action).expect("loss");
                     let (lv, _) = dp
                         .step(&mut opt, &loss, None)
                         .expect("collectives")
@@ -154,32 +159,62 @@ fn assert_weights_close(a: &[(String, Tensor)], b: &[(String, Tensor)]) {
     }
 }
 
-#[test]
-fn two_ranks_with_global_negatives_train_the_model_of_one_process_with_twice_the_batch() {
-    let _rng = torch_rng_alone();
-    let ranks = two_ranks(Arch::Paper, Negatives::Global);
-    let (vs, m, mut opt) = model(Arch::Paper);
+/// Every rank took the steps of the one process: each step's loss, and the weights after.
+fn assert_ranks_match(what: &str, ranks: &[Trained], (losses, weights): &Trained) {
+    for (rank_losses, rank_weights) in ranks {
+        assert_eq!(rank_losses.len(), losses.len());
+        for (step, (a, b)) in losses.iter().zip(rank_losses).enumerate() {
+            assert_close(&format!("{what}: loss of step {step}"), *a, *b);
+        }
+        assert_weights_close(weights, rank_weights);
+    }
+}
+
+/// One process over the whole batch, its loss the mean of `info_nce` over each half's rows
+/// (what local negatives optimise), or over all rows.
+fn one_process_whole_batch(arch: Arch, per_half: bool) -> Trained {
+    let (vs, m, mut opt) = model(arch);
     let mut losses = Vec::new();
     for (images, state, action) in batches() {
         let e = m.forward(&images, &state, &action, true);
-        let (lv, _) = opt.guarded_step(&m.loss(&e), None).expect("finite");
+        let loss = if per_half {
+            let halves: Vec<Tensor> = (0..2)
+                .map(|r| {
+                    mcrl_trainer::model::info_nce(
+                        &half(&e.locomotion, r),
+                        &half(&e.scene, r),
+                        &m.logit_scale,
+                    )
+                })
+                .collect();
+            (&halves[0] + &halves[1]) / 2.0
+        } else {
+            m.loss(&e)
+        };
+        let (lv, _) = opt.guarded_step(&loss, None).expect("finite");
         losses.push(lv);
     }
-    for (rank_losses, rank_weights) in &ranks {
-        for (step, (a, b)) in losses.iter().zip(rank_losses).enumerate() {
-            assert_close(&format!("loss of step {step}"), *a, *b);
-        }
-        assert_weights_close(&trainable(&vs), rank_weights);
-    }
+    (losses, trainable(&vs))
+}
+
+#[test]
+fn two_ranks_with_global_negatives_train_the_model_of_one_process_with_twice_the_batch() {
+    let _rng = torch_rng_alone();
+    let ranks = two_ranks(Arch::Paper, Negatives::Global, false);
+    assert_ranks_match(
+        "paper, global",
+        &ranks,
+        &one_process_whole_batch(Arch::Paper, false),
+    );
 }
 
 #[test]
 fn local_negatives_with_per_rank_batchnorm_equal_one_process_with_a_loss_per_half() {
-    let _rng = torch_rng_alone();
     // The reference architecture has BatchNorm in its projectors: each rank normalises its own
     // half, and DDP averages the halves' gradients; one process computing the loss and the
     // BatchNorm statistics per half and averaging the two losses is the same objective.
-    let ranks = two_ranks(Arch::Reference, Negatives::Local);
+    let _rng = torch_rng_alone();
+    let ranks = two_ranks(Arch::Reference, Negatives::Local, false);
     let (vs, m, mut opt) = model(Arch::Reference);
     let mut losses = Vec::new();
     for (images, state, action) in batches() {
@@ -193,13 +228,29 @@ fn local_negatives_with_per_rank_batchnorm_equal_one_process_with_a_loss_per_hal
         let (lv, _) = opt.guarded_step(&loss, None).expect("finite");
         losses.push(lv);
     }
-    for (rank_losses, rank_weights) in &ranks {
-        for (step, (a, b)) in losses.iter().zip(rank_losses).enumerate() {
-            assert_close(&format!("loss of step {step}"), *a, *b);
-        }
-        assert_weights_close(&trainable(&vs), rank_weights);
-    }
+    assert_ranks_match(
+        "reference, local",
+        &ranks,
+        &(losses.clone(), trainable(&vs)),
+    );
     // Local negatives contrast less: the global objective differs from it.
-    let global = two_ranks(Arch::Reference, Negatives::Global);
+    let global = two_ranks(Arch::Reference, Negatives::Global, false);
     assert!((global[0].0[0] - losses[0]).abs() > 1e-3);
+}
+
+#[test]
+fn synchronised_batchnorm_normalises_over_every_ranks_samples() {
+    // --sync-bn: the projectors' BatchNorms see the global batch of 2 × 6, forward and
+    // backward, as one process's BatchNorm over all 12 samples; the loss stays per rank
+    // (local) or global.
+    let _rng = torch_rng_alone();
+    for (negatives, per_half) in [(Negatives::Local, true), (Negatives::Global, false)] {
+        let ranks = two_ranks(Arch::Reference, negatives, true);
+        let one = one_process_whole_batch(Arch::Reference, per_half);
+        assert_ranks_match(&format!("sync-bn, {negatives:?}"), &ranks, &one);
+    }
+    // Without it, each rank's BatchNorm sees only its own six samples: another objective.
+    let per_rank = two_ranks(Arch::Reference, Negatives::Local, false);
+    let (synced, _) = one_process_whole_batch(Arch::Reference, true);
+    assert!((per_rank[0].0[0] - synced[0]).abs() > 1e-4);
 }

@@ -1,8 +1,9 @@
 //! `--nproc-per-node N`: starts N ranks of the same command on this machine with torchrun's
 //! environment, prefixes each rank's output lines with `[rank R]`, and supervises them as
 //! torchrun does: when one rank fails, the others get `grace` to notice and exit by
-//! themselves (their error names the lost rank), then are terminated. Ranks die with the
-//! supervisor (`PR_SET_PDEATHSIG`), so none is left behind.
+//! themselves (their error names the lost rank), then are terminated. Each rank leads a
+//! process group of its own; SIGINT and SIGTERM sent to the supervisor are passed on to every
+//! rank's group, and ranks die with the supervisor (`PR_SET_PDEATHSIG`), so none is left behind.
 
 use std::ffi::OsString;
 use std::io::{BufRead, BufReader, Read, Write};
@@ -10,6 +11,7 @@ use std::net::TcpListener;
 use std::os::unix::process::{CommandExt, ExitStatusExt};
 use std::path::Path;
 use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::atomic::{AtomicI32, Ordering};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
@@ -37,6 +39,32 @@ pub struct LaunchOutcome {
 impl LaunchOutcome {
     pub fn success(&self) -> bool {
         self.statuses.iter().all(ExitStatus::success)
+    }
+}
+
+/// A SIGINT or SIGTERM the supervisor received and has not yet passed on (0: none).
+static PENDING_SIGNAL: AtomicI32 = AtomicI32::new(0);
+
+extern "C" fn remember_signal(signal: libc::c_int) {
+    PENDING_SIGNAL.store(signal, Ordering::SeqCst);
+}
+
+/// From now on SIGINT and SIGTERM are remembered for [`supervise`] to pass on, instead of
+/// ending the supervisor (and, through PR_SET_PDEATHSIG, killing the ranks outright).
+fn catch_stop_signals() {
+    let handler: extern "C" fn(libc::c_int) = remember_signal;
+    for signal in [libc::SIGINT, libc::SIGTERM] {
+        // SAFETY: the handler only stores into an atomic, which is async-signal-safe.
+        unsafe { libc::signal(signal, handler as libc::sighandler_t) };
+    }
+}
+
+fn signal_groups(children: &[Child], statuses: &[Option<ExitStatus>], signal: libc::c_int) {
+    for (child, status) in children.iter().zip(statuses) {
+        if status.is_none() {
+            // SAFETY: signalling the process group that our own child leads.
+            unsafe { libc::kill(-(child.id() as libc::pid_t), signal) };
+        }
     }
 }
 
@@ -100,11 +128,12 @@ fn spawn_rank(spec: &LaunchSpec, rank: usize, port: u16) -> Result<Child, TrainE
         .stdin(Stdio::null())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped());
-    // SAFETY: prctl is async-signal-safe; it only asks the kernel to kill this child when
-    // the supervisor dies.
+    // SAFETY: prctl and setpgid are async-signal-safe. The child dies with the supervisor,
+    // and leads a process group of its own, so that stopping it reaches whatever it started.
     unsafe {
         cmd.pre_exec(|| {
             libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL, 0, 0, 0);
+            libc::setpgid(0, 0);
             Ok(())
         });
     }
@@ -120,6 +149,7 @@ pub fn launch(spec: &LaunchSpec) -> Result<LaunchOutcome, TrainError> {
         ));
     }
     let port = free_port()?;
+    catch_stop_signals();
     let mut children = Vec::with_capacity(spec.nproc);
     let mut pipes = Vec::new();
     for rank in 0..spec.nproc {
@@ -173,24 +203,19 @@ fn supervise(children: &mut [Child], grace: Duration) -> Vec<ExitStatus> {
         if statuses.iter().all(Option::is_some) {
             break;
         }
+        let pending = PENDING_SIGNAL.swap(0, Ordering::SeqCst);
+        if pending != 0 {
+            signal_groups(children, &statuses, pending);
+        }
         let now = Instant::now();
         if let Some(t) = failed_at {
             if terminated_at.is_none() && now.duration_since(t) >= grace {
-                for (rank, child) in children.iter().enumerate() {
-                    if statuses[rank].is_none() {
-                        // SAFETY: signalling our own child by its pid.
-                        unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
-                    }
-                }
+                signal_groups(children, &statuses, libc::SIGTERM);
                 terminated_at = Some(now);
             }
         }
         if terminated_at.is_some_and(|t| now.duration_since(t) >= Duration::from_secs(5)) {
-            for (rank, child) in children.iter_mut().enumerate() {
-                if statuses[rank].is_none() {
-                    let _ = child.kill();
-                }
-            }
+            signal_groups(children, &statuses, libc::SIGKILL);
         }
         std::thread::sleep(Duration::from_millis(50));
     }

@@ -23,7 +23,7 @@ use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
 use crate::error::TrainError;
-use crate::model::{info_nce, Embeddings, Mcrl};
+use crate::model::{info_nce, Mcrl, HEAD_PREFIXES};
 use crate::optim::{Adam, Divergence};
 
 pub use env::RankEnv;
@@ -73,6 +73,7 @@ const REPLICATED_GRADIENT: &str = "logit_scale";
 pub struct DataParallel {
     group: ProcessGroup,
     negatives: Negatives,
+    sync_bn: bool,
 }
 
 impl DataParallel {
@@ -84,7 +85,18 @@ impl DataParallel {
         Ok(Self {
             group: ProcessGroup::join(env, timeout)?,
             negatives,
+            sync_bn: false,
         })
+    }
+
+    /// Synchronised BatchNorm: the encoders' outputs are gathered (with gradients to the local
+    /// ones) and every rank runs the projectors and fusion over the whole global batch, so
+    /// their BatchNorms see the statistics of every rank's samples, forward and backward, and
+    /// the running statistics agree on every rank. The loss is the same as without it (the
+    /// global one, or the mean of the ranks' own, per `negatives`).
+    pub fn with_sync_bn(mut self, on: bool) -> Self {
+        self.sync_bn = on;
+        self
     }
 
     pub fn rank(&self) -> usize {
@@ -105,8 +117,12 @@ impl DataParallel {
     }
 
     /// The buffers (BatchNorm's running statistics) become rank 0's, as DDP's
-    /// `broadcast_buffers` does before every forward. Nothing to do for a model without any.
+    /// `broadcast_buffers` does before every forward. Nothing to do for a model without any,
+    /// nor with synchronised BatchNorm (every rank computes the same statistics).
     pub fn broadcast_buffers(&mut self, vs: &VarStore) -> Result<(), TrainError> {
+        if self.sync_bn {
+            return Ok(());
+        }
         self.broadcast_where(vs, |t| !t.requires_grad())
     }
 
@@ -143,16 +159,54 @@ impl DataParallel {
         Ok(Tensor::cat(&parts, 0))
     }
 
-    /// The contrastive loss of a batch: over every rank's embeddings with global negatives,
-    /// over this rank's own otherwise.
-    pub fn loss(&mut self, model: &Mcrl, e: &Embeddings) -> Result<Tensor, TrainError> {
+    /// The contrastive loss of this rank's batch (images u8, states, actions, on the model's
+    /// device): over every rank's embeddings with global negatives, over this rank's own
+    /// otherwise; with synchronised BatchNorm, see [`DataParallel::with_sync_bn`].
+    pub fn batch_loss(
+        &mut self,
+        model: &Mcrl,
+        images: &Tensor,
+        state: &Tensor,
+        action: &Tensor,
+    ) -> Result<Tensor, TrainError> {
+        if !self.sync_bn {
+            let e = model.forward(images, state, action, true);
+            return match self.negatives {
+                Negatives::Global => {
+                    let locomotion = self.gather_with_grad(&e.locomotion)?;
+                    let scene = self.gather_with_grad(&e.scene)?;
+                    Ok(info_nce(&locomotion, &scene, &model.logit_scale))
+                }
+                Negatives::Local => Ok(model.loss(&e)),
+            };
+        }
+        let local = model.features(images, state, action, true);
+        let batch = local.state.size()[0];
+        let all = local.try_map(|t| self.gather_with_grad(t))?;
+        let e = model.heads(&all, true);
         match self.negatives {
-            Negatives::Global => {
-                let locomotion = self.gather_with_grad(&e.locomotion)?;
-                let scene = self.gather_with_grad(&e.scene)?;
-                Ok(info_nce(&locomotion, &scene, &model.logit_scale))
+            Negatives::Global => Ok(model.loss(&e)),
+            Negatives::Local => {
+                // Every rank's own loss, averaged: what DDP's mean of the ranks' gradients
+                // optimises, computed whole on each rank here.
+                let per_rank: Vec<Tensor> = (0..self.world() as i64)
+                    .map(|r| {
+                        let rows = |t: &Tensor| t.narrow(0, r * batch, batch);
+                        info_nce(&rows(&e.locomotion), &rows(&e.scene), &model.logit_scale)
+                    })
+                    .collect();
+                Ok(Tensor::stack(&per_rank, 0).mean(Kind::Float))
             }
-            Negatives::Local => Ok(model.loss(e)),
+        }
+    }
+
+    /// Whether every rank computed `name`'s whole gradient (the ranks' copies are averaged)
+    /// rather than the part that flows through its own samples (they are summed).
+    fn replicated(&self, name: &str) -> bool {
+        match (self.sync_bn, self.negatives) {
+            (true, _) => HEAD_PREFIXES.iter().any(|p| name.starts_with(p)),
+            (false, Negatives::Global) => name == REPLICATED_GRADIENT,
+            (false, Negatives::Local) => true,
         }
     }
 
@@ -191,8 +245,8 @@ impl DataParallel {
     /// model, in buckets of up to 25 MiB, with `loss` carried in the last bucket. Local
     /// negatives average them (DDP); global negatives sum them, since each rank's backward
     /// gave the part of the global loss's gradient that flows through its own embeddings,
-    /// except for the temperature's, which each rank computed whole. Returns the loss
-    /// averaged over ranks.
+    /// except for the temperature's, which each rank computed whole (with synchronised
+    /// BatchNorm: everything after the encoders). Returns the loss averaged over ranks.
     pub fn reduce_gradients(
         &mut self,
         params: &[(String, Tensor)],
@@ -236,10 +290,10 @@ impl DataParallel {
             for &i in &members {
                 let (name, g) = &grads[i];
                 let n = g.numel() as i64;
-                let scale = match self.negatives {
-                    Negatives::Local => 1.0 / world,
-                    Negatives::Global if *name == REPLICATED_GRADIENT => 1.0 / world,
-                    Negatives::Global => 1.0,
+                let scale = if self.replicated(name) {
+                    1.0 / world
+                } else {
+                    1.0
                 };
                 let reduced = flat.narrow(0, offset, n).view_as(g) * scale;
                 g.shallow_clone().copy_(&reduced);

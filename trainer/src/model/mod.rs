@@ -174,6 +174,39 @@ pub struct Embeddings {
     pub vision: Tensor,
 }
 
+/// What the three encoders give for a batch, before the projectors, fusion and normalisation
+/// ([`Mcrl::heads`]): data-parallel training with synchronised BatchNorm gathers these across
+/// ranks, since the reference architecture's BatchNorms are all in the projectors.
+#[derive(Debug)]
+pub struct Features {
+    /// The vision network's output (Swin and its head or linear layer), (B, d).
+    pub vision: Tensor,
+    pub state: Tensor,
+    pub action: Tensor,
+}
+
+impl Features {
+    /// Each feature passed through `f` (e.g. a gather across ranks).
+    pub fn try_map<E>(&self, mut f: impl FnMut(&Tensor) -> Result<Tensor, E>) -> Result<Self, E> {
+        Ok(Self {
+            vision: f(&self.vision)?,
+            state: f(&self.state)?,
+            action: f(&self.action)?,
+        })
+    }
+}
+
+/// Variable-name prefixes of the parts after the encoders: the projectors, the fusion and the
+/// temperature (both architectures' names).
+pub const HEAD_PREFIXES: [&str; 6] = [
+    "vision_projector",
+    "state_projector",
+    "action_projector",
+    "fusion",
+    "action_vision_cmb",
+    "logit_scale",
+];
+
 fn l2(x: &Tensor) -> Tensor {
     let n = x.norm_scalaropt_dim(2.0, [-1], true).clamp_min(1e-12);
     x / n
@@ -324,8 +357,51 @@ impl Mcrl {
         action: &Tensor,
         train: bool,
     ) -> Embeddings {
-        let locomotion = self.encode_state(state, train);
-        let (scene, vision) = self.encode_scene(images, action, train);
+        self.heads(&self.features(images, state, action, train), train)
+    }
+
+    /// The encoders' outputs (see [`Features`]).
+    pub fn features(
+        &self,
+        images: &Tensor,
+        state: &Tensor,
+        action: &Tensor,
+        train: bool,
+    ) -> Features {
+        let state = self.between(
+            self.state_encoder
+                .forward_t(&self.sensor_input(state), train),
+        );
+        let vision = self.vision.forward_t(&self.preprocess(images), train);
+        let action = self.between(
+            self.action_encoder
+                .forward_t(&self.sensor_input(action), train),
+        );
+        Features {
+            vision,
+            state,
+            action,
+        }
+    }
+
+    /// Projectors, fusion and normalisation on the encoders' outputs: what
+    /// [`Mcrl::encode_state`] and [`Mcrl::encode_scene`] compute after their encoders.
+    pub fn heads(&self, f: &Features, train: bool) -> Embeddings {
+        let locomotion = l2(&self.state_projector.forward_t(&f.state, train));
+        let vision = l2(&f.vision);
+        let vf = if self.reference() {
+            vision.shallow_clone()
+        } else {
+            f.vision.shallow_clone()
+        };
+        let v = self.between(self.vision_projector.forward_t(&vf, train));
+        let a = self.between(self.action_projector.forward_t(&f.action, train));
+        let a = if self.config.mask_action {
+            a.zeros_like()
+        } else {
+            a
+        };
+        let scene = l2(&self.fusion.forward_t(&Tensor::cat(&[&v, &a], 1), train));
         Embeddings {
             locomotion,
             scene,
