@@ -30,7 +30,7 @@ use serde::Serialize;
 pub use error::IngestError;
 pub use pipeline::{ingest_log, IngestOptions, LogReport, LogStatus, SkipCheck};
 pub use split::SplitRule;
-pub use sync::{SyncMode, SyncParams};
+pub use sync::{SyncMode, SyncParams, WindowCount};
 
 /// `--shard i/n`: this worker takes the logs whose stable hash of the log id is `i` modulo `n`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

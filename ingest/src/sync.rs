@@ -41,6 +41,38 @@ impl std::str::FromStr for SyncMode {
     }
 }
 
+/// How many windows a log of F frames gives (window W, stride S), kept and dropped together.
+#[derive(Clone, Copy, Debug, Default, Serialize, serde::Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum WindowCount {
+    /// Every window that fits: ⌊(F − W) / S⌋ + 1 (SPEC §4).
+    #[default]
+    Fit,
+    /// The authors' `OneBag` (`utils/dataset.py`): `(rows − n_his − n_future) // sparse_factor`
+    /// = (F − W) // S, which leaves out the last window that fits (SPEC §8, `--protocol
+    /// table1` and `--sync reference`).
+    Authors,
+}
+
+impl WindowCount {
+    /// The number of windows a log of `frames` frames gives, kept and dropped together.
+    pub fn windows(self, frames: usize, window: usize, stride: usize) -> usize {
+        let stride = stride.max(1);
+        if frames < window {
+            return 0;
+        }
+        let fit = (frames - window) / stride + 1;
+        match self {
+            WindowCount::Fit => fit,
+            WindowCount::Authors => fit - 1,
+        }
+    }
+
+    fn is_fit(&self) -> bool {
+        *self == WindowCount::Fit
+    }
+}
+
 /// Parameters of synchronisation, stored in the Parquet metadata of every table and in the
 /// catalog (so both say which sync made a log's tables).
 #[derive(Clone, Debug, Serialize, serde::Deserialize, PartialEq)]
@@ -56,6 +88,9 @@ pub struct SyncParams {
     pub image_offset_s: f64,
     pub image_width: u32,
     pub image_height: u32,
+    /// Absent (the default, every window that fits) in tables written before it existed.
+    #[serde(default, skip_serializing_if = "WindowCount::is_fit")]
+    pub window_count: WindowCount,
 }
 
 impl Default for SyncParams {
@@ -70,6 +105,7 @@ impl Default for SyncParams {
             image_offset_s: 0.0,
             image_width: mcrl_schemas::channels::IMAGE_WIDTH,
             image_height: mcrl_schemas::channels::IMAGE_HEIGHT,
+            window_count: WindowCount::Fit,
         }
     }
 }

@@ -5,6 +5,10 @@
 //! `data.iloc[n_his]`, 4 s) instead. Windows with an invalid frame or without an image are
 //! dropped and counted. Camera frames are held undecoded only while a window that may choose
 //! them is still open.
+//!
+//! Under [`WindowCount::Authors`] a window is settled (kept or dropped, and counted) only once
+//! the next window has completed too, so the last window that fits is never settled: a log
+//! gives `(F − 240) // stride` windows as the authors' `OneBag` counts them.
 
 use std::collections::{BTreeMap, VecDeque};
 use std::sync::Arc;
@@ -21,7 +25,7 @@ use mcrl_schemas::channels::{
 use mcrl_schemas::tables::{triplet_id, triplets_schema, SUMMARY_COLUMNS};
 
 use crate::observation::CameraFrame;
-use crate::sync::{Frame, SyncMode, SyncParams};
+use crate::sync::{Frame, SyncMode, SyncParams, WindowCount};
 
 /// A complete window: its place in the log and its frames, what its triplet row stores
 /// besides the image.
@@ -70,7 +74,17 @@ pub struct WindowAssembler {
     by_stamp: bool,
     offset_frames: usize,
     by_stamp_camera: BTreeMap<i64, Arc<CameraFrame>>,
+    /// [`WindowCount::Authors`]: the last complete window, settled when the next completes.
+    hold_last: bool,
+    pending: Option<Outcome>,
     pub counts: WindowCounts,
+}
+
+/// What became of a window, before it is counted.
+enum Outcome {
+    Kept(Box<CompleteWindow>),
+    DroppedInvalid,
+    DroppedNoImage,
 }
 
 /// Camera frames held before the grid start is known.
@@ -97,6 +111,8 @@ impl WindowAssembler {
             offset_frames: ((params.image_offset_s * 40.0).round() as usize)
                 .min(params.window_frames.saturating_sub(1)),
             by_stamp_camera: BTreeMap::new(),
+            hold_last: params.window_count == WindowCount::Authors,
+            pending: None,
             counts: WindowCounts::default(),
         }
     }
@@ -169,8 +185,33 @@ impl WindowAssembler {
         }
     }
 
-    /// Adds the next frame; returns the window it completes, if any.
+    /// Adds the next frame; returns the window it settles as kept, if any: the one it
+    /// completes, or under [`WindowCount::Authors`] the one before.
     pub fn push_frame(&mut self, frame: Frame) -> Option<CompleteWindow> {
+        let outcome = self.judge_frame(frame)?;
+        let outcome = if self.hold_last {
+            self.pending.replace(outcome)?
+        } else {
+            outcome
+        };
+        match outcome {
+            Outcome::Kept(w) => {
+                self.counts.complete += 1;
+                Some(*w)
+            }
+            Outcome::DroppedInvalid => {
+                self.counts.dropped_invalid += 1;
+                None
+            }
+            Outcome::DroppedNoImage => {
+                self.counts.dropped_no_image += 1;
+                None
+            }
+        }
+    }
+
+    /// Adds the next frame; what became of the window it completes, if any (uncounted).
+    fn judge_frame(&mut self, frame: Frame) -> Option<Outcome> {
         if self.frames.len() == self.window {
             self.frames.pop_front();
         }
@@ -192,35 +233,30 @@ impl WindowAssembler {
         // Windows before this one can no longer complete; forget their images.
         self.assigned.retain(|&k, _| k > w);
         if self.frames.iter().any(|f| !f.valid) {
-            self.counts.dropped_invalid += 1;
-            return None;
+            return Some(Outcome::DroppedInvalid);
         }
         let t0 = self.t0.unwrap_or(self.frames[0].t_ns);
         let target = self.target_ns(t0, w);
         let period = self.camera_period_ns().unwrap_or(100_000_000);
         let camera = match camera {
             Some(c) if c.stamp_ns - target <= period => c,
-            _ => {
-                self.counts.dropped_no_image += 1;
-                return None;
-            }
+            _ => return Some(Outcome::DroppedNoImage),
         };
         Some(self.complete_window(w, start_frame, target, camera))
     }
 
-    /// The window over the frames held now, with its image; counted as complete.
+    /// The window over the frames held now, with its image.
     fn complete_window(
-        &mut self,
+        &self,
         index: u64,
         start_frame: u64,
         image_target_ns: i64,
         camera: Arc<CameraFrame>,
-    ) -> CompleteWindow {
+    ) -> Outcome {
         let mut values = Vec::with_capacity(self.window * N_CHANNELS);
         for f in &self.frames {
             values.extend_from_slice(&f.values);
         }
-        self.counts.complete += 1;
         let window = Window {
             index,
             start_frame,
@@ -229,7 +265,7 @@ impl WindowAssembler {
             image_target_ns,
             values,
         };
-        CompleteWindow { window, camera }
+        Outcome::Kept(Box::new(CompleteWindow { window, camera }))
     }
 
     /// Camera frames no open window can still choose under the reference sync: stamps below
@@ -248,7 +284,7 @@ impl WindowAssembler {
 
     /// A complete window under the reference sync: its image is the camera frame aligned to
     /// its frame at the image offset.
-    fn window_by_stamp(&mut self, w: u64, start_frame: u64) -> Option<CompleteWindow> {
+    fn window_by_stamp(&mut self, w: u64, start_frame: u64) -> Option<Outcome> {
         let wanted = self
             .frames
             .get(self.offset_frames)
@@ -256,12 +292,10 @@ impl WindowAssembler {
         let camera = wanted.and_then(|t| self.by_stamp_camera.get(&t).cloned());
         self.forget_old_cameras();
         if self.frames.iter().any(|f| !f.valid) {
-            self.counts.dropped_invalid += 1;
-            return None;
+            return Some(Outcome::DroppedInvalid);
         }
         let Some(camera) = camera else {
-            self.counts.dropped_no_image += 1;
-            return None;
+            return Some(Outcome::DroppedNoImage);
         };
         Some(self.complete_window(w, start_frame, camera.stamp_ns, camera))
     }
@@ -492,6 +526,77 @@ mod tests {
         }
         // Only the cameras that open windows may still choose are held.
         assert!(a.by_stamp_camera.len() < 30, "{}", a.by_stamp_camera.len());
+    }
+
+    /// Runs `frames` frames (frame `bad` invalid) through an assembler with a 10 Hz camera;
+    /// returns the windows kept and the counts.
+    fn run_log(params: &SyncParams, frames: u64, bad: Option<u64>) -> (Vec<u64>, WindowCounts) {
+        let mut a = WindowAssembler::new(params);
+        a.set_t0(0);
+        let mut next_cam = 0i64;
+        let mut kept = Vec::new();
+        for f in 0..frames {
+            let t = f as i64 * FRAME_STEP_NS;
+            while next_cam <= t + 7 * FRAME_STEP_NS {
+                a.push_camera(camera(next_cam));
+                next_cam += 100_000_000;
+            }
+            if let Some(w) = a.push_frame(frame(f, Some(f) != bad)) {
+                kept.push(w.window.start_frame);
+            }
+        }
+        (kept, a.counts.clone())
+    }
+
+    #[test]
+    fn the_authors_count_leaves_out_the_last_window_that_fits() {
+        let fit = SyncParams {
+            stride_frames: 10,
+            ..SyncParams::default()
+        };
+        let authors = SyncParams {
+            window_count: WindowCount::Authors,
+            ..fit.clone()
+        };
+        // F − 240 divisible by 10 (250, 300, 240) and not (255, 249, 299); 239 is too short.
+        for (frames, ours, theirs) in [
+            (250u64, 2u64, 1u64),
+            (255, 2, 1),
+            (300, 7, 6),
+            (299, 6, 5),
+            (249, 1, 0),
+            (240, 1, 0),
+            (239, 0, 0),
+        ] {
+            // The authors' utils/dataset.py: (rows − n_his − n_future) // sparse_factor.
+            let formula = (frames as i64 - 160 - 80).div_euclid(10).max(0) as u64;
+            assert_eq!(theirs, formula, "F = {frames}");
+            let n = |p: &SyncParams| p.window_count.windows(frames as usize, 240, 10) as u64;
+            assert_eq!((n(&fit), n(&authors)), (ours, theirs), "F = {frames}");
+            let (kept, counts) = run_log(&fit, frames, None);
+            assert_eq!(kept.len() as u64, ours, "F = {frames}: {kept:?}");
+            assert_eq!(counts.complete, ours);
+            let (kept, counts) = run_log(&authors, frames, None);
+            assert_eq!(kept.len() as u64, theirs, "F = {frames}: {kept:?}");
+            assert_eq!(counts.complete, theirs);
+            // The windows kept are the first ones, in order.
+            assert_eq!(kept, (0..theirs).map(|w| w * 10).collect::<Vec<_>>());
+        }
+        // Dropped windows count as windows: a bad frame at 285 is in the windows starting at 50
+        // and 60 (F = 300); the authors' count settles only those starting at 0 … 50, so one
+        // of them is dropped.
+        let (kept, counts) = run_log(&authors, 300, Some(285));
+        assert_eq!(kept.len(), 5);
+        assert_eq!(counts.dropped_invalid, 1);
+        assert_eq!(
+            counts.complete + counts.dropped_invalid + counts.dropped_no_image,
+            (300 - 240) / 10
+        );
+        let (kept, counts) = run_log(&fit, 300, Some(285));
+        assert_eq!((kept.len(), counts.dropped_invalid), (5, 2));
+        // The last window alone bad: left out by the authors' count, so not counted at all.
+        let (kept, counts) = run_log(&authors, 300, Some(60 + 239));
+        assert_eq!((kept.len(), counts.dropped_invalid), (6, 0));
     }
 
     #[test]

@@ -8,7 +8,9 @@ use std::process::ExitCode;
 
 use anyhow::{bail, Context};
 use clap::Args;
-use mcrl_ingest::{IngestOptions, LogStatus, Shard, SkipCheck, SplitRule, SyncMode, SyncParams};
+use mcrl_ingest::{
+    IngestOptions, LogStatus, Shard, SkipCheck, SplitRule, SyncMode, SyncParams, WindowCount,
+};
 use mcrl_schemas::TopicMap;
 use mcrl_store::Store;
 
@@ -113,14 +115,16 @@ pub struct IngestArgs {
     image_offset_s: f64,
     /// average: the paper's 400 Hz interpolation and 40 Hz means (SPEC §3); reference: the
     /// authors' code, every stream aligned onto the IMU stamps by a per-second DTW, then every
-    /// 10th row, images as that alignment gives them (SPEC §6). Recorded in the catalog and
-    /// the Parquet metadata.
+    /// 10th row, images as that alignment gives them (SPEC §6), and windows counted as their
+    /// `utils/dataset.py` counts them: (frames − 240) // stride a log, the last window that fits
+    /// left out. Recorded in the catalog and the Parquet metadata.
     #[arg(long)]
     sync: Option<SyncMode>,
     /// table1: the paper's Table 1 as the authors' code ran it: --sync reference (unless
-    /// --sync is given), a 0.25 s stride, the image at 4 s, and every log in split `table1`,
-    /// which `mcrl train/eval --protocol table1` divide like their code (first ¾ / last ¼ of
-    /// the triplets in sorted log order).
+    /// --sync is given), a 0.25 s stride, the image at 4 s, (frames − 240) // 10 windows a log
+    /// as their `utils/dataset.py` counts them (the last window that fits left out, whichever
+    /// --sync), and every log in split `table1`, which `mcrl train/eval --protocol table1`
+    /// divide like their code (first ¾ / last ¼ of the triplets in sorted log order).
     #[arg(long, conflicts_with_all = ["split", "split_file", "stride_s", "image_offset_s"])]
     protocol: Option<Protocol>,
     /// Stored observation size, WIDTHxHEIGHT.
@@ -215,6 +219,13 @@ pub fn run(mut args: IngestArgs) -> anyhow::Result<ExitCode> {
         image_offset_s: args.image_offset_s,
         image_width,
         image_height,
+        // The authors' count of windows goes with their data path (SPEC §8); ours, every window
+        // that fits, with the paper's.
+        window_count: if args.protocol == Some(Protocol::Table1) || sync == SyncMode::Reference {
+            WindowCount::Authors
+        } else {
+            WindowCount::Fit
+        },
         ..SyncParams::default()
     };
     let opts = IngestOptions {

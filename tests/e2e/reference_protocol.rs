@@ -49,6 +49,25 @@ fn parquet_meta(dir: &Path, key: &str) -> String {
         .unwrap_or_default()
 }
 
+/// (frames, windows kept + dropped) of every log of an ingest's JSON summary, by log id.
+fn windows_by_log(summary: &serde_json::Value) -> Vec<(String, u64, u64)> {
+    let mut v: Vec<(String, u64, u64)> = summary["logs"]
+        .as_array()
+        .expect("logs")
+        .iter()
+        .map(|l| {
+            let n = |k: &str| l[k].as_u64().unwrap_or_else(|| panic!("{k} in {l}"));
+            (
+                l["log_id"].as_str().expect("log_id").to_string(),
+                n("frames"),
+                n("triplets") + n("dropped_invalid_windows") + n("dropped_no_image_windows"),
+            )
+        })
+        .collect();
+    v.sort();
+    v
+}
+
 #[test]
 fn table1_protocol_ingests_like_the_reference_code_and_splits_three_quarters() {
     let logs = synth_logs();
@@ -58,6 +77,11 @@ fn table1_protocol_ingests_like_the_reference_code_and_splits_three_quarters() {
     assert_eq!(first["ingested"], 3, "{first}");
     for log in first["logs"].as_array().expect("logs") {
         assert_eq!(log["split"], "table1", "{log}");
+    }
+    // The authors' utils/dataset.py: (rows − n_his − n_future) // sparse_factor windows a log,
+    // kept and dropped together; the last window that fits is left out.
+    for (log, frames, windows) in windows_by_log(&first) {
+        assert_eq!(windows, (frames - 240) / 10, "{log}: {frames} frames");
     }
     for p in catalog_sync(&store) {
         assert_eq!(p["sync"], "reference", "{p}");
@@ -114,6 +138,26 @@ fn table1_protocol_ingests_like_the_reference_code_and_splits_three_quarters() {
     assert!(out.status.success(), "{}", stderr(&out));
     assert_eq!(again["ingested"], 3, "{again}");
     assert!(catalog_sync(&store).iter().all(|p| p["sync"] == "average"));
+    assert!(catalog_sync(&store)
+        .iter()
+        .all(|p| p["window_count"] == "authors"));
+    // The protocol counts as the authors do whichever sync; without it, every window that fits
+    // is made: one more a log, over the same frames.
+    let table1_average = windows_by_log(&again);
+    let fit_store = scratch("store-table1-fit");
+    let (fit, out) = ingest_json(&[logs.as_path()], &fit_store, &["--stride-s", "0.25"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let fit = windows_by_log(&fit);
+    assert_eq!(fit.len(), 3);
+    for ((log, frames, theirs), (_, fit_frames, ours)) in table1_average.iter().zip(&fit) {
+        assert_eq!(frames, fit_frames, "{log}");
+        assert_eq!(*theirs, (frames - 240) / 10, "{log}: {frames} frames");
+        assert_eq!(*ours, (frames - 240) / 10 + 1, "{log}: {frames} frames");
+        println!("{log}: {frames} frames, {ours} windows that fit, {theirs} as the authors count");
+    }
+    assert!(catalog_sync(&fit_store)
+        .iter()
+        .all(|p| p.get("window_count").is_none()));
     let (back, _) = ingest_json(&[logs.as_path()], &store, &["--protocol", "table1"]);
     assert_eq!(back["ingested"], 3, "{back}");
     let total: u64 = back["logs"]
