@@ -3,6 +3,10 @@
 //! [`crate::metrics`]; "hold still" and "constant velocity" are computed on the same samples
 //! from the frames. All models of one report are scored on the samples they all predicted
 //! (the intersection of their (log, `t0_ns`) keys), so their numbers are comparable.
+//!
+//! Every row carries the three combined figures of [`crate::metrics`] (`rmse_pooled`,
+//! `rmse_tartandrive`, `rmse_authors`); a paper figure is printed only beside the metric that
+//! produced it (KBM and GRU: TartanDrive's evaluation; MCRL4OR rows: the authors' `exp.py`).
 
 use std::collections::{BTreeMap, HashMap};
 use std::fmt;
@@ -10,20 +14,37 @@ use std::fmt;
 use serde::{Deserialize, Serialize};
 
 use mcrl_schemas::channels::{ACTION_CHANNELS, N_ACTION, N_CHANNELS};
-use mcrl_store::{LogFrames, Store};
+use mcrl_store::{LogFrames, PredictionRow, Store};
 
 use crate::error::DynError;
 use crate::geometry::{frame_pose, Pose};
-use crate::metrics::{Accum, Metrics};
+use crate::metrics::{Accum, Metrics, AUTHORS_BATCH};
 use crate::model::{ModelFile, PredictorKind};
 use crate::predictor::{baseline_poses, read_model_file};
 use crate::sample::{contiguous, SampleInput};
 
-/// How the single RMSE of the table is formed (also printed and written in the JSON).
+/// How the figures of the table are formed (also printed and written in the JSON).
 pub const RMSE_DEFINITION: &str =
-    "RMSE = sqrt(mean over test samples, horizon steps and the 7 pose components \
-     (x y z in m, qx qy qz qw) of the squared error), quaternions compared up to sign; \
+    "over the 7 pose components (x y z in m, qx qy qz qw; quaternions compared up to sign): \
+     pooled = sqrt(mean over test samples, horizon steps and components of the squared error); \
+     tartandrive = sqrt(mean over samples of the final step's squared error summed over the \
+     components) (TartanDrive's evaluation/eval_prob_world_model.py); authors = the mean over \
+     batches of 64 samples (in log, t0_ns order; the last partial) of sqrt(mean over the \
+     batch, steps and components) (the authors' exp.py finetune_eval, averaged in main.py); \
      pos = sqrt(mean |p̂ − p|²) in m, orient = sqrt(mean |q̂ − q|²) and its RMS angle in degrees";
+
+/// The Parquet key-value metadata key of the predictions' metrics (a JSON object).
+pub const METRICS_METADATA_KEY: &str = "mcrl.dynamics.metrics";
+
+/// A figure of the paper's Table 2 and the metric whose definition produced it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PaperFigure {
+    /// `rmse_tartandrive` or `rmse_authors` (a field of [`Metrics`]).
+    pub metric: String,
+    pub value: f64,
+    /// The history m (s) it was measured with (TartanDrive test set, horizon n = 2 s).
+    pub history_s: f64,
+}
 
 /// One line of the report.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -35,8 +56,9 @@ pub struct Row {
     pub predictor: Option<PredictorKind>,
     pub encoder: Option<String>,
     pub epochs: Option<usize>,
-    /// The paper's Table 2 figure for this method, on TartanDrive (m = 4 s, n = 2 s).
-    pub paper_rmse: Option<f64>,
+    /// The paper's Table 2 figures for this method, on TartanDrive (n = 2 s), each with the
+    /// metric that produced it.
+    pub paper: Vec<PaperFigure>,
     pub paper_epochs: Option<usize>,
     pub metrics: Metrics,
 }
@@ -55,41 +77,54 @@ pub struct Report {
     pub notes: Vec<String>,
 }
 
-/// (method, backbone, paper RMSE, paper epochs, rank in the table) of a model.
-fn describe(f: &ModelFile) -> (String, String, Option<f64>, Option<usize>, u8) {
+/// A paper figure of `metric`.
+fn figure(metric: &str, value: f64, history_s: f64) -> PaperFigure {
+    PaperFigure {
+        metric: metric.into(),
+        value,
+        history_s,
+    }
+}
+
+/// (method, backbone, paper figures, paper epochs, rank in the table) of a model. The KBM and
+/// GRU rows are TartanDrive's (the paper reports them from TartanDrive, whose evaluation
+/// script is the final-step metric); the MCRL4OR rows come from the authors' exp.py.
+fn describe(f: &ModelFile) -> (String, String, Vec<PaperFigure>, Option<usize>, u8) {
+    const TD: &str = "rmse_tartandrive";
+    const AUTHORS: &str = "rmse_authors";
     match (f.predictor, f.encoder.as_deref()) {
         (PredictorKind::Kbm, _) => (
             "KBM".into(),
             "Mathematical model".into(),
-            Some(1.1638),
+            vec![figure(TD, 1.1638, 4.0)],
             None,
             2,
         ),
         (PredictorKind::Gru, None) => (
             "TartanDrive".into(),
             "GRU".into(),
-            Some(0.1674),
+            vec![figure(TD, 0.1674, 4.0)],
             Some(5000),
             3,
         ),
         (PredictorKind::Gru, Some(m)) => (
             format!("Ours (MCRL4OR {m})"),
             "GRU".into(),
-            Some(0.0593),
+            vec![figure(AUTHORS, 0.0593, 4.0)],
             Some(240),
             4,
         ),
         (PredictorKind::Informer, None) => (
             "Informer, no encoder".into(),
             "Informer".into(),
-            None,
+            Vec::new(),
             None,
             5,
         ),
         (PredictorKind::Informer, Some(m)) => (
             format!("Ours (MCRL4OR {m})"),
             "Informer".into(),
-            Some(0.0355),
+            vec![figure(AUTHORS, 0.0355, 4.0), figure(AUTHORS, 0.0394, 2.0)],
             Some(240),
             6,
         ),
@@ -102,11 +137,10 @@ type Steps = Vec<Option<(i64, [f32; 7])>>;
 
 /// A model's predictions by sample: per step (1-based, index k − 1) the frame time and pose.
 fn predictions_by_sample(
-    store: &Store,
+    rows: Vec<PredictionRow>,
     model_id: &str,
     horizon: usize,
 ) -> Result<HashMap<Key, Steps>, DynError> {
-    let rows = store.dynamics(model_id)?.read_predictions()?;
     let mut by: HashMap<Key, Steps> = HashMap::new();
     for r in rows {
         if r.step < 1 || r.step as usize > horizon {
@@ -144,6 +178,53 @@ fn input_at(frames: &LogFrames, e: usize, h: usize, f: usize) -> SampleInput {
 
 /// Scores `model_id` and `baselines` on the test predictions they share (see the module doc).
 pub fn evaluate(store: &Store, model_id: &str, baselines: &[String]) -> Result<Report, DynError> {
+    evaluate_with(store, model_id, baselines, None)
+}
+
+/// Scores `model_id` alone on `rows`, its predictions before they are stored (training
+/// writes them with the metrics in their metadata).
+pub fn evaluate_predictions(
+    store: &Store,
+    model_id: &str,
+    rows: Vec<PredictionRow>,
+) -> Result<Report, DynError> {
+    evaluate_with(store, model_id, &[], Some(rows))
+}
+
+/// The Parquet key-value metadata of `model_id`'s predictions: its row's figures in `report`
+/// (scored on all its predictions), as JSON under [`METRICS_METADATA_KEY`].
+pub fn metrics_metadata(report: &Report, model_id: &str) -> Vec<(String, String)> {
+    let Some(row) = report
+        .rows
+        .iter()
+        .find(|r| r.model_id.as_deref() == Some(model_id))
+    else {
+        return Vec::new();
+    };
+    let m = &row.metrics;
+    let value = serde_json::json!({
+        "model_id": model_id,
+        "samples": m.samples,
+        "steps": m.steps,
+        "rmse_pooled": m.rmse_pooled,
+        "rmse_tartandrive": m.rmse_tartandrive,
+        "rmse_authors": m.rmse_authors,
+        "authors_batch": AUTHORS_BATCH,
+        "authors_batches": m.authors_batches,
+        "pos_rmse_m": m.pos_rmse_m,
+        "orient_rmse": m.orient_rmse,
+        "sample_order": "log_id, t0_ns",
+        "definition": RMSE_DEFINITION,
+    });
+    vec![(METRICS_METADATA_KEY.to_string(), value.to_string())]
+}
+
+fn evaluate_with(
+    store: &Store,
+    model_id: &str,
+    baselines: &[String],
+    own: Option<Vec<PredictionRow>>,
+) -> Result<Report, DynError> {
     let mut ids = vec![model_id.to_string()];
     for b in baselines {
         if !ids.contains(b) {
@@ -164,10 +245,16 @@ pub fn evaluate(store: &Store, model_id: &str, baselines: &[String]) -> Result<R
             )));
         }
     }
-    let preds: Vec<_> = ids
-        .iter()
-        .map(|id| predictions_by_sample(store, id, horizon))
-        .collect::<Result<_, _>>()?;
+    // The main model's rows as given, or from the store like every baseline's.
+    let mut own = own;
+    let mut preds = Vec::with_capacity(ids.len());
+    for id in &ids {
+        let rows = match own.take() {
+            Some(rows) => rows,
+            None => store.dynamics(id)?.read_predictions()?,
+        };
+        preds.push(predictions_by_sample(rows, id, horizon)?);
+    }
     let complete =
         |m: &HashMap<Key, Steps>, k: &Key| m.get(k).is_some_and(|v| v.iter().all(|s| s.is_some()));
     let mut keys: Vec<Key> = preds[0]
@@ -205,6 +292,7 @@ pub fn evaluate(store: &Store, model_id: &str, baselines: &[String]) -> Result<R
         let truth: Vec<Pose> = (1..=horizon).map(|k| frame_pose(fr.frame(e + k))).collect();
         for (mi, m) in preds.iter().enumerate() {
             let steps = &m[&(log.clone(), *t0)];
+            let mut poses: Vec<Pose> = Vec::with_capacity(horizon);
             for (k, s) in steps.iter().enumerate() {
                 let Some((t_ns, p)) = s else { continue };
                 if *t_ns != fr.t_ns[e + k + 1] {
@@ -217,8 +305,9 @@ pub fn evaluate(store: &Store, model_id: &str, baselines: &[String]) -> Result<R
                         ),
                     });
                 }
-                acc[mi].add(k, &p.map(|v| v as f64), &truth[k]);
+                poses.push(p.map(|v| v as f64));
             }
+            acc[mi].add_trajectory(&poses, &truth);
         }
         let input = input_at(fr, e, h, horizon);
         let n = ids.len();
@@ -237,7 +326,7 @@ pub fn evaluate(store: &Store, model_id: &str, baselines: &[String]) -> Result<R
                 predictor: None,
                 encoder: None,
                 epochs: None,
-                paper_rmse: None,
+                paper: Vec::new(),
                 paper_epochs: None,
                 metrics: a.finish(),
             },
@@ -248,7 +337,7 @@ pub fn evaluate(store: &Store, model_id: &str, baselines: &[String]) -> Result<R
             PredictorKind::Kbm => None,
             _ => Some(crate::train::epochs_done(store, &f.model_id)?),
         };
-        let (method, backbone, paper_rmse, paper_epochs, rank) = describe(f);
+        let (method, backbone, paper, paper_epochs, rank) = describe(f);
         rows.push((
             rank,
             Row {
@@ -258,7 +347,7 @@ pub fn evaluate(store: &Store, model_id: &str, baselines: &[String]) -> Result<R
                 predictor: Some(f.predictor),
                 encoder: f.encoder.clone(),
                 epochs,
-                paper_rmse,
+                paper,
                 paper_epochs,
                 metrics: acc[i].finish(),
             },
@@ -281,7 +370,7 @@ pub fn evaluate(store: &Store, model_id: &str, baselines: &[String]) -> Result<R
 }
 
 /// Checks the order the issue asks for: GRU + frozen encoder < GRU from scratch < KBM < hold
-/// still (on the combined RMSE), for the rows present.
+/// still (on `rmse_pooled`), for the rows present.
 fn order_notes(rows: &[Row]) -> Vec<String> {
     let find = |pred: &dyn Fn(&Row) -> bool| rows.iter().find(|r| pred(r));
     let chain = [
@@ -303,13 +392,13 @@ fn order_notes(rows: &[Row]) -> Vec<String> {
     let mut fails = Vec::new();
     for w in present.windows(2) {
         let (a, b) = (w[0], w[1]);
-        if a.metrics.combined_rmse >= b.metrics.combined_rmse {
+        if a.metrics.rmse_pooled >= b.metrics.rmse_pooled {
             fails.push(format!(
                 "{} ({:.4}) is not below {} ({:.4})",
                 label(a),
-                a.metrics.combined_rmse,
+                a.metrics.rmse_pooled,
                 label(b),
-                b.metrics.combined_rmse
+                b.metrics.rmse_pooled
             ));
         }
     }
@@ -319,16 +408,32 @@ fn order_notes(rows: &[Row]) -> Vec<String> {
         .collect::<Vec<_>>()
         .join(" < ");
     if fails.is_empty() {
-        vec![format!("order holds: {chain_text}")]
+        vec![format!("order holds (rmse_pooled): {chain_text}")]
     } else {
-        let mut v = vec![format!("order {chain_text} does NOT hold:")];
+        let mut v = vec![format!("order {chain_text} does NOT hold (rmse_pooled):")];
         v.extend(fails);
         v
     }
 }
 
-fn fmt_opt(v: Option<f64>) -> String {
-    v.map_or("-".into(), |x| format!("{x:.4}"))
+/// The paper's figures of `metric` for a row: the one measured with the row's history when
+/// there is one, else all of them ("-" for none).
+fn paper_cell(r: &Row, metric: &str, history_s: f64) -> String {
+    let figures: Vec<&PaperFigure> = r.paper.iter().filter(|p| p.metric == metric).collect();
+    let same: Vec<&&PaperFigure> = figures
+        .iter()
+        .filter(|p| (p.history_s - history_s).abs() < 1e-9)
+        .collect();
+    let shown: Vec<String> = if same.is_empty() {
+        figures.iter().map(|p| format!("{:.4}", p.value)).collect()
+    } else {
+        same.iter().map(|p| format!("{:.4}", p.value)).collect()
+    };
+    if shown.is_empty() {
+        "-".into()
+    } else {
+        shown.join("/")
+    }
 }
 
 impl fmt::Display for Report {
@@ -347,39 +452,45 @@ impl fmt::Display for Report {
         writeln!(f)?;
         writeln!(
             f,
-            "{:<24} {:<19} {:<14} {:>6} {:>8} {:>8} {:>8} {:>8}   {:>6} {:>8}",
+            "{:<24} {:<19} {:<14} {:>6} {:>8} {:>11} {:>13} {:>8} {:>13} {:>8} {:>8} {:>8} {:>8}",
             "method",
             "backbone",
             "model",
             "epochs",
-            "RMSE",
+            "pooled",
+            "tartandrive",
+            "paper (td)",
+            "authors",
+            "paper (auth.)",
             "pos m",
             "orient",
             "orient°",
-            "paper",
-            "(epochs)"
+            "paper ep"
         )?;
         for r in &self.rows {
             let m = &r.metrics;
             writeln!(
                 f,
-                "{:<24} {:<19} {:<14} {:>6} {:>8.4} {:>8.4} {:>8.4} {:>8.3}   {:>6} {:>8}",
+                "{:<24} {:<19} {:<14} {:>6} {:>8.4} {:>11.4} {:>13} {:>8.4} {:>13} {:>8.4} {:>8.4} {:>8.3} {:>8}",
                 r.method,
                 r.backbone,
                 r.model_id.as_deref().unwrap_or("-"),
                 r.epochs.map_or("-".into(), |e| e.to_string()),
-                m.combined_rmse,
+                m.rmse_pooled,
+                m.rmse_tartandrive,
+                paper_cell(r, "rmse_tartandrive", self.history_s),
+                m.rmse_authors,
+                paper_cell(r, "rmse_authors", self.history_s),
                 m.pos_rmse_m,
                 m.orient_rmse,
                 m.orient_rmse_deg,
-                fmt_opt(r.paper_rmse),
                 r.paper_epochs.map_or("-".into(), |e| e.to_string()),
             )?;
         }
         writeln!(f)?;
         writeln!(
             f,
-            "combined RMSE by horizon step (position RMSE in m in brackets):"
+            "pooled RMSE by horizon step (position RMSE in m in brackets):"
         )?;
         write!(f, "{:>5} {:>6}", "step", "t s")?;
         for r in &self.rows {
@@ -396,14 +507,14 @@ impl fmt::Display for Report {
             write!(f, "{:>5} {:>6.3}", s, s as f64 * crate::sample::FRAME_DT)?;
             for r in &self.rows {
                 let m = &r.metrics.per_step[s - 1];
-                write!(f, " {:>10.4} ({:>7.3})", m.combined_rmse, m.pos_rmse_m)?;
+                write!(f, " {:>10.4} ({:>7.3})", m.rmse_pooled, m.pos_rmse_m)?;
             }
             writeln!(f)?;
         }
         writeln!(f)?;
         writeln!(
             f,
-            "paper figures: TartanDrive test set, history m = 4 s, horizon n = 2 s (Informer with m = 2 s: 0.0394); ours: this store's {} split",
+            "paper figures (TartanDrive test set, horizon n = 2 s, history m = 4 s; Informer with m = 2 s: 0.0394), each beside the metric that produced it: KBM and GRU from TartanDrive's evaluation (td), MCRL4OR rows from the authors' exp.py (auth.); ours: this store's {} split",
             self.split
         )?;
         for n in &self.notes {

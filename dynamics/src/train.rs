@@ -25,7 +25,7 @@ use mcrl_trainer::optim::Adam;
 use mcrl_trainer::StateEncoder;
 
 use crate::error::DynError;
-use crate::eval::{evaluate, Report};
+use crate::eval::{evaluate_predictions, metrics_metadata, Report};
 use crate::features::{history_features, relative_targets, Normaliser, N_FEAT};
 use crate::geometry::POSE_LEN;
 use crate::kbm::{self, KbmFit, KbmParams};
@@ -427,8 +427,9 @@ pub fn train(cfg: &DynTrainConfig) -> Result<DynTrainReport, DynError> {
             });
         }
     }
-    let predictions = dir.write_predictions(&rows)?;
-    let report = evaluate(&store, &cfg.model_id, &[])?;
+    // Scored before they are published, so that their files carry the figures (SPEC §8).
+    let report = evaluate_predictions(&store, &cfg.model_id, rows.clone())?;
+    let predictions = dir.write_predictions(&rows, &metrics_metadata(&report, &cfg.model_id))?;
     write_json(&dir, DynamicsFile::Report, &report)?;
     Ok(DynTrainReport {
         model_id: cfg.model_id.clone(),

@@ -203,15 +203,36 @@ fn kbm_predictions_in_parquet_reproduce_the_reported_metric() {
     let (rmse, pos, n) = rmse_from_parquet(root, "kbm");
     assert_eq!(n, rep.test_samples * 80);
     assert!(
-        (rmse - row.metrics.combined_rmse).abs() < 1e-6,
+        (rmse - row.metrics.rmse_pooled).abs() < 1e-6,
         "{rmse} vs {}",
-        row.metrics.combined_rmse
+        row.metrics.rmse_pooled
     );
     assert!(
         (pos - row.metrics.pos_rmse_m).abs() < 1e-6,
         "{pos} vs {}",
         row.metrics.pos_rmse_m
     );
+    // Every predictions file carries the model's three figures in its key-value metadata.
+    let file = root.join(format!(
+        "dynamics/model=kbm/predictions/log={}/part-0.parquet",
+        rep.report.logs[0]
+    ));
+    let kv = mcrl_store::read::key_value_metadata(&file).unwrap();
+    let meta: serde_json::Value = kv
+        .iter()
+        .find(|(k, _)| k == mcrl_dynamics::eval::METRICS_METADATA_KEY)
+        .map(|(_, v)| serde_json::from_str(v).unwrap())
+        .unwrap_or_else(|| panic!("no metrics in {kv:?}"));
+    let m = &row.metrics;
+    for (key, want) in [
+        ("rmse_pooled", m.rmse_pooled),
+        ("rmse_tartandrive", m.rmse_tartandrive),
+        ("rmse_authors", m.rmse_authors),
+    ] {
+        let got = meta[key].as_f64().unwrap_or(f64::NAN);
+        assert!((got - want).abs() <= 1e-12 * want.abs(), "{key}: {meta}");
+    }
+    assert_eq!(meta["samples"].as_u64(), Some(rep.test_samples as u64));
     // The KBM beats holding still by far on a moving vehicle.
     let still = rep
         .report
@@ -219,7 +240,7 @@ fn kbm_predictions_in_parquet_reproduce_the_reported_metric() {
         .iter()
         .find(|r| r.method == "hold still")
         .unwrap();
-    assert!(row.metrics.combined_rmse < 0.5 * still.metrics.combined_rmse);
+    assert!(row.metrics.rmse_pooled < 0.5 * still.metrics.rmse_pooled);
     println!("{}", rep.report);
 }
 
@@ -346,10 +367,10 @@ fn gru_and_informer_train_resume_and_evaluate_together() {
         let mean_sq: f64 = m
             .per_step
             .iter()
-            .map(|s| s.combined_rmse.powi(2))
+            .map(|s| s.rmse_pooled.powi(2))
             .sum::<f64>()
             / m.per_step.len() as f64;
-        assert!((mean_sq.sqrt() - m.combined_rmse).abs() < 1e-9);
+        assert!((mean_sq.sqrt() - m.rmse_pooled).abs() < 1e-9);
     }
 }
 

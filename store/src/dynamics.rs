@@ -219,8 +219,13 @@ impl DynamicsDir {
         self.dir.join("predictions")
     }
 
-    /// Replaces all predictions of the model by `rows`, one file per log, in one rename.
-    pub fn write_predictions(&self, rows: &[PredictionRow]) -> Result<usize, StoreError> {
+    /// Replaces all predictions of the model by `rows`, one file per log, in one rename; every
+    /// file carries `metadata` as Parquet key-value metadata.
+    pub fn write_predictions(
+        &self,
+        rows: &[PredictionRow],
+        metadata: &[(String, String)],
+    ) -> Result<usize, StoreError> {
         let mut by_log: BTreeMap<&str, Vec<&PredictionRow>> = BTreeMap::new();
         for r in rows {
             by_log.entry(r.log_id.as_str()).or_default().push(r);
@@ -237,7 +242,7 @@ impl DynamicsDir {
                 &path,
                 predictions_schema(),
                 TableKind::Frames,
-                &[],
+                metadata,
                 &[batch],
             )?;
         }
@@ -372,7 +377,8 @@ mod tests {
         let d = store.dynamics("kbm-1").unwrap();
         assert!(d.path().ends_with("dynamics/model=kbm-1"));
         let rows = vec![row("b", 10, 1), row("b", 10, 2), row("a", 5, 1)];
-        assert_eq!(d.write_predictions(&rows).unwrap(), 3);
+        let meta = vec![("mcrl.dynamics.metrics".to_string(), "{}".to_string())];
+        assert_eq!(d.write_predictions(&rows, &meta).unwrap(), 3);
         let back = d.read_predictions().unwrap();
         assert_eq!(
             back,
@@ -384,7 +390,10 @@ mod tests {
             .join("part-0.parquet")
             .is_file());
         // A second write replaces every log (b disappears).
-        d.write_predictions(&[row("a", 7, 1)]).unwrap();
+        let kv = crate::read::key_value_metadata(&d.predictions_dir().join("log=a/part-0.parquet"))
+            .unwrap();
+        assert!(kv.contains(&meta[0]), "{kv:?}");
+        d.write_predictions(&[row("a", 7, 1)], &[]).unwrap();
         assert_eq!(d.read_predictions().unwrap(), vec![row("a", 7, 1)]);
         assert_eq!(std::fs::read_dir(store.staging_dir()).unwrap().count(), 0);
     }

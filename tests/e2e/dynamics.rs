@@ -104,7 +104,7 @@ fn dynamics_train_eval_and_predict_over_http() {
         .unwrap()
         .iter()
         .find(|r| r["model_id"] == "kbm")
-        .unwrap()["metrics"]["combined_rmse"]
+        .unwrap()["metrics"]["rmse_pooled"]
         .as_f64()
         .unwrap();
     assert!(store.join("dynamics/model=kbm/predictions").is_dir());
@@ -147,7 +147,7 @@ fn dynamics_train_eval_and_predict_over_http() {
         methods,
         vec!["hold still", "constant velocity", "KBM", "TartanDrive"]
     );
-    let again = rows.iter().find(|r| r["model_id"] == "kbm").unwrap()["metrics"]["combined_rmse"]
+    let again = rows.iter().find(|r| r["model_id"] == "kbm").unwrap()["metrics"]["rmse_pooled"]
         .as_f64()
         .unwrap();
     assert!((again - kbm_rmse).abs() < 1e-12, "{again} vs {kbm_rmse}");
@@ -162,10 +162,31 @@ fn dynamics_train_eval_and_predict_over_http() {
         "kbm",
     ]);
     let text = stdout(&o);
-    assert!(
-        text.contains("paper Table 2") && text.contains("1.1638"),
-        "{text}"
+    assert!(text.contains("paper Table 2"), "{text}");
+    // A paper figure stands beside the metric that produced it: KBM's after its
+    // rmse_tartandrive, before its rmse_authors.
+    let kbm_line = text
+        .lines()
+        .find(|l| l.starts_with("KBM "))
+        .unwrap_or_else(|| panic!("no KBM line in {text}"));
+    let kbm = rows.iter().find(|r| r["model_id"] == "kbm").unwrap();
+    let cell = |key: &str| format!("{:.4}", kbm["metrics"][key].as_f64().unwrap());
+    let at = |needle: &str| {
+        kbm_line
+            .find(needle)
+            .unwrap_or_else(|| panic!("{needle} not in {kbm_line}"))
+    };
+    let (td, paper, authors) = (
+        at(&cell("rmse_tartandrive")),
+        at("1.1638"),
+        kbm_line.rfind(&cell("rmse_authors")).unwrap(),
     );
+    assert!(td < paper && paper < authors, "{kbm_line}");
+    for (id, value) in [("kbm", 1.1638), ("gru", 0.1674)] {
+        let paper = &rows.iter().find(|r| r["model_id"] == id).unwrap()["paper"];
+        assert_eq!(paper[0]["metric"], "rmse_tartandrive", "{id}: {paper}");
+        assert_eq!(paper[0]["value"].as_f64(), Some(value), "{id}: {paper}");
+    }
 
     // The API: a stored window, a raw history, and bad input.
     let port = std::net::TcpListener::bind("127.0.0.1:0")
