@@ -1,6 +1,7 @@
 //! Dynamics prediction through the real binary: `mcrl synth` logs ingested with a train and a
 //! test split, `mcrl dynamics train` (KBM and a one-epoch GRU), `mcrl dynamics eval` (text and
-//! JSON, agreeing with what training reported), `POST /v1/predict/trajectory` on `mcrl serve`
+//! JSON, agreeing with what training reported, and its three RMSEs recomputed from the Parquet
+//! files by tests/dynamics/recompute_table2.py, without mcrl), `POST /v1/predict/trajectory` on `mcrl serve`
 //! (a stored window and a raw history, and its 4xx answers), and the CLI's clear errors for a
 //! model id that does not exist, a store without frames and a history longer than the
 //! encoder's window.
@@ -10,7 +11,58 @@ use std::net::TcpStream;
 use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
 
-use crate::common::{run_mcrl, scratch, stderr, stdout, synth_logs, synth_mcap_files};
+use crate::common::{python, run_mcrl, scratch, stderr, stdout, synth_logs, synth_mcap_files};
+
+/// The three combined figures of SPEC §8.
+const FIGURES: [&str; 3] = ["rmse_pooled", "rmse_tartandrive", "rmse_authors"];
+
+/// tests/dynamics/recompute_table2.py on a model of the store: numpy and pyarrow only.
+fn recompute_table2(store: &std::path::Path, model_id: &str) -> serde_json::Value {
+    let script =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/dynamics/recompute_table2.py");
+    let o = std::process::Command::new(python())
+        .arg(script)
+        .arg(store)
+        .arg(model_id)
+        .output()
+        .expect("python runs");
+    assert!(
+        o.status.success(),
+        "recompute_table2.py {model_id}: {}",
+        stderr(&o)
+    );
+    serde_json::from_slice(&o.stdout).expect("recompute_table2.py prints JSON")
+}
+
+/// The metrics JSON in the key-value metadata of every predictions file of a model.
+fn predictions_metadata(store: &std::path::Path, model_id: &str) -> Vec<serde_json::Value> {
+    use parquet::file::reader::{FileReader, SerializedFileReader};
+    let dir = store.join(format!("dynamics/model={model_id}/predictions"));
+    let mut out = Vec::new();
+    for log in std::fs::read_dir(&dir)
+        .expect("predictions folder")
+        .flatten()
+    {
+        for f in std::fs::read_dir(log.path()).expect("log folder").flatten() {
+            let r = SerializedFileReader::new(std::fs::File::open(f.path()).expect("open"))
+                .expect("parquet");
+            let kv = r.metadata().file_metadata().key_value_metadata().cloned();
+            let v = kv
+                .unwrap_or_default()
+                .into_iter()
+                .find(|k| k.key == "mcrl.dynamics.metrics")
+                .and_then(|k| k.value)
+                .unwrap_or_else(|| panic!("{} has no mcrl.dynamics.metrics", f.path().display()));
+            out.push(serde_json::from_str(&v).expect("the metrics metadata is JSON"));
+        }
+    }
+    assert!(!out.is_empty(), "no predictions file in {}", dir.display());
+    out
+}
+
+fn close(a: f64, b: f64) -> bool {
+    (a - b).abs() <= 1e-5 * a.abs().max(b.abs())
+}
 
 /// The synth logs ingested into one store (once per run): the first two as `train`, the third
 /// as `test`.
@@ -151,6 +203,96 @@ fn dynamics_train_eval_and_predict_over_http() {
         .as_f64()
         .unwrap();
     assert!((again - kbm_rmse).abs() < 1e-12, "{again} vs {kbm_rmse}");
+
+    // Acceptance (issue 26): each figure recomputed from the predictions' Parquet and the
+    // frames by a script that does not use mcrl, equal to the eval's JSON and to the
+    // predictions' metadata within 1e-5 relative.
+    for id in ["kbm", "gru"] {
+        let row = rows.iter().find(|r| r["model_id"] == id).unwrap();
+        let by_script = recompute_table2(&store, id);
+        assert_eq!(
+            by_script["samples"], row["metrics"]["samples"],
+            "{id}: {by_script}"
+        );
+        assert_eq!(by_script["steps"], 80, "{id}: {by_script}");
+        let metas = predictions_metadata(&store, id);
+        for key in FIGURES {
+            let ours = row["metrics"][key].as_f64().unwrap();
+            let theirs = by_script[key].as_f64().unwrap();
+            assert!(
+                close(ours, theirs),
+                "{id} {key}: mcrl {ours}, script {theirs}"
+            );
+            for m in &metas {
+                let stored = m[key].as_f64().unwrap();
+                assert!(
+                    close(ours, stored),
+                    "{id} {key}: eval {ours}, metadata {stored}"
+                );
+            }
+            println!("{id} {key}: mcrl {ours:.6}, recompute_table2.py {theirs:.6}");
+        }
+        // The figures differ as their definitions say: the final step summed over 7
+        // components is well above the pooled mean.
+        let m = &row["metrics"];
+        assert!(
+            m["rmse_tartandrive"].as_f64() > m["rmse_pooled"].as_f64(),
+            "{m}"
+        );
+        assert_eq!(metas[0]["authors_batch"], 64);
+    }
+    // With more than 64 test samples the authors' figure (a mean of per-batch RMSEs) parts
+    // from the pooled one: a KBM on a 0.1 s stride.
+    let o = run_mcrl(&[
+        "dynamics",
+        "train",
+        "--store",
+        s,
+        "--model-id",
+        "kbm-dense",
+        "--predictor",
+        "kbm",
+        "--stride-s",
+        "0.1",
+        "-q",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = run_mcrl(&[
+        "dynamics",
+        "eval",
+        "--store",
+        s,
+        "--model-id",
+        "kbm-dense",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let dense: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let m = &dense["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|r| r["model_id"] == "kbm-dense")
+        .unwrap()["metrics"];
+    let by_script = recompute_table2(&store, "kbm-dense");
+    assert!(m["authors_batches"].as_u64().unwrap() >= 2, "{m}");
+    assert_eq!(by_script["authors_batches"], m["authors_batches"]);
+    for key in FIGURES {
+        let (ours, theirs) = (m[key].as_f64().unwrap(), by_script[key].as_f64().unwrap());
+        assert!(
+            close(ours, theirs),
+            "kbm-dense {key}: mcrl {ours}, script {theirs}"
+        );
+        println!(
+            "kbm-dense {key}: mcrl {ours:.6}, recompute_table2.py {theirs:.6} ({} samples, {} batches)",
+            m["samples"], m["authors_batches"]
+        );
+    }
+    let (pooled, authors) = (
+        m["rmse_pooled"].as_f64().unwrap(),
+        m["rmse_authors"].as_f64().unwrap(),
+    );
+    assert!(!close(pooled, authors), "{m}");
     let o = run_mcrl(&[
         "dynamics",
         "eval",
@@ -213,7 +355,7 @@ fn dynamics_train_eval_and_predict_over_http() {
     }
     let (st, models) = http(port, "GET", "/v1/dynamics/models", "").unwrap();
     assert_eq!(st, 200, "{models}");
-    assert_eq!(models["models"].as_array().unwrap().len(), 2, "{models}");
+    assert_eq!(models["models"].as_array().unwrap().len(), 3, "{models}");
     let test_log = models["models"][0]["test_logs"][0]
         .as_str()
         .unwrap()
