@@ -382,6 +382,25 @@ mod tests {
     }
 
     #[test]
+    fn shares_are_equal_disjoint_and_cover_the_cut_order() {
+        // DistributedSampler(drop_last=True): 10 samples on 3 ranks keep 9, rank r takes
+        // positions r, r + 3, r + 6.
+        let order: Vec<usize> = vec![7, 3, 9, 0, 5, 1, 8, 2, 6, 4];
+        let shares: Vec<Vec<usize>> = (0..3)
+            .map(|rank| Share { rank, world: 3 }.of(&order))
+            .collect();
+        assert_eq!(shares[0], [7, 0, 8]);
+        assert_eq!(shares[1], [3, 5, 2]);
+        assert_eq!(shares[2], [9, 1, 6]);
+        let mut all: Vec<usize> = shares.concat();
+        all.sort_unstable();
+        let mut kept = order[..9].to_vec();
+        kept.sort_unstable();
+        assert_eq!(all, kept);
+        assert_eq!(Share::WHOLE.of(&order), order);
+    }
+
+    #[test]
     fn bad_jpeg_is_reported() {
         let e = decode_image(b"not a jpeg", 28, 112).unwrap_err();
         assert!(e.contains("JPEG"), "{e}");
