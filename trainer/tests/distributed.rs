@@ -113,7 +113,9 @@ fn two_ranks(arch: Arch, negatives: Negatives, sync_bn: bool) -> Vec<Trained> {
                 let mut dp =
                     DataParallel::join(&rank_env(rank, port), Duration::from_secs(60), negatives)
                         .expect("join the group")
-                        .with_sync_bn(sync_bn);
+                        .with_sync_bn(sync_bn)
+                        // Small buckets, so that most start while backward still runs.
+                        .with_bucket_bytes(64 << 10);
                 dp.broadcast_variables(&vs).expect("broadcast");
                 let mut losses = Vec::new();
                 for (images, state, action) in &data {
@@ -125,6 +127,10 @@ fn two_ranks(arch: Arch, negatives: Negatives, sync_bn: bool) -> Vec<Trained> {
                         .expect("a finite step");
                     losses.push(lv);
                 }
+                let (buckets, overlapped) = dp.bucket_counts();
+                assert!(buckets > 3, "{buckets} buckets");
+                // Each bucket's all-reduce started from a hook, before backward returned.
+                assert_eq!(overlapped, buckets, "buckets started during backward");
                 dp.check_parameters(&vs, 0).expect("the ranks agree");
                 (losses, trainable(&vs))
             })
@@ -253,4 +259,41 @@ fn synchronised_batchnorm_normalises_over_every_ranks_samples() {
     let per_rank = two_ranks(Arch::Reference, Negatives::Local, false);
     let (synced, _) = one_process_whole_batch(Arch::Reference, true);
     assert!((per_rank[0].0[0] - synced[0]).abs() > 1e-4);
+}
+
+#[test]
+fn a_streamed_epoch_is_dealt_out_to_the_ranks_as_the_permuted_one_is() {
+    use mcrl_trainer::data::{triplet_files, Loader, LoaderConfig, Share};
+    let dir = tempfile::tempdir().expect("tempdir");
+    mcrl_trainer::synthetic::make_store(dir.path(), 2, 0, 21).expect("store");
+    let files = triplet_files(dir.path(), &["train".to_string()]).expect("shards");
+    let ids = |share: Share, share_len: Option<usize>| -> Vec<String> {
+        let cfg = LoaderConfig {
+            batch_size: 4,
+            shuffle_buffer: 16,
+            seed: 3,
+            epoch: 1,
+            drop_last: false,
+            threads: 1,
+            prefetch: 2,
+            image_height: 28,
+            image_width: 112,
+            share,
+            share_len,
+        };
+        Loader::start(files.clone(), cfg)
+            .expect("loader")
+            .flat_map(|b| b.expect("batch").ids)
+            .collect()
+    };
+    let whole = ids(Share::WHOLE, None);
+    assert_eq!(whole.len(), 42);
+    // 42 samples on 4 ranks: 10 each, dealt from the same shuffled stream.
+    let shares: Vec<Vec<String>> = (0..4)
+        .map(|rank| ids(Share { rank, world: 4 }, Some(10)))
+        .collect();
+    for (rank, share) in shares.iter().enumerate() {
+        let expected: Vec<String> = whole[..40].iter().skip(rank).step_by(4).cloned().collect();
+        assert_eq!(share, &expected, "rank {rank}");
+    }
 }

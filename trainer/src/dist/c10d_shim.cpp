@@ -21,6 +21,7 @@
 #include <cstdlib>
 #include <cstring>
 #include <mutex>
+#include <stdexcept>
 #include <string>
 #include <thread>
 #include <vector>
@@ -239,6 +240,217 @@ int mcrl_c10d_lost_ranks(void* group, int64_t wait_ms, int* lost, char** err) {
       lost[r] = (r != g->rank && read(r) == before[r]) ? 1 : 0;
     }
   });
+}
+
+}  // extern "C"
+
+// ---------------------------------------------------------------------------------------------
+// The gradient reducer: DDP's overlap of communication with backward, in small. A hook on every
+// parameter collects its gradient as backward produces it; when the last gradient of a bucket
+// arrives, the bucket is flattened and its all-reduce started, while backward goes on with
+// earlier layers. The buckets are laid out in the order the gradients arrived during the first
+// backward (DDP's rebuilt buckets), at most `bucket_bytes` each; that first step reduces them
+// after backward, in that order. Parameters that got no gradient in the first step are left
+// out (and must stay without one). Every rank builds the same graph, so hooks fire, and
+// buckets start, in the same order on every rank, as Gloo's matching of collectives needs.
+
+namespace {
+
+struct Reducer {
+  Group* group = nullptr;
+  std::vector<at::Tensor> params;
+  std::vector<double> scale;
+  int64_t bucket_bytes = 25 << 20;
+  std::vector<unsigned> hook_ids;
+  std::mutex mu;
+  bool active = true;
+  // The first backward's arrival order; empty once the buckets are built.
+  bool recording = true;
+  std::vector<int> arrival;
+  std::vector<at::Tensor> grads;
+  std::vector<int> bucket_of;
+  std::vector<std::vector<int>> buckets;
+  std::vector<int> pending;
+  std::vector<c10::intrusive_ptr<c10d::Work>> works;
+  std::vector<at::Tensor> flats;
+  std::string failure;
+  // Buckets of the last step whose all-reduce started while backward was still running.
+  int64_t started_in_backward = 0;
+
+  void start_bucket(size_t b) {
+    std::vector<at::Tensor> parts;
+    for (int i : buckets[b]) {
+      parts.push_back(grads[i].to(at::kCPU, at::kFloat).reshape({-1}));
+    }
+    flats[b] = at::cat(parts);
+    std::vector<at::Tensor> tensors{flats[b]};
+    c10d::AllreduceOptions opts;
+    opts.reduceOp = c10d::ReduceOp::SUM;
+    opts.timeout = group->timeout;
+    works[b] = group->backend->allreduce(tensors, opts);
+  }
+
+  void ready(int i, const at::Tensor& grad) {
+    std::lock_guard<std::mutex> lock(mu);
+    if (!active) {
+      return;
+    }
+    grads[i] = grad.detach();
+    if (recording) {
+      arrival.push_back(i);
+      return;
+    }
+    int b = bucket_of[i];
+    if (b < 0) {
+      failure = "a parameter that had no gradient in the first step has one now";
+      return;
+    }
+    if (--pending[b] == 0) {
+      try {
+        start_bucket(b);
+        ++started_in_backward;
+      } catch (const std::exception& e) {
+        failure = e.what();
+      }
+    }
+  }
+
+  void build_buckets() {
+    bucket_of.assign(params.size(), -1);
+    buckets.clear();
+    int64_t bytes = 0;
+    for (int i : arrival) {
+      int64_t size = params[i].numel() * 4;
+      if (buckets.empty() || (bytes > 0 && bytes + size > bucket_bytes)) {
+        buckets.emplace_back();
+        bytes = 0;
+      }
+      buckets.back().push_back(i);
+      bucket_of[i] = static_cast<int>(buckets.size()) - 1;
+      bytes += size;
+    }
+    recording = false;
+  }
+
+  void prepare() {
+    std::lock_guard<std::mutex> lock(mu);
+    grads.assign(params.size(), at::Tensor());
+    pending.clear();
+    for (auto& b : buckets) {
+      pending.push_back(static_cast<int>(b.size()));
+    }
+    works.assign(buckets.size(), c10::intrusive_ptr<c10d::Work>());
+    flats.assign(buckets.size(), at::Tensor());
+    failure.clear();
+    started_in_backward = 0;
+  }
+
+  // After backward: the buckets not yet started (all of them in the first step) are started
+  // in order, every bucket waited for, and the reduced, scaled gradients written back.
+  void finish() {
+    std::lock_guard<std::mutex> lock(mu);
+    if (!failure.empty()) {
+      throw std::runtime_error(failure);
+    }
+    if (recording) {
+      build_buckets();
+      works.assign(buckets.size(), c10::intrusive_ptr<c10d::Work>());
+      flats.assign(buckets.size(), at::Tensor());
+      pending.assign(buckets.size(), 0);
+    }
+    for (size_t b = 0; b < buckets.size(); ++b) {
+      if (!works[b]) {
+        for (int i : buckets[b]) {
+          if (!grads[i].defined()) {
+            throw std::runtime_error(
+                "a parameter that had a gradient in the first step has none now");
+          }
+        }
+        start_bucket(b);
+      }
+    }
+    at::NoGradGuard no_grad;
+    for (size_t b = 0; b < buckets.size(); ++b) {
+      works[b]->wait(group->timeout);
+      int64_t offset = 0;
+      for (int i : buckets[b]) {
+        auto& p = params[i];
+        int64_t n = p.numel();
+        auto reduced = flats[b].narrow(0, offset, n).view(p.sizes()) * scale[i];
+        auto g = p.mutable_grad();
+        if (g.defined()) {
+          g.copy_(reduced);
+        } else {
+          p.mutable_grad() = reduced.to(p.device(), p.scalar_type());
+        }
+        offset += n;
+      }
+    }
+  }
+};
+
+}  // namespace
+
+extern "C" {
+
+// A reducer over `n` parameters (tch tensors) of `group`, each gradient multiplied by
+// `scale[i]` after the sum over ranks.
+void* mcrl_c10d_reducer_new(
+    void* group,
+    at::Tensor** params,
+    const double* scale,
+    int64_t n,
+    int64_t bucket_bytes,
+    char** err) {
+  auto* r = new Reducer();
+  int rc = guarded(err, [&] {
+    r->group = static_cast<Group*>(group);
+    r->bucket_bytes = bucket_bytes;
+    for (int64_t i = 0; i < n; ++i) {
+      r->params.push_back(*params[i]);
+      r->scale.push_back(scale[i]);
+    }
+    r->grads.assign(n, at::Tensor());
+    for (int64_t i = 0; i < n; ++i) {
+      int idx = static_cast<int>(i);
+      r->hook_ids.push_back(
+          r->params[i].register_hook([r, idx](const at::Tensor& grad) { r->ready(idx, grad); }));
+    }
+  });
+  if (rc != 0) {
+    delete r;
+    return nullptr;
+  }
+  return r;
+}
+
+void mcrl_c10d_reducer_prepare(void* reducer) {
+  static_cast<Reducer*>(reducer)->prepare();
+}
+
+int mcrl_c10d_reducer_finish(void* reducer, char** err) {
+  auto* r = static_cast<Reducer*>(reducer);
+  return guarded(err, [&] { r->finish(); });
+}
+
+// The buckets, and how many of the last step's started during backward.
+void mcrl_c10d_reducer_counts(void* reducer, int64_t* buckets, int64_t* overlapped) {
+  auto* r = static_cast<Reducer*>(reducer);
+  std::lock_guard<std::mutex> lock(r->mu);
+  *buckets = static_cast<int64_t>(r->buckets.size());
+  *overlapped = r->started_in_backward;
+}
+
+void mcrl_c10d_reducer_destroy(void* reducer) {
+  auto* r = static_cast<Reducer*>(reducer);
+  {
+    std::lock_guard<std::mutex> lock(r->mu);
+    r->active = false;
+  }
+  for (size_t i = 0; i < r->params.size(); ++i) {
+    r->params[i].remove_hook(r->hook_ids[i]);
+  }
+  delete r;
 }
 
 }  // extern "C"

@@ -46,6 +46,18 @@ extern "C" {
         err: *mut *mut c_char,
     ) -> c_int;
     fn mcrl_c10d_barrier(group: *mut c_void, err: *mut *mut c_char) -> c_int;
+    fn mcrl_c10d_reducer_new(
+        group: *mut c_void,
+        params: *const *mut CTensor,
+        scale: *const f64,
+        n: i64,
+        bucket_bytes: i64,
+        err: *mut *mut c_char,
+    ) -> *mut c_void;
+    fn mcrl_c10d_reducer_prepare(reducer: *mut c_void);
+    fn mcrl_c10d_reducer_finish(reducer: *mut c_void, err: *mut *mut c_char) -> c_int;
+    fn mcrl_c10d_reducer_destroy(reducer: *mut c_void);
+    fn mcrl_c10d_reducer_counts(reducer: *mut c_void, buckets: *mut i64, overlapped: *mut i64);
     fn mcrl_c10d_lost_ranks(
         group: *mut c_void,
         wait_ms: i64,
@@ -244,6 +256,87 @@ impl ProcessGroup {
             return Err(self.failed("barrier", err));
         }
         Ok(())
+    }
+}
+
+/// DDP's overlap of the gradient all-reduce with backward (the reducer in `c10d_shim.cpp`): a
+/// hook on every parameter starts a bucket's all-reduce as soon as backward has produced all
+/// its gradients. Buckets follow the order in which the first backward produced them.
+pub struct GradientReducer {
+    raw: *mut c_void,
+}
+
+// SAFETY: as for ProcessGroup.
+unsafe impl Send for GradientReducer {}
+
+impl GradientReducer {
+    /// Hooks `params`; after every backward [`GradientReducer::finish`] leaves in each
+    /// parameter's gradient the sum over ranks times `scale[i]`.
+    pub fn new(
+        group: &mut ProcessGroup,
+        params: &[Tensor],
+        scale: &[f64],
+        bucket_bytes: i64,
+    ) -> Result<Self, TrainError> {
+        let mut ptrs: Vec<*mut CTensor> =
+            params.iter().map(|t| t.as_ptr() as *mut CTensor).collect();
+        let mut err: *mut c_char = std::ptr::null_mut();
+        // SAFETY: `ptrs` and `scale` hold `params.len()` entries; the shim copies the tensor
+        // handles (sharing their storage) and the scales.
+        let raw = unsafe {
+            mcrl_c10d_reducer_new(
+                group.raw,
+                ptrs.as_mut_ptr(),
+                scale.as_ptr(),
+                params.len().min(scale.len()) as i64,
+                bucket_bytes,
+                &mut err,
+            )
+        };
+        if raw.is_null() {
+            return Err(TrainError::Distributed {
+                rank: group.rank,
+                world: group.world,
+                reason: format!("cannot hook the gradients: {}", take_error(err)),
+            });
+        }
+        Ok(Self { raw })
+    }
+
+    /// Before backward: forget the last step's gradients.
+    pub fn prepare(&mut self) {
+        // SAFETY: `raw` is live.
+        unsafe { mcrl_c10d_reducer_prepare(self.raw) };
+    }
+
+    /// After backward: waits for every bucket (starting those backward did not) and writes
+    /// the reduced gradients back.
+    pub fn finish(&mut self, group: &mut ProcessGroup) -> Result<(), TrainError> {
+        let mut err: *mut c_char = std::ptr::null_mut();
+        // SAFETY: `raw` is live.
+        let rc = unsafe { mcrl_c10d_reducer_finish(self.raw, &mut err) };
+        if rc != 0 {
+            return Err(group.failed("the gradient all-reduce", err));
+        }
+        Ok(())
+    }
+
+    /// The number of buckets, and how many of the last step's all-reduces started while
+    /// backward was still running (all of them, once the first step has built the buckets).
+    pub fn counts(&self) -> (usize, usize) {
+        let (mut buckets, mut overlapped) = (0i64, 0i64);
+        // SAFETY: `raw` is live; the shim writes the two counts.
+        unsafe { mcrl_c10d_reducer_counts(self.raw, &mut buckets, &mut overlapped) };
+        (buckets.max(0) as usize, overlapped.max(0) as usize)
+    }
+
+    /// Releases the hooks; after a failed collective the reducer is left to the exit, since
+    /// its pending work may still refer to sockets of peers that are gone.
+    pub fn release(self, group: &ProcessGroup) {
+        if !group.broken {
+            // SAFETY: `raw` came from mcrl_c10d_reducer_new and is released once.
+            unsafe { mcrl_c10d_reducer_destroy(self.raw) };
+        }
     }
 }
 

@@ -9,8 +9,9 @@
 //!   all-reduce, and the per-epoch check that every rank holds the same parameters.
 //! - [`launch`]: `--nproc-per-node N`, N ranks on this machine under one supervisor.
 //!
-//! The gradient all-reduce runs after backward, bucket by bucket; tch gives no autograd hooks
-//! to start a bucket while backward is still running, as DDP's reducer does.
+//! The gradient all-reduce overlaps backward as DDP's does: the shim hooks every parameter and
+//! starts a bucket's all-reduce as soon as backward has produced its last gradient
+//! ([`GradientReducer`]).
 
 mod env;
 mod group;
@@ -27,7 +28,7 @@ use crate::model::{info_nce, Mcrl, HEAD_PREFIXES};
 use crate::optim::{Adam, Divergence};
 
 pub use env::RankEnv;
-pub use group::ProcessGroup;
+pub use group::{GradientReducer, ProcessGroup};
 
 /// Which embeddings the contrastive loss contrasts with when several ranks train.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -71,9 +72,20 @@ const REPLICATED_GRADIENT: &str = "logit_scale";
 
 /// One rank's share of data-parallel training.
 pub struct DataParallel {
+    /// Built at the first step, from the optimiser's parameters; released before `group`.
+    reducer: Option<GradientReducer>,
     group: ProcessGroup,
     negatives: Negatives,
     sync_bn: bool,
+    bucket_bytes: i64,
+}
+
+impl Drop for DataParallel {
+    fn drop(&mut self) {
+        if let Some(r) = self.reducer.take() {
+            r.release(&self.group);
+        }
+    }
 }
 
 impl DataParallel {
@@ -83,9 +95,11 @@ impl DataParallel {
         negatives: Negatives,
     ) -> Result<Self, TrainError> {
         Ok(Self {
+            reducer: None,
             group: ProcessGroup::join(env, timeout)?,
             negatives,
             sync_bn: false,
+            bucket_bytes: BUCKET_BYTES,
         })
     }
 
@@ -97,6 +111,20 @@ impl DataParallel {
     pub fn with_sync_bn(mut self, on: bool) -> Self {
         self.sync_bn = on;
         self
+    }
+
+    /// Gradient buckets of at most `bytes` (DDP's default, 25 MiB, otherwise).
+    pub fn with_bucket_bytes(mut self, bytes: i64) -> Self {
+        self.bucket_bytes = bytes.max(1);
+        self
+    }
+
+    /// The gradient buckets, and how many of the last step's all-reduces started while
+    /// backward was still running; (0, 0) before the first step.
+    pub fn bucket_counts(&self) -> (usize, usize) {
+        self.reducer
+            .as_ref()
+            .map_or((0, 0), GradientReducer::counts)
     }
 
     pub fn rank(&self) -> usize {
@@ -220,10 +248,33 @@ impl DataParallel {
         loss: &Tensor,
         clip: Option<f64>,
     ) -> Result<Result<(f64, f64), Divergence>, TrainError> {
+        if self.reducer.is_none() {
+            let params: Vec<Tensor> = opt
+                .params()
+                .iter()
+                .map(|(_, p)| p.shallow_clone())
+                .collect();
+            let scale: Vec<f64> = opt
+                .params()
+                .iter()
+                .map(|(name, _)| self.gradient_scale(name))
+                .collect();
+            let reducer =
+                GradientReducer::new(&mut self.group, &params, &scale, self.bucket_bytes)?;
+            self.reducer = Some(reducer);
+        }
         let local = loss.double_value(&[]);
         opt.zero_grad();
+        if let Some(r) = self.reducer.as_mut() {
+            r.prepare();
+        }
         loss.backward();
-        let lv = self.reduce_gradients(opt.params(), local)?;
+        if let Some(r) = self.reducer.as_mut() {
+            r.finish(&mut self.group)?;
+        }
+        let mut total = Tensor::from_slice(&[local]);
+        self.group.all_reduce_sum(&mut total)?;
+        let lv = total.double_value(&[0]) / self.world() as f64;
         if !lv.is_finite() {
             return Ok(Err(Divergence {
                 what: "loss",
@@ -241,69 +292,17 @@ impl DataParallel {
         Ok(Ok((lv, gn)))
     }
 
-    /// After backward: every rank's gradients of `params` become the gradient of the one
-    /// model, in buckets of up to 25 MiB, with `loss` carried in the last bucket. Local
-    /// negatives average them (DDP); global negatives sum them, since each rank's backward
-    /// gave the part of the global loss's gradient that flows through its own embeddings,
-    /// except for the temperature's, which each rank computed whole (with synchronised
-    /// BatchNorm: everything after the encoders). Returns the loss averaged over ranks.
-    pub fn reduce_gradients(
-        &mut self,
-        params: &[(String, Tensor)],
-        loss: f64,
-    ) -> Result<f64, TrainError> {
-        let _g = tch::no_grad_guard();
-        let world = self.world() as f64;
-        let grads: Vec<(&str, Tensor)> = params
-            .iter()
-            .map(|(n, p)| (n.as_str(), p.grad()))
-            .filter(|(_, g)| g.defined())
-            .collect();
-        let device = grads.first().map_or(Device::Cpu, |(_, g)| g.device());
-        let mut buckets: Vec<Vec<usize>> = vec![Vec::new()];
-        let mut bytes = 0i64;
-        for (i, (_, g)) in grads.iter().enumerate() {
-            let size = g.numel() as i64 * 4;
-            if bytes > 0 && bytes + size > BUCKET_BYTES {
-                buckets.push(Vec::new());
-                bytes = 0;
-            }
-            bytes += size;
-            if let Some(last) = buckets.last_mut() {
-                last.push(i);
-            }
+    /// What the sum over ranks of `name`'s gradient is multiplied by. Local negatives average
+    /// the ranks' gradients (DDP); global negatives sum them, since each rank's backward gave
+    /// the part of the global loss's gradient that flows through its own embeddings, except
+    /// for the temperature's, which each rank computed whole (with synchronised BatchNorm:
+    /// everything after the encoders), and which is averaged.
+    fn gradient_scale(&self, name: &str) -> f64 {
+        if self.replicated(name) {
+            1.0 / self.world() as f64
+        } else {
+            1.0
         }
-        let mut mean_loss = loss;
-        let count = buckets.len();
-        for (b, members) in buckets.into_iter().enumerate() {
-            let mut parts: Vec<Tensor> = members
-                .iter()
-                .map(|&i| grads[i].1.to_kind(Kind::Float).reshape([-1]))
-                .collect();
-            let last = b + 1 == count;
-            if last {
-                parts.push(Tensor::from_slice(&[loss as f32]).to_device(device));
-            }
-            let mut flat = Tensor::cat(&parts, 0);
-            self.group.all_reduce_sum(&mut flat)?;
-            let mut offset = 0i64;
-            for &i in &members {
-                let (name, g) = &grads[i];
-                let n = g.numel() as i64;
-                let scale = if self.replicated(name) {
-                    1.0 / world
-                } else {
-                    1.0
-                };
-                let reduced = flat.narrow(0, offset, n).view_as(g) * scale;
-                g.shallow_clone().copy_(&reduced);
-                offset += n;
-            }
-            if last {
-                mean_loss = flat.double_value(&[offset]) / world;
-            }
-        }
-        Ok(mean_loss)
     }
 
     /// Stops the run when any rank's trainable parameters differ from rank 0's: a checksum
