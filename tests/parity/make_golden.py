@@ -24,6 +24,15 @@ under 2 MB in all, see trainer/README.md). What each file checks:
   learning rate, as after an epoch boundary).
 - clip4or_keys.json: names, shapes and dtypes of the reference CLIP4OR state dict (swin_t,
   width 128), which a strict load_state_dict requires of our export.
+- informer: models.Informer (Informer2020 as the MCRL4OR authors ship it), 3 input channels, d_model 8, 3 heads
+  (d_model not divisible by n_heads, as their 128 and 9), 2 encoder layers with distilling, 1
+  decoder layer, factor 1 (so ProbSparse keeps 3 of 16 encoder queries), label_len 2 + pred_len
+  6, mix, the frozen sensor feature added: its whole state dict (buffers included), the inputs,
+  the sampled key indices of each ProbAttention, and for attn='prob' and attn='full' the eval
+  output, then in training mode the output, a scalar loss, the gradients of the inputs and of
+  every parameter, and the BatchNorm buffers after that forward (dynamics/tests/informer_parity.rs).
+- informer_keys.json: names, shapes and dtypes of the authors' configuration's state dict
+  (exp.py: seq_len 40, out_len 20, d_model 128, n_heads 9, d_ff 128, factor 4).
 - sync_reference: the authors' synchronisation (reference_sync.py) of ~5 s of synthetic
   TartanDrive-like streams (jittered 400 Hz IMU; streams and camera starting in a later second
   than the IMU, one ending early), and 300 random per-second DTW cases
@@ -271,10 +280,80 @@ def sync_fixture():
 NS_PER_S = 1_000_000_000
 
 
+INFORMER_SMALL = dict(enc_in=3, dec_in=2, c_out=7, seq_len=16, label_len=2, out_len=6, factor=1,
+                      d_model=8, n_heads=3, e_layers=2, d_layers=1, d_ff=8, dropout=0.0,
+                      activation="gelu", distil=True, mix=True, max_len=16, temporal_size=4)
+
+
+def informer_loss(y):
+    return (y ** 2).mean() + y.mean()
+
+
+def informer_fixture():
+    torch.manual_seed(26)
+    base = m.Informer(**INFORMER_SMALL, attn="prob")
+    with torch.no_grad():
+        for name, bn in base.named_modules():
+            if isinstance(bn, nn.BatchNorm1d):
+                bn.weight.copy_(1 + 0.1 * torch.randn_like(bn.weight))
+                bn.bias.copy_(0.1 * torch.randn_like(bn.bias))
+                bn.running_mean.copy_(0.1 * torch.randn_like(bn.running_mean))
+                bn.running_var.copy_(1 + 0.5 * torch.rand_like(bn.running_var))
+                bn.num_batches_tracked.fill_(3)
+    state = {k: v.clone() for k, v in base.state_dict().items()}
+    b = 2
+    inputs = {"x_enc": torch.randn(b, 16, 3), "x_dec": torch.randn(b, 8, 2), "sensor": torch.randn(b, 8)}
+    out = {f"state.{k}": v for k, v in state.items()}
+    out.update({f"input.{k}": v for k, v in inputs.items()})
+    samples = {}
+    for name, mod in base.named_modules():
+        if isinstance(mod, m.ProbAttention):
+            lq = 16 if name.startswith("encoder.attn_layers.0") else 8
+            samples[name] = torch.randint(lq, (lq, m.sparse_count(1, lq)))
+            out[f"samples.{name}"] = samples[name]
+    for attn in ("prob", "full"):
+        net = m.Informer(**INFORMER_SMALL, attn=attn)
+        net.load_state_dict(state, strict=True)
+        for name, mod in net.named_modules():
+            if isinstance(mod, m.ProbAttention):
+                mod.samples = samples[name]
+        net.eval()
+        with torch.no_grad():
+            out[f"{attn}.eval.output"] = net(inputs["x_enc"], inputs["x_dec"], inputs["sensor"])
+        net.train()
+        x = {k: v.clone().requires_grad_(True) for k, v in inputs.items()}
+        y = net(x["x_enc"], x["x_dec"], x["sensor"])
+        loss = informer_loss(y)
+        loss.backward()
+        out[f"{attn}.train.output"] = y.detach()
+        out[f"{attn}.loss"] = loss.detach().reshape(1)
+        for k, v in x.items():
+            out[f"{attn}.grad.input.{k}"] = v.grad
+        for k, p in net.named_parameters():
+            if p.grad is not None:
+                out[f"{attn}.grad.state.{k}"] = p.grad
+        for k, v in net.state_dict().items():
+            if ".norm." in k and "conv_layers" in k:
+                out[f"{attn}.after_train.{k}"] = v.clone()
+    g.save(os.path.join(OUT, "informer.safetensors"), out, dict(META, config=json.dumps(INFORMER_SMALL)))
+
+    authors = m.Informer(enc_in=27, dec_in=2, c_out=7, seq_len=40, label_len=0, out_len=20,
+                         factor=4, d_model=128, n_heads=9, d_ff=128, dropout=0.0)
+    keys = {k: {"shape": list(v.shape), "dtype": str(v.dtype).replace("torch.", "")}
+            for k, v in authors.state_dict().items()}
+    with open(os.path.join(OUT, "informer_keys.json"), "w") as f:
+        json.dump(keys, f, indent=0, sort_keys=True)
+        f.write("\n")
+
+
 def main():
     torch.set_num_threads(max(1, min(4, os.cpu_count() or 1)))
     torch.use_deterministic_algorithms(True)
     os.makedirs(OUT, exist_ok=True)
+    if sys.argv[1:] == ["informer"]:
+        informer_fixture()  # `make_golden.py informer`: this fixture alone
+        return
+    informer_fixture()
     swin_fixtures()
     sensor_fixtures()
     head_fixtures()

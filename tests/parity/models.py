@@ -31,6 +31,10 @@ gives its state dict (so that a state dict saved by one loads into the other, st
   instance normalisation of the state input), and the GRU runs over the remaining time steps
   (the published module hands it the (B, 32, T') map, which only works when T' = 32, i.e. its
   1000-sample windows; on 240 steps T' = 4). Parameter names and shapes are IMU2CLIP's.
+- ``Informer`` and its parts (``DataEmbedding``, ``ProbAttention``, ``FullAttention``,
+  ``AttentionLayer``, ``ConvLayer``, ``EncoderLayer``, ``Encoder``, ``DecoderLayer``,
+  ``Decoder``): Informer2020 as the MCRL4OR authors ship it (same repository and branch,
+  ``Informer2020/models/``), described at the class definitions below.
 - ``Paper``: the paper's text (§3.3, §5.1): Swin with a 2-layer MLP head, IMU2CLIP encoders,
   2-layer MLP projectors on the three encoders, a 2-layer MLP fusion, cosine similarity; the
   ImageNet mean/std normalisation of pixels.
@@ -210,3 +214,272 @@ def info_nce(loc, scene, logit_scale):
     logits = loc @ scene.t() * logit_scale.exp()
     labels = torch.arange(len(loc))
     return (F.cross_entropy(logits, labels) + F.cross_entropy(logits.t(), labels)) / 2
+
+
+# ---------------------------------------------------------------------------------------------
+# Informer (Zhou et al., AAAI 2021), as the MCRL4OR authors ship Informer2020 (github
+# 1uciusy/CLIP4OR, branch MCRL4OR, Informer2020/models/): the reference of
+# dynamics/src/informer.rs. Written here from what that code computes; module and parameter
+# names are theirs, so their state dict loads strictly into this and into ours.
+#
+# - DataEmbedding: value_embedding.tokenConv (Conv1d k3, circular padding) over (B, C, L),
+#   plus position_embedding.pe, the fixed sin/cos table (a buffer, max_len rows), then
+#   dropout. temporal_embedding.seq_embed (Embedding(160, d)) exists and is not used
+#   (max_len and its 160 rows are arguments here only so that fixtures stay small).
+# - ProbAttention: M(q, K) = max over the sampled keys of q·k − (sum over them)/L_K, with
+#   factor·ceil(ln L_K) keys sampled per query (one (L_Q, U) index table shared by batch and
+#   heads); the top factor·ceil(ln L_Q) queries get softmax(q·Kᵀ/√E)·V (masked: keys after the
+#   query excluded), the others the mean of V or, masked, the cumulative sum of V. `samples`
+#   replaces torch.randint with a given index table; `last_samples` keeps the one used.
+# - FullAttention: softmax(q·Kᵀ/√E), causal when masked, dropout, ·V.
+# - AttentionLayer: projections to n_heads·(d // n_heads); `mix` views the (B, H, L, D) context
+#   as (B, L, H·D).
+# - EncoderLayer / DecoderLayer: residual + LayerNorm after attention(s), kernel-1 conv
+#   feed-forward with GELU or ReLU, residual + LayerNorm; ConvLayer (distilling): Conv1d k3
+#   circular, BatchNorm1d, ELU, MaxPool1d(3, 2, 1). Encoder: layer, distil, ..., layer,
+#   LayerNorm; Decoder: layers, LayerNorm; projection Linear(d, c_out); the output is the last
+#   pred_len steps.
+# - pretrain_sensor_map / pretrain_vision_map: (1, seq_len, 1) scales; a frozen feature
+#   (B, d) times the scale is added to the embedded encoder tokens.
+# ---------------------------------------------------------------------------------------------
+
+
+class PositionalEmbedding(nn.Module):
+    def __init__(self, d_model, max_len=5000):
+        super().__init__()
+        pos = torch.arange(max_len, dtype=torch.float32)[:, None]
+        freq = torch.exp(torch.arange(0, d_model, 2, dtype=torch.float32) * (-math.log(10000.0) / d_model))
+        table = torch.zeros(max_len, d_model)
+        table[:, 0::2] = torch.sin(pos * freq)
+        table[:, 1::2] = torch.cos(pos * freq)
+        self.register_buffer("pe", table[None])
+
+    def forward(self, x):
+        return self.pe[:, : x.shape[1]]
+
+
+class TokenEmbedding(nn.Module):
+    def __init__(self, c_in, d_model):
+        super().__init__()
+        self.tokenConv = nn.Conv1d(c_in, d_model, 3, padding=1, padding_mode="circular")
+        nn.init.kaiming_normal_(self.tokenConv.weight, mode="fan_in", nonlinearity="leaky_relu")
+
+    def forward(self, x):
+        return self.tokenConv(x.transpose(1, 2)).transpose(1, 2)
+
+
+class UnixEmbedding(nn.Module):
+    def __init__(self, d_model, rows):
+        super().__init__()
+        self.seq_embed = nn.Embedding(rows, d_model)
+
+
+class DataEmbedding(nn.Module):
+    def __init__(self, c_in, d_model, dropout=0.0, max_len=5000, temporal_size=160):
+        super().__init__()
+        self.value_embedding = TokenEmbedding(c_in, d_model)
+        self.position_embedding = PositionalEmbedding(d_model, max_len)
+        self.temporal_embedding = UnixEmbedding(d_model, temporal_size)
+        self.dropout = nn.Dropout(dropout)
+
+    def forward(self, x):
+        return self.dropout(self.value_embedding(x) + self.position_embedding(x))
+
+
+def sparse_count(factor, n):
+    return min(factor * int(math.ceil(math.log(n))), n)
+
+
+class ProbAttention(nn.Module):
+    def __init__(self, masked, factor):
+        super().__init__()
+        self.masked = masked
+        self.factor = factor
+        self.samples = None
+        self.last_samples = None
+
+    def forward(self, q, k, v):
+        q, k, v = (t.transpose(1, 2) for t in (q, k, v))  # (B, H, L, E)
+        b, h, lq, e = q.shape
+        lk = k.shape[2]
+        n_keys, n_top = sparse_count(self.factor, lk), sparse_count(self.factor, lq)
+        idx = self.samples if self.samples is not None else torch.randint(lk, (lq, n_keys))
+        self.last_samples = idx
+        picked = k[:, :, idx, :]  # (B, H, L_Q, U, E): the sampled keys of each query
+        qk = torch.einsum("bhqe,bhque->bhqu", q, picked)
+        sparsity = qk.max(-1).values - qk.sum(-1) / lk
+        top = sparsity.topk(n_top, dim=-1, sorted=False).indices  # (B, H, u)
+        bi = torch.arange(b)[:, None, None]
+        hi = torch.arange(h)[None, :, None]
+        scores = q[bi, hi, top] @ k.transpose(-2, -1) / math.sqrt(e)
+        if self.masked:
+            later = torch.arange(lk)[None, None, None, :] > top[..., None]
+            scores = scores.masked_fill(later, float("-inf"))
+            context = v.cumsum(dim=-2)
+        else:
+            context = v.mean(dim=-2, keepdim=True).expand(b, h, lq, v.shape[-1]).clone()
+        context[bi, hi, top] = torch.softmax(scores, dim=-1) @ v
+        return context.transpose(1, 2)  # (B, L_Q, H, D)
+
+
+class FullAttention(nn.Module):
+    def __init__(self, masked, dropout=0.0):
+        super().__init__()
+        self.masked = masked
+        self.dropout = nn.Dropout(dropout)
+
+    def forward(self, q, k, v):
+        e = q.shape[-1]
+        scores = torch.einsum("blhe,bshe->bhls", q, k)
+        if self.masked:
+            n = q.shape[1]
+            scores = scores.masked_fill(torch.ones(n, n, dtype=torch.bool).triu(1), float("-inf"))
+        a = self.dropout(torch.softmax(scores / math.sqrt(e), dim=-1))
+        return torch.einsum("bhls,bshd->blhd", a, v)
+
+
+class AttentionLayer(nn.Module):
+    def __init__(self, inner, d_model, n_heads, mix=False):
+        super().__init__()
+        width = (d_model // n_heads) * n_heads
+        self.inner_attention = inner
+        self.query_projection = nn.Linear(d_model, width)
+        self.key_projection = nn.Linear(d_model, width)
+        self.value_projection = nn.Linear(d_model, width)
+        self.out_projection = nn.Linear(width, d_model)
+        self.n_heads = n_heads
+        self.mix = mix
+
+    def forward(self, xq, xkv):
+        b, l, _ = xq.shape
+        s = xkv.shape[1]
+        split = lambda t, n: t.view(b, n, self.n_heads, -1)  # noqa: E731
+        out = self.inner_attention(split(self.query_projection(xq), l),
+                                   split(self.key_projection(xkv), s),
+                                   split(self.value_projection(xkv), s))
+        if self.mix:
+            out = out.transpose(1, 2).contiguous()
+        return self.out_projection(out.contiguous().view(b, l, -1))
+
+
+def _act(name):
+    return F.gelu if name == "gelu" else F.relu
+
+
+class ConvLayer(nn.Module):
+    def __init__(self, d):
+        super().__init__()
+        self.downConv = nn.Conv1d(d, d, 3, padding=1, padding_mode="circular")
+        self.norm = nn.BatchNorm1d(d)
+        self.activation = nn.ELU()
+        self.maxPool = nn.MaxPool1d(3, stride=2, padding=1)
+
+    def forward(self, x):
+        y = self.activation(self.norm(self.downConv(x.transpose(1, 2))))
+        return self.maxPool(y).transpose(1, 2)
+
+
+class EncoderLayer(nn.Module):
+    def __init__(self, attention, d_model, d_ff, dropout, activation):
+        super().__init__()
+        self.attention = attention
+        self.conv1 = nn.Conv1d(d_model, d_ff, 1)
+        self.conv2 = nn.Conv1d(d_ff, d_model, 1)
+        self.norm1 = nn.LayerNorm(d_model)
+        self.norm2 = nn.LayerNorm(d_model)
+        self.dropout = nn.Dropout(dropout)
+        self.act = _act(activation)
+
+    def forward(self, x):
+        x = self.norm1(x + self.dropout(self.attention(x, x)))
+        y = self.dropout(self.act(self.conv1(x.transpose(1, 2))))
+        y = self.dropout(self.conv2(y).transpose(1, 2))
+        return self.norm2(x + y)
+
+
+class Encoder(nn.Module):
+    def __init__(self, layers, convs, d_model):
+        super().__init__()
+        self.attn_layers = nn.ModuleList(layers)
+        self.conv_layers = nn.ModuleList(convs) if convs is not None else None
+        self.norm = nn.LayerNorm(d_model)
+
+    def forward(self, x):
+        convs = list(self.conv_layers) if self.conv_layers is not None else []
+        for i, layer in enumerate(self.attn_layers):
+            x = layer(x)
+            if i < len(convs):
+                x = convs[i](x)
+        return self.norm(x)
+
+
+class DecoderLayer(nn.Module):
+    def __init__(self, self_attention, cross_attention, d_model, d_ff, dropout, activation):
+        super().__init__()
+        self.self_attention = self_attention
+        self.cross_attention = cross_attention
+        self.conv1 = nn.Conv1d(d_model, d_ff, 1)
+        self.conv2 = nn.Conv1d(d_ff, d_model, 1)
+        self.norm1 = nn.LayerNorm(d_model)
+        self.norm2 = nn.LayerNorm(d_model)
+        self.norm3 = nn.LayerNorm(d_model)
+        self.dropout = nn.Dropout(dropout)
+        self.act = _act(activation)
+
+    def forward(self, x, cross):
+        x = self.norm1(x + self.dropout(self.self_attention(x, x)))
+        x = self.norm2(x + self.dropout(self.cross_attention(x, cross)))
+        y = self.dropout(self.act(self.conv1(x.transpose(1, 2))))
+        y = self.dropout(self.conv2(y).transpose(1, 2))
+        return self.norm3(x + y)
+
+
+class Decoder(nn.Module):
+    def __init__(self, layers, d_model):
+        super().__init__()
+        self.layers = nn.ModuleList(layers)
+        self.norm = nn.LayerNorm(d_model)
+
+    def forward(self, x, cross):
+        for layer in self.layers:
+            x = layer(x, cross)
+        return self.norm(x)
+
+
+class Informer(nn.Module):
+    """Informer2020's constructor arguments; the authors' values are exp.py's (factor=4,
+    d_model=128, n_heads=9, d_ff=128, dropout=0.0, label_len=0) over model.py's defaults."""
+
+    def __init__(self, enc_in, dec_in, c_out, seq_len, label_len, out_len, factor=5, d_model=512,
+                 n_heads=8, e_layers=3, d_layers=2, d_ff=512, dropout=0.0, attn="prob",
+                 activation="gelu", distil=True, mix=True, max_len=5000, temporal_size=160):
+        super().__init__()
+        self.pred_len = out_len
+        self.enc_embedding = DataEmbedding(enc_in, d_model, dropout, max_len, temporal_size)
+        self.dec_embedding = DataEmbedding(dec_in, d_model, dropout, max_len, temporal_size)
+
+        def self_attn(masked):
+            return ProbAttention(masked, factor) if attn == "prob" else FullAttention(masked, dropout)
+
+        self.encoder = Encoder(
+            [EncoderLayer(AttentionLayer(self_attn(False), d_model, n_heads), d_model, d_ff, dropout, activation)
+             for _ in range(e_layers)],
+            [ConvLayer(d_model) for _ in range(e_layers - 1)] if distil else None,
+            d_model)
+        self.decoder = Decoder(
+            [DecoderLayer(AttentionLayer(self_attn(True), d_model, n_heads, mix=mix),
+                          AttentionLayer(FullAttention(False, dropout), d_model, n_heads),
+                          d_model, d_ff, dropout, activation)
+             for _ in range(d_layers)],
+            d_model)
+        self.projection = nn.Linear(d_model, c_out)
+        self.pretrain_vision_map = nn.Parameter(torch.randn(1, seq_len, 1) / seq_len ** 0.5)
+        self.pretrain_sensor_map = nn.Parameter(torch.randn(1, seq_len, 1) / seq_len ** 0.5)
+
+    def forward(self, x_enc, x_dec, pretrain_sensor=None):
+        enc = self.enc_embedding(x_enc)
+        if pretrain_sensor is not None:
+            enc = enc + pretrain_sensor[:, None, :] * self.pretrain_sensor_map
+        enc = self.encoder(enc)
+        y = self.projection(self.decoder(self.dec_embedding(x_dec), enc))
+        return y[:, -self.pred_len:, :]
