@@ -4,7 +4,8 @@
 //! - [`sample`]: samples cut from the 40 Hz `frames` table (history of state and action, future
 //!   actions, future poses), never across an invalid frame or a log boundary.
 //! - [`kbm`]: the kinematic bicycle model fitted on the train logs by least squares.
-//! - [`nets`]: TartanDrive's GRU world model and an Informer-style encoder-decoder, optionally
+//! - [`nets`]: TartanDrive's GRU world model and Informer ([`informer`]: Informer2020's, as the
+//!   MCRL4OR authors configured it), optionally
 //!   fed MCRL4OR's frozen locomotion encoder (`mcrl_trainer::StateEncoder`).
 //! - [`train()`]: fit or train, checkpoint, predict the test split into
 //!   `dynamics/model=<id>/predictions/`.
@@ -17,6 +18,7 @@ pub mod error;
 pub mod eval;
 pub mod features;
 pub mod geometry;
+pub mod informer;
 pub mod kbm;
 pub mod metrics;
 pub mod model;

@@ -1,6 +1,6 @@
-//! The learned predictors (tch): TartanDrive's GRU world model and an Informer-style
-//! encoder-decoder, both predicting per-step pose differences that are accumulated (paper
-//! §5.1), both optionally fed the frozen MCRL4OR locomotion embedding of the history.
+//! The learned predictors (tch): TartanDrive's GRU world model and Informer, both predicting
+//! per-step pose differences that are accumulated (paper §5.1), both optionally fed the frozen
+//! MCRL4OR locomotion embedding of the history.
 //!
 //! Shared input handling ("instance-normalised inputs", paper §5.1): the 27 history features
 //! are first standardised with train-split statistics, then normalised per sample and feature
@@ -16,13 +16,17 @@
 //! through a linear layer + ReLU) and emits, per step, the 7 pose differences (scaled by the
 //! train statistics of the differences) that are summed into the trajectory.
 //!
-//! **Informer-style**: a transformer encoder over the history tokens and a decoder over the
-//! future-action tokens that emits all steps at once (Informer's generative decoder), with
-//! causal self-attention in the decoder and cross-attention to the encoder. Every token of
-//! both gets the projected context and, with `--encoder M`, the projected state embedding
-//! added (paper appendix, Fig. "Diagram of locomotion state encoder"), plus a sinusoidal
-//! position. Left out from Informer2020: ProbSparse self-attention (full attention is cheap at
-//! 80 tokens) and the distilling convolutions between encoder layers.
+//! **Informer** ([`crate::informer`]: Informer2020's, ProbSparse self-attention, distilling,
+//! generative decoder, in the MCRL4OR authors' configuration): the encoder reads the normalised
+//! history (`enc_in` = 27), the decoder `label_len` history actions (the start token) followed
+//! by the `pred_len` future actions, normalised like the history's action channels (`dec_in` =
+//! 2; the authors' `exp.py` feeds actions there too, `label_len=0`); a horizon shorter than
+//! `pred_len` is padded with zeros, Informer's placeholder. With `--encoder M` the frozen
+//! embedding is added to the embedded encoder tokens through the authors' learned per-token
+//! scales (`pretrain_sensor_map`; it must be `d_model` wide). Ours, not Informer2020's: the
+//! context, through a linear layer (`context`), is added to every embedded token of both.
+//! The ProbSparse key samples come from a seeded stream (seed 0 at construction; the
+//! predictor restarts it for every call, so a prediction does not depend on earlier ones).
 
 use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module};
@@ -31,6 +35,10 @@ use tch::{Device, Kind, Tensor};
 use crate::error::DynError;
 use crate::features::{Normaliser, N_FEAT};
 use crate::geometry::POSE_LEN;
+use crate::informer::{Informer, InformerConfig, KeySampler};
+
+/// Action channels: the last two of the 27 history features.
+const ACTION: std::ops::Range<i64> = (N_FEAT as i64 - 2)..(N_FEAT as i64);
 
 /// Which network, and its sizes.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -40,13 +48,9 @@ pub enum NetConfig {
         hidden: i64,
         action_embed: i64,
     },
-    Informer {
-        d_model: i64,
-        heads: i64,
-        encoder_layers: i64,
-        decoder_layers: i64,
-        ff: i64,
-    },
+    /// Informer2020's constructor arguments; `seq_len` and `pred_len` are the window's
+    /// history and horizon frames.
+    Informer(InformerConfig),
 }
 
 impl NetConfig {
@@ -57,14 +61,10 @@ impl NetConfig {
         }
     }
 
-    pub fn informer() -> Self {
-        NetConfig::Informer {
-            d_model: 32,
-            heads: 4,
-            encoder_layers: 2,
-            decoder_layers: 1,
-            ff: 64,
-        }
+    /// The MCRL4OR authors' Informer ([`InformerConfig::authors`]) for a window of `history`
+    /// and `horizon` frames.
+    pub fn informer(history: usize, horizon: usize) -> Self {
+        NetConfig::Informer(InformerConfig::authors(history as i64, horizon as i64))
     }
 }
 
@@ -96,8 +96,9 @@ impl Norm {
         }
     }
 
-    /// (instance-normalised sequence (B, h, 27), context (B, 54)).
-    fn inputs(&self, hist: &Tensor) -> (Tensor, Tensor) {
+    /// Instance-normalised sequence (B, h, 27), context (B, 54), and the per-sample mean and
+    /// std (B, 1, 27) it used.
+    fn inputs(&self, hist: &Tensor) -> Normalised {
         let z = (hist - &self.feat_mean) / &self.feat_std;
         let mean = z.mean_dim(1, true, Kind::Float);
         let std = if z.size()[1] > 1 {
@@ -105,10 +106,22 @@ impl Norm {
         } else {
             z.ones_like().narrow(1, 0, 1)
         };
-        let seq = (&z - &mean) / std;
+        let seq = (&z - &mean) / &std;
         let last = z.select(1, -1);
         let ctx = Tensor::cat(&[mean.squeeze_dim(1), last], 1);
-        (seq, ctx)
+        Normalised {
+            seq,
+            ctx,
+            mean,
+            std,
+        }
+    }
+
+    /// Future actions (B, f, 2) normalised as the history's action channels were.
+    fn actions(&self, fut: &Tensor, n: &Normalised) -> Tensor {
+        let pick = |t: &Tensor| t.narrow(-1, ACTION.start, ACTION.end - ACTION.start);
+        let z = (fut - pick(&self.feat_mean)) / pick(&self.feat_std);
+        (z - pick(&n.mean)) / pick(&n.std)
     }
 
     /// Per-step normalised differences (B, f, 7) → accumulated relative poses (B, f, 7),
@@ -122,7 +135,19 @@ impl Norm {
     }
 }
 
+struct Normalised {
+    seq: Tensor,
+    ctx: Tensor,
+    mean: Tensor,
+    std: Tensor,
+}
+
 const CTX: i64 = 2 * N_FEAT as i64;
+
+struct InformerBody {
+    net: Informer,
+    context: nn::Linear,
+}
 
 struct GruBody {
     hist_gru: Option<nn::GRU>,
@@ -135,7 +160,7 @@ struct GruBody {
 
 enum Body {
     Gru(Box<GruBody>),
-    Informer(Box<Informer>),
+    Informer(Box<InformerBody>),
 }
 
 pub struct DynamicsNet {
@@ -150,7 +175,12 @@ fn linear(p: nn::Path, i: i64, o: i64) -> nn::Linear {
 
 impl DynamicsNet {
     /// `emb_dim`: the width of the frozen embedding (None: trained from scratch).
-    pub fn new(p: &nn::Path, cfg: &NetConfig, norm: &Normaliser, emb_dim: Option<i64>) -> Self {
+    pub fn new(
+        p: &nn::Path,
+        cfg: &NetConfig,
+        norm: &Normaliser,
+        emb_dim: Option<i64>,
+    ) -> Result<Self, DynError> {
         let rnn = nn::RNNConfig {
             batch_first: true,
             ..Default::default()
@@ -176,26 +206,43 @@ impl DynamicsNet {
                     out: linear(p / "head", hidden, POSE_LEN as i64),
                 }))
             }
-            NetConfig::Informer {
-                d_model,
-                heads,
-                encoder_layers,
-                decoder_layers,
-                ff,
-            } => Body::Informer(Box::new(Informer::new(
-                &(p / "informer"),
-                d_model,
-                heads,
-                encoder_layers,
-                decoder_layers,
-                ff,
-                emb_dim,
-            ))),
+            NetConfig::Informer(ref c) => {
+                let bad = |m: String| Err(DynError::Config(m));
+                if (c.enc_in, c.dec_in, c.c_out) != (N_FEAT as i64, 2, POSE_LEN as i64) {
+                    return bad(format!(
+                        "this Informer maps {} history and {} decoder channels to {}; the dynamics predictor needs {N_FEAT}, 2 and {POSE_LEN}",
+                        c.enc_in, c.dec_in, c.c_out
+                    ));
+                }
+                if c.label_len > c.seq_len {
+                    return bad(format!(
+                        "the Informer's start token of {} steps is longer than its {} history steps",
+                        c.label_len, c.seq_len
+                    ));
+                }
+                if let Some(e) = emb_dim.filter(|e| *e != c.d_model) {
+                    return bad(format!(
+                        "the frozen embedding is {e} wide and the Informer's d_model is {}: the authors add it to the tokens unprojected, so they must agree",
+                        c.d_model
+                    ));
+                }
+                Body::Informer(Box::new(InformerBody {
+                    net: Informer::new(&(p / "informer"), c, KeySampler::seeded(0))?,
+                    context: linear(p / "context", CTX, c.d_model),
+                }))
+            }
         };
-        Self {
+        Ok(Self {
             norm: Norm::new(norm, p.device()),
             body,
             uses_embedding: emb_dim.is_some(),
+        })
+    }
+
+    /// Restarts the stream of ProbSparse key samples (a no-op for the GRU).
+    pub fn reseed(&self, seed: u64) {
+        if let Body::Informer(b) = &self.body {
+            b.net.sampler().reseed(seed);
         }
     }
 
@@ -204,7 +251,8 @@ impl DynamicsNet {
     }
 
     /// Accumulated relative poses (B, f, 7); the quaternion part is not yet normalised.
-    pub fn forward(&self, x: &NetInput) -> Result<Tensor, DynError> {
+    /// `train`: training mode (BatchNorm batch statistics, dropout).
+    pub fn forward_t(&self, x: &NetInput, train: bool) -> Result<Tensor, DynError> {
         if self.uses_embedding != x.emb.is_some() {
             return Err(DynError::Input(format!(
                 "this network {} a locomotion embedding, and the batch {} one",
@@ -216,7 +264,8 @@ impl DynamicsNet {
                 if x.emb.is_some() { "has" } else { "has no" }
             )));
         }
-        let (seq, ctx) = self.norm.inputs(&x.hist);
+        let n = self.norm.inputs(&x.hist);
+        let (seq, ctx) = (&n.seq, &n.ctx);
         let out = match &self.body {
             Body::Gru(g) => {
                 let GruBody {
@@ -229,7 +278,7 @@ impl DynamicsNet {
                 } = &**g;
                 let latent = match (hist_gru, &x.emb) {
                     (Some(g), _) => {
-                        let (_, state) = nn::RNN::seq(g, &seq);
+                        let (_, state) = nn::RNN::seq(g, seq);
                         state.0.select(0, -1)
                     }
                     (None, Some(e)) => e.shallow_clone(),
@@ -237,7 +286,7 @@ impl DynamicsNet {
                     (None, None) => return Err(DynError::Input("no embedding".into())),
                 };
                 let h0 = h0_1
-                    .forward(&Tensor::cat(&[ctx, latent], 1))
+                    .forward(&Tensor::cat(&[ctx.shallow_clone(), latent], 1))
                     .relu()
                     .apply(h0_2)
                     .tanh();
@@ -245,155 +294,46 @@ impl DynamicsNet {
                 let (y, _) = nn::RNN::seq_init(roll, &a, &nn::GRUState(h0.unsqueeze(0)));
                 out.forward(&y)
             }
-            Body::Informer(inf) => inf.forward(&seq, &ctx, &x.fut, x.emb.as_ref()),
+            Body::Informer(b) => {
+                let c = b.net.config();
+                let f = x.fut.size()[1];
+                if f > c.pred_len {
+                    return Err(DynError::Input(format!(
+                        "this Informer predicts {} steps, the batch asks for {f}",
+                        c.pred_len
+                    )));
+                }
+                let mut dec = vec![seq
+                    .narrow(1, seq.size()[1] - c.label_len, c.label_len)
+                    .narrow(2, ACTION.start, ACTION.end - ACTION.start)];
+                dec.push(self.norm.actions(&x.fut, &n));
+                if f < c.pred_len {
+                    let s = x.fut.size();
+                    dec.push(Tensor::zeros(
+                        [s[0], c.pred_len - f, s[2]],
+                        (Kind::Float, x.fut.device()),
+                    ));
+                }
+                let tokens = b.context.forward(ctx);
+                b.net
+                    .forward_t(
+                        seq,
+                        &Tensor::cat(&dec, 1),
+                        x.emb.as_ref(),
+                        Some(&tokens),
+                        train,
+                    )?
+                    .narrow(1, 0, f)
+            }
         };
         Ok(self.norm.accumulate(&out))
-    }
-}
-
-/// Multi-head attention, written out (q, k, v and output projections).
-struct Attention {
-    q: nn::Linear,
-    k: nn::Linear,
-    v: nn::Linear,
-    o: nn::Linear,
-    heads: i64,
-}
-
-impl Attention {
-    fn new(p: nn::Path, d: i64, heads: i64) -> Self {
-        Self {
-            q: linear(&p / "q", d, d),
-            k: linear(&p / "k", d, d),
-            v: linear(&p / "v", d, d),
-            o: linear(&p / "o", d, d),
-            heads,
-        }
-    }
-
-    fn forward(&self, x: &Tensor, mem: &Tensor, causal: bool) -> Tensor {
-        let (b, t, d) = x.size3().unwrap_or((0, 0, 0));
-        let s = mem.size()[1];
-        let dh = d / self.heads;
-        let split = |y: Tensor, len: i64| y.view([b, len, self.heads, dh]).transpose(1, 2);
-        let q = split(self.q.forward(x), t);
-        let k = split(self.k.forward(mem), s);
-        let v = split(self.v.forward(mem), s);
-        let mut scores = q.matmul(&k.transpose(-2, -1)) / (dh as f64).sqrt();
-        if causal {
-            let mask = Tensor::ones([t, s], (Kind::Bool, x.device())).triu(1);
-            scores = scores.masked_fill(&mask, f64::NEG_INFINITY);
-        }
-        let att = scores.softmax(-1, Kind::Float).matmul(&v);
-        self.o
-            .forward(&att.transpose(1, 2).contiguous().view([b, t, d]))
-    }
-}
-
-struct Block {
-    self_att: Attention,
-    cross: Option<Attention>,
-    ff1: nn::Linear,
-    ff2: nn::Linear,
-    norms: Vec<nn::LayerNorm>,
-}
-
-impl Block {
-    fn new(p: nn::Path, d: i64, heads: i64, ff: i64, cross: bool) -> Self {
-        let n = if cross { 3 } else { 2 };
-        Self {
-            self_att: Attention::new(&p / "self", d, heads),
-            cross: cross.then(|| Attention::new(&p / "cross", d, heads)),
-            ff1: linear(&p / "ff1", d, ff),
-            ff2: linear(&p / "ff2", ff, d),
-            norms: (0..n)
-                .map(|i| nn::layer_norm(&p / format!("norm{i}"), vec![d], Default::default()))
-                .collect(),
-        }
-    }
-
-    /// Post-norm residual blocks, as in the original transformer and Informer.
-    fn forward(&self, x: &Tensor, mem: Option<&Tensor>, causal: bool) -> Tensor {
-        let mut x = (x + self.self_att.forward(x, x, causal)).apply(&self.norms[0]);
-        let mut i = 1;
-        if let (Some(c), Some(m)) = (&self.cross, mem) {
-            x = (&x + c.forward(&x, m, false)).apply(&self.norms[i]);
-            i += 1;
-        }
-        let y = self.ff2.forward(&self.ff1.forward(&x).gelu("none"));
-        (x + y).apply(&self.norms[i])
-    }
-}
-
-struct Informer {
-    d: i64,
-    enc_in: nn::Linear,
-    dec_in: nn::Linear,
-    ctx: nn::Linear,
-    emb: Option<nn::Linear>,
-    enc: Vec<Block>,
-    dec: Vec<Block>,
-    out: nn::Linear,
-}
-
-impl Informer {
-    fn new(
-        p: &nn::Path,
-        d: i64,
-        heads: i64,
-        enc_layers: i64,
-        dec_layers: i64,
-        ff: i64,
-        emb_dim: Option<i64>,
-    ) -> Self {
-        Self {
-            d,
-            enc_in: linear(p / "enc_in", N_FEAT as i64, d),
-            dec_in: linear(p / "dec_in", 2, d),
-            ctx: linear(p / "ctx", CTX, d),
-            emb: emb_dim.map(|e| linear(p / "state_embedding", e, d)),
-            enc: (0..enc_layers)
-                .map(|i| Block::new(p / format!("enc{i}"), d, heads, ff, false))
-                .collect(),
-            dec: (0..dec_layers)
-                .map(|i| Block::new(p / format!("dec{i}"), d, heads, ff, true))
-                .collect(),
-            out: linear(p / "head", d, POSE_LEN as i64),
-        }
-    }
-
-    /// Sinusoidal positions `start .. start + len`, (len, d).
-    fn positions(&self, start: i64, len: i64, device: Device) -> Tensor {
-        let pos = Tensor::arange_start(start, start + len, (Kind::Float, device)).unsqueeze(1);
-        let i = Tensor::arange_start_step(0, self.d, 2, (Kind::Float, device));
-        let freq = (i * (-(10_000f64.ln()) / self.d as f64)).exp().unsqueeze(0);
-        let ang = pos * freq;
-        Tensor::stack(&[ang.sin(), ang.cos()], 2).view([len, self.d])
-    }
-
-    fn forward(&self, seq: &Tensor, ctx: &Tensor, fut: &Tensor, emb: Option<&Tensor>) -> Tensor {
-        let (h, f) = (seq.size()[1], fut.size()[1]);
-        let dev = seq.device();
-        let shared = match (&self.emb, emb) {
-            (Some(lin), Some(e)) => self.ctx.forward(ctx) + lin.forward(e),
-            _ => self.ctx.forward(ctx),
-        }
-        .unsqueeze(1);
-        let mut x = self.enc_in.forward(seq) + self.positions(0, h, dev) + &shared;
-        for b in &self.enc {
-            x = b.forward(&x, None, false);
-        }
-        let mut y = self.dec_in.forward(fut) + self.positions(h, f, dev) + &shared;
-        for b in &self.dec {
-            y = b.forward(&y, Some(&x), true);
-        }
-        self.out.forward(&y)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::informer::AttnKind;
 
     fn norm() -> Normaliser {
         Normaliser {
@@ -405,33 +345,83 @@ mod tests {
         }
     }
 
+    fn small_informer(prob: bool) -> NetConfig {
+        NetConfig::Informer(InformerConfig {
+            d_model: 16,
+            n_heads: 3,
+            e_layers: 2,
+            d_layers: 1,
+            d_ff: 32,
+            attn: if prob { AttnKind::Prob } else { AttnKind::Full },
+            mix: prob,
+            max_len: 64,
+            ..InformerConfig::authors(10, 6)
+        })
+    }
+
+    #[test]
+    fn informer_takes_shorter_horizons_and_checks_widths() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = DynamicsNet::new(&vs.root(), &small_informer(true), &norm(), None).unwrap();
+        let x = NetInput {
+            hist: Tensor::randn([2, 10, N_FEAT as i64], (Kind::Float, Device::Cpu)),
+            fut: Tensor::randn([2, 4, 2], (Kind::Float, Device::Cpu)),
+            emb: None,
+        };
+        assert_eq!(net.forward_t(&x, true).unwrap().size(), vec![2, 4, 7]);
+        // The same seed gives the same ProbSparse samples, hence the same prediction.
+        net.reseed(0);
+        let a = net.forward_t(&x, false).unwrap();
+        net.reseed(0);
+        let b = net.forward_t(&x, false).unwrap();
+        assert_eq!((a - b).abs().max().double_value(&[]), 0.0);
+        let err = DynamicsNet::new(
+            &(vs.root() / "x"),
+            &small_informer(true),
+            &norm(),
+            Some(128),
+        )
+        .err()
+        .map(|e| e.to_string())
+        .unwrap_or_default();
+        assert!(err.contains("128 wide"), "{err}");
+    }
+
     #[test]
     fn shapes_and_causality() {
         tch::manual_seed(1);
         for (cfg, emb) in [
             (NetConfig::gru(), None),
             (NetConfig::gru(), Some(128)),
-            (NetConfig::informer(), None),
-            (NetConfig::informer(), Some(128)),
+            (small_informer(false), None),
+            (small_informer(false), Some(16)),
         ] {
             let vs = nn::VarStore::new(Device::Cpu);
-            let net = DynamicsNet::new(&vs.root(), &cfg, &norm(), emb);
+            let net = DynamicsNet::new(&vs.root(), &cfg, &norm(), emb).unwrap();
             let x = NetInput {
                 hist: Tensor::randn([3, 10, N_FEAT as i64], (Kind::Float, Device::Cpu)),
                 fut: Tensor::randn([3, 6, 2], (Kind::Float, Device::Cpu)),
                 emb: emb.map(|d| Tensor::randn([3, d], (Kind::Float, Device::Cpu))),
             };
-            let y = net.forward(&x).unwrap();
+            let y = net.forward_t(&x, false).unwrap();
             assert_eq!(y.size(), vec![3, 6, 7]);
-            // A later action never changes an earlier step (rollout GRU, causal decoder).
+            // A later action never changes an earlier step of the rollout GRU. (Informer's
+            // decoder tokens come from a circular conv over time: the last action reaches the
+            // first token, as in Informer2020.)
+            if matches!(cfg, NetConfig::Informer(_)) {
+                continue;
+            }
             let fut2 = x.fut.copy();
             let _ = fut2.narrow(1, 5, 1).fill_(9.0);
             let y2 = net
-                .forward(&NetInput {
-                    hist: x.hist.shallow_clone(),
-                    fut: fut2,
-                    emb: x.emb.as_ref().map(|e| e.shallow_clone()),
-                })
+                .forward_t(
+                    &NetInput {
+                        hist: x.hist.shallow_clone(),
+                        fut: fut2,
+                        emb: x.emb.as_ref().map(|e| e.shallow_clone()),
+                    },
+                    false,
+                )
                 .unwrap();
             let early = (y.narrow(1, 0, 5) - y2.narrow(1, 0, 5))
                 .abs()

@@ -157,7 +157,7 @@ impl Predictor {
                 };
                 let mut vs = VarStore::new(device);
                 let net =
-                    DynamicsNet::new(&vs.root(), net_cfg, norm, encoder.as_ref().map(|e| e.dim()));
+                    DynamicsNet::new(&vs.root(), net_cfg, norm, encoder.as_ref().map(|e| e.dim()))?;
                 let weights = CheckpointFiles::of(&ckpt).weights;
                 vs.load(&weights)
                     .map_err(|e| bad(format!("{} does not fit: {e}", weights.display())))?;
@@ -221,6 +221,7 @@ impl Predictor {
             Inner::Kbm(p) => inputs.iter().map(|s| p.rollout(s, self.file.dt)).collect(),
             Inner::Net(parts) => {
                 let _g = tch::no_grad_guard();
+                parts.net.reseed(0);
                 let mut out = Vec::with_capacity(inputs.len());
                 // Samples of one forward pass must share a horizon.
                 let mut i = 0;
@@ -231,7 +232,7 @@ impl Predictor {
                         j += 1;
                     }
                     let x = net_input(&inputs[i..j], parts.encoder.as_ref(), self.device)?;
-                    out.extend(tensor_poses(&parts.net.forward(&x)?)?);
+                    out.extend(tensor_poses(&parts.net.forward_t(&x, false)?)?);
                     i = j;
                 }
                 Ok(out)

@@ -123,11 +123,20 @@ impl DynTrainConfig {
         Ok(w)
     }
 
-    fn net_config(&self) -> NetConfig {
-        self.net.clone().unwrap_or(match self.predictor {
-            PredictorKind::Informer => NetConfig::informer(),
-            _ => NetConfig::gru(),
-        })
+    /// The network's configuration; an Informer's `seq_len` and `pred_len` are the window's.
+    fn net_config(&self, w: &Window) -> NetConfig {
+        match self.net.clone() {
+            Some(NetConfig::Informer(mut c)) => {
+                c.seq_len = w.history as i64;
+                c.pred_len = w.horizon as i64;
+                NetConfig::Informer(c)
+            }
+            Some(n) => n,
+            None if self.predictor == PredictorKind::Informer => {
+                NetConfig::informer(w.history, w.horizon)
+            }
+            None => NetConfig::gru(),
+        }
     }
 }
 
@@ -351,7 +360,8 @@ pub fn train(cfg: &DynTrainConfig) -> Result<DynTrainReport, DynError> {
         let same = p.predictor == cfg.predictor
             && p.encoder == cfg.encoder
             && p.window == window
-            && (cfg.predictor == PredictorKind::Kbm || p.net.as_ref() == Some(&cfg.net_config()));
+            && (cfg.predictor == PredictorKind::Kbm
+                || p.net.as_ref() == Some(&cfg.net_config(&window)));
         if !same {
             return Err(DynError::Config(format!(
                 "cannot resume `{}`: it was trained as {} (encoder {:?}, history {} s, horizon {} s, stride {} s), not as asked",
@@ -494,7 +504,7 @@ fn train_net(
     )
     .to_device(device);
 
-    let net_cfg = cfg.net_config();
+    let net_cfg = cfg.net_config(&ds.window);
     tch::manual_seed(cfg.seed as i64);
     let mut vs = VarStore::new(device);
     let net = DynamicsNet::new(
@@ -502,7 +512,7 @@ fn train_net(
         &net_cfg,
         &norm,
         encoder.as_ref().map(|e| e.dim()),
-    );
+    )?;
     let mut opt = Adam::new(&vs, cfg.lr);
     let mut state = TrainState::default();
     if let Some(ckpt) = dir.find_checkpoint().filter(|_| cfg.resume) {
@@ -549,7 +559,7 @@ fn train_net(
                     .map(|e| e.index_select(0, &ix).to_device(device)),
             };
             let tgt = tgt_all.index_select(0, &ix).to_device(device);
-            let pred = net.forward(&x)?;
+            let pred = net.forward_t(&x, true)?;
             let loss = ((pred - tgt).square() * &weights).mean(Kind::Float);
             let (lv, _) =
                 opt.guarded_step(&loss, cfg.grad_clip)

@@ -24,6 +24,12 @@ use mcrl_trainer::StateEncoder;
 
 use common::{sim_log, sim_store, tiny_encoder_model, write_log};
 
+fn before_dim(root: &std::path::Path) -> i64 {
+    StateEncoder::load(root, "m", tch::Device::Cpu)
+        .unwrap()
+        .dim()
+}
+
 fn quick(root: &std::path::Path, id: &str, p: PredictorKind) -> DynTrainConfig {
     let mut c = DynTrainConfig::new(root, id, p);
     c.device = "cpu".into();
@@ -268,6 +274,37 @@ fn the_frozen_encoder_is_bit_for_bit_unchanged_by_training() {
     assert_eq!(rep.epochs_done, 2);
     assert!(rep.metrics.iter().all(|m| m.loss_mean.is_finite()));
 
+    // Informer with the frozen embedding added to its encoder tokens (d_model = its width).
+    let dim = before_dim(root);
+    let mut ic = quick(root, "inf-m", PredictorKind::Informer);
+    ic.encoder = Some("m".into());
+    ic.epochs = 1;
+    ic.net = Some(mcrl_dynamics::nets::NetConfig::Informer(
+        mcrl_dynamics::informer::InformerConfig {
+            d_model: dim,
+            n_heads: 2,
+            e_layers: 2,
+            d_layers: 1,
+            d_ff: 32,
+            ..mcrl_dynamics::informer::InformerConfig::authors(0, 0)
+        },
+    ));
+    let rep = train(&ic).unwrap();
+    assert_eq!(rep.encoder_unchanged, Some(true));
+    assert!(rep.metrics.iter().all(|m| m.loss_mean.is_finite()));
+    // config.json records the Informer configuration, seq_len and pred_len the window's.
+    let text = std::fs::read_to_string(root.join("dynamics/model=inf-m/config.json")).unwrap();
+    let net = &serde_json::from_str::<serde_json::Value>(&text).unwrap()["net"];
+    assert_eq!(net["kind"], "informer", "{net}");
+    assert_eq!(
+        (net["seq_len"].as_i64(), net["pred_len"].as_i64()),
+        (Some(80), Some(80))
+    );
+    assert_eq!(
+        (net["attn"].as_str(), net["distil"].as_bool()),
+        (Some("prob"), Some(true))
+    );
+
     assert_eq!(std::fs::read(&weights).unwrap(), before_bytes);
     let after = StateEncoder::load(root, "m", tch::Device::Cpu).unwrap();
     let after_p = after.parameters();
@@ -278,24 +315,27 @@ fn the_frozen_encoder_is_bit_for_bit_unchanged_by_training() {
     }
     assert!(!after.any_trainable());
 
-    // The stored predictions are what the reloaded model (with the reloaded encoder) predicts.
+    // The stored predictions are what the reloaded model (with the reloaded encoder) predicts
+    // (Informer: its ProbSparse samples restart from the same seed every call).
     let store = Store::open_existing(root).unwrap();
-    let p = Predictor::load(&store, "gru-m", "cpu").unwrap();
-    let rows = store.dynamics("gru-m").unwrap().read_predictions().unwrap();
-    let r0 = &rows[0];
-    let win = mcrl_dynamics::stored_window(&store, &r0.log_id, r0.t0_ns, p.window()).unwrap();
-    let again = p.predict(std::slice::from_ref(&win.input)).unwrap();
-    for r in rows
-        .iter()
-        .filter(|r| r.log_id == r0.log_id && r.t0_ns == r0.t0_ns)
-    {
-        let q = again[0][r.step as usize - 1];
-        for (c, v) in q.iter().enumerate() {
-            assert!(
-                (*v as f32 - r.pred[c]).abs() < 1e-4,
-                "step {} c {c}",
-                r.step
-            );
+    for id in ["gru-m", "inf-m"] {
+        let p = Predictor::load(&store, id, "cpu").unwrap();
+        let rows = store.dynamics(id).unwrap().read_predictions().unwrap();
+        let r0 = &rows[0];
+        let win = mcrl_dynamics::stored_window(&store, &r0.log_id, r0.t0_ns, p.window()).unwrap();
+        let again = p.predict(std::slice::from_ref(&win.input)).unwrap();
+        for r in rows
+            .iter()
+            .filter(|r| r.log_id == r0.log_id && r.t0_ns == r0.t0_ns)
+        {
+            let q = again[0][r.step as usize - 1];
+            for (c, v) in q.iter().enumerate() {
+                assert!(
+                    (*v as f32 - r.pred[c]).abs() < 1e-4,
+                    "{id}: step {} c {c}",
+                    r.step
+                );
+            }
         }
     }
 }
@@ -332,13 +372,17 @@ fn gru_and_informer_train_resume_and_evaluate_together() {
     assert!(err.contains("cannot resume"), "{err}");
 
     let mut i = quick(root, "inf", PredictorKind::Informer);
-    i.net = Some(mcrl_dynamics::nets::NetConfig::Informer {
-        d_model: 16,
-        heads: 2,
-        encoder_layers: 1,
-        decoder_layers: 1,
-        ff: 32,
-    });
+    // seq_len and pred_len follow the window.
+    i.net = Some(mcrl_dynamics::nets::NetConfig::Informer(
+        mcrl_dynamics::informer::InformerConfig {
+            d_model: 16,
+            n_heads: 2,
+            e_layers: 2,
+            d_layers: 1,
+            d_ff: 32,
+            ..mcrl_dynamics::informer::InformerConfig::authors(0, 0)
+        },
+    ));
     i.epochs = 1;
     train(&i).unwrap();
     train(&quick(root, "kbm", PredictorKind::Kbm)).unwrap();
