@@ -25,8 +25,9 @@
 //! embedding is added to the embedded encoder tokens through the authors' learned per-token
 //! scales (`pretrain_sensor_map`; it must be `d_model` wide). Ours, not Informer2020's: the
 //! context, through a linear layer (`context`), is added to every embedded token of both.
-//! The ProbSparse key samples come from a seeded stream (seed 0 at construction; the
-//! predictor restarts it for every call, so a prediction does not depend on earlier ones).
+//! The ProbSparse key samples come from a seeded stream (training seeds it with `--seed`;
+//! the predictor restarts it from 0 for every call, so a prediction does not depend on
+//! earlier ones).
 
 use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module};

@@ -513,6 +513,8 @@ fn train_net(
         &norm,
         encoder.as_ref().map(|e| e.dim()),
     )?;
+    // ProbSparse key samples: a stream from --seed (restarted, not continued, on --resume).
+    net.reseed(cfg.seed);
     let mut opt = Adam::new(&vs, cfg.lr);
     let mut state = TrainState::default();
     if let Some(ckpt) = dir.find_checkpoint().filter(|_| cfg.resume) {
