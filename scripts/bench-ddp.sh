@@ -21,7 +21,7 @@ mkdir -p "$OUT"
 cd "$ROOT"
 TORCH_PY="$(bash scripts/torch-py.sh)"
 cargo build --release -q -p mcrl -p mcrl-trainer --features mcrl/torch --example throughput
-BIN="$ROOT/target/release/examples/throughput"
+BIN="${CARGO_TARGET_DIR:-$ROOT/target}/release/examples/throughput"
 export OMP_NUM_THREADS=1
 common=(--arch paper --preset "$PRESET" --steps "$STEPS" --threads 1)
 port() { "$PY" -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])'; }

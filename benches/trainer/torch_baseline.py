@@ -67,9 +67,8 @@ def main():
     state = torch.randn(a.batch, 240, 25, device=dev)
     action = torch.randn(a.batch, 240, 2, device=dev)
 
-    # DDP hooks the gradients of what its forward() returns: run `embed` through it.
-    if world > 1:
-        core.forward = core.embed
+    # DDP hooks the gradients of what its forward() returns: `embed` is the forward.
+    core.forward = core.embed
 
     def embed():
         if a.arch == "reference":
