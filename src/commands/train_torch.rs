@@ -6,7 +6,9 @@ use std::process::ExitCode;
 use crate::commands::remote::Mirrored;
 use clap::{Args, Subcommand};
 use mcrl_trainer::launch::{launch, strip_nproc, LaunchSpec};
-use mcrl_trainer::{Arch, Negatives, RankEnv, Shuffle, TrainConfig, VisionPreset};
+use mcrl_trainer::{
+    Arch, Negatives, Objective, RankEnv, Shuffle, SimclrLoss, TrainConfig, VisionPreset,
+};
 
 /// `--store` and `--work-dir`, shared by train, embed and eval.
 #[derive(Args)]
@@ -41,6 +43,16 @@ impl StoreArgs {
 ///   mcrl train --store store/ --model-id m1-mask-a --mask-action      # the "mask a" baseline
 ///
 ///   mcrl train --store store/ --model-id ref --arch reference --protocol table1  # Table 1 setup
+///
+///   mcrl train --store store/ --model-id s1 --objective simclr   # the single-modal baseline
+///
+/// --objective simclr (the paper's appendix) pretrains the locomotion (state) encoder alone:
+/// two views of each state window (normalised per sample and channel; view 1 plus Gaussian
+/// noise of variance --simclr-noise-var, 0.001 as the authors' exp.py; view 2 as it is), the
+/// same architecture's state encoder and projector, the same schedule; loss NT-Xent over the
+/// 2B views at the learnable temperature (--arch paper) or the authors' one-directional
+/// cross-entropy at temperature 1 (--arch reference). Such a model writes no embeddings (it
+/// has no trained scene encoder); `mcrl dynamics train --encoder` takes it like any other.
 ///
 /// Data-parallel (SPEC §10, docs/distributed.md): --nproc-per-node N starts N ranks here (one
 /// per GPU with --device cuda); under torchrun's environment (RANK, WORLD_SIZE, MASTER_ADDR,
@@ -152,6 +164,18 @@ pub struct TrainArgs {
     /// batch, forward and backward (PyTorch's SyncBatchNorm), instead of per rank.
     #[arg(long)]
     sync_bn: bool,
+    /// mcrl4or (cross-modal alignment) or simclr (the appendix's single-modal baseline: the
+    /// state encoder alone, on two augmented views of each state window).
+    #[arg(long, default_value = "mcrl4or")]
+    objective: Objective,
+    /// --objective simclr: nt-xent (SimCLR's, over the 2B views, learnable temperature) or
+    /// authors (exp.py: cross-entropy of view 1 against view 2, temperature 1). Default:
+    /// nt-xent (--arch paper), authors (--arch reference).
+    #[arg(long)]
+    simclr_loss: Option<SimclrLoss>,
+    /// --objective simclr: variance of the Gaussian noise added to view 1 (normalised units).
+    #[arg(long, default_value_t = mcrl_trainer::simclr::AUTHORS_NOISE_VAR)]
+    simclr_noise_var: f64,
 }
 
 /// Settings of a published evaluation protocol.
@@ -294,6 +318,9 @@ fn train_config(a: &TrainArgs, root: &std::path::Path) -> anyhow::Result<TrainCo
     cfg.negatives = a.negatives;
     cfg.dist_timeout_s = a.dist_timeout_s;
     cfg.sync_bn = a.sync_bn;
+    cfg.objective = a.objective;
+    cfg.simclr_loss = a.simclr_loss;
+    cfg.simclr_noise_var = a.simclr_noise_var;
     Ok(cfg)
 }
 

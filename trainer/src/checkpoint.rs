@@ -143,6 +143,11 @@ pub struct ModelFile {
     pub train: serde_json::Value,
 }
 
+/// `models/<id>/config.json`, without the weights.
+pub fn read_model_file(store: &Path, model_id: &str) -> Result<ModelFile, TrainError> {
+    read_json(&folder(&model_dir(store, model_id)).config_file())
+}
+
 /// A trained model loaded for inference (eval mode, no gradients needed).
 pub struct LoadedModel {
     pub vs: VarStore,

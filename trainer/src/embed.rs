@@ -8,7 +8,8 @@
 //! every log either as it was or done. Embeddings of logs whose triplets are gone are removed.
 //! `all` redoes every log; `shard` takes a stable share of the logs so several workers (GPUs)
 //! split one embed; a model still in the old single-folder layout is migrated first, without
-//! running the model.
+//! running the model. A model pretrained with `--objective simclr` is refused: it has a
+//! locomotion encoder only (its scene encoder was never trained).
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -25,9 +26,10 @@ use mcrl_schemas::tables::embeddings_schema;
 use mcrl_store::embeddings::{migrate_legacy, read_embedding_files};
 use mcrl_store::{EmbeddingStamp, EmbeddingsWriter, Store, TripletFile};
 
-use crate::checkpoint::{find_checkpoint, load_model, model_dir};
+use crate::checkpoint::{find_checkpoint, load_model, model_dir, read_model_file};
 use crate::data::{Loader, LoaderConfig};
 use crate::error::TrainError;
+use crate::model::Objective;
 use crate::train::{device_name, parse_device};
 
 /// What an embed run did.
@@ -150,6 +152,11 @@ pub fn embed_with(
     let dev = parse_device(&opts.device)?;
     let st = Store::at(store);
     let digest = model_digest(store, model_id)?;
+    if read_model_file(store, model_id)?.model.objective == Objective::Simclr {
+        return Err(TrainError::LocomotionOnly {
+            model_id: model_id.to_string(),
+        });
+    }
     let catalog: HashMap<String, mcrl_store::CatalogEntry> = st
         .catalog()?
         .into_iter()

@@ -53,6 +53,8 @@ pub enum TrainError {
     NoCheckpoint { model_id: String, dir: PathBuf },
     #[error("model `{model_id}`'s checkpoint is unusable: {reason}")]
     BadCheckpoint { model_id: String, reason: String },
+    #[error("model `{model_id}` was pretrained with --objective simclr: it has a locomotion encoder only (no trained scene encoder), so it has no embeddings to write; use it as a frozen state encoder (`mcrl dynamics train --encoder {model_id}`)")]
+    LocomotionOnly { model_id: String },
     #[error("cannot resume model `{model_id}`: {reason}")]
     Resume { model_id: String, reason: String },
     #[error("model `{model_id}` has no embeddings for {missing} of the {total} {split} triplets (first: {first}); run `mcrl embed --model-id {model_id}`")]

@@ -5,6 +5,8 @@
 //!   encoders with symmetric InfoNCE in the paper's or the authors' architecture ([`Arch`]),
 //!   checkpoint every epoch under `models/<id>/`, export the encoders as safetensors and
 //!   PyTorch state dicts, and (by default) write the embeddings.
+//!   `--objective simclr` pretrains the state encoder alone instead ([`simclr`], the
+//!   appendix's single-modal baseline).
 //! - [`embed`]: embed the logs whose embeddings are missing or stale, one log at a time, each
 //!   published atomically by the store (per-log layout, SPEC §5).
 //! - [`eval_retrieval`]: rank-1/5/10/50 retrieval in both directions from the stored
@@ -27,6 +29,7 @@ pub mod model;
 pub mod optim;
 pub mod query;
 pub mod selection;
+pub mod simclr;
 pub mod state_encoder;
 pub mod synthetic;
 pub mod train;
@@ -36,7 +39,8 @@ pub use dist::{launch, DataParallel, Negatives, ProcessGroup, RankEnv};
 pub use embed::{embed, embed_with, read_embeddings, EmbedOptions, EmbedReport, StoredEmbeddings};
 pub use error::TrainError;
 pub use eval::{eval_retrieval, RetrievalReport};
-pub use model::{Arch, ModelConfig, VisionPreset};
+pub use model::{Arch, ModelConfig, Objective, VisionPreset};
 pub use query::QueryEncoder;
+pub use simclr::SimclrLoss;
 pub use state_encoder::StateEncoder;
 pub use train::{parse_device, rank_device_spec, train, Shuffle, TrainConfig, TrainReport};

@@ -5,6 +5,9 @@
 //! 240 frames into the model's 128-d locomotion space. Shorter windows are left-padded to the
 //! encoder's 240 frames by replicating their first frame, as the paper's appendix describes.
 //!
+//! A model pretrained with `--objective simclr` loads the same way (its state encoder and
+//! projector are the trained parts); [`StateEncoder::objective`] tells the two apart.
+//!
 //! This is the stable entry point for downstream crates: it depends only on
 //! [`crate::checkpoint::load_model`] and [`crate::model::Mcrl::encode_state`], whatever
 //! architecture the model has inside.
@@ -54,6 +57,11 @@ impl StateEncoder {
 
     pub fn device(&self) -> Device {
         self.device
+    }
+
+    /// What the model was pretrained for (MCRL4OR, or the single-modal SimCLR baseline).
+    pub fn objective(&self) -> crate::model::Objective {
+        self.model.config.objective
     }
 
     /// Width of the embedding (128).

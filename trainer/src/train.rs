@@ -12,6 +12,10 @@
 //! embeddings (global negatives) or each rank's own (local, the authors' DDP), the ranks'
 //! parameters are compared every epoch, and rank 0 alone writes the model folder.
 //!
+//! `objective = simclr` trains the state encoder and projector alone on two augmented views
+//! of each state window ([`crate::simclr`]), one process only, and writes no embeddings (the
+//! model has no trained scene encoder).
+//!
 //! The torch RNG is libtorch's process-wide generator: two trainings running at once in one
 //! process draw from it in turn, and neither is then reproducible (one run per process is).
 
@@ -31,9 +35,10 @@ use crate::data::{load_all, Loader, LoaderConfig, Share};
 use crate::dist::{DataParallel, Negatives, RankEnv};
 use crate::embed::{embed, EmbedReport};
 use crate::error::TrainError;
-use crate::model::{export, swin, Arch, Mcrl, ModelConfig, VisionPreset};
+use crate::model::{export, swin, Arch, Mcrl, ModelConfig, Objective, VisionPreset};
 use crate::optim::Adam;
 use crate::selection::{select_triplets, selected_rows};
+use crate::simclr::{self, SimclrLoss, AUTHORS_NOISE_VAR};
 
 /// How the training triplets are ordered each epoch.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -110,10 +115,24 @@ pub struct TrainConfig {
     /// Synchronise BatchNorm across ranks (the reference architecture's projectors).
     #[serde(default)]
     pub sync_bn: bool,
+    /// MCRL4OR (default) or the single-modal SimCLR baseline ([`crate::simclr`]).
+    #[serde(default)]
+    pub objective: Objective,
+    /// SimCLR's loss (None: NT-Xent for the paper's architecture, the authors' for the
+    /// reference).
+    #[serde(default)]
+    pub simclr_loss: Option<SimclrLoss>,
+    /// Variance of the Gaussian noise of SimCLR's first view (the authors': 0.001).
+    #[serde(default = "default_simclr_noise_var")]
+    pub simclr_noise_var: f64,
 }
 
 fn default_dist_timeout_s() -> u64 {
     300
+}
+
+fn default_simclr_noise_var() -> f64 {
+    AUTHORS_NOISE_VAR
 }
 
 impl TrainConfig {
@@ -148,7 +167,16 @@ impl TrainConfig {
             negatives: None,
             dist_timeout_s: default_dist_timeout_s(),
             sync_bn: false,
+            objective: Objective::Mcrl4or,
+            simclr_loss: None,
+            simclr_noise_var: AUTHORS_NOISE_VAR,
         }
+    }
+
+    /// The loss a SimCLR run uses.
+    pub fn simclr_loss(&self) -> SimclrLoss {
+        self.simclr_loss
+            .unwrap_or_else(|| SimclrLoss::for_arch(self.arch))
     }
 
     /// The negatives a data-parallel run uses.
@@ -178,6 +206,7 @@ impl TrainConfig {
     pub fn model_config(&self) -> ModelConfig {
         let mut m = ModelConfig::new(self.arch, self.vision, self.mask_action);
         m.imagenet_norm = self.imagenet_norm && self.arch == Arch::Paper;
+        m.objective = self.objective;
         m
     }
 
@@ -229,6 +258,19 @@ impl TrainConfig {
         }
         if self.dist_timeout_s == 0 {
             return bad("the distributed timeout must be at least 1 s");
+        }
+        if self.objective == Objective::Simclr {
+            if self.mask_action {
+                return bad("--mask-action does nothing under --objective simclr, which trains the state encoder alone; drop it");
+            }
+            if self.pretrained.is_some() {
+                return bad("--pretrained loads vision weights, which --objective simclr does not train; drop it");
+            }
+            if !(self.simclr_noise_var.is_finite() && self.simclr_noise_var >= 0.0) {
+                return bad("the SimCLR noise variance must be a finite number ≥ 0");
+            }
+        } else if self.simclr_loss.is_some() || self.simclr_noise_var != AUTHORS_NOISE_VAR {
+            return bad("--simclr-loss and --simclr-noise-var apply to --objective simclr only");
         }
         Ok(())
     }
@@ -373,6 +415,9 @@ fn open_run(cfg: &TrainConfig, device: Device, writer: bool) -> Result<Run, Trai
     tch::manual_seed(cfg.seed as i64);
     let mut vs = VarStore::new(device);
     let model = Mcrl::new(&vs.root(), &mcfg);
+    if mcfg.objective == Objective::Simclr {
+        simclr::freeze_untrained(&vs, cfg.simclr_loss());
+    }
     let mut opt = Adam::new(&vs, cfg.lr_at(0));
     let mut state = TrainerState::default();
     if let Some(ckpt) = existing.as_ref().filter(|_| cfg.resume) {
@@ -381,7 +426,8 @@ fn open_run(cfg: &TrainConfig, device: Device, writer: bool) -> Result<Run, Trai
             return Err(TrainError::Resume {
                 model_id: cfg.model_id.clone(),
                 reason: format!(
-                    "its model configuration differs from the requested one (saved --arch {} --vision {}, mask_action {}, imagenet_norm {})",
+                    "its model configuration differs from the requested one (saved --objective {} --arch {} --vision {}, mask_action {}, imagenet_norm {})",
+                    saved.model.objective.name(),
                     saved.model.arch.name(),
                     saved.model.vision_preset.name(),
                     saved.model.mask_action,
@@ -462,6 +508,11 @@ pub fn train(cfg: &TrainConfig) -> Result<TrainReport, TrainError> {
         });
     }
     let timeout = std::time::Duration::from_secs(cfg.dist_timeout_s);
+    if cfg.objective == Objective::Simclr && env.as_ref().is_some_and(|e| e.world_size > 1) {
+        return Err(TrainError::Config(
+            "--objective simclr trains in one process; data-parallel SimCLR is not implemented (drop --nproc-per-node / the launcher)".into(),
+        ));
+    }
     let mut dp = match &env {
         Some(e) if e.world_size > 1 => {
             Some(DataParallel::join(e, timeout, cfg.negatives())?.with_sync_bn(cfg.sync_bn))
@@ -567,7 +618,10 @@ pub fn train(cfg: &TrainConfig) -> Result<TrainReport, TrainError> {
         dp.barrier()?;
     }
     drop(dp);
-    let embed = if cfg.embed_after && writer {
+    if cfg.objective == Objective::Simclr && cfg.embed_after {
+        tracing::info!(model = %cfg.model_id, "a SimCLR model has no trained scene encoder: no embeddings written");
+    }
+    let embed = if cfg.embed_after && writer && cfg.objective == Objective::Mcrl4or {
         Some(embed(&cfg.store, &cfg.model_id, &cfg.device)?)
     } else {
         None
@@ -635,6 +689,16 @@ fn run_epoch(
         let st = batch.state.to_device(run.device);
         let ac = batch.action.to_device(run.device);
         let stepped = match dp.as_deref_mut() {
+            _ if cfg.objective == Objective::Simclr => {
+                let loss = simclr::batch_loss(
+                    &run.model,
+                    &st,
+                    cfg.simclr_loss(),
+                    cfg.simclr_noise_var,
+                    true,
+                );
+                run.opt.guarded_step(&loss, cfg.grad_clip)
+            }
             Some(dp) => {
                 let loss = dp.batch_loss(&run.model, &images, &st, &ac)?;
                 dp.step(&mut run.opt, &loss, cfg.grad_clip)?
@@ -661,7 +725,7 @@ fn run_epoch(
         let el = t0.elapsed().as_secs_f64();
         pb.set_message(format!(
             "loss {lv:.4} T {:.4} {:.1} samples/s",
-            run.model.temperature(),
+            temperature(cfg, &run.model),
             samples as f64 / el.max(1e-9)
         ));
         pb.inc(1);
@@ -693,7 +757,7 @@ fn run_epoch(
         samples,
         loss_mean: loss_sum / steps as f64,
         loss_last,
-        temperature: run.model.temperature(),
+        temperature: temperature(cfg, &run.model),
         lr: run.opt.lr,
         grad_norm_mean: gn_sum / steps as f64,
         seconds,
@@ -709,6 +773,14 @@ fn run_epoch(
         "epoch done"
     );
     Ok(m)
+}
+
+/// The temperature of the run's loss (1 under the authors' SimCLR loss, which has none).
+fn temperature(cfg: &TrainConfig, model: &Mcrl) -> f64 {
+    match cfg.objective {
+        Objective::Mcrl4or => model.temperature(),
+        Objective::Simclr => simclr::temperature(model, cfg.simclr_loss()),
+    }
 }
 
 fn progress_bar(on: bool, steps: u64, epoch: usize, epochs: usize) -> indicatif::ProgressBar {

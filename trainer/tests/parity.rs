@@ -289,6 +289,7 @@ fn full_config(arch: Arch, mask_action: bool) -> ModelConfig {
         embed_dim: 32,
         mask_action,
         imagenet_norm: arch == Arch::Paper,
+        objective: Default::default(),
     }
 }
 

@@ -371,3 +371,85 @@ fn embeddings_replace_atomically_and_eval_matches_a_hand_computation() {
         Err(TrainError::NoTriplets { .. })
     ));
 }
+
+/// `--objective simclr`: the state encoder and projector alone are trained (the loss falls,
+/// vision and action weights stay as initialised), the model's config records the objective,
+/// resume is exact, no embeddings are written and `embed` refuses, and the frozen
+/// [`StateEncoder`](mcrl_trainer::StateEncoder) loads it.
+#[test]
+fn simclr_pretrains_the_state_encoder_alone() {
+    use mcrl_trainer::{Objective, StateEncoder};
+    let _rng = torch_rng_alone();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let root = dir.path();
+    make_store(root, 4, 1, 32);
+    let mut base = nano(root, "simclr");
+    base.objective = Objective::Simclr;
+    base.epochs = 4;
+    let rep = train(&base).expect("simclr training runs");
+    let losses: Vec<f64> = rep.metrics.iter().map(|m| m.loss_mean).collect();
+    println!("simclr loss per epoch {losses:?}");
+    assert_eq!(rep.global_step, 4 * 4);
+    assert!(rep.embed.is_none(), "a SimCLR model writes no embeddings");
+    let (first, last) = (losses[0], losses[losses.len() - 1]);
+    assert!(last < first * 0.8, "loss {first} -> {last}");
+
+    let config: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(root.join("models/simclr/config.json")).expect("config"),
+    )
+    .expect("json");
+    assert_eq!(config["model"]["objective"], "simclr");
+    assert_eq!(config["train"]["objective"], "simclr");
+
+    // Resumed after 2 epochs: bit-equal to the straight run.
+    let mut a = base.clone();
+    a.model_id = "simclr-resumed".into();
+    a.epochs = 2;
+    train(&a).expect("two epochs");
+    let half = weights(root, "simclr-resumed");
+    a.epochs = 4;
+    a.resume = true;
+    train(&a).expect("resumed");
+    let (straight, resumed) = (weights(root, "simclr"), weights(root, "simclr-resumed"));
+    assert_eq!(straight.len(), resumed.len());
+    for (((n, s), (_, r)), (_, h)) in straight.iter().zip(&resumed).zip(&half) {
+        assert_eq!(
+            (s - r).abs().max().double_value(&[]),
+            0.0,
+            "{n} after resume"
+        );
+        let moved = (s - h).abs().max().double_value(&[]);
+        let trained = n.starts_with("state_encoder.") || n.starts_with("state_projector.");
+        if trained && n.ends_with("weight") {
+            assert!(moved > 0.0, "{n} did not train in epochs 3-4");
+        }
+        if !trained && n != "logit_scale" {
+            assert_eq!(moved, 0.0, "{n} is not SimCLR's to train");
+        }
+    }
+    // Resuming as the other objective is refused.
+    let mut other = a.clone();
+    other.objective = Objective::Mcrl4or;
+    other.simclr_loss = None;
+    other.epochs = 5;
+    assert!(matches!(train(&other), Err(TrainError::Resume { .. })));
+
+    match embed(root, "simclr", "cpu") {
+        Err(e @ TrainError::LocomotionOnly { .. }) => {
+            assert!(e.to_string().contains("--objective simclr"), "{e}")
+        }
+        other => panic!("embed of a SimCLR model must refuse, got {other:?}"),
+    }
+    let enc = StateEncoder::load(root, "simclr", tch::Device::Cpu).expect("state encoder");
+    assert_eq!(enc.objective(), Objective::Simclr);
+    assert!(!enc.any_trainable());
+    let z = enc
+        .encode(&tch::Tensor::randn(
+            [2, 80, 25],
+            (tch::Kind::Float, tch::Device::Cpu),
+        ))
+        .expect("encode");
+    assert_eq!(z.size(), vec![2, 128]);
+    let norms = z.norm_scalaropt_dim(2.0, [1], false);
+    assert!((norms - 1.0).abs().max().double_value(&[]) < 1e-5);
+}

@@ -14,6 +14,10 @@
 //!
 //! Both: a learnable temperature `logit_scale` (CLIP init, no clamp) and the symmetric InfoNCE.
 //! "mask a" zeroes the projected action embedding (the authors' `use_action=False`).
+//!
+//! [`Objective`] says what the model was pretrained for: MCRL4OR's cross-modal alignment, or
+//! the appendix's single-modal SimCLR baseline (`crate::simclr`), which trains the state
+//! encoder and projector alone (the other parts keep their random initialisation).
 
 pub mod export;
 pub mod sensor;
@@ -63,6 +67,40 @@ impl std::str::FromStr for Arch {
             "reference" => Ok(Self::Reference),
             o => Err(format!(
                 "unknown architecture `{o}` (expected paper or reference)"
+            )),
+        }
+    }
+}
+
+/// What a model is pretrained for (`mcrl train --objective`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Objective {
+    /// Locomotion ↔ (observation + action) alignment, symmetric InfoNCE (the paper).
+    #[default]
+    Mcrl4or,
+    /// The appendix's single-modal baseline: two augmented views of each state window,
+    /// contrasted with each other; only the state encoder and projector are trained.
+    Simclr,
+}
+
+impl Objective {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Mcrl4or => "mcrl4or",
+            Self::Simclr => "simclr",
+        }
+    }
+}
+
+impl std::str::FromStr for Objective {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "mcrl4or" => Ok(Self::Mcrl4or),
+            "simclr" => Ok(Self::Simclr),
+            o => Err(format!(
+                "unknown objective `{o}` (expected mcrl4or or simclr)"
             )),
         }
     }
@@ -124,6 +162,9 @@ pub struct ModelConfig {
     pub mask_action: bool,
     /// Normalise pixels with ImageNet mean/std (paper; the reference feeds [0, 1] pixels).
     pub imagenet_norm: bool,
+    /// What the model was pretrained for (configs written before it existed: MCRL4OR).
+    #[serde(default)]
+    pub objective: Objective,
 }
 
 impl ModelConfig {
@@ -135,6 +176,7 @@ impl ModelConfig {
             embed_dim: EMBED_DIM as i64,
             mask_action,
             imagenet_norm: arch == Arch::Paper,
+            objective: Objective::Mcrl4or,
         }
     }
 
@@ -319,10 +361,19 @@ impl Mcrl {
 
     /// Locomotion embedding of raw states (B, T, 25).
     pub fn encode_state(&self, state: &Tensor, train: bool) -> Tensor {
-        let f = self.between(
-            self.state_encoder
-                .forward_t(&self.sensor_input(state), train),
-        );
+        self.encode_state_input(&self.sensor_input(state), train)
+    }
+
+    /// Raw states (B, T, 25) as the state encoder takes them: normalised per sample and
+    /// channel for the reference, unchanged for the paper (its encoder normalises inside).
+    pub fn state_input(&self, state: &Tensor) -> Tensor {
+        self.sensor_input(state)
+    }
+
+    /// Locomotion embedding of states already prepared by [`Mcrl::state_input`] (or
+    /// augmented after it, as SimCLR does).
+    pub fn encode_state_input(&self, input: &Tensor, train: bool) -> Tensor {
+        let f = self.between(self.state_encoder.forward_t(input, train));
         l2(&self.state_projector.forward_t(&f, train))
     }
 
