@@ -7,6 +7,9 @@
 //! Every row carries the three combined figures of [`crate::metrics`] (`rmse_pooled`,
 //! `rmse_tartandrive`, `rmse_authors`); a paper figure is printed only beside the metric that
 //! produced it (KBM and GRU: TartanDrive's evaluation; MCRL4OR rows: the authors' `exp.py`).
+//! A predictor whose frozen encoder was pretrained with `--objective simclr` is its own row,
+//! "SimCLR single-modal" (the appendix's baseline: 0.0393 with the Informer), beside the
+//! MCRL4OR one.
 
 use std::collections::{BTreeMap, HashMap};
 use std::fmt;
@@ -15,6 +18,7 @@ use serde::{Deserialize, Serialize};
 
 use mcrl_schemas::channels::{ACTION_CHANNELS, N_ACTION, N_CHANNELS};
 use mcrl_store::{LogFrames, PredictionRow, Store};
+use mcrl_trainer::Objective;
 
 use crate::error::DynError;
 use crate::geometry::{frame_pose, Pose};
@@ -55,6 +59,9 @@ pub struct Row {
     pub model_id: Option<String>,
     pub predictor: Option<PredictorKind>,
     pub encoder: Option<String>,
+    /// The encoder's pretraining objective (None without an encoder).
+    #[serde(default)]
+    pub encoder_objective: Option<Objective>,
     pub epochs: Option<usize>,
     /// The paper's Table 2 figures for this method, on TartanDrive (n = 2 s), each with the
     /// metric that produced it.
@@ -92,6 +99,7 @@ fn figure(metric: &str, value: f64, history_s: f64) -> PaperFigure {
 fn describe(f: &ModelFile) -> (String, String, Vec<PaperFigure>, Option<usize>, u8) {
     const TD: &str = "rmse_tartandrive";
     const AUTHORS: &str = "rmse_authors";
+    let simclr = f.encoder_objective() == Some(Objective::Simclr);
     match (f.predictor, f.encoder.as_deref()) {
         (PredictorKind::Kbm, _) => (
             "KBM".into(),
@@ -107,26 +115,43 @@ fn describe(f: &ModelFile) -> (String, String, Vec<PaperFigure>, Option<usize>, 
             Some(5000),
             3,
         ),
+        // The appendix reports the SimCLR encoder with the Informer only.
+        (PredictorKind::Gru, Some(m)) if simclr => (
+            format!("SimCLR single-modal ({m})"),
+            "GRU".into(),
+            Vec::new(),
+            None,
+            4,
+        ),
         (PredictorKind::Gru, Some(m)) => (
             format!("Ours (MCRL4OR {m})"),
             "GRU".into(),
             vec![figure(AUTHORS, 0.0593, 4.0)],
             Some(240),
-            4,
+            5,
         ),
         (PredictorKind::Informer, None) => (
             "Informer, no encoder".into(),
             "Informer".into(),
             Vec::new(),
             None,
-            5,
+            6,
+        ),
+        // Appendix: "the RMSE of Informer with the pre-trained locomotion state encoder is
+        // 0.0393, inferior to 0.0355 of ours" (0.0355 is the m = 4 s figure).
+        (PredictorKind::Informer, Some(m)) if simclr => (
+            format!("SimCLR single-modal ({m})"),
+            "Informer".into(),
+            vec![figure(AUTHORS, 0.0393, 4.0)],
+            Some(240),
+            7,
         ),
         (PredictorKind::Informer, Some(m)) => (
             format!("Ours (MCRL4OR {m})"),
             "Informer".into(),
             vec![figure(AUTHORS, 0.0355, 4.0), figure(AUTHORS, 0.0394, 2.0)],
             Some(240),
-            6,
+            8,
         ),
     }
 }
@@ -325,6 +350,7 @@ fn evaluate_with(
                 model_id: None,
                 predictor: None,
                 encoder: None,
+                encoder_objective: None,
                 epochs: None,
                 paper: Vec::new(),
                 paper_epochs: None,
@@ -346,6 +372,7 @@ fn evaluate_with(
                 model_id: Some(f.model_id.clone()),
                 predictor: Some(f.predictor),
                 encoder: f.encoder.clone(),
+                encoder_objective: f.encoder_objective(),
                 epochs,
                 paper,
                 paper_epochs,
@@ -374,7 +401,10 @@ fn evaluate_with(
 fn order_notes(rows: &[Row]) -> Vec<String> {
     let find = |pred: &dyn Fn(&Row) -> bool| rows.iter().find(|r| pred(r));
     let chain = [
-        find(&|r| r.predictor == Some(PredictorKind::Gru) && r.encoder.is_some()),
+        find(&|r| {
+            r.predictor == Some(PredictorKind::Gru)
+                && r.encoder_objective == Some(Objective::Mcrl4or)
+        }),
         find(&|r| r.predictor == Some(PredictorKind::Gru) && r.encoder.is_none()),
         find(&|r| r.predictor == Some(PredictorKind::Kbm)),
         find(&|r| r.method == "hold still"),

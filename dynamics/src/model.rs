@@ -4,6 +4,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use mcrl_trainer::Objective;
+
 use crate::features::Normaliser;
 use crate::kbm::KbmFit;
 use crate::nets::NetConfig;
@@ -42,6 +44,15 @@ impl std::str::FromStr for PredictorKind {
     }
 }
 
+impl ModelFile {
+    /// The encoder's pretraining objective, MCRL4OR when not recorded.
+    pub fn encoder_objective(&self) -> Option<Objective> {
+        self.encoder
+            .as_ref()
+            .map(|_| self.encoder_objective.unwrap_or_default())
+    }
+}
+
 /// `dynamics/model=<id>/config.json`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ModelFile {
@@ -49,6 +60,11 @@ pub struct ModelFile {
     pub predictor: PredictorKind,
     /// The MCRL4OR model whose frozen locomotion encoder feeds the network.
     pub encoder: Option<String>,
+    /// What that encoder was pretrained with (MCRL4OR, or the appendix's single-modal SimCLR
+    /// baseline); None without an encoder, and in configs written before it was recorded
+    /// (which were all MCRL4OR).
+    #[serde(default)]
+    pub encoder_objective: Option<Objective>,
     pub window: Window,
     /// KBM integration step (s).
     pub dt: f64,

@@ -215,6 +215,23 @@ fn load_split(store: &Store, splits: &[String]) -> Result<Vec<LogFrames>, DynErr
     Ok(out)
 }
 
+/// The pretraining objective of trained model `model_id` (a clear error when it has none).
+fn encoder_objective(
+    root: &std::path::Path,
+    model_id: &str,
+) -> Result<mcrl_trainer::Objective, DynError> {
+    use mcrl_trainer::checkpoint::{find_checkpoint, model_dir, read_model_file};
+    let dir = model_dir(root, model_id);
+    if find_checkpoint(&dir).is_none() {
+        return Err(mcrl_trainer::TrainError::NoCheckpoint {
+            model_id: model_id.to_string(),
+            dir,
+        }
+        .into());
+    }
+    Ok(read_model_file(root, model_id)?.model.objective)
+}
+
 fn cut(logs: Vec<LogFrames>, w: Window, what: &str, root: &str) -> Result<Dataset, DynError> {
     let d = Dataset::cut(logs, w);
     if d.is_empty() {
@@ -370,10 +387,15 @@ pub fn train(cfg: &DynTrainConfig) -> Result<DynTrainReport, DynError> {
     let test_ids: Vec<String> = test_logs.iter().map(|f| f.log_id.clone()).collect();
     let train_ds = cut(train_logs, window, "train", &root)?;
     let test_ds = cut(test_logs, window, "test", &root)?;
+    let encoder_objective = match &cfg.encoder {
+        Some(m) => Some(encoder_objective(store.root(), m)?),
+        None => None,
+    };
     let mut file = ModelFile {
         model_id: cfg.model_id.clone(),
         predictor: cfg.predictor,
         encoder: cfg.encoder.clone(),
+        encoder_objective,
         window,
         dt: cfg.dt,
         kbm: None,

@@ -4,7 +4,9 @@
 //! files by tests/dynamics/recompute_table2.py, without mcrl), `POST /v1/predict/trajectory` on `mcrl serve`
 //! (a stored window and a raw history, and its 4xx answers), and the CLI's clear errors for a
 //! model id that does not exist, a store without frames and a history longer than the
-//! encoder's window.
+//! encoder's window. A GRU on the frozen encoder of a `mcrl train --objective simclr` model
+//! (the appendix's single-modal baseline) trains, evaluates as its own Table-2 row and its
+//! figures recompute; `mcrl embed` of that model refuses.
 
 use std::io::{Read, Write};
 use std::net::TcpStream;
@@ -68,11 +70,11 @@ fn close(a: f64, b: f64) -> bool {
 /// as `test`.
 fn store() -> std::path::PathBuf {
     static STORE: std::sync::OnceLock<std::path::PathBuf> = std::sync::OnceLock::new();
-    STORE.get_or_init(ingest_store).clone()
+    STORE.get_or_init(|| ingest_store("dynamics-store")).clone()
 }
 
-fn ingest_store() -> std::path::PathBuf {
-    let store = scratch("dynamics-store");
+fn ingest_store(name: &str) -> std::path::PathBuf {
+    let store = scratch(name);
     let logs = synth_mcap_files();
     assert_eq!(logs.len(), 3);
     for (files, split) in [(&logs[..2], "train"), (&logs[2..], "test")] {
@@ -414,6 +416,118 @@ fn dynamics_train_eval_and_predict_over_http() {
         assert_eq!(st, want, "{body}: {r}");
         assert!(r["error"].as_str().unwrap().contains(needle), "{body}: {r}");
     }
+}
+
+/// The SimCLR baseline through the binary, in a store of its own (the HTTP test counts the
+/// models of the shared one).
+#[cfg(feature = "torch")]
+#[test]
+fn dynamics_with_a_simclr_encoder() {
+    let store = ingest_store("dynamics-simclr-store");
+    let s = store.to_str().unwrap();
+    let o = run_mcrl(&[
+        "train",
+        "--store",
+        s,
+        "--model-id",
+        "simclr",
+        "--objective",
+        "simclr",
+        "--vision",
+        "swin-nano",
+        "--epochs",
+        "2",
+        "--batch-size",
+        "4",
+        "--device",
+        "cpu",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let rep: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(rep["embed"].is_null(), "{rep}");
+    assert!(rep["global_step"].as_u64().unwrap() >= 2, "{rep}");
+    let config: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(store.join("models/simclr/config.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(config["model"]["objective"], "simclr");
+
+    let o = run_mcrl(&[
+        "embed",
+        "--store",
+        s,
+        "--model-id",
+        "simclr",
+        "--device",
+        "cpu",
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("locomotion encoder only"),
+        "{}",
+        stderr(&o)
+    );
+
+    let o = run_mcrl(&[
+        "dynamics",
+        "train",
+        "--store",
+        s,
+        "--model-id",
+        "gru-simclr",
+        "--predictor",
+        "gru",
+        "--encoder",
+        "simclr",
+        "--stride-s",
+        "0.5",
+        "--epochs",
+        "1",
+        "--device",
+        "cpu",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let trained: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(trained["encoder_unchanged"], true, "{trained}");
+    let file: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(store.join("dynamics/model=gru-simclr/config.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(file["encoder"], "simclr");
+    assert_eq!(file["encoder_objective"], "simclr");
+
+    let o = run_mcrl(&[
+        "dynamics",
+        "eval",
+        "--store",
+        s,
+        "--model-id",
+        "gru-simclr",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let rep: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let rows = rep["rows"].as_array().unwrap();
+    let row = rows.iter().find(|r| r["model_id"] == "gru-simclr").unwrap();
+    assert_eq!(row["method"], "SimCLR single-modal (simclr)", "{row}");
+    assert_eq!(row["backbone"], "GRU");
+    assert_eq!(row["encoder_objective"], "simclr");
+    let by_script = recompute_table2(&store, "gru-simclr");
+    for key in FIGURES {
+        let (ours, theirs) = (
+            row["metrics"][key].as_f64().unwrap(),
+            by_script[key].as_f64().unwrap(),
+        );
+        assert!(
+            ours.is_finite() && close(ours, theirs),
+            "{key}: mcrl {ours}, script {theirs}"
+        );
+    }
+    let o = run_mcrl(&["dynamics", "eval", "--store", s, "--model-id", "gru-simclr"]);
+    let text = stdout(&o);
+    assert!(text.contains("SimCLR single-modal (simclr)"), "{text}");
 }
 
 #[cfg(feature = "torch")]
