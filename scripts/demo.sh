@@ -2,7 +2,7 @@
 # `make demo`: the main job end to end on a local store — synthetic logs → ingest → SQL →
 # train a CPU-sized model → embeddings → retrieval report → serve. Sized for ~10 minutes on
 # 2 cores after the build; a rerun reuses what is there (--resume). Override with DEMO_LOGS, DEMO_SECONDS, DEMO_EPOCHS, DEMO_ADDR,
-# DEMO_DYN_EPOCHS (dynamics predictors).
+# DEMO_DYN_EPOCHS (dynamics predictors), DEMO_SIMCLR_EPOCHS (the SimCLR baseline's state encoder).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 MCRL="$ROOT/target/release/mcrl"
@@ -13,6 +13,7 @@ EPOCHS="${DEMO_EPOCHS:-6}"
 VISION="${DEMO_VISION:-swin-nano}"
 ADDR="${DEMO_ADDR:-127.0.0.1:8080}"
 DYN_EPOCHS="${DEMO_DYN_EPOCHS:-20}"
+SIMCLR_EPOCHS="${DEMO_SIMCLR_EPOCHS:-3}"
 STORE="$DEMO/store"
 
 # Each step prints the time since the demo started, so a slow step shows where it is.
@@ -36,13 +37,16 @@ step "4/7 train MCRL4OR ($VISION, $EPOCHS epochs, CPU) and the mask-a baseline a
 step "5/7 retrieval on the test split (SPEC §7, Table 1 style)"
 "$MCRL" eval retrieval --store "$STORE" --model-id demo --baseline demo-mask-a
 
-step "6/7 dynamics prediction (paper Task 2, Table 2): KBM, GRU from scratch, GRU + the frozen encoder of demo"
+step "6/7 dynamics prediction (paper Task 2, Table 2): KBM, GRU from scratch, GRU + the frozen encoder of demo, GRU + a SimCLR-pretrained state encoder (the appendix's single-modal baseline)"
 # Samples every 0.5 s (half of the default density) and 20 epochs keep this to a few minutes on 2 cores.
 DYN=(--stride-s 0.5 --device auto --resume -q)
 "$MCRL" dynamics train --store "$STORE" --model-id demo-kbm --predictor kbm "${DYN[@]}" > /dev/null
 "$MCRL" dynamics train --store "$STORE" --model-id demo-gru --predictor gru --epochs "$DYN_EPOCHS" "${DYN[@]}" > /dev/null
 "$MCRL" dynamics train --store "$STORE" --model-id demo-gru-mcrl --predictor gru --encoder demo --epochs "$DYN_EPOCHS" "${DYN[@]}" > /dev/null
-"$MCRL" dynamics eval --store "$STORE" --model-id demo-gru-mcrl --baseline demo-gru,demo-kbm
+# SimCLR pretrains the state encoder alone (the images are read, not used): a few epochs take well under a minute.
+"$MCRL" train --store "$STORE" --model-id demo-simclr --objective simclr --vision "$VISION" --epochs "$SIMCLR_EPOCHS" --batch-size 32 --warmup-epochs 1 --device auto --resume
+"$MCRL" dynamics train --store "$STORE" --model-id demo-gru-simclr --predictor gru --encoder demo-simclr --epochs "$DYN_EPOCHS" "${DYN[@]}" > /dev/null
+"$MCRL" dynamics eval --store "$STORE" --model-id demo-gru-mcrl --baseline demo-gru-simclr,demo-gru,demo-kbm
 
 step "7/7 serve"
 echo "page:    http://$ADDR/"

@@ -480,9 +480,24 @@ impl fmt::Display for Report {
         )?;
         writeln!(f, "{}", self.rmse_definition)?;
         writeln!(f)?;
+        // The method and model columns are as wide as their longest entries.
+        let w = self
+            .rows
+            .iter()
+            .map(|r| r.method.chars().count())
+            .max()
+            .unwrap_or(0)
+            .max(24);
+        let wm = self
+            .rows
+            .iter()
+            .filter_map(|r| r.model_id.as_ref().map(|m| m.chars().count()))
+            .max()
+            .unwrap_or(0)
+            .max(14);
         writeln!(
             f,
-            "{:<24} {:<19} {:<14} {:>6} {:>8} {:>11} {:>13} {:>8} {:>13} {:>8} {:>8} {:>8} {:>8}",
+            "{:<w$} {:<19} {:<wm$} {:>6} {:>8} {:>11} {:>13} {:>8} {:>13} {:>8} {:>8} {:>8} {:>8}",
             "method",
             "backbone",
             "model",
@@ -501,7 +516,7 @@ impl fmt::Display for Report {
             let m = &r.metrics;
             writeln!(
                 f,
-                "{:<24} {:<19} {:<14} {:>6} {:>8.4} {:>11.4} {:>13} {:>8.4} {:>13} {:>8.4} {:>8.4} {:>8.3} {:>8}",
+                "{:<w$} {:<19} {:<wm$} {:>6} {:>8.4} {:>11.4} {:>13} {:>8.4} {:>13} {:>8.4} {:>8.4} {:>8.3} {:>8}",
                 r.method,
                 r.backbone,
                 r.model_id.as_deref().unwrap_or("-"),
