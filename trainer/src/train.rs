@@ -449,11 +449,16 @@ fn open_run(cfg: &TrainConfig, device: Device, writer: bool) -> Result<Run, Trai
     }
     if writer {
         std::fs::create_dir_all(&dir).map_err(TrainError::io("create", &dir))?;
+        // The SimCLR loss as it runs, not as left to the architecture's default.
+        let mut saved = cfg.clone();
+        if cfg.objective == Objective::Simclr {
+            saved.simclr_loss = Some(cfg.simclr_loss());
+        }
         write_json(
             &dir.join("config.json"),
             &ModelFile {
                 model: mcfg.clone(),
-                train: serde_json::to_value(cfg).map_err(|source| TrainError::Json {
+                train: serde_json::to_value(&saved).map_err(|source| TrainError::Json {
                     what: "the training configuration".into(),
                     source,
                 })?,
@@ -527,12 +532,8 @@ pub fn train(cfg: &TrainConfig) -> Result<TrainReport, TrainError> {
     if let Some(dp) = dp.as_mut() {
         dp.broadcast_variables(&run.vs)?;
     }
-    let parameters: i64 = run
-        .vs
-        .trainable_variables()
-        .iter()
-        .map(|t| t.numel() as i64)
-        .sum();
+    // What the optimiser trains (under SimCLR the state encoder and projector only).
+    let parameters: i64 = run.opt.params().iter().map(|(_, t)| t.numel() as i64).sum();
     let start_epoch = run.state.epochs_done;
     let memory = match cfg.shuffle {
         Shuffle::Full => Some(Arc::new(load_all(&files)?)),

@@ -400,6 +400,18 @@ fn simclr_pretrains_the_state_encoder_alone() {
     .expect("json");
     assert_eq!(config["model"]["objective"], "simclr");
     assert_eq!(config["train"]["objective"], "simclr");
+    assert_eq!(config["train"]["simclr_loss"], "nt_xent");
+    // The report counts what is trained: the state encoder, its projector, the temperature.
+    let state_params: i64 = weights(root, "simclr")
+        .iter()
+        .filter(|(n, _)| {
+            n.starts_with("state_encoder.")
+                || n.starts_with("state_projector.")
+                || n == "logit_scale"
+        })
+        .map(|(_, t)| t.numel() as i64)
+        .sum();
+    assert_eq!(rep.parameters, state_params);
 
     // Resumed after 2 epochs: bit-equal to the straight run.
     let mut a = base.clone();
