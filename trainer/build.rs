@@ -25,7 +25,23 @@ fn compile_c10d_shim() {
     let include = root.join("include");
     let abi = std::env::var("LIBTORCH_CXX11_ABI").unwrap_or_else(|_| "1".into());
     println!("cargo:rerun-if-env-changed=LIBTORCH_CXX11_ABI");
-    cc::Build::new()
+    let mut build = cc::Build::new();
+    // The NCCL backend: ProcessGroupNCCL.hpp needs NCCL's and the CUDA toolkit's headers,
+    // which the libtorch wheel lacks; scripts/nccl-headers.sh fetches them from PyPI and prints
+    // the MCRL_NCCL_INCLUDE to export (with TCH_FORCE_CUDA=1: libtorch_cuda holds the class).
+    println!("cargo:rerun-if-env-changed=MCRL_NCCL_INCLUDE");
+    if let Some(dirs) = std::env::var_os("MCRL_NCCL_INCLUDE").filter(|d| !d.is_empty()) {
+        for dir in std::env::split_paths(&dirs) {
+            build.include(dir);
+        }
+        build
+            .define("MCRL_WITH_NCCL", None)
+            .define("USE_C10D_NCCL", None)
+            .define("USE_CUDA", None);
+        println!("cargo:rustc-link-lib=dylib=torch_cuda");
+        println!("cargo:rustc-link-lib=dylib=c10_cuda");
+    }
+    build
         .cpp(true)
         .pic(true)
         .warnings(false)

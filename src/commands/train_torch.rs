@@ -7,7 +7,7 @@ use crate::commands::remote::Mirrored;
 use clap::{Args, Subcommand};
 use mcrl_trainer::launch::{launch, strip_nproc, LaunchSpec};
 use mcrl_trainer::{
-    Arch, Negatives, Objective, RankEnv, Shuffle, SimclrLoss, TrainConfig, VisionPreset,
+    Arch, Backend, Negatives, Objective, RankEnv, Shuffle, SimclrLoss, TrainConfig, VisionPreset,
 };
 
 /// `--store` and `--work-dir`, shared by train, embed and eval.
@@ -164,6 +164,10 @@ pub struct TrainArgs {
     /// batch, forward and backward (PyTorch's SyncBatchNorm), instead of per rank.
     #[arg(long)]
     sync_bn: bool,
+    /// The collectives' c10d backend: gloo, or nccl (CUDA builds given NCCL's headers;
+    /// docs/distributed.md). Default: nccl for CUDA devices when this build has it, else gloo.
+    #[arg(long, value_name = "BACKEND")]
+    dist_backend: Option<Backend>,
     /// mcrl4or (cross-modal alignment) or simclr (the appendix's single-modal baseline: the
     /// state encoder alone, on two augmented views of each state window).
     #[arg(long, default_value = "mcrl4or")]
@@ -318,6 +322,7 @@ fn train_config(a: &TrainArgs, root: &std::path::Path) -> anyhow::Result<TrainCo
     cfg.negatives = a.negatives;
     cfg.dist_timeout_s = a.dist_timeout_s;
     cfg.sync_bn = a.sync_bn;
+    cfg.dist_backend = a.dist_backend;
     cfg.objective = a.objective;
     cfg.simclr_loss = a.simclr_loss;
     cfg.simclr_noise_var = a.simclr_noise_var;

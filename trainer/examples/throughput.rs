@@ -29,7 +29,7 @@ use mcrl_trainer::data::{triplet_files, Loader, LoaderConfig};
 use mcrl_trainer::memory::keep_freed_tensor_memory;
 use mcrl_trainer::model::{Arch, Mcrl, ModelConfig, VisionPreset};
 use mcrl_trainer::optim::Adam;
-use mcrl_trainer::{parse_device, DataParallel, Negatives, RankEnv};
+use mcrl_trainer::{parse_device, Backend, DataParallel, Negatives, RankEnv};
 use tch::{nn, Kind, Tensor};
 
 fn arg(args: &[String], name: &str) -> Option<String> {
@@ -68,10 +68,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .unwrap_or_else(|| "local".into())
         .parse()?;
     let mut dp = match RankEnv::from_env()? {
-        Some(env) if env.world_size > 1 => Some(DataParallel::join(
+        Some(env) if env.world_size > 1 => Some(DataParallel::join_over(
             &env,
             std::time::Duration::from_secs(300),
             negatives,
+            Backend::choose(None, device)?,
         )?),
         _ => None,
     };

@@ -35,7 +35,7 @@ pub mod synthetic;
 pub mod train;
 
 pub use checkpoint::{EpochMetrics, TrainerState};
-pub use dist::{launch, DataParallel, Negatives, ProcessGroup, RankEnv};
+pub use dist::{launch, nccl_built, Backend, DataParallel, Negatives, ProcessGroup, RankEnv};
 pub use embed::{embed, embed_with, read_embeddings, EmbedOptions, EmbedReport, StoredEmbeddings};
 pub use error::TrainError;
 pub use eval::{eval_retrieval, RetrievalReport};

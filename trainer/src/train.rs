@@ -32,7 +32,7 @@ use crate::checkpoint::{
     ModelFile, TrainerState,
 };
 use crate::data::{load_all, Loader, LoaderConfig, Share};
-use crate::dist::{DataParallel, Negatives, RankEnv};
+use crate::dist::{Backend, DataParallel, Negatives, RankEnv};
 use crate::embed::{embed, EmbedReport};
 use crate::error::TrainError;
 use crate::model::{export, swin, Arch, Mcrl, ModelConfig, Objective, VisionPreset};
@@ -115,6 +115,9 @@ pub struct TrainConfig {
     /// Synchronise BatchNorm across ranks (the reference architecture's projectors).
     #[serde(default)]
     pub sync_bn: bool,
+    /// The collectives' backend (None: NCCL for CUDA devices when built, else Gloo).
+    #[serde(default)]
+    pub dist_backend: Option<Backend>,
     /// MCRL4OR (default) or the single-modal SimCLR baseline ([`crate::simclr`]).
     #[serde(default)]
     pub objective: Objective,
@@ -167,6 +170,7 @@ impl TrainConfig {
             negatives: None,
             dist_timeout_s: default_dist_timeout_s(),
             sync_bn: false,
+            dist_backend: None,
             objective: Objective::Mcrl4or,
             simclr_loss: None,
             simclr_noise_var: AUTHORS_NOISE_VAR,
@@ -520,7 +524,9 @@ pub fn train(cfg: &TrainConfig) -> Result<TrainReport, TrainError> {
     }
     let mut dp = match &env {
         Some(e) if e.world_size > 1 => {
-            Some(DataParallel::join(e, timeout, cfg.negatives())?.with_sync_bn(cfg.sync_bn))
+            let backend = Backend::choose(cfg.dist_backend, device)?;
+            let dp = DataParallel::join_over(e, timeout, cfg.negatives(), backend)?;
+            Some(dp.with_sync_bn(cfg.sync_bn))
         }
         _ => None,
     };

@@ -14,6 +14,11 @@
 #include <torch/csrc/distributed/c10d/PrefixStore.hpp>
 #include <torch/csrc/distributed/c10d/ProcessGroupGloo.hpp>
 #include <torch/csrc/distributed/c10d/TCPStore.hpp>
+#ifdef MCRL_WITH_NCCL
+// Only in CUDA builds whose build.rs was given NCCL's and the CUDA toolkit's headers
+// (MCRL_NCCL_INCLUDE, scripts/nccl-headers.sh): libtorch_cuda.so holds ProcessGroupNCCL.
+#include <torch/csrc/distributed/c10d/ProcessGroupNCCL.hpp>
+#endif
 
 #include <atomic>
 #include <chrono>
@@ -60,6 +65,9 @@ struct Group {
   int rank = 0;
   int world = 1;
   std::chrono::milliseconds timeout{300000};
+  // Gloo reduces host memory: CUDA tensors are copied to the host and back. NCCL takes them
+  // where they are.
+  bool host_staging = true;
 };
 
 std::string beat_key(int rank) {
@@ -93,8 +101,18 @@ void mcrl_c10d_free_string(char* s) {
   std::free(s);
 }
 
+// Whether this build has the NCCL backend.
+int mcrl_c10d_has_nccl() {
+#ifdef MCRL_WITH_NCCL
+  return 1;
+#else
+  return 0;
+#endif
+}
+
 // Joins the group: rank 0 hosts the TCPStore at host:port unless `host_store` is 0 (torchrun's
-// agent hosts it), every rank connects, then the Gloo group is built over `prefix`.
+// agent hosts it), every rank connects, then the Gloo (`nccl` 0) or NCCL (1) group is built
+// over `prefix`.
 void* mcrl_c10d_init(
     const char* host,
     uint16_t port,
@@ -104,6 +122,7 @@ void* mcrl_c10d_init(
     const char* prefix,
     int64_t timeout_ms,
     int64_t beat_ms,
+    int nccl,
     char** err) {
   auto* g = new Group();
   int rc = guarded(err, [&] {
@@ -123,10 +142,22 @@ void* mcrl_c10d_init(
         p);
     // create_default reads GLOO_SOCKET_IFNAME as PyTorch does, else binds to the address this
     // host's name resolves to (loopback when it resolves to none).
-    auto opts = c10d::ProcessGroupGloo::Options::create_default(g->timeout);
-    opts->timeout = g->timeout;
-    g->backend =
-        c10::make_intrusive<c10d::ProcessGroupGloo>(g->store, rank, world, opts);
+    if (nccl != 0) {
+#ifdef MCRL_WITH_NCCL
+      auto opts = c10d::ProcessGroupNCCL::Options::create();
+      opts->timeout = g->timeout;
+      g->backend =
+          c10::make_intrusive<c10d::ProcessGroupNCCL>(g->store, rank, world, opts);
+      g->host_staging = false;
+#else
+      throw std::runtime_error("this build has no NCCL backend");
+#endif
+    } else {
+      auto opts = c10d::ProcessGroupGloo::Options::create_default(g->timeout);
+      opts->timeout = g->timeout;
+      g->backend =
+          c10::make_intrusive<c10d::ProcessGroupGloo>(g->store, rank, world, opts);
+    }
     g->beat = std::thread([g, beat_ms] {
       int64_t n = 0;
       std::unique_lock<std::mutex> lock(g->mu);
@@ -165,6 +196,11 @@ void mcrl_c10d_destroy(void* group, int broken) {
     return;
   }
   delete g;
+}
+
+// Whether collectives want host tensors (Gloo) rather than device ones (NCCL).
+int mcrl_c10d_host_staging(void* group) {
+  return static_cast<Group*>(group)->host_staging ? 1 : 0;
 }
 
 // In place: the element-wise sum of `t` over all ranks.
@@ -280,7 +316,8 @@ struct Reducer {
   void start_bucket(size_t b) {
     std::vector<at::Tensor> parts;
     for (int i : buckets[b]) {
-      parts.push_back(grads[i].to(at::kCPU, at::kFloat).reshape({-1}));
+      auto g = grads[i].to(at::kFloat).reshape({-1});
+      parts.push_back(group->host_staging ? g.to(at::kCPU) : g);
     }
     flats[b] = at::cat(parts);
     std::vector<at::Tensor> tensors{flats[b]};

@@ -9,6 +9,7 @@ use std::time::Duration;
 use tch::{Device, Tensor};
 
 use crate::dist::env::RankEnv;
+use crate::dist::Backend;
 use crate::error::TrainError;
 
 type CTensor = torch_sys::C_tensor;
@@ -25,8 +26,11 @@ extern "C" {
         prefix: *const c_char,
         timeout_ms: i64,
         beat_ms: i64,
+        nccl: c_int,
         err: *mut *mut c_char,
     ) -> *mut c_void;
+    fn mcrl_c10d_has_nccl() -> c_int;
+    fn mcrl_c10d_host_staging(group: *mut c_void) -> c_int;
     fn mcrl_c10d_destroy(group: *mut c_void, broken: c_int);
     fn mcrl_c10d_all_reduce_sum(
         group: *mut c_void,
@@ -81,6 +85,12 @@ fn take_error(err: *mut c_char) -> String {
     s
 }
 
+/// Whether this build has c10d's NCCL backend (a CUDA build given NCCL's headers).
+pub fn nccl_built() -> bool {
+    // SAFETY: a constant of the shim.
+    unsafe { mcrl_c10d_has_nccl() != 0 }
+}
+
 /// One rank of a c10d group.
 pub struct ProcessGroup {
     raw: *mut c_void,
@@ -88,6 +98,8 @@ pub struct ProcessGroup {
     world: usize,
     endpoint: String,
     broken: bool,
+    /// Gloo: CUDA tensors go through host copies. NCCL: they stay on their device.
+    host_staging: bool,
 }
 
 // SAFETY: the group is used from one thread at a time (`&mut self` for collectives); c10d's
@@ -95,9 +107,9 @@ pub struct ProcessGroup {
 unsafe impl Send for ProcessGroup {}
 
 impl ProcessGroup {
-    /// Joins the group that `env` describes (blocks until every rank has connected, or
-    /// `timeout` passes).
-    pub fn join(env: &RankEnv, timeout: Duration) -> Result<Self, TrainError> {
+    /// Joins the group that `env` describes over `backend` (blocks until every rank has
+    /// connected, or `timeout` passes).
+    pub fn join(env: &RankEnv, timeout: Duration, backend: Backend) -> Result<Self, TrainError> {
         let endpoint = format!("{}:{}", env.master_addr, env.master_port);
         let fail = |reason: String| TrainError::Distributed {
             rank: env.rank,
@@ -120,6 +132,7 @@ impl ProcessGroup {
                 prefix.as_ptr(),
                 timeout.as_millis().min(i64::MAX as u128) as i64,
                 HEARTBEAT.as_millis() as i64,
+                c_int::from(backend == Backend::Nccl),
                 &mut err,
             )
         };
@@ -130,12 +143,15 @@ impl ProcessGroup {
                 take_error(err)
             )));
         }
+        // SAFETY: `raw` is a live group.
+        let host_staging = unsafe { mcrl_c10d_host_staging(raw) } != 0;
         Ok(Self {
             raw,
             rank: env.rank,
             world: env.world_size,
             endpoint,
             broken: false,
+            host_staging,
         })
     }
 
@@ -193,10 +209,9 @@ impl ProcessGroup {
     }
 
     /// In place: `t` becomes the element-wise sum over all ranks (`t` must be contiguous).
-    /// A CUDA tensor goes through a host copy: Gloo is the one backend built (see the module
-    /// doc of `dist`).
+    /// Under Gloo a CUDA tensor goes through a host copy.
     pub fn all_reduce_sum(&mut self, t: &mut Tensor) -> Result<(), TrainError> {
-        if t.device() != Device::Cpu {
+        if self.host_staging && t.device() != Device::Cpu {
             let mut host = t.to_device(Device::Cpu);
             self.all_reduce_sum(&mut host)?;
             t.copy_(&host);
@@ -214,7 +229,12 @@ impl ProcessGroup {
     /// Every rank's `t`, in rank order.
     pub fn all_gather(&mut self, t: &Tensor) -> Result<Vec<Tensor>, TrainError> {
         let device = t.device();
-        let mut input = t.to_device(Device::Cpu).contiguous();
+        let staged = if self.host_staging {
+            t.to_device(Device::Cpu)
+        } else {
+            t.shallow_clone()
+        };
+        let mut input = staged.contiguous();
         let mut out: Vec<*mut CTensor> = vec![std::ptr::null_mut(); self.world];
         let mut err: *mut c_char = std::ptr::null_mut();
         // SAFETY: `out` has `world` slots; each is filled with a new tensor the Vec below owns.
@@ -233,7 +253,7 @@ impl ProcessGroup {
 
     /// In place: `t` becomes rank `root`'s.
     pub fn broadcast(&mut self, t: &mut Tensor, root: usize) -> Result<(), TrainError> {
-        if t.device() != Device::Cpu {
+        if self.host_staging && t.device() != Device::Cpu {
             let mut host = t.to_device(Device::Cpu);
             self.broadcast(&mut host, root)?;
             t.copy_(&host);

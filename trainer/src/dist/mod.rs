@@ -28,7 +28,7 @@ use crate::model::{info_nce, Mcrl, HEAD_PREFIXES};
 use crate::optim::{Adam, Divergence};
 
 pub use env::RankEnv;
-pub use group::{GradientReducer, ProcessGroup};
+pub use group::{nccl_built, GradientReducer, ProcessGroup};
 
 /// Which embeddings the contrastive loss contrasts with when several ranks train.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -63,6 +63,52 @@ impl std::str::FromStr for Negatives {
     }
 }
 
+/// The c10d backend of the collectives.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Backend {
+    /// ProcessGroupGloo: CPU tensors, and CUDA ones through host copies.
+    Gloo,
+    /// ProcessGroupNCCL: CUDA tensors, GPU to GPU (a CUDA build given NCCL's headers).
+    Nccl,
+}
+
+impl Backend {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Gloo => "gloo",
+            Self::Nccl => "nccl",
+        }
+    }
+
+    /// `requested`, or NCCL for CUDA devices when this build has it (Gloo otherwise), as
+    /// torchrun's scripts pick; NCCL asked of a build without it, or for the CPU, is refused.
+    pub fn choose(requested: Option<Backend>, device: Device) -> Result<Backend, TrainError> {
+        match requested {
+            None if device.is_cuda() && nccl_built() => Ok(Self::Nccl),
+            None => Ok(Self::Gloo),
+            Some(Self::Nccl) if !nccl_built() => Err(TrainError::Config(
+                "--dist-backend nccl: this mcrl-train was built without NCCL (build it with TCH_FORCE_CUDA=1 and the headers of scripts/nccl-headers.sh; docs/distributed.md), or use --dist-backend gloo".into(),
+            )),
+            Some(Self::Nccl) if !device.is_cuda() => Err(TrainError::Config(
+                "--dist-backend nccl needs CUDA devices (--device cuda); use gloo on the CPU".into(),
+            )),
+            Some(b) => Ok(b),
+        }
+    }
+}
+
+impl std::str::FromStr for Backend {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "gloo" => Ok(Self::Gloo),
+            "nccl" => Ok(Self::Nccl),
+            o => Err(format!("unknown backend `{o}` (expected gloo or nccl)")),
+        }
+    }
+}
+
 /// DDP's default bucket size.
 const BUCKET_BYTES: i64 = 25 << 20;
 
@@ -89,14 +135,24 @@ impl Drop for DataParallel {
 }
 
 impl DataParallel {
+    /// Joins `env`'s group over Gloo.
     pub fn join(
         env: &RankEnv,
         timeout: Duration,
         negatives: Negatives,
     ) -> Result<Self, TrainError> {
+        Self::join_over(env, timeout, negatives, Backend::Gloo)
+    }
+
+    pub fn join_over(
+        env: &RankEnv,
+        timeout: Duration,
+        negatives: Negatives,
+        backend: Backend,
+    ) -> Result<Self, TrainError> {
         Ok(Self {
             reducer: None,
-            group: ProcessGroup::join(env, timeout)?,
+            group: ProcessGroup::join(env, timeout, backend)?,
             negatives,
             sync_bn: false,
             bucket_bytes: BUCKET_BYTES,
