@@ -19,7 +19,8 @@ use mcrl_schemas::tables::{
 };
 use mcrl_schemas::{TopicMap, Upsampling, CHANNELS};
 use mcrl_store::catalog::TopicStats;
-use mcrl_store::{CatalogEntry, LogStaging, ParquetSink, Store, TableKind};
+use mcrl_store::layout::{part_file_name, rel};
+use mcrl_store::{CatalogEntry, FileRecord, LogStaging, ParquetSink, Store, TableKind};
 use serde::Serialize;
 
 use crate::background::{panic_message, Background};
@@ -1147,8 +1148,23 @@ fn ingest_log_inner(
         triplets_sink,
         ..
     } = ingest;
-    frames_sink.finish().map_err(store_err)?;
-    triplets_sink.finish().map_err(store_err)?;
+    let frames_file = frames_sink.finish_file().map_err(store_err)?;
+    let triplets_file = triplets_sink.finish_file().map_err(store_err)?;
+    // What `mcrl verify` and the next ingest's skip decision check the published files against.
+    let files = vec![
+        FileRecord::of(
+            format!("{}/{}", rel::frames_dir(log_id), part_file_name(0)),
+            &frames_file,
+        ),
+        FileRecord::of(
+            format!(
+                "{}/{}",
+                rel::triplets_dir(&split, log_id),
+                part_file_name(0)
+            ),
+            &triplets_file,
+        ),
+    ];
 
     let entry = CatalogEntry {
         log_id: log_id.to_string(),
@@ -1185,6 +1201,7 @@ fn ingest_log_inner(
             .map(|d| d.as_nanos() as i64)
             .unwrap_or(0),
         mcrl_version: env!("CARGO_PKG_VERSION").into(),
+        files: Some(files),
     };
     entry.write(&staging.catalog_file()).map_err(store_err)?;
     staging.publish(store, &split).map_err(store_err)?;

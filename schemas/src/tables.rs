@@ -131,6 +131,20 @@ pub fn topic_stats_type() -> DataType {
     )
 }
 
+/// One published file of a log in the catalog's `files` column: its path relative to the store
+/// root (`/`-separated), size in bytes, BLAKE3 of the whole file (hex) and row count.
+pub fn file_record_type() -> DataType {
+    DataType::Struct(
+        vec![
+            Field::new("path", DataType::Utf8, false),
+            Field::new("size", DataType::Int64, false),
+            Field::new("blake3", DataType::Utf8, false),
+            Field::new("rows", DataType::Int64, false),
+        ]
+        .into(),
+    )
+}
+
 /// `logs/part-<log_id>.parquet`: the catalog, one row per ingested log.
 pub fn logs_schema() -> SchemaRef {
     Arc::new(Schema::new(vec![
@@ -162,6 +176,14 @@ pub fn logs_schema() -> SchemaRef {
         Field::new("sync_params", DataType::Utf8, false),
         Field::new("ingested_at_ns", DataType::Int64, false),
         Field::new("mcrl_version", DataType::Utf8, false),
+        // The frames and triplets files published with the row (see `file_record_type`), which
+        // `mcrl verify` and ingest's skip decision check; null in catalogs written before the
+        // column existed, whose files are then "unverified".
+        Field::new(
+            "files",
+            DataType::List(Arc::new(Field::new("item", file_record_type(), true))),
+            true,
+        ),
     ]))
 }
 

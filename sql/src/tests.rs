@@ -42,6 +42,7 @@ fn entry(log_id: &str, n_triplets: i64) -> CatalogEntry {
         sync_params: "{}".into(),
         ingested_at_ns: 0,
         mcrl_version: "t".into(),
+        files: None,
     }
 }
 

@@ -1,6 +1,7 @@
 //! The catalog (`logs/` table): one Parquet file per ingested log, written last when a log is
 //! published. It is what makes re-ingest idempotent (content hash) and what tells a reader which
-//! logs are complete.
+//! logs are complete; its `files` column lists the files published with the log (path, size,
+//! BLAKE3, rows), against which `mcrl verify` and ingest check them.
 
 use std::sync::Arc;
 
@@ -9,7 +10,7 @@ use arrow::array::{
     RecordBatch, StringArray, StringBuilder, StructBuilder,
 };
 use arrow::datatypes::{Float64Type, Int64Type};
-use mcrl_schemas::tables::{logs_schema, topic_stats_type};
+use mcrl_schemas::tables::{file_record_type, logs_schema, topic_stats_type};
 use serde::{Deserialize, Serialize};
 
 use crate::error::StoreError;
@@ -25,6 +26,29 @@ pub struct TopicStats {
     pub type_name: String,
     pub messages: i64,
     pub rate_hz: f64,
+}
+
+/// One file published with a log, as the catalog records it.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FileRecord {
+    /// Relative to the store root, `/`-separated (`triplets/split=train/log=a/part-0.parquet`).
+    pub path: String,
+    pub size: i64,
+    /// BLAKE3 of the whole file, hex.
+    pub blake3: String,
+    pub rows: i64,
+}
+
+impl FileRecord {
+    /// The record of a file just written at `path` (relative to the root).
+    pub fn of(path: String, written: &crate::writer::WrittenFile) -> FileRecord {
+        FileRecord {
+            path,
+            size: written.size as i64,
+            blake3: written.blake3.clone(),
+            rows: written.rows as i64,
+        }
+    }
 }
 
 /// One row of the catalog.
@@ -54,6 +78,9 @@ pub struct CatalogEntry {
     pub sync_params: String,
     pub ingested_at_ns: i64,
     pub mcrl_version: String,
+    /// The frames and triplets files published with this row; `None` in catalogs written
+    /// before the column existed (their files are unverified, not damaged).
+    pub files: Option<Vec<FileRecord>>,
 }
 
 impl CatalogEntry {
@@ -100,6 +127,50 @@ impl CatalogEntry {
             st.append(true);
         }
         topics.append(true);
+        let record_fields = match file_record_type() {
+            arrow::datatypes::DataType::Struct(fields) => fields,
+            _ => {
+                return Err(StoreError::Invalid(
+                    "file record type is not a struct".into(),
+                ))
+            }
+        };
+        let mut files = ListBuilder::new(StructBuilder::new(
+            record_fields,
+            vec![
+                Box::new(StringBuilder::new()),
+                Box::new(Int64Builder::new()),
+                Box::new(StringBuilder::new()),
+                Box::new(Int64Builder::new()),
+            ],
+        ))
+        .with_field(Arc::new(arrow::datatypes::Field::new(
+            "item",
+            file_record_type(),
+            true,
+        )));
+        match &self.files {
+            Some(records) => {
+                for r in records {
+                    let st = files.values();
+                    if let Some(b) = st.field_builder::<StringBuilder>(0) {
+                        b.append_value(&r.path);
+                    }
+                    if let Some(b) = st.field_builder::<Int64Builder>(1) {
+                        b.append_value(r.size);
+                    }
+                    if let Some(b) = st.field_builder::<StringBuilder>(2) {
+                        b.append_value(&r.blake3);
+                    }
+                    if let Some(b) = st.field_builder::<Int64Builder>(3) {
+                        b.append_value(r.rows);
+                    }
+                    st.append(true);
+                }
+                files.append(true);
+            }
+            None => files.append(false),
+        }
         let columns: Vec<ArrayRef> = vec![
             s(&self.log_id),
             s(&self.source_path),
@@ -122,6 +193,7 @@ impl CatalogEntry {
             s(&self.sync_params),
             i(self.ingested_at_ns),
             s(&self.mcrl_version),
+            Arc::new(files.finish()),
         ];
         RecordBatch::try_new(logs_schema(), columns).map_err(|source| StoreError::Arrow {
             context: format!("building the catalog row of {}", self.log_id),
@@ -182,6 +254,14 @@ impl CatalogEntry {
             Some(_) => Some(ints("source_mtime_ns")?),
             None => None,
         };
+        // Optional: absent from catalogs written before it existed.
+        let files =
+            match batch.column_by_name("files") {
+                Some(c) => Some(c.as_list_opt::<i32>().cloned().ok_or_else(|| {
+                    StoreError::Invalid("catalog column files is not a list".into())
+                })?),
+                None => None,
+            };
         let topics = col("topics")?
             .as_list_opt::<i32>()
             .cloned()
@@ -206,6 +286,10 @@ impl CatalogEntry {
                     }
                 }
             }
+            let records = match &files {
+                Some(f) if f.is_valid(row) => Some(file_records(&f.value(row))?),
+                _ => None,
+            };
             out.push(CatalogEntry {
                 log_id: log_id.value(row).to_string(),
                 source_path: source_path.value(row).to_string(),
@@ -231,6 +315,7 @@ impl CatalogEntry {
                 sync_params: sync.value(row).to_string(),
                 ingested_at_ns: at.value(row),
                 mcrl_version: version.value(row).to_string(),
+                files: records,
             });
         }
         Ok(out)
@@ -242,6 +327,37 @@ impl CatalogEntry {
         write_file(path, logs_schema(), TableKind::Logs, &[], &[batch])?;
         Ok(())
     }
+}
+
+/// The file records of one catalog row's `files` list.
+fn file_records(values: &ArrayRef) -> Result<Vec<FileRecord>, StoreError> {
+    let bad = || StoreError::Invalid("catalog column files does not hold file records".into());
+    let st = values.as_struct_opt().ok_or_else(bad)?;
+    let path = st
+        .column_by_name("path")
+        .and_then(|c| c.as_string_opt::<i32>())
+        .ok_or_else(bad)?;
+    let size = st
+        .column_by_name("size")
+        .and_then(|c| c.as_primitive_opt::<Int64Type>())
+        .ok_or_else(bad)?;
+    let hash = st
+        .column_by_name("blake3")
+        .and_then(|c| c.as_string_opt::<i32>())
+        .ok_or_else(bad)?;
+    let rows = st
+        .column_by_name("rows")
+        .and_then(|c| c.as_primitive_opt::<Int64Type>())
+        .ok_or_else(bad)?;
+    Ok((0..st.len())
+        .filter(|&k| st.is_valid(k))
+        .map(|k| FileRecord {
+            path: path.value(k).to_string(),
+            size: size.value(k),
+            blake3: hash.value(k).to_string(),
+            rows: rows.value(k),
+        })
+        .collect())
 }
 
 impl Store {
@@ -329,6 +445,12 @@ pub(crate) mod tests {
             sync_params: "{}".into(),
             ingested_at_ns: 5,
             mcrl_version: "0.1.0".into(),
+            files: Some(vec![FileRecord {
+                path: "frames/log=x/part-0.parquet".into(),
+                size: 1234,
+                blake3: "ab".repeat(32),
+                rows: 3,
+            }]),
         }
     }
 
@@ -363,6 +485,10 @@ pub(crate) mod tests {
         .unwrap();
         let read = store.catalog_entry("old_log").unwrap().unwrap();
         assert_eq!(read.source_mtime_ns, None);
+        assert_eq!(
+            read.files, entry.files,
+            "only the mtime column was left out"
+        );
         assert_eq!(read.content_hash, entry.content_hash);
         // SQL over old and new rows side by side: mcrl-sql's tests.
     }

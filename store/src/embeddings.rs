@@ -109,7 +109,7 @@ impl Store {
         entry: Option<&CatalogEntry>,
     ) -> Result<String, StoreError> {
         if let Some(e) = entry {
-            return Ok(format!("{}@{}", e.content_hash, e.ingested_at_ns));
+            return Ok(catalog_digest(e));
         }
         let mut hasher = blake3::Hasher::new();
         for file in &log.files {
@@ -129,6 +129,12 @@ impl Store {
             &graveyard.path().join("old"),
         )
     }
+}
+
+/// The triplets digest of a log with a catalog row: its content hash and the time it was
+/// published (see [`Store::triplets_digest`]).
+pub fn catalog_digest(entry: &CatalogEntry) -> String {
+    format!("{}@{}", entry.content_hash, entry.ingested_at_ns)
 }
 
 /// Writes one log's embeddings into a staging folder; [`EmbeddingsWriter::publish`] puts them

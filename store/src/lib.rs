@@ -24,7 +24,7 @@ pub mod triplets;
 pub mod url;
 pub mod writer;
 
-pub use catalog::CatalogEntry;
+pub use catalog::{CatalogEntry, FileRecord};
 pub use dynamics::{CheckpointFiles, DynamicsDir, DynamicsFile, PredictionRow};
 pub use embeddings::{EmbeddingRows, EmbeddingStamp, EmbeddingsWriter};
 pub use error::StoreError;
@@ -35,4 +35,4 @@ pub use publish::{LogStaging, StagedDir};
 pub use remote::{prepare_local, Remote};
 pub use triplets::{TrainingRow, TripletFile, TripletMeta};
 pub use url::StoreUrl;
-pub use writer::{ParquetSink, TableKind};
+pub use writer::{ParquetSink, TableKind, WrittenFile};

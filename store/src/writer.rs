@@ -1,5 +1,10 @@
 //! Parquet writing with the contract's settings: zstd, per-table row-group sizes (small for the
 //! image-heavy triplets, large for the narrow frames), and the mcrl key-value metadata.
+//!
+//! Every file is hashed as it is written: its footer records the BLAKE3 of the bytes before the
+//! footer ([`META_BODY_BLAKE3`], [`META_BODY_BYTES`]), so that any file of the store can be
+//! checked on its own, and [`ParquetSink::finish_file`] returns the size and BLAKE3 of the whole
+//! file, which the catalog records for the files of a log.
 
 use std::fs::File;
 use std::path::{Path, PathBuf};
@@ -12,6 +17,39 @@ use parquet::file::metadata::KeyValue;
 use parquet::file::properties::WriterProperties;
 
 use crate::error::StoreError;
+
+/// Key-value metadata: the BLAKE3 (hex) of the file's bytes before its footer.
+pub const META_BODY_BLAKE3: &str = "mcrl.body_blake3";
+/// Key-value metadata: how many bytes [`META_BODY_BLAKE3`] covers (from the start of the file).
+pub const META_BODY_BYTES: &str = "mcrl.body_bytes";
+
+/// A file as written: size, BLAKE3 of the whole file (hex) and rows.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct WrittenFile {
+    pub size: u64,
+    pub blake3: String,
+    pub rows: usize,
+}
+
+/// A file that hashes and counts the bytes written through it.
+struct HashingWriter {
+    file: File,
+    hasher: blake3::Hasher,
+    bytes: u64,
+}
+
+impl std::io::Write for HashingWriter {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let n = self.file.write(buf)?;
+        self.hasher.update(&buf[..n]);
+        self.bytes += n as u64;
+        Ok(n)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.file.flush()
+    }
+}
 
 /// Which table a file belongs to; decides its row-group size.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -56,7 +94,7 @@ pub fn writer_properties(kind: TableKind, metadata: &[(String, String)]) -> Writ
 /// A Parquet file being written, batch by batch.
 pub struct ParquetSink {
     path: PathBuf,
-    writer: ArrowWriter<File>,
+    writer: ArrowWriter<HashingWriter>,
     rows: usize,
 }
 
@@ -71,6 +109,11 @@ impl ParquetSink {
             std::fs::create_dir_all(parent).map_err(StoreError::io("cannot create", parent))?;
         }
         let file = File::create(path).map_err(StoreError::io("cannot create", path))?;
+        let file = HashingWriter {
+            file,
+            hasher: blake3::Hasher::new(),
+            bytes: 0,
+        };
         let writer = ArrowWriter::try_new(file, schema, Some(writer_properties(kind, metadata)))
             .map_err(|source| StoreError::Parquet {
                 path: path.to_path_buf(),
@@ -99,17 +142,42 @@ impl ParquetSink {
 
     /// Writes the footer and syncs the file to disk, so a rename after this publishes a whole file.
     pub fn finish(self) -> Result<usize, StoreError> {
+        Ok(self.finish_file()?.rows)
+    }
+
+    /// [`ParquetSink::finish`], returning the file's size and BLAKE3 as well. The footer
+    /// records the BLAKE3 of the bytes before it (the row groups).
+    pub fn finish_file(mut self) -> Result<WrittenFile, StoreError> {
         let path = self.path;
-        let file = self
-            .writer
-            .into_inner()
-            .map_err(|source| StoreError::Parquet {
-                path: path.clone(),
-                source,
-            })?;
-        file.sync_all()
+        let parquet_err = |source| StoreError::Parquet {
+            path: path.clone(),
+            source,
+        };
+        // Every row group out and through the buffer, so that the hasher has seen the body.
+        self.writer.flush().map_err(parquet_err)?;
+        self.writer
+            .sync()
+            .map_err(StoreError::io("cannot write", &path))?;
+        let body = self.writer.inner();
+        let (body_hash, body_bytes) = (body.hasher.finalize(), body.bytes);
+        self.writer.append_key_value_metadata(KeyValue::new(
+            META_BODY_BLAKE3.to_string(),
+            body_hash.to_hex().to_string(),
+        ));
+        self.writer.append_key_value_metadata(KeyValue::new(
+            META_BODY_BYTES.to_string(),
+            body_bytes.to_string(),
+        ));
+        let mut file = self.writer.into_inner().map_err(parquet_err)?;
+        std::io::Write::flush(&mut file).map_err(StoreError::io("cannot write", &path))?;
+        file.file
+            .sync_all()
             .map_err(StoreError::io("cannot sync", &path))?;
-        Ok(self.rows)
+        Ok(WrittenFile {
+            size: file.bytes,
+            blake3: file.hasher.finalize().to_hex().to_string(),
+            rows: self.rows,
+        })
     }
 }
 

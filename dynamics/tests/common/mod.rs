@@ -104,6 +104,7 @@ fn catalog_entry(f: &LogFrames, split: &str) -> CatalogEntry {
         sync_params: "{}".into(),
         ingested_at_ns: 0,
         mcrl_version: "test".into(),
+        files: None,
     }
 }
 
