@@ -329,6 +329,9 @@ impl CatalogEntry {
     }
 }
 
+/// Catalog files that cannot be read: `(log id from the file name, what is wrong)`.
+pub type UnreadableRows = Vec<(String, crate::integrity::Problem)>;
+
 /// The file records of one catalog row's `files` list.
 fn file_records(values: &ArrayRef) -> Result<Vec<FileRecord>, StoreError> {
     let bad = || StoreError::Invalid("catalog column files does not hold file records".into());
@@ -397,6 +400,46 @@ impl Store {
         std::fs::rename(&file, &target).map_err(StoreError::io("cannot publish", &target))?;
         sync_dir(target.parent());
         Ok(true)
+    }
+
+    /// Every published log that can be read, sorted by id, and a problem for each catalog file
+    /// that cannot (named by path relative to the root), for readers that leave a damaged log
+    /// out instead of failing whole.
+    pub fn catalog_checked(&self) -> Result<(Vec<CatalogEntry>, UnreadableRows), StoreError> {
+        let mut entries = Vec::new();
+        let mut damaged = Vec::new();
+        let dir = self.table_dir(mcrl_schemas::tables::LOGS);
+        for file in parquet_files(&dir)? {
+            let name = file
+                .file_name()
+                .map(|n| n.to_string_lossy().to_string())
+                .unwrap_or_default();
+            let log_id = name
+                .strip_prefix("part-")
+                .and_then(|n| n.strip_suffix(".parquet"))
+                .unwrap_or(&name)
+                .to_string();
+            let rows = read_file(&file).and_then(|batches| {
+                let mut rows = Vec::new();
+                for b in &batches {
+                    rows.extend(CatalogEntry::from_batch(b)?);
+                }
+                Ok(rows)
+            });
+            match rows {
+                Ok(rows) => entries.extend(rows),
+                Err(e) => damaged.push((
+                    log_id.clone(),
+                    crate::integrity::Problem {
+                        file: format!("{}/{name}", mcrl_schemas::tables::LOGS),
+                        kind: crate::integrity::ProblemKind::Catalog,
+                        detail: format!("the catalog row of log {log_id} cannot be read: {e}"),
+                    },
+                )),
+            }
+        }
+        entries.sort_by(|a, b| a.log_id.cmp(&b.log_id));
+        Ok((entries, damaged))
     }
 
     /// The catalog row of one log, if it is published.

@@ -140,7 +140,7 @@ impl Remote {
         self.url_of("")
     }
 
-    fn url_of(&self, rel: &str) -> String {
+    pub(crate) fn url_of(&self, rel: &str) -> String {
         let base = self.base.as_str().trim_end_matches('/');
         let key = self.key(rel);
         if key.as_ref().is_empty() {
