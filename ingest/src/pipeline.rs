@@ -20,7 +20,9 @@ use mcrl_schemas::tables::{
 use mcrl_schemas::{TopicMap, Upsampling, CHANNELS};
 use mcrl_store::catalog::TopicStats;
 use mcrl_store::layout::{part_file_name, rel};
-use mcrl_store::{CatalogEntry, FileRecord, LogStaging, ParquetSink, Store, TableKind};
+use mcrl_store::{
+    CatalogEntry, FileRecord, LogStaging, ParquetSink, PublishedFiles, Store, TableKind,
+};
 use serde::Serialize;
 
 use crate::background::{panic_message, Background};
@@ -51,6 +53,9 @@ pub struct IngestOptions {
     /// How long (log time) to wait for a preferred alternative topic before using a fallback,
     /// when the file has no summary that lists its topics.
     pub topic_grace_ns: i64,
+    /// Where the published files of an `s3://` store are (a listing of the bucket), for the
+    /// check before a skip; `None`: in the store folder itself.
+    pub published: Option<Arc<PublishedFiles>>,
 }
 
 impl Default for IngestOptions {
@@ -63,6 +68,7 @@ impl Default for IngestOptions {
             rehash: false,
             lenient: false,
             topic_grace_ns: 2_000_000_000,
+            published: None,
         }
     }
 }
@@ -980,7 +986,26 @@ fn ingest_log_inner(
                         ));
                     }
                 }
-                if let Some(check) = check {
+                // The log's published files must still be those recorded: their sizes are
+                // checked on every skip (a stat each), their checksums when the source was
+                // hashed anyway (it changed its mtime, or --rehash). Damage is re-ingested.
+                let damage = match check {
+                    Some(c) => store.check_log_files(
+                        &entry,
+                        opts.published.as_deref(),
+                        c == SkipCheck::ContentHash,
+                    ),
+                    None => Vec::new(),
+                };
+                if !damage.is_empty() {
+                    let what: Vec<String> = damage.iter().map(|p| p.to_string()).collect();
+                    report.warnings.push(format!(
+                        "{}: re-ingested, unchanged but its published files are damaged: {}",
+                        path.display(),
+                        what.join("; ")
+                    ));
+                }
+                if let Some(check) = check.filter(|_| damage.is_empty()) {
                     progress(meta.len());
                     report.skip_check = Some(check);
                     report.frames = entry.n_frames as u64;
@@ -1214,6 +1239,6 @@ fn ingest_log_inner(
     report.dropped_samples = dropped_samples;
     report.observation_seconds = observation_seconds;
     report.topics = topics;
-    report.warnings = warnings;
+    report.warnings.extend(warnings);
     Ok(LogStatus::Ingested)
 }

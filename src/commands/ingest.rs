@@ -21,6 +21,9 @@ use mcrl_store::Store;
 /// frames, then triplets, then their catalog row. An unchanged log is skipped: one with the
 /// size and modification time recorded in the catalog without being read, otherwise one with
 /// the same content hash (BLAKE3); --force redoes it, --rehash always compares hashes.
+/// Before a skip, the log's published files are checked against the sizes the catalog
+/// recorded (and against their BLAKE3 too whenever the source was hashed): a damaged log is
+/// re-ingested, with a warning that names the damaged file. `mcrl verify` checks everything.
 ///
 /// Examples:
 ///
@@ -217,7 +220,7 @@ pub fn run(mut args: IngestArgs) -> anyhow::Result<ExitCode> {
         image_height,
         ..SyncParams::default()
     };
-    let opts = IngestOptions {
+    let mut opts = IngestOptions {
         topic_map,
         params,
         split,
@@ -256,6 +259,7 @@ pub fn run(mut args: IngestArgs) -> anyhow::Result<ExitCode> {
         return Ok(ExitCode::SUCCESS);
     }
     let target = super::remote::Ingesting::open(&args.store, args.work_dir.as_deref())?;
+    opts.published = target.published.clone();
     let store: Store = target.store.clone();
     let files = mcrl_ingest::expand_inputs(&args.inputs).map_err(anyhow::Error::msg)?;
     if files.is_empty() {

@@ -7,20 +7,25 @@
 //! folder and the embeddings of the logs they wrote back when they finish. `mcrl sql` queries
 //! the bucket directly.
 
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
 use arrow::array::RecordBatch;
 use arrow::datatypes::SchemaRef;
 use mcrl_ingest::{IngestSummary, LogStatus};
-use mcrl_schemas::tables::LOGS;
+use mcrl_schemas::tables::{FRAMES, LOGS, TRIPLETS};
 use mcrl_store::remote::{ALL_TABLES, STALE_STAGING_AGE};
-use mcrl_store::{Remote, Store, StoreUrl};
+use mcrl_store::{PublishedFiles, Remote, Store, StoreUrl};
 
 /// The store an ingest writes to, with the bucket it mirrors when `--store` is `s3://`.
 pub struct Ingesting {
     pub store: Store,
+    /// For an `s3://` store: the sizes of the published frames and triplets in the bucket, which
+    /// ingest checks a log against before it skips it (the work folder holds only the catalog).
+    pub published: Option<Arc<PublishedFiles>>,
     remote: Option<(Remote, tokio::runtime::Runtime)>,
     url: String,
 }
@@ -30,14 +35,22 @@ impl Ingesting {
     /// pulls the remote catalog so that logs already in the bucket are skipped.
     pub fn open(url: &str, work_dir: Option<&Path>) -> anyhow::Result<Ingesting> {
         let (store, remote) = mcrl_store::prepare_local(url, work_dir)?;
+        let mut published = None;
         let remote = match remote {
             None => None,
             Some(remote) => {
                 let runtime = tokio::runtime::Runtime::new()?;
-                runtime
+                let sizes = runtime
                     .block_on(async {
                         remote.clean_stale_staging(STALE_STAGING_AGE).await?;
-                        remote.pull(&store, &[LOGS]).await
+                        remote.pull(&store, &[LOGS]).await?;
+                        let mut sizes = HashMap::new();
+                        for table in [FRAMES, TRIPLETS] {
+                            for (rel, meta) in remote.list(table).await? {
+                                sizes.insert(rel, meta.size);
+                            }
+                        }
+                        Ok::<_, mcrl_store::StoreError>(sizes)
                     })
                     .with_context(|| {
                         format!(
@@ -45,11 +58,13 @@ impl Ingesting {
                             store.root().display()
                         )
                     })?;
+                published = Some(Arc::new(PublishedFiles::new(sizes)));
                 Some((remote, runtime))
             }
         };
         Ok(Ingesting {
             store,
+            published,
             remote,
             url: url.to_string(),
         })
@@ -66,7 +81,13 @@ impl Ingesting {
             if log.status != LogStatus::Ingested {
                 continue;
             }
-            if let Err(e) = runtime.block_on(remote.push_log(&self.store, &log.log_id)) {
+            let pushed = runtime.block_on(remote.push_log(&self.store, &log.log_id));
+            if let (Ok(_), Some(published)) = (&pushed, &self.published) {
+                if let Ok(Some(entry)) = self.store.catalog_entry(&log.log_id) {
+                    published.record(&entry);
+                }
+            }
+            if let Err(e) = pushed {
                 log.status = LogStatus::Failed;
                 log.error = Some(format!(
                     "ingested into {} but not uploaded to {}: {e}",

@@ -184,9 +184,10 @@ fn stopping() -> bool {
 }
 
 /// Runs the watcher until SIGTERM / Ctrl-C.
-pub fn run(opts: WatchOptions, ingest: IngestOptions) -> anyhow::Result<()> {
+pub fn run(opts: WatchOptions, mut ingest: IngestOptions) -> anyhow::Result<()> {
     install_stop_handler()?;
     let target = Ingesting::open(&opts.store, opts.work_dir.as_deref())?;
+    ingest.published = target.published.clone();
     let source = match StoreUrl::parse(&opts.source)? {
         StoreUrl::Local(dir) => {
             anyhow::ensure!(
