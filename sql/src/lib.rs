@@ -10,6 +10,11 @@
 //! This is a crate of its own, beside `mcrl-store` rather than inside it, so that the crates
 //! that only write and read the store's files (ingest above all) neither wait for DataFusion to
 //! compile nor link it.
+//!
+//! DataFusion's read errors do not say which file they come from ("Parquet error: Invalid
+//! Parquet file. Corrupt footer"). A query that fails while reading is therefore followed by a
+//! check of the store's files ([`damaged_files_note`], `mcrl verify`'s footer check, and its
+//! checksums on stores small enough), and the error names the damaged files it found.
 
 use std::sync::Arc;
 
@@ -25,6 +30,7 @@ use mcrl_schemas::tables::{
     embeddings_schema, frames_schema, logs_schema, triplets_schema, EMBEDDINGS, FRAMES, LOGS,
     PART_LOG, PART_MODEL, PART_SPLIT, TRIPLETS,
 };
+use mcrl_store::verify::{verify, Level};
 use mcrl_store::{Remote, Store, StoreError, StoreUrl};
 
 pub mod object_stores;
@@ -36,6 +42,71 @@ pub enum SqlError {
     Store(#[from] StoreError),
     #[error("SQL error: {0}")]
     DataFusion(#[from] DataFusionError),
+    /// A query failed while reading, and the store holds damaged files (named in `note`).
+    /// `error` is not the error's `source`, so that a chain printer does not repeat it after
+    /// the note.
+    #[error("SQL error: {error}; {note}")]
+    Damaged {
+        error: DataFusionError,
+        note: String,
+    },
+}
+
+/// Stores whose tables hold at most this many bytes have their checksums checked too when a
+/// query fails and the footers are sound (a flipped byte inside a data page).
+pub const DIAGNOSE_HASH_LIMIT: u64 = 1 << 30;
+
+/// Whether a failed query may have failed on a damaged file (not on its own text or plan).
+pub fn is_read_error(e: &DataFusionError) -> bool {
+    !matches!(
+        e.find_root(),
+        DataFusionError::SQL(..)
+            | DataFusionError::Plan(_)
+            | DataFusionError::SchemaError(..)
+            | DataFusionError::NotImplemented(_)
+            | DataFusionError::ResourcesExhausted(_)
+            | DataFusionError::Configuration(_)
+    )
+}
+
+/// After a query failed while reading: the store's damaged files, in a sentence that names
+/// them and says how to repair them (`None` when every file checks out, or the check itself
+/// cannot run). Footers, sizes and row counts of every table, and, when they are sound and the
+/// tables hold at most [`DIAGNOSE_HASH_LIMIT`] bytes, checksums.
+pub async fn damaged_files_note(store: &impl StoreTables) -> Option<String> {
+    let remote = store.as_remote().ok()?;
+    let name = store.display_name();
+    let mut report = verify(&remote, &name, Level::Footers, 8).await.ok()?;
+    if report.is_sound() && report.bytes <= DIAGNOSE_HASH_LIMIT {
+        report = verify(&remote, &name, Level::Checksums, 8).await.ok()?;
+    }
+    if report.is_sound() {
+        return None;
+    }
+    let mut lines = report.problem_lines();
+    let n = lines.len();
+    lines.truncate(5);
+    let more = if n > 5 {
+        format!(" and {} more", n - 5)
+    } else {
+        String::new()
+    };
+    Some(format!(
+        "the store holds damaged files: {}{more}; `mcrl verify --store {name}` lists them all, \
+         and with --repair re-ingests or quarantines their logs",
+        lines.join("; ")
+    ))
+}
+
+/// A query error, naming the damaged files of `store` when it failed while reading.
+pub async fn explain(store: &impl StoreTables, e: DataFusionError) -> SqlError {
+    if !is_read_error(&e) {
+        return SqlError::DataFusion(e);
+    }
+    match damaged_files_note(store).await {
+        Some(note) => SqlError::Damaged { error: e, note },
+        None => SqlError::DataFusion(e),
+    }
 }
 
 /// `(table, file schema, partition keys)` of every table.
@@ -93,6 +164,12 @@ pub trait StoreTables {
     /// [`register_store_tables`]). A missing table folder reads as an empty table; nothing is
     /// created or read. Returns the table names.
     fn register_tables(&self, ctx: &SessionContext) -> Result<Vec<String>, SqlError>;
+
+    /// The store as object storage, for the file check after a failed query.
+    fn as_remote(&self) -> Result<Remote, StoreError>;
+
+    /// How error messages name the store (what `--store` would be).
+    fn display_name(&self) -> String;
 }
 
 impl StoreTables for Store {
@@ -104,6 +181,14 @@ impl StoreTables for Store {
         })?;
         register_tables_at(ctx, root)
     }
+
+    fn as_remote(&self) -> Result<Remote, StoreError> {
+        Remote::local(self.root())
+    }
+
+    fn display_name(&self) -> String {
+        self.root().display().to_string()
+    }
 }
 
 impl StoreTables for Remote {
@@ -111,6 +196,14 @@ impl StoreTables for Remote {
     fn register_tables(&self, ctx: &SessionContext) -> Result<Vec<String>, SqlError> {
         ctx.register_object_store(self.base_url(), self.object_store().clone());
         register_tables_at(ctx, &self.url())
+    }
+
+    fn as_remote(&self) -> Result<Remote, StoreError> {
+        Ok(self.clone())
+    }
+
+    fn display_name(&self) -> String {
+        self.url()
     }
 }
 
@@ -136,12 +229,16 @@ pub fn session(store: &impl StoreTables) -> Result<SessionContext, SqlError> {
     Ok(ctx)
 }
 
-/// Runs one query on `store` and collects its result.
+/// Runs one query on `store` and collects its result. A query that fails while reading names
+/// the store's damaged files (see [`explain`]).
 pub async fn query(
     store: &impl StoreTables,
     sql: &str,
 ) -> Result<(SchemaRef, Vec<RecordBatch>), SqlError> {
-    collect(&session(store)?, sql).await
+    match collect(&session(store)?, sql).await {
+        Ok(r) => Ok(r),
+        Err(e) => Err(explain(store, e).await),
+    }
 }
 
 /// Runs one query on the store named by `store` (see [`register_store_tables`]).
@@ -149,15 +246,16 @@ pub async fn query_store(
     store: &str,
     sql: &str,
 ) -> Result<(SchemaRef, Vec<RecordBatch>), SqlError> {
-    let ctx = SessionContext::new_with_config(session_config());
-    register_store_tables(&ctx, store)?;
-    collect(&ctx, sql).await
+    match StoreUrl::parse(store)? {
+        StoreUrl::Local(path) => query(&Store::at(path), sql).await,
+        remote => query(&Remote::from_url(&remote)?, sql).await,
+    }
 }
 
 async fn collect(
     ctx: &SessionContext,
     sql: &str,
-) -> Result<(SchemaRef, Vec<RecordBatch>), SqlError> {
+) -> Result<(SchemaRef, Vec<RecordBatch>), DataFusionError> {
     let df = ctx.sql(sql).await?;
     let schema: SchemaRef = Arc::new(df.schema().as_arrow().clone());
     Ok((schema, df.collect().await?))

@@ -140,3 +140,56 @@ fn a_query_that_does_not_plan_names_what_is_wrong() {
     assert!(err.to_string().starts_with("SQL error: "), "{err}");
     assert!(err.to_string().contains("nope"), "{err}");
 }
+
+#[tokio::test]
+async fn a_query_that_fails_on_a_damaged_file_names_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = Store::open(dir.path()).unwrap();
+    entry("a", 1).write(&store.catalog_file("a")).unwrap();
+    entry("b", 1).write(&store.catalog_file("b")).unwrap();
+    let file = store.catalog_file("b");
+    let len = std::fs::metadata(&file).unwrap().len();
+    std::fs::OpenOptions::new()
+        .write(true)
+        .open(&file)
+        .unwrap()
+        .set_len(len - 10)
+        .unwrap();
+    let err = query(&store, "SELECT count(*) FROM logs")
+        .await
+        .unwrap_err();
+    assert!(matches!(err, SqlError::Damaged { .. }), "{err:?}");
+    let text = err.to_string();
+    assert!(text.contains("logs/part-b.parquet"), "{text}");
+    assert!(text.contains("mcrl verify --store"), "{text}");
+    // A query that does not read the damaged file still answers; one that is wrong by its
+    // own text is not blamed on the store.
+    assert!(query(&store, "SELECT count(*) FROM frames").await.is_ok());
+    let err = query(&store, "SELECT nope FROM logs").await.unwrap_err();
+    assert!(matches!(err, SqlError::DataFusion(_)), "{err:?}");
+
+    // The same on a bucket read in place.
+    let remote = Remote::with_store(
+        Arc::new(InMemory::new()),
+        Url::parse("memory://test").unwrap(),
+        "s",
+    );
+    let local = tempfile::tempdir().unwrap();
+    let local = Store::open(local.path()).unwrap();
+    entry("c", 1).write(&local.catalog_file("c")).unwrap();
+    remote.push_log(&local, "c").await.unwrap();
+    use object_store::ObjectStoreExt;
+    remote
+        .object_store()
+        .put(
+            &remote.key("logs/part-c.parquet"),
+            object_store::PutPayload::from(b"PAR1 not a footer".to_vec()),
+        )
+        .await
+        .unwrap();
+    let err = query(&remote, "SELECT count(*) FROM logs")
+        .await
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("logs/part-c.parquet"), "{err}");
+}

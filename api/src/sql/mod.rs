@@ -393,8 +393,22 @@ fn check_windows(plan: &Arc<dyn ExecutionPlan>) -> Result<(), ApiError> {
     Ok(())
 }
 
+/// A failure of [`execute_inner`]: already an API error, or DataFusion's, which
+/// [`execute`] turns into one (naming the store's damaged files when it failed reading).
+enum ExecError {
+    Api(ApiError),
+    Df(DataFusionError),
+}
+
+impl From<ApiError> for ExecError {
+    fn from(e: ApiError) -> Self {
+        ExecError::Api(e)
+    }
+}
+
 /// Runs a query against the store at `root` and encodes its result: parse, check, plan,
 /// execute and encode all happen here (the caller puts the time limit around all of it).
+/// A query that fails reading a damaged file is a store error that names it.
 pub async fn execute(
     root: PathBuf,
     sql: String,
@@ -402,7 +416,31 @@ pub async fn execute(
     lim: SqlLimits,
     caps: Arc<Caps>,
 ) -> Result<Encoded, ApiError> {
-    let (ctx, tables) = session(&root, &lim, &caps).await?;
+    match execute_inner(&root, sql, format, &lim, &caps).await {
+        Ok(encoded) => Ok(encoded),
+        Err(ExecError::Api(e)) => Err(e),
+        Err(ExecError::Df(e)) => {
+            let read = mcrl_sql::is_read_error(&e);
+            let api = df_err(e, &lim);
+            if read && matches!(api, ApiError::Sql(_) | ApiError::Unavailable(_)) {
+                let store = mcrl_store::Store::at(&root);
+                if let Some(note) = mcrl_sql::damaged_files_note(&store).await {
+                    return Err(ApiError::Store(format!("{api}; {note}")));
+                }
+            }
+            Err(api)
+        }
+    }
+}
+
+async fn execute_inner(
+    root: &Path,
+    sql: String,
+    format: Format,
+    lim: &SqlLimits,
+    caps: &Arc<Caps>,
+) -> Result<Encoded, ExecError> {
+    let (ctx, tables) = session(root, lim, caps).await?;
     check_read_only(&sql, &tables)?;
     let opts = SQLOptions::new()
         .with_allow_ddl(false)
@@ -411,26 +449,23 @@ pub async fn execute(
     let df = ctx
         .sql_with_options(&sql, opts)
         .await
-        .map_err(|e| df_err(e, &lim))?;
+        .map_err(ExecError::Df)?;
     let schema = Arc::new(df.schema().as_arrow().clone());
     let df = df
         .limit(0, Some(lim.row_limit + 1))
-        .map_err(|e| df_err(e, &lim))?;
+        .map_err(ExecError::Df)?;
     let task = Arc::new(df.task_ctx());
-    let plan = df
-        .create_physical_plan()
-        .await
-        .map_err(|e| df_err(e, &lim))?;
+    let plan = df.create_physical_plan().await.map_err(ExecError::Df)?;
     check_windows(&plan)?;
-    let plan = cancel::guard(plan, &caps).map_err(|e| df_err(e, &lim))?;
+    let plan = cancel::guard(plan, caps).map_err(ExecError::Df)?;
     let mut stream =
-        datafusion::physical_plan::execute_stream(plan, task).map_err(|e| df_err(e, &lim))?;
+        datafusion::physical_plan::execute_stream(plan, task).map_err(ExecError::Df)?;
     let mut enc = Encoder::new(format, &schema, lim.max_bytes)?;
     let mut rows = 0usize;
     while let Some(batch) = stream.next().await {
-        let batch = batch.map_err(|e| df_err(e, &lim))?;
+        let batch = batch.map_err(ExecError::Df)?;
         if rows + batch.num_rows() > lim.row_limit {
-            return Err(ApiError::RowLimit(lim.row_limit));
+            return Err(ApiError::RowLimit(lim.row_limit).into());
         }
         enc.write(&batch, rows).await?;
         rows += batch.num_rows();
