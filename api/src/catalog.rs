@@ -7,6 +7,12 @@
 //! decoded once and kept (by path, size and modification time) in the catalog's
 //! [`LoadCache`], so a reload after one new log decodes that log's files and reuses the rest;
 //! a model none of whose files changed keeps its matrices (and HNSW graphs) as they are.
+//!
+//! A damaged log does not stop the server: a log whose catalog row cannot be read, whose
+//! published files do not have the sizes its catalog row recorded, or whose triplets cannot be
+//! read is left out (its triplets and embeddings), and a damaged embeddings file leaves out
+//! that model's rows of the log; each is listed in [`Catalog::damaged`], which `/healthz` and
+//! `/metrics` report. Checksums are not computed here (`mcrl verify` does).
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::{Path, PathBuf};
@@ -17,6 +23,7 @@ use mcrl_store::embeddings::{read_embedding_files, EmbeddingRows};
 use mcrl_store::fingerprint::FileStamp;
 use mcrl_store::triplets::read_triplet_meta_file;
 use mcrl_store::Store;
+use serde::Serialize;
 
 use crate::error::ApiError;
 use crate::search::{self, Hit, HnswIndex, HnswParams, Matrix};
@@ -97,6 +104,20 @@ pub struct ModelIndex {
     /// Its files, one or more per log, with their stamps when loaded.
     pub files: Vec<PathBuf>,
     stamps: Vec<Option<FileStamp>>,
+    /// Its files that could not be read, whose rows are left out.
+    pub left_out: Vec<Damage>,
+}
+
+/// A damaged file that a load left out, with what it took out of the index.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize)]
+pub struct Damage {
+    pub log_id: String,
+    /// Relative to the store root.
+    pub file: String,
+    /// What is wrong with it, in a sentence.
+    pub problem: String,
+    /// `log` (its triplets and every model's embeddings of it) or `embeddings of <model>`.
+    pub left_out: String,
 }
 
 impl ModelIndex {
@@ -179,6 +200,8 @@ pub struct Catalog {
     pub cache: LoadCache,
     /// Files decoded by the load that built this catalog (the rest came from the cache).
     pub decoded_files: usize,
+    /// Damaged files and what they left out, sorted by log and file.
+    pub damaged: Vec<Damage>,
 }
 
 impl Catalog {
@@ -194,6 +217,7 @@ impl Catalog {
             generation: 0,
             cache: LoadCache::default(),
             decoded_files: 0,
+            damaged: Vec::new(),
         }
     }
 
@@ -234,21 +258,76 @@ impl Catalog {
         let mut cache = LoadCache::default();
         let mut decoded = 0usize;
 
-        let mut metas = Vec::new();
-        let mut files = Vec::new();
+        // Logs left out whole: unreadable catalog rows, and rows whose files are not the size
+        // recorded (a stat each).
+        let relative = |p: &Path| {
+            p.strip_prefix(root)
+                .unwrap_or(p)
+                .to_string_lossy()
+                .replace('\\', "/")
+        };
+        let mut damaged: Vec<Damage> = Vec::new();
+        let mut excluded: HashSet<String> = HashSet::new();
+        let (entries, bad_rows) = st.catalog_checked().map_err(store_err)?;
+        fn leave_out(
+            excluded: &mut HashSet<String>,
+            damaged: &mut Vec<Damage>,
+            log: &str,
+            file: String,
+            problem: String,
+        ) {
+            excluded.insert(log.to_string());
+            damaged.push(Damage {
+                log_id: log.to_string(),
+                file,
+                problem,
+                left_out: "log".into(),
+            });
+        }
+        for (log, p) in bad_rows {
+            leave_out(&mut excluded, &mut damaged, &log, p.file, p.detail);
+        }
+        for e in &entries {
+            for p in st.check_log_files(e, None, false) {
+                leave_out(&mut excluded, &mut damaged, &e.log_id, p.file, p.detail);
+            }
+        }
+
+        let mut loaded = Vec::new();
         for shard in st.triplet_shards(&[]).map_err(store_err)? {
-            let file = files.len() as u32;
+            if excluded.contains(&shard.log) {
+                continue;
+            }
             let stamp = FileStamp::of(&shard.path);
             let rows = match (stamp, old.triplets.get(&shard.path)) {
                 (Some(s), Some((was, rows))) if *was == s => rows.clone(),
                 _ => {
                     decoded += 1;
-                    Arc::new(
-                        read_triplet_meta_file(&shard.path, &shard.split, &shard.log, 0)
-                            .map_err(store_err)?,
-                    )
+                    match read_triplet_meta_file(&shard.path, &shard.split, &shard.log, 0) {
+                        Ok(rows) => Arc::new(rows),
+                        Err(e) => {
+                            leave_out(
+                                &mut excluded,
+                                &mut damaged,
+                                &shard.log,
+                                relative(&shard.path),
+                                e.to_string(),
+                            );
+                            continue;
+                        }
+                    }
                 }
             };
+            loaded.push((shard, stamp, rows));
+        }
+        let mut metas = Vec::new();
+        let mut files = Vec::new();
+        for (shard, stamp, rows) in loaded {
+            // A log with one unreadable shard is left out whole.
+            if excluded.contains(&shard.log) {
+                continue;
+            }
+            let file = files.len() as u32;
             metas.extend(rows.iter().map(|m| TripletMeta { file, ..m.clone() }));
             if let Some(s) = stamp {
                 cache.triplets.insert(shard.path.clone(), (s, rows));
@@ -286,6 +365,7 @@ impl Catalog {
                 .embedding_files(&id)
                 .map_err(store_err)?
                 .into_iter()
+                .filter(|(log, _)| !excluded.contains(log))
                 .flat_map(|(_, f)| f)
                 .collect();
             if files.is_empty() {
@@ -320,18 +400,37 @@ impl Catalog {
                     scene: m.scene.clone(),
                     files,
                     stamps,
+                    left_out: m.left_out.clone(),
                 },
                 None => {
                     let mut parts = Vec::with_capacity(files.len());
+                    let mut left_out = Vec::new();
                     for (f, s) in files.iter().zip(&stamps) {
                         let rows = match cache.embeddings.get(f) {
                             Some((_, rows)) => rows.clone(),
                             None => {
                                 decoded += 1;
-                                let rows = Arc::new(
-                                    read_embedding_files(std::slice::from_ref(f), false)
-                                        .map_err(store_err)?,
-                                );
+                                let rows =
+                                    match read_embedding_files(std::slice::from_ref(f), false) {
+                                        Ok(rows) => Arc::new(rows),
+                                        Err(e) => {
+                                            let log = f
+                                                .parent()
+                                                .and_then(|d| d.file_name())
+                                                .map(|n| n.to_string_lossy().to_string())
+                                                .unwrap_or_default();
+                                            left_out.push(Damage {
+                                                log_id: log
+                                                    .strip_prefix("log=")
+                                                    .unwrap_or(&log)
+                                                    .to_string(),
+                                                file: relative(f),
+                                                problem: e.to_string(),
+                                                left_out: format!("embeddings of {id}"),
+                                            });
+                                            continue;
+                                        }
+                                    };
                                 if let Some(s) = s {
                                     cache.embeddings.insert(f.clone(), (*s, rows.clone()));
                                 }
@@ -340,11 +439,15 @@ impl Catalog {
                         };
                         parts.push(rows);
                     }
-                    build_model(&id, &parts, files, stamps, kind, &triplets)?
+                    let mut index = build_model(&id, &parts, files, stamps, kind, &triplets)?;
+                    index.left_out = left_out;
+                    index
                 }
             };
+            damaged.extend(index.left_out.iter().cloned());
             models.insert(id, index);
         }
+        damaged.sort_by(|a, b| (&a.log_id, &a.file).cmp(&(&b.log_id, &b.file)));
         // Default: the model named in the config, else the newest (latest file mtime; ties
         // go to the larger id).
         let newest = |m: &ModelIndex| {
@@ -370,6 +473,7 @@ impl Catalog {
             generation,
             cache,
             decoded_files: decoded,
+            damaged,
         })
     }
 
@@ -491,6 +595,7 @@ fn build_model(
         scene: Arc::new(scene),
         files,
         stamps,
+        left_out: Vec::new(),
     })
 }
 
@@ -600,5 +705,56 @@ mod tests {
         let again = Catalog::reload(&more, dir.path(), IndexKind::Exact, None, 4).unwrap();
         assert_eq!(again.decoded_files, 2);
         assert_eq!(again.models["m1"].ids.len(), 7);
+    }
+
+    #[test]
+    fn a_damaged_log_is_left_out_and_reported() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).unwrap();
+        add_log(&store, "a", 3);
+        add_log(&store, "b", 2);
+        add_log(&store, "c", 4);
+        // b: truncated triplets; c: a damaged embeddings file.
+        let shard = store.triplets_dir("train", "b").join("part-0.parquet");
+        let len = std::fs::metadata(&shard).unwrap().len();
+        std::fs::OpenOptions::new()
+            .write(true)
+            .open(&shard)
+            .unwrap()
+            .set_len(len / 2)
+            .unwrap();
+        std::fs::write(
+            store.embeddings_log_dir("m1", "c").join("part-0.parquet"),
+            b"not parquet",
+        )
+        .unwrap();
+        let c = Catalog::load(dir.path(), IndexKind::Exact, None, 1).unwrap();
+        assert_eq!(c.triplets.metas.len(), 7, "a and c");
+        assert!(c.triplets.get("b:0").is_none());
+        assert_eq!(c.models["m1"].ids.len(), 3, "only a's embeddings");
+        let damaged: Vec<(&str, &str, &str)> = c
+            .damaged
+            .iter()
+            .map(|d| (d.log_id.as_str(), d.file.as_str(), d.left_out.as_str()))
+            .collect();
+        assert_eq!(
+            damaged,
+            vec![
+                ("b", "triplets/split=train/log=b/part-0.parquet", "log"),
+                (
+                    "c",
+                    "embeddings/model=m1/log=c/part-0.parquet",
+                    "embeddings of m1"
+                ),
+            ]
+        );
+        assert!(
+            c.damaged[0].problem.contains("part-0.parquet"),
+            "{:?}",
+            c.damaged[0]
+        );
+        // A reload that reuses the model keeps reporting its damage.
+        let again = Catalog::reload(&c, dir.path(), IndexKind::Exact, None, 2).unwrap();
+        assert_eq!(again.damaged.len(), 2);
     }
 }

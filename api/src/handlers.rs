@@ -646,13 +646,16 @@ pub async fn models(State(st): State<AppState>) -> Json<Value> {
 }
 
 /// `GET /healthz` (never needs the token).
+/// `status` is `degraded` while damaged logs are left out of the index (`damaged` lists them:
+/// log, file, problem, what was left out); the server still answers.
 pub async fn healthz(State(st): State<AppState>) -> Json<Value> {
     let c = st.catalog();
     Json(json!({
-        "status": "ok",
+        "status": if c.damaged.is_empty() { "ok" } else { "degraded" },
         "models": c.models.len(),
         "triplets": c.triplets.metas.len(),
         "generation": c.generation,
+        "damaged": c.damaged,
     }))
 }
 

@@ -126,6 +126,24 @@ impl Metrics {
         out.push_str("# HELP mcrl_triplets Triplets whose metadata is loaded.\n");
         out.push_str("# TYPE mcrl_triplets gauge\n");
         let _ = writeln!(out, "mcrl_triplets {}", catalog.triplets.metas.len());
+        out.push_str(
+            "# HELP mcrl_damaged_logs Logs with a damaged file (left out whole, or one model's embeddings of them).\n",
+        );
+        out.push_str("# TYPE mcrl_damaged_logs gauge\n");
+        let logs: std::collections::BTreeSet<&str> =
+            catalog.damaged.iter().map(|d| d.log_id.as_str()).collect();
+        let _ = writeln!(out, "mcrl_damaged_logs {}", logs.len());
+        out.push_str("# HELP mcrl_damaged_file A damaged file left out of the index (`mcrl verify` repairs it).\n");
+        out.push_str("# TYPE mcrl_damaged_file gauge\n");
+        for d in &catalog.damaged {
+            let _ = writeln!(
+                out,
+                "mcrl_damaged_file{{log=\"{}\",file=\"{}\",left_out=\"{}\"}} 1",
+                esc(&d.log_id),
+                esc(&d.file),
+                esc(&d.left_out)
+            );
+        }
         out.push_str("# HELP mcrl_index_generation Catalog generation (bumped on reload).\n");
         out.push_str("# TYPE mcrl_index_generation gauge\n");
         let _ = writeln!(out, "mcrl_index_generation {}", catalog.generation);

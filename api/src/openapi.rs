@@ -564,14 +564,20 @@ pub fn document(st: &AppState) -> Value {
     paths.insert(
         "/healthz".into(),
         json!({"get": {
-            "summary": "Liveness (never needs the token, never waits behind other requests)",
+            "summary": "Liveness (never needs the token, never waits behind other requests); degraded while damaged logs are left out",
             "security": [],
             "responses": ok_json("Alive", json!({
-                "type": "object", "required": ["status", "models", "triplets", "generation"],
+                "type": "object", "required": ["status", "models", "triplets", "generation", "damaged"],
                 "properties": {
-                    "status": {"type": "string", "enum": ["ok"]},
+                    "status": {"type": "string", "enum": ["ok", "degraded"]},
                     "models": {"type": "integer"}, "triplets": {"type": "integer"},
-                    "generation": {"type": "integer"}
+                    "generation": {"type": "integer"},
+                    "damaged": {"type": "array", "items": {"type": "object",
+                        "required": ["log_id", "file", "problem", "left_out"],
+                        "properties": {
+                            "log_id": {"type": "string"}, "file": {"type": "string"},
+                            "problem": {"type": "string"}, "left_out": {"type": "string"}
+                        }}}
                 }}))
         }}),
     );

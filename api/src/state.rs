@@ -48,6 +48,7 @@ impl AppState {
             )));
         }
         let catalog = Catalog::load(&cfg.store, cfg.index, cfg.default_model.as_deref(), 1)?;
+        warn_damaged(&catalog);
         let base_rss = crate::limits::rss_bytes().unwrap_or(0);
         Ok(Self(Arc::new(Inner {
             base_rss,
@@ -97,6 +98,7 @@ impl AppState {
         .map_err(|e| ApiError::Internal(format!("reload task failed: {e}")))?;
         match built {
             Ok(c) => {
+                warn_damaged(&c);
                 let c = Arc::new(c);
                 self.generation.store(generation, Ordering::SeqCst);
                 match self.catalog.write() {
@@ -138,5 +140,18 @@ impl AppState {
                 let _ = self.reload().await;
             }
         }
+    }
+}
+
+/// Logs each damaged file a load left out (also in `/healthz` and `/metrics`).
+fn warn_damaged(catalog: &Catalog) {
+    for d in &catalog.damaged {
+        tracing::warn!(
+            log = %d.log_id,
+            file = %d.file,
+            left_out = %d.left_out,
+            "damaged file left out of the index: {}; `mcrl verify --repair` re-ingests or quarantines it",
+            d.problem
+        );
     }
 }

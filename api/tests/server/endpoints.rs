@@ -606,17 +606,37 @@ fn reload_on_change_and_by_admin_endpoint() {
     for _ in 0..3 {
         assert_eq!(srv.post_json("/v1/admin/reload", &json!({})).status, 200);
     }
-    // A broken file: the reload fails, the current index stays in service.
+    // A broken file is left out of the index and reported; the rest of m3 stays.
+    let broken = mcrl_store::Store::at(dir.path())
+        .embeddings_log_dir("m3", LOGS[0].0)
+        .join(mcrl_store::layout::part_file_name(1));
+    std::fs::write(&broken, b"not parquet").expect("write");
+    let r = srv.post_json("/v1/admin/reload", &json!({}));
+    assert_eq!(r.status, 200, "{}", r.text());
+    let h = srv.get("/healthz").json();
+    assert_eq!(h["status"], json!("degraded"), "{h}");
+    assert_eq!(
+        h["damaged"][0]["left_out"],
+        json!("embeddings of m3"),
+        "{h}"
+    );
+    assert!(h["damaged"][0]["file"]
+        .as_str()
+        .is_some_and(|f| f.ends_with(&format!("log={}/part-1.parquet", LOGS[0].0))));
+    std::fs::remove_file(&broken).expect("remove");
+    // A reload that cannot build the index fails, and the current index stays in service
+    // (here: a file of the layout before per-log embeddings).
     std::fs::write(
         mcrl_store::Store::at(dir.path())
-            .embeddings_log_dir("m3", LOGS[0].0)
-            .join(mcrl_store::layout::part_file_name(1)),
-        b"not parquet",
+            .embeddings_dir("m3")
+            .join("part-0.parquet"),
+        b"old layout",
     )
     .expect("write");
     let r = srv.post_json("/v1/admin/reload", &json!({}));
     assert_eq!(r.error(503), "unavailable");
     assert!(models(&srv).contains(&"m3".to_string()));
+    assert_eq!(srv.get("/healthz").json()["status"], json!("degraded"));
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     let n = searcher.join().expect("searcher");
     assert!(n > 0);
