@@ -29,6 +29,8 @@ use clap::{CommandFactory, FromArgMatches, Parser};
 ///
 ///   mcrl serve --store store/
 ///
+///   mcrl verify --store store/ --repair      # check every file; re-ingest or quarantine damage
+///
 /// `mcrl COMMAND --help` explains each command.
 #[derive(Parser)]
 #[command(name = "mcrl", version, about, long_about, verbatim_doc_comment)]

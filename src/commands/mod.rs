@@ -17,6 +17,7 @@ pub mod serve;
 pub mod sql;
 pub mod synth;
 pub mod torch;
+pub mod verify;
 
 /// The subcommands that do not need libtorch.
 #[derive(Subcommand)]
@@ -29,6 +30,7 @@ pub enum Command {
     Serve(serve::ServeArgs),
     /// Benchmarks that print a ratio against a baseline measured in the same run.
     Bench(bench::BenchArgs),
+    Verify(verify::VerifyArgs),
 }
 
 impl Command {
@@ -42,6 +44,7 @@ impl Command {
             #[cfg(not(feature = "torch"))]
             Command::Serve(args) => serve::run(args),
             Command::Bench(args) => bench::run(args),
+            Command::Verify(args) => verify::run(args),
         }
     }
 }

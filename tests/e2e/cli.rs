@@ -18,7 +18,7 @@ fn help_lists_every_command_including_the_libtorch_ones() {
     assert!(out.status.success(), "{}", stderr(&out));
     let help = stdout(&out);
     for command in [
-        "ingest", "sql", "cluster", "synth", "serve", "bench", "train", "embed", "eval",
+        "ingest", "sql", "cluster", "synth", "serve", "bench", "verify", "train", "embed", "eval",
     ] {
         assert!(
             help.lines()
