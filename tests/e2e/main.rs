@@ -17,4 +17,5 @@ mod ingest_behaviour;
 mod object_store;
 mod reference_protocol;
 mod serve_limits;
+mod verify;
 mod watch;
