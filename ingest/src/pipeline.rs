@@ -19,7 +19,10 @@ use mcrl_schemas::tables::{
 };
 use mcrl_schemas::{TopicMap, Upsampling, CHANNELS};
 use mcrl_store::catalog::TopicStats;
-use mcrl_store::{CatalogEntry, LogStaging, ParquetSink, Store, TableKind};
+use mcrl_store::layout::{part_file_name, rel};
+use mcrl_store::{
+    CatalogEntry, FileRecord, LogStaging, ParquetSink, PublishedFiles, Store, TableKind,
+};
 use serde::Serialize;
 
 use crate::background::{panic_message, Background};
@@ -50,6 +53,9 @@ pub struct IngestOptions {
     /// How long (log time) to wait for a preferred alternative topic before using a fallback,
     /// when the file has no summary that lists its topics.
     pub topic_grace_ns: i64,
+    /// Where the published files of an `s3://` store are (a listing of the bucket), for the
+    /// check before a skip; `None`: in the store folder itself.
+    pub published: Option<Arc<PublishedFiles>>,
 }
 
 impl Default for IngestOptions {
@@ -62,6 +68,7 @@ impl Default for IngestOptions {
             rehash: false,
             lenient: false,
             topic_grace_ns: 2_000_000_000,
+            published: None,
         }
     }
 }
@@ -979,7 +986,26 @@ fn ingest_log_inner(
                         ));
                     }
                 }
-                if let Some(check) = check {
+                // The log's published files must still be those recorded: their sizes are
+                // checked on every skip (a stat each), their checksums when the source was
+                // hashed anyway (it changed its mtime, or --rehash). Damage is re-ingested.
+                let damage = match check {
+                    Some(c) => store.check_log_files(
+                        &entry,
+                        opts.published.as_deref(),
+                        c == SkipCheck::ContentHash,
+                    ),
+                    None => Vec::new(),
+                };
+                if !damage.is_empty() {
+                    let what: Vec<String> = damage.iter().map(|p| p.to_string()).collect();
+                    report.warnings.push(format!(
+                        "{}: re-ingested, unchanged but its published files are damaged: {}",
+                        path.display(),
+                        what.join("; ")
+                    ));
+                }
+                if let Some(check) = check.filter(|_| damage.is_empty()) {
                     progress(meta.len());
                     report.skip_check = Some(check);
                     report.frames = entry.n_frames as u64;
@@ -1147,8 +1173,23 @@ fn ingest_log_inner(
         triplets_sink,
         ..
     } = ingest;
-    frames_sink.finish().map_err(store_err)?;
-    triplets_sink.finish().map_err(store_err)?;
+    let frames_file = frames_sink.finish_file().map_err(store_err)?;
+    let triplets_file = triplets_sink.finish_file().map_err(store_err)?;
+    // What `mcrl verify` and the next ingest's skip decision check the published files against.
+    let files = vec![
+        FileRecord::of(
+            format!("{}/{}", rel::frames_dir(log_id), part_file_name(0)),
+            &frames_file,
+        ),
+        FileRecord::of(
+            format!(
+                "{}/{}",
+                rel::triplets_dir(&split, log_id),
+                part_file_name(0)
+            ),
+            &triplets_file,
+        ),
+    ];
 
     let entry = CatalogEntry {
         log_id: log_id.to_string(),
@@ -1185,6 +1226,7 @@ fn ingest_log_inner(
             .map(|d| d.as_nanos() as i64)
             .unwrap_or(0),
         mcrl_version: env!("CARGO_PKG_VERSION").into(),
+        files: Some(files),
     };
     entry.write(&staging.catalog_file()).map_err(store_err)?;
     staging.publish(store, &split).map_err(store_err)?;
@@ -1197,6 +1239,6 @@ fn ingest_log_inner(
     report.dropped_samples = dropped_samples;
     report.observation_seconds = observation_seconds;
     report.topics = topics;
-    report.warnings = warnings;
+    report.warnings.extend(warnings);
     Ok(LogStatus::Ingested)
 }
