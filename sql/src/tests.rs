@@ -73,12 +73,15 @@ async fn empty_store_answers_and_catalog_is_queryable() {
 }
 
 #[tokio::test]
-async fn catalog_rows_from_before_the_mtime_column_read_beside_new_ones() {
+async fn catalog_rows_from_before_the_mtime_and_files_columns_read_beside_new_ones() {
     let dir = tempfile::tempdir().unwrap();
     let store = Store::open(dir.path()).unwrap();
     let batch = entry("old_log", 1).to_batch().unwrap();
+    // The oldest rows have neither the mtime nor the files column.
     let keep: Vec<usize> = (0..batch.num_columns())
-        .filter(|&i| batch.schema().field(i).name() != "source_mtime_ns")
+        .filter(|&i| {
+            !["source_mtime_ns", "files"].contains(&batch.schema().field(i).name().as_str())
+        })
         .collect();
     let old = batch.project(&keep).unwrap();
     write_file(
@@ -89,15 +92,22 @@ async fn catalog_rows_from_before_the_mtime_column_read_beside_new_ones() {
         &[old],
     )
     .unwrap();
-    entry("new_log", 1)
-        .write(&store.catalog_file("new_log"))
-        .unwrap();
+    let new = CatalogEntry {
+        files: Some(vec![mcrl_store::FileRecord {
+            path: "frames/log=new_log/part-0.parquet".into(),
+            size: 1,
+            blake3: "00".into(),
+            rows: 0,
+        }]),
+        ..entry("new_log", 1)
+    };
+    new.write(&store.catalog_file("new_log")).unwrap();
     let text = query_text(
         &store,
-        "SELECT count(*) AS n, count(source_mtime_ns) AS with_mtime FROM logs",
+        "SELECT count(*) AS n, count(source_mtime_ns) AS with_mtime, count(files) AS with_files FROM logs",
     )
     .await;
-    assert!(text.contains("| 2 | 1          |"), "{text}");
+    assert!(text.contains("| 2 | 1          | 1          |"), "{text}");
 }
 
 #[tokio::test]
