@@ -318,7 +318,14 @@ impl Remote {
                 return out;
             }
         }
-        let start = job.size.saturating_sub(8);
+        if job.size < 12 {
+            // Too short for a Parquet file; nothing worth fetching.
+            if let Err(p) = decode_footer(&job.rel, job.size, &[], |_, _| None) {
+                out.problems.push(p);
+            }
+            return out;
+        }
+        let start = job.size - 8;
         let tail = match self.range(&job.rel, start, job.size).await {
             Ok(t) => t,
             Err(e) => {
@@ -1068,6 +1075,12 @@ mod tests {
             &format!("{}/part-0.parquet", rel::triplets_dir("train", "ghost")),
             1,
         );
+        // An empty file among the log's (old rows list no files: it is checked as found).
+        std::fs::write(
+            store.triplets_dir("train", "old").join("part-9.parquet"),
+            b"",
+        )
+        .unwrap();
         let r = run(&store, Level::Footers).await;
         let lines = r.problem_lines();
         assert_eq!(r.damaged.len(), 2, "{lines:?}");
@@ -1082,6 +1095,9 @@ mod tests {
             .any(|p| p.kind == ProblemKind::Rows && p.detail.contains("21 frames rows")));
         assert!(old.iter().any(|p| p.kind == ProblemKind::Unexpected
             && p.file == "triplets/split=test/log=old/part-0.parquet"));
+        assert!(old.iter().any(|p| p.kind == ProblemKind::Unreadable
+            && p.file == "triplets/split=train/log=old/part-9.parquet"
+            && p.detail.contains("0 bytes")));
         let ghost = r.damaged.iter().find(|v| v.log_id == "ghost").unwrap();
         assert_eq!(ghost.problems[0].kind, ProblemKind::Orphan);
         assert!(ghost.entry.is_none());
