@@ -116,6 +116,18 @@ const BUCKET_BYTES: i64 = 25 << 20;
 /// temperature enters every logit, and every rank computes every logit.
 const REPLICATED_GRADIENT: &str = "logit_scale";
 
+/// The variables of `vs` that `select` keeps, in name order: the one order every rank agrees on
+/// for a collective over them.
+fn variables_by_name(vs: &VarStore, select: impl Fn(&Tensor) -> bool) -> Vec<(String, Tensor)> {
+    let mut vars: Vec<(String, Tensor)> = vs
+        .variables()
+        .into_iter()
+        .filter(|(_, t)| select(t))
+        .collect();
+    vars.sort_by(|a, b| a.0.cmp(&b.0));
+    vars
+}
+
 /// One rank's share of data-parallel training.
 pub struct DataParallel {
     /// Built at the first step, from the optimiser's parameters; released before `group`.
@@ -216,13 +228,7 @@ impl DataParallel {
         select: impl Fn(&Tensor) -> bool,
     ) -> Result<(), TrainError> {
         let _g = tch::no_grad_guard();
-        let mut vars: Vec<(String, Tensor)> = vs
-            .variables()
-            .into_iter()
-            .filter(|(_, t)| select(t))
-            .collect();
-        vars.sort_by(|a, b| a.0.cmp(&b.0));
-        for (_, mut t) in vars {
+        for (_, mut t) in variables_by_name(vs, select) {
             let mut c = t.contiguous();
             self.group.broadcast(&mut c, 0)?;
             t.copy_(&c);
@@ -365,12 +371,7 @@ impl DataParallel {
     /// (Σp and Σp² of every parameter, in double) is all-gathered and compared exactly.
     pub fn check_parameters(&mut self, vs: &VarStore, epoch: usize) -> Result<(), TrainError> {
         let _g = tch::no_grad_guard();
-        let mut vars: Vec<(String, Tensor)> = vs
-            .variables()
-            .into_iter()
-            .filter(|(_, t)| t.requires_grad())
-            .collect();
-        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        let vars = variables_by_name(vs, Tensor::requires_grad);
         let mut sums = Vec::with_capacity(2 * vars.len());
         for (_, t) in &vars {
             let d = t.to_kind(Kind::Double);
