@@ -214,16 +214,12 @@ impl Sim {
     }
 
     /// Advance one step (1/400 s) and return the new sample.
+    ///
+    /// The noise draws happen in one fixed order (policy, wheel vibration, ground roughness,
+    /// IMU, shocks, wheels, controls): a log is a pure function of its seed.
     pub fn step(&mut self) -> &Sample {
         let (cmd_thr, cmd_steer, brake_target) = self.policy.step(&mut self.rng, self.v);
-
-        // Actuators: pedal and steering lag.
-        self.ctrl_thr += (cmd_thr * 100.0 - self.ctrl_thr) * DT / 0.15;
-        self.ctrl_brake += (brake_target - self.ctrl_brake) * DT / 0.08;
-        self.steer_act += (cmd_steer - self.steer_act) * DT / 0.12;
-        let thr = (self.ctrl_thr / 100.0).clamp(0.0, 1.0);
-        let brk = (self.ctrl_brake / 100.0).clamp(0.0, 1.0);
-
+        let (thr, brk) = self.actuate(cmd_thr, cmd_steer, brake_target);
         let terrain = self
             .forced
             .unwrap_or_else(|| self.map.class_at(self.x, self.y));
@@ -237,7 +233,57 @@ impl Sim {
         let slope_roll = ((h(-sy, cy) - h(sy, -cy)) / 2.0).atan();
         let z = h(0.0, 0.0);
 
-        // Longitudinal dynamics.
+        let a_long = self.drive(&p, thr, brk, slope_up);
+        let (yaw_rate, a_lat) = self.turn(&p);
+        // Vibration and roughness scale with speed.
+        let speed_factor = (self.v / 5.0).powf(0.6).min(2.0);
+        let vib = self.wheel_vibration(&p, thr, speed_factor);
+        let rough = self.ground_roughness(&p, speed_factor);
+        let body = self.attitude(a_long, a_lat, &rough, slope_up, slope_roll);
+        let (accel, gyro) = self.imu(&vib, &body, a_long, a_lat, yaw_rate);
+        let shocks = self.shocks(&vib, &rough, a_long, a_lat);
+        let rpm = self.wheels(&p, thr, brk, yaw_rate);
+
+        let rng = &mut self.rng;
+        let ctrl_throttle = (self.ctrl_thr + 0.2 * gauss(rng)).clamp(0.0, 100.0);
+        let ctrl_brake =
+            (self.ctrl_brake + if brk > 0.01 { 0.5 * gauss(rng) } else { 0.0 }).clamp(0.0, 100.0);
+
+        self.sample = Sample {
+            t: self.t,
+            terrain: Some(terrain),
+            cmd_throttle: cmd_thr,
+            cmd_steer,
+            ctrl_throttle,
+            ctrl_brake,
+            accel,
+            gyro,
+            pos: [self.x, self.y, z],
+            quat: quaternion(body.roll, body.pitch, self.yaw),
+            lin_vel: [self.v, 0.0, 0.0],
+            ang_vel: [body.roll_rate, body.pitch_rate, yaw_rate],
+            roll: body.roll,
+            pitch: body.pitch,
+            yaw: self.yaw,
+            speed: self.v,
+            shocks,
+            rpm,
+        };
+        &self.sample
+    }
+
+    /// Actuators: pedal and steering lag. Returns throttle and brake in [0, 1].
+    fn actuate(&mut self, cmd_thr: f64, cmd_steer: f64, brake_target: f64) -> (f64, f64) {
+        self.ctrl_thr += (cmd_thr * 100.0 - self.ctrl_thr) * DT / 0.15;
+        self.ctrl_brake += (brake_target - self.ctrl_brake) * DT / 0.08;
+        self.steer_act += (cmd_steer - self.steer_act) * DT / 0.12;
+        let thr = (self.ctrl_thr / 100.0).clamp(0.0, 1.0);
+        let brk = (self.ctrl_brake / 100.0).clamp(0.0, 1.0);
+        (thr, brk)
+    }
+
+    /// Longitudinal dynamics; returns the longitudinal acceleration.
+    fn drive(&mut self, p: &Props, thr: f64, brk: f64, slope_up: f64) -> f64 {
         let v0 = self.v;
         // Spinning wheels transmit less of the drive: traction falls with the terrain's slip.
         let traction = 1.0 - 0.5 * p.slip;
@@ -248,9 +294,12 @@ impl Sim {
         let grade = G * slope_up.sin();
         let a = drive - brake - rolling - drag - grade;
         self.v = (v0 + a * DT).max(0.0);
-        let a_long = (self.v - v0) / DT;
+        (self.v - v0) / DT
+    }
 
-        // Kinematic bicycle with understeer on low grip.
+    /// Kinematic bicycle with understeer on low grip; moves the vehicle and the clock.
+    /// Returns the yaw rate and the lateral acceleration.
+    fn turn(&mut self, p: &Props) -> (f64, f64) {
         let delta = 0.45 * self.steer_act;
         let grip = p.grip / (1.0 + (self.v / 12.0).powi(2));
         let yaw_rate = self.v * delta.tan() / WHEELBASE * grip;
@@ -264,17 +313,19 @@ impl Sim {
         self.x += self.v * self.yaw.cos() * DT;
         self.y += self.v * self.yaw.sin() * DT;
         self.t += DT;
+        (yaw_rate, a_lat)
+    }
 
-        // Vibration under the wheels: amplitude and frequency scale with speed and throttle.
-        let sf = (self.v / 5.0).powf(0.6).min(2.0);
-        let amp = p.vib_amp * sf * (1.0 + 0.25 * thr);
+    /// Vibration under the four wheels (FL, FR, RL, RR): amplitude and frequency scale with
+    /// speed and throttle, and the rear wheels meet the same ground a wheelbase later.
+    fn wheel_vibration(&mut self, p: &Props, thr: f64, speed_factor: f64) -> [f64; 4] {
+        let amp = p.vib_amp * speed_factor * (1.0 + 0.25 * thr);
         let freq = p.vib_freq * (0.55 + 0.45 * (self.v / 5.0).min(2.5));
         let mut front = [0.0; 2];
         for (k, f) in front.iter_mut().enumerate() {
             let e = gauss(&mut self.rng);
             *f = amp * self.vib[k].step(freq, p.vib_zeta, e);
         }
-        // Rear wheels meet the same ground a wheelbase later.
         let n = self.front_hist.len();
         self.front_hist[self.hist_pos] = front;
         let delay = ((WHEELBASE / self.v.max(0.5)) * SIM_HZ).round() as usize;
@@ -285,18 +336,31 @@ impl Sim {
             let e = gauss(&mut self.rng);
             *r = 0.85 * delayed[k] + 0.35 * amp * self.vib_rear[k].step(freq, p.vib_zeta, e);
         }
-        let vib = [front[0], front[1], rear[0], rear[1]];
-        // Engine idle buzz so that a stopped vehicle is not perfectly still.
-        let idle = 0.04 * (2.0 * PI * 31.0 * self.t).sin();
+        [front[0], front[1], rear[0], rear[1]]
+    }
 
-        // Low-frequency ground roughness seen by the shocks (mm).
+    /// Low-frequency ground roughness seen by the shocks (mm).
+    fn ground_roughness(&mut self, p: &Props, speed_factor: f64) -> [f64; 4] {
         let mut rough = [0.0; 4];
         for (k, r) in rough.iter_mut().enumerate() {
             let e = gauss(&mut self.rng);
-            *r = p.rough_mm * sf.sqrt() * self.rough[k].step(2.2 * (0.5 + 0.5 * sf), 0.5, e);
+            *r = p.rough_mm
+                * speed_factor.sqrt()
+                * self.rough[k].step(2.2 * (0.5 + 0.5 * speed_factor), 0.5, e);
         }
+        rough
+    }
 
-        // Sprung body: pitch and roll settle toward load-transfer targets (1.6 Hz, ζ 0.4).
+    /// Sprung body: pitch and roll settle toward load-transfer targets (1.6 Hz, ζ 0.4) on top
+    /// of the ground's slope.
+    fn attitude(
+        &mut self,
+        a_long: f64,
+        a_lat: f64,
+        rough: &[f64; 4],
+        slope_up: f64,
+        slope_roll: f64,
+    ) -> Attitude {
         let w = 2.0 * PI * 1.6;
         let z_b = 0.4;
         let pitch_target =
@@ -320,11 +384,29 @@ impl Sim {
         };
         self.prev_pitch = pitch;
         self.prev_roll = roll;
+        Attitude {
+            pitch,
+            roll,
+            pitch_rate,
+            roll_rate,
+        }
+    }
 
-        // IMU: specific force and rates in the body frame.
+    /// IMU: specific force and rates in the body frame.
+    fn imu(
+        &mut self,
+        vib: &[f64; 4],
+        body: &Attitude,
+        a_long: f64,
+        a_lat: f64,
+        yaw_rate: f64,
+    ) -> ([f64; 3], [f64; 3]) {
+        // Engine idle buzz so that a stopped vehicle is not perfectly still.
+        let idle = 0.04 * (2.0 * PI * 31.0 * self.t).sin();
         let vib_mean = vib.iter().sum::<f64>() / 4.0;
         let vib_fr = (vib[0] + vib[1] - vib[2] - vib[3]) / 2.0;
         let vib_lr = (vib[0] + vib[2] - vib[1] - vib[3]) / 2.0;
+        let (pitch, roll) = (body.pitch, body.roll);
         let rng = &mut self.rng;
         let accel = [
             a_long - G * pitch.sin() + 0.25 * vib_fr + 0.03 * gauss(rng),
@@ -332,12 +414,15 @@ impl Sim {
             G * pitch.cos() * roll.cos() + vib_mean + idle + 0.03 * gauss(rng),
         ];
         let gyro = [
-            roll_rate + 0.03 * vib_lr + self.gyro_bias[0] + 0.003 * gauss(rng),
-            pitch_rate - 0.03 * vib_fr + self.gyro_bias[1] + 0.003 * gauss(rng),
+            body.roll_rate + 0.03 * vib_lr + self.gyro_bias[0] + 0.003 * gauss(rng),
+            body.pitch_rate - 0.03 * vib_fr + self.gyro_bias[1] + 0.003 * gauss(rng),
             yaw_rate + self.gyro_bias[2] + 0.002 * gauss(rng),
         ];
+        (accel, gyro)
+    }
 
-        // Shocks (mm, compression positive).
+    /// Shock travel (mm, compression positive).
+    fn shocks(&mut self, vib: &[f64; 4], rough: &[f64; 4], a_long: f64, a_lat: f64) -> [f64; 4] {
         let base = [95.0, 95.0, 102.0, 102.0];
         let long = [-5.0 * a_long, -5.0 * a_long, 5.0 * a_long, 5.0 * a_long];
         let lat = [-4.0 * a_lat, 4.0 * a_lat, -4.0 * a_lat, 4.0 * a_lat];
@@ -349,11 +434,15 @@ impl Sim {
                 + lat[k]
                 + rough[k]
                 + 1.5 * vib[k]
-                + 0.3 * gauss(rng))
+                + 0.3 * gauss(&mut self.rng))
             .clamp(5.0, 200.0);
         }
+        shocks
+    }
 
-        // Wheels: differential speed in turns, drive slip (bursty on mud), lock under braking.
+    /// Wheel RPM: differential speed in turns, drive slip (bursty on mud), lock under braking.
+    fn wheels(&mut self, p: &Props, thr: f64, brk: f64, yaw_rate: f64) -> [f64; 4] {
+        let rng = &mut self.rng;
         self.slip_burst += -self.slip_burst * DT / 0.5 + 0.3 * (2.0 * DT / 0.5).sqrt() * gauss(rng);
         let s = p.slip * thr * (1.0 + self.slip_burst.max(0.0));
         let lock = brk * (0.1 + 0.5 * p.slip);
@@ -367,33 +456,16 @@ impl Sim {
             let surface = side[k % 2] * (1.0 + sk) * (1.0 - lock) + 0.8 * sk;
             rpm[k] = (surface / (2.0 * PI * WHEEL_RADIUS) * 60.0 + 1.0 * gauss(rng)).max(0.0);
         }
-
-        let ctrl_throttle = (self.ctrl_thr + 0.2 * gauss(rng)).clamp(0.0, 100.0);
-        let ctrl_brake =
-            (self.ctrl_brake + if brk > 0.01 { 0.5 * gauss(rng) } else { 0.0 }).clamp(0.0, 100.0);
-
-        self.sample = Sample {
-            t: self.t,
-            terrain: Some(terrain),
-            cmd_throttle: cmd_thr,
-            cmd_steer,
-            ctrl_throttle,
-            ctrl_brake,
-            accel,
-            gyro,
-            pos: [self.x, self.y, z],
-            quat: quaternion(roll, pitch, self.yaw),
-            lin_vel: [self.v, 0.0, 0.0],
-            ang_vel: [roll_rate, pitch_rate, yaw_rate],
-            roll,
-            pitch,
-            yaw: self.yaw,
-            speed: self.v,
-            shocks,
-            rpm,
-        };
-        &self.sample
+        rpm
     }
+}
+
+/// The sprung body's attitude after a step.
+struct Attitude {
+    pitch: f64,
+    roll: f64,
+    pitch_rate: f64,
+    roll_rate: f64,
 }
 
 /// The quaternion (x, y, z, w) of intrinsic Z-Y-X (yaw, pitch, roll) Euler angles.
