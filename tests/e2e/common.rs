@@ -15,6 +15,31 @@ pub fn run_mcrl(args: &[&str]) -> Output {
     mcrl().args(args).output().expect("the mcrl binary runs")
 }
 
+/// `mcrl train` arguments for the tiny model the tests train on CPU: model `tiny`, the
+/// swin-nano preset, one epoch over train and test at `batch`; `extra` adds flags.
+#[cfg(feature = "torch")]
+pub fn tiny_train_args<'a>(store: &'a str, batch: &'a str, extra: &[&'a str]) -> Vec<&'a str> {
+    let mut args = vec![
+        "train",
+        "--store",
+        store,
+        "--model-id",
+        "tiny",
+        "--device",
+        "cpu",
+        "--vision",
+        "swin-nano",
+        "--epochs",
+        "1",
+        "--batch-size",
+        batch,
+        "--splits",
+        "train,test",
+    ];
+    args.extend_from_slice(extra);
+    args
+}
+
 pub fn stdout(o: &Output) -> String {
     String::from_utf8_lossy(&o.stdout).to_string()
 }

@@ -329,25 +329,7 @@ fn train_and_eval_on_an_s3_compatible_server() {
 
     let o = moto
         .mcrl()
-        .args([
-            "train",
-            "--store",
-            &url,
-            "--model-id",
-            "tiny",
-            "--device",
-            "cpu",
-            "--vision",
-            "swin-nano",
-            "--epochs",
-            "1",
-            "--batch-size",
-            "8",
-            "--splits",
-            "train,test",
-            "--json",
-            "--work-dir",
-        ])
+        .args(tiny_train_args(&url, "8", &["--json", "--work-dir"]))
         .arg(scratch("s3-train-work"))
         .output()
         .expect("mcrl runs");

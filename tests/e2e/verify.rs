@@ -549,23 +549,7 @@ fn repair_re_embeds_with_each_model_that_had_embeddings() {
     let s = store.to_str().unwrap();
     let (first, out) = ingest_json(&[logs.as_path()], &store, &[]);
     assert!(out.status.success(), "{}", stderr(&out));
-    let o = run_mcrl(&[
-        "train",
-        "--store",
-        s,
-        "--model-id",
-        "tiny",
-        "--device",
-        "cpu",
-        "--vision",
-        "swin-nano",
-        "--epochs",
-        "1",
-        "--batch-size",
-        "4",
-        "--splits",
-        "train,test",
-    ]);
+    let o = run_mcrl(&tiny_train_args(s, "4", &[]));
     assert!(o.status.success(), "train failed: {}", stderr(&o));
     let (sound, o) = verify_json(mcrl(), s, &[]);
     assert!(o.status.success(), "{sound}");

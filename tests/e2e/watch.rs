@@ -64,27 +64,11 @@ fn tiny_model() -> &'static PathBuf {
         let (summary, out) = ingest_json(&[synth_logs().as_path()], &store, &[]);
         assert!(out.status.success(), "{}", stderr(&out));
         assert_eq!(summary["ingested"], 3);
-        let o = run_mcrl(&[
-            "train",
-            "--store",
+        let o = run_mcrl(&tiny_train_args(
             store.to_str().unwrap(),
-            "--model-id",
-            "tiny",
-            "--device",
-            "cpu",
-            "--vision",
-            "swin-nano",
-            "--epochs",
-            "1",
-            "--batch-size",
             "8",
-            "--max-steps",
-            "2",
-            "--splits",
-            "train,test",
-            "--no-embed",
-            "--quiet",
-        ]);
+            &["--max-steps", "2", "--no-embed", "--quiet"],
+        ));
         assert!(o.status.success(), "train failed: {}", stderr(&o));
         store
     })
