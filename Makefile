@@ -15,8 +15,10 @@ DEMO := $(ROOT)/demo
 MCRL := $(ROOT)/target/release/mcrl
 APT_BUILD_PACKAGES := cmake nasm
 APT_PACKAGES := chromium
+APT_CONTAINER_PACKAGES := docker.io docker-compose mmdebstrap
 
-.PHONY: demo test build bench deps apt apt-build venv libtorch lint clean-demo parity-deps parity-fixtures
+.PHONY: demo test build bench deps apt apt-build venv libtorch lint clean-demo parity-deps parity-fixtures \
+	images apt-containers container-engine
 
 ## Debian packages: CMake and NASM build ingest's JPEG codec (libjpeg-turbo, from the source
 ## that turbojpeg-sys bundles, with its SIMD code); headless Chromium runs the page test.
@@ -44,6 +46,19 @@ libtorch:
 
 deps: apt venv libtorch
 
+## A container engine (Debian's docker.io, its compose and mmdebstrap for a local base image),
+## and a running dockerd: started here if none answers, stopped when this make run ends
+## (scripts/dockerd.sh); where none can run, the container tests skip and say why.
+apt-containers:
+	@$(call install_missing,$(APT_CONTAINER_PACKAGES))
+container-engine: apt-containers
+	@bash scripts/dockerd.sh --until-exit-of $$PPID
+
+## Images without a registry (docker/README.md): a Debian base made by mmdebstrap, then mcrl:cpu,
+## mcrl:trainer and mcrl-moto:5.2.7 from `make build`'s binaries; prints each image's size.
+images: build container-engine venv
+	bash scripts/images.sh
+
 ## PyPI's torch 2.11.0 + torchvision 0.26.0 (full wheels, ~4.6 GB) into .cache/ for the
 ## parity fixtures, the PyTorch export check in `make test` and the trainer benchmark.
 parity-deps: venv
@@ -69,7 +84,9 @@ build: apt-build libtorch
 ## Without incremental caches: a full run compiles every crate once, and the caches would only
 ## add a gigabyte to target/debug (CI, a clean clone on a small disk, ran out of space).
 test: export CARGO_INCREMENTAL ?= 0
-test: deps parity-deps
+## The container tests (tests/e2e/containers.rs) build the images from the debug binaries that
+## this cargo test builds, not from `make build`'s: the release build would add ~18 min.
+test: deps parity-deps container-engine
 	cargo test --workspace --features mcrl/torch,mcrl/ballista
 
 lint: apt-build

@@ -1,8 +1,12 @@
 # mcrl on one machine with object storage: an S3-compatible server (moto), a bucket, a small
-# synthetic fleet, an ingest job into s3://mcrl/store and the API serving from it.
+# synthetic fleet, an ingest job into s3://mcrl/store and the API serving from it. Every
+# service shares the host's network and listens on 127.0.0.1 only; the ports are variables so
+# that a test can pick free ones (`tests/e2e/containers.rs`,
+# `compose_serves_from_the_bucket_that_its_ingest_job_filled`, runs exactly this file).
 #
-#   docker compose -f docker/docker-compose.yml up --build
-#   curl -s localhost:8080/healthz
+#   make images        # mcrl:cpu and mcrl-moto:5.2.7, built without a registry
+#   docker compose -f docker/docker-compose.yml up -d     # or docker-compose (Debian's)
+#   curl -s 127.0.0.1:8080/healthz
 #
 # The credentials below are moto's dummies; with real S3 drop AWS_ENDPOINT_URL/AWS_ALLOW_HTTP
 # and pass real credentials (or an instance role).
@@ -11,39 +15,38 @@ x-aws-env: &aws-env
   AWS_ACCESS_KEY_ID: test
   AWS_SECRET_ACCESS_KEY: test
   AWS_REGION: us-east-1
-  AWS_ENDPOINT_URL: http://s3:5000
+  AWS_ENDPOINT_URL: http://127.0.0.1:${MCRL_S3_PORT:-5000}
   AWS_ALLOW_HTTP: "true"
 
 services:
   s3:
-    image: motoserver/moto:5.2.7
-    command: ["-H", "0.0.0.0", "-p", "5000"]
-    ports:
-      - "127.0.0.1:5000:5000"
+    image: mcrl-moto:5.2.7
+    network_mode: host
+    command: ["-H", "127.0.0.1", "-p", "${MCRL_S3_PORT:-5000}"]
     healthcheck:
-      test: ["CMD", "python3", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:5000/moto-api/')"]
-      interval: 5s
+      test: ["CMD", "/opt/moto/bin/python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:${MCRL_S3_PORT:-5000}/moto-api/')"]
+      interval: 2s
       timeout: 3s
-      retries: 20
+      retries: 30
 
   create-bucket:
     image: mcrl:cpu
-    build:
-      context: ..
-      dockerfile: docker/Dockerfile
-    entrypoint: ["curl", "-fsS", "-X", "PUT", "http://s3:5000/mcrl"]
+    network_mode: host
+    entrypoint: ["curl", "-fsS", "-X", "PUT", "http://127.0.0.1:${MCRL_S3_PORT:-5000}/mcrl"]
     depends_on:
       s3:
         condition: service_healthy
 
   synth:
     image: mcrl:cpu
-    command: ["synth", "--out", "/logs", "--logs", "4", "--seconds", "60", "--seed", "1"]
+    network_mode: host
+    command: ["synth", "--out", "/logs", "--logs", "2", "--seconds", "20", "--seed", "1", "--width", "256", "--height", "136"]
     volumes:
       - logs:/logs
 
   ingest:
     image: mcrl:cpu
+    network_mode: host
     command: ["ingest", "/logs", "--store", "s3://mcrl/store", "--json"]
     environment: *aws-env
     volumes:
@@ -56,13 +59,12 @@ services:
 
   api:
     image: mcrl:cpu
-    command: ["serve", "--store", "s3://mcrl/store", "--addr", "0.0.0.0:8080", "--pull-s", "30"]
+    network_mode: host
+    command: ["serve", "--store", "s3://mcrl/store", "--addr", "127.0.0.1:${MCRL_API_PORT:-8080}", "--pull-s", "30"]
     environment: *aws-env
-    ports:
-      - "127.0.0.1:8080:8080"
     healthcheck:
-      test: ["CMD", "curl", "-fsS", "http://127.0.0.1:8080/healthz"]
-      interval: 15s
+      test: ["CMD", "curl", "-fsS", "-o", "/dev/null", "http://127.0.0.1:${MCRL_API_PORT:-8080}/healthz"]
+      interval: 5s
       timeout: 3s
       retries: 3
       start_period: 30s

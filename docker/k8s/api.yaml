@@ -1,6 +1,11 @@
 # The retrieval/SQL API: a Deployment reading s3://mcrl-fleet/store (pulled into an emptyDir and
 # refreshed every minute) behind a ClusterIP Service; probes on /healthz.
 #
+# The image is the one `make images` builds (push it to your registry and name it there); the
+# command line is the compose file's API service, which is run by
+# `tests/e2e/containers.rs`, `compose_serves_from_the_bucket_that_its_ingest_job_filled` (there on
+# 127.0.0.1, here on 0.0.0.0 for the kubelet's probes; --work-dir is the emptyDir).
+#
 #   kubectl apply -f docker/k8s/api.yaml
 apiVersion: apps/v1
 kind: Deployment
@@ -28,7 +33,7 @@ spec:
         fsGroup: 10001
       containers:
         - name: api
-          image: ghcr.io/example/mcrl:cpu
+          image: mcrl:cpu
           args:
             - serve
             - --store

@@ -3,6 +3,12 @@
 # row last, so the union of shards is consistent; a failed index is retried on its own
 # (backoffLimitPerIndex) and skips the logs already in the catalog.
 #
+# The image is the one `make images` builds (push it to your registry and name it there); the
+# command line, without --shard, is the compose file's ingest job, which is run by
+# `tests/e2e/containers.rs`, `compose_serves_from_the_bucket_that_its_ingest_job_filled`;
+# --shard's split is tested by tests/e2e/ingest_behaviour.rs
+# (`shards_take_disjoint_shares_whose_union_is_everything`).
+#
 #   kubectl apply -f docker/k8s/ingest-job.yaml
 apiVersion: batch/v1
 kind: Job
@@ -31,7 +37,7 @@ spec:
         fsGroup: 10001
       containers:
         - name: ingest
-          image: ghcr.io/example/mcrl:cpu
+          image: mcrl:cpu
           # JOB_COMPLETION_INDEX is set by the Job controller in every pod of an Indexed Job.
           args:
             - ingest

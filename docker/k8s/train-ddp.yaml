@@ -6,9 +6,10 @@
 # `torchrun --nnodes 2 --nproc-per-node 8 --no-python mcrl-train train …` as the command
 # instead, with torchrun's own rendezvous.
 #
-# The command line is the one `tests/e2e/distributed.rs` runs with two ranks on loopback
-# (`two_ranks_train_the_model_of_one_process_with_twice_the_batch`); the manifest itself is
-# parsed by `tests/e2e/containers.rs`.
+# The command line is run by `tests/e2e/distributed.rs`,
+# `two_ranks_train_the_model_of_one_process_with_twice_the_batch` (two ranks on loopback); the
+# manifest itself is parsed by `tests/e2e/containers.rs`. The image is the one `make images`
+# builds (push it to your registry and name it there).
 #
 #   kubectl apply -f docker/k8s/train-ddp.yaml
 apiVersion: v1
@@ -55,7 +56,7 @@ spec:
         fsGroup: 10001
       containers:
         - name: train
-          image: ghcr.io/example/mcrl:trainer
+          image: mcrl:trainer
           args:
             - train
             - --store

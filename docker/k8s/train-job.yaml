@@ -2,6 +2,12 @@
 # pulled into the pod, the model trained there, and the model folder and embeddings pushed back
 # to s3://mcrl-fleet/store.
 #
+# The image is the one `make images` builds (push it to your registry and name it there; for a
+# GPU see docker/Dockerfile.trainer). Its command line with --device cpu and a tiny model is
+# run by `tests/e2e/containers.rs`, `images_ingest_train_embed_and_serve_as_the_host_does`
+# (train then embed in the trainer image, as its non-root user); on an s3:// store by
+# tests/e2e/object_store.rs (`train_and_eval_on_an_s3_compatible_server`).
+#
 #   kubectl apply -f docker/k8s/train-job.yaml
 apiVersion: batch/v1
 kind: Job
@@ -26,7 +32,7 @@ spec:
         fsGroup: 10001
       containers:
         - name: train
-          image: ghcr.io/example/mcrl:trainer
+          image: mcrl:trainer
           args:
             - train
             - --store
