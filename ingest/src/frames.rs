@@ -1,9 +1,12 @@
-//! Buffers 40 Hz frames into Arrow batches of the `frames` table (invalid frames as nulls).
+//! Buffers 40 Hz frames into Arrow batches of the `frames` table (invalid frames, and the
+//! channels the topic map leaves out, as nulls).
 
 use std::sync::Arc;
 
 use arrow::array::{ArrayRef, Float32Builder, Int64Builder, RecordBatch, StringArray};
-use mcrl_schemas::channels::N_CHANNELS;
+use mcrl_schemas::channels::{
+    channel_index, CH_BRAKE_ON, CH_CTRL_BRAKE, CH_CTRL_THROTTLE, CH_THROTTLE_ON, N_CHANNELS,
+};
 use mcrl_schemas::tables::frames_schema;
 
 use crate::sync::Frame;
@@ -15,25 +18,36 @@ pub struct FramesBatcher {
     log_id: String,
     t_ns: Int64Builder,
     channels: Vec<Float32Builder>,
+    /// Channels with no source (and the flags derived from them): always null.
+    absent: [bool; N_CHANNELS],
     rows: usize,
 }
 
 impl FramesBatcher {
-    pub fn new(log_id: &str) -> FramesBatcher {
+    /// `absent`: the channels the topic map leaves out.
+    pub fn new(log_id: &str, absent: &[&str]) -> FramesBatcher {
+        let mut mask = [false; N_CHANNELS];
+        for index in absent.iter().filter_map(|name| channel_index(name)) {
+            mask[index] = true;
+        }
+        mask[CH_BRAKE_ON] |= mask[CH_CTRL_BRAKE];
+        mask[CH_THROTTLE_ON] |= mask[CH_CTRL_THROTTLE];
         FramesBatcher {
             log_id: log_id.to_string(),
             t_ns: Int64Builder::with_capacity(FRAMES_BATCH_ROWS),
             channels: (0..N_CHANNELS)
                 .map(|_| Float32Builder::with_capacity(FRAMES_BATCH_ROWS))
                 .collect(),
+            absent: mask,
             rows: 0,
         }
     }
 
     pub fn push(&mut self, frame: &Frame) {
         self.t_ns.append_value(frame.t_ns);
-        for (builder, v) in self.channels.iter_mut().zip(frame.values) {
-            if frame.valid {
+        let channels = self.channels.iter_mut().zip(frame.values).zip(self.absent);
+        for ((builder, v), absent) in channels {
+            if frame.valid && !absent {
                 builder.append_value(v);
             } else {
                 builder.append_null();

@@ -184,6 +184,13 @@ pub fn logs_schema() -> SchemaRef {
             DataType::List(Arc::new(Field::new("item", file_record_type(), true))),
             true,
         ),
+        // The channels the topic map left out (null in `frames`, SPEC §11); null in catalogs
+        // written before the column existed, whose maps had every channel.
+        Field::new(
+            "absent_channels",
+            DataType::List(Arc::new(Field::new("item", DataType::Utf8, true))),
+            true,
+        ),
     ]))
 }
 

@@ -20,8 +20,6 @@ pub enum TopicMapError {
     },
     #[error("topic map {origin} is not valid TOML for a topic map: {message}")]
     Parse { origin: String, message: String },
-    #[error("topic map {origin} has no entry for channel `{channel}` (every non-derived channel of SPEC §2 needs one)")]
-    MissingChannel { origin: String, channel: String },
     #[error("topic map {origin} names `{channel}`, which is not one of the 27 frame channels")]
     UnknownChannel { origin: String, channel: String },
     #[error("topic map {origin} maps derived channel `{channel}`; brake_on and throttle_on are computed, not read")]
@@ -34,8 +32,10 @@ pub enum TopicMapError {
         channel: String,
         upsampling: Upsampling,
     },
-    #[error("topic map {origin} has no camera sources")]
+    #[error("topic map {origin} has a [camera] table with no sources (leave [camera] out for logs without a camera)")]
     NoCamera { origin: String },
+    #[error("topic map {origin} reads no channel at all")]
+    NoChannels { origin: String },
 }
 
 /// One place a channel can be read from.
@@ -70,13 +70,15 @@ pub struct CameraSource {
     pub sources: Vec<CameraTopic>,
 }
 
-/// A validated topic map.
+/// A validated topic map. Channels it leaves out are *absent* (null in `frames`, SPEC §11);
+/// without `[camera]` a log gives frames and no triplets.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TopicMap {
     #[serde(default)]
     pub name: Option<String>,
-    pub camera: CameraSource,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera: Option<CameraSource>,
     pub channels: BTreeMap<String, ChannelSource>,
 }
 
@@ -138,22 +140,31 @@ impl TopicMap {
                 });
             }
         }
-        for channel in CHANNELS.iter() {
-            if channel.upsampling != Upsampling::Derived
-                && !self.channels.contains_key(channel.name)
-            {
-                return Err(TopicMapError::MissingChannel {
-                    origin: origin.into(),
-                    channel: channel.name.into(),
-                });
-            }
+        if self.channels.is_empty() {
+            return Err(TopicMapError::NoChannels {
+                origin: origin.into(),
+            });
         }
-        if self.camera.sources.is_empty() {
+        if self.camera.as_ref().is_some_and(|c| c.sources.is_empty()) {
             return Err(TopicMapError::NoCamera {
                 origin: origin.into(),
             });
         }
         Ok(())
+    }
+
+    /// The camera topics, in order of preference; empty for a map without `[camera]`.
+    pub fn camera_sources(&self) -> &[CameraTopic] {
+        self.camera.as_ref().map_or(&[], |c| c.sources.as_slice())
+    }
+
+    /// The non-derived channels the map leaves out, in frame order.
+    pub fn absent_channels(&self) -> Vec<&'static str> {
+        CHANNELS
+            .iter()
+            .filter(|c| c.upsampling != Upsampling::Derived && !self.channels.contains_key(c.name))
+            .map(|c| c.name)
+            .collect()
     }
 
     /// The source of a (non-derived) channel.
@@ -180,7 +191,7 @@ impl TopicMap {
             .channels
             .values()
             .flat_map(|s| s.sources.iter().map(|f| f.topic.clone()))
-            .chain(self.camera.sources.iter().map(|c| c.topic.clone()))
+            .chain(self.camera_sources().iter().map(|c| c.topic.clone()))
             .collect();
         topics.sort();
         topics.dedup();
@@ -228,6 +239,15 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("gyro_x"), "{err}");
+        let partial = "[channels]\ngyro_x = { sources = [{ topic = \"/imu\", field = \"angular_velocity.x\" }] }\n";
+        let map = TopicMap::from_toml(partial, "partial.toml").unwrap();
+        assert!(map.camera_sources().is_empty());
+        assert_eq!(map.absent_channels().len(), 24);
+        assert!(!map.absent_channels().contains(&"gyro_x"));
+        let err = TopicMap::from_toml("[channels]\n", "empty.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("no channel"), "{err}");
         let err = TopicMap::from_toml("camera = 3", "m.toml")
             .unwrap_err()
             .to_string();

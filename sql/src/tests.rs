@@ -43,6 +43,7 @@ fn entry(log_id: &str, n_triplets: i64) -> CatalogEntry {
         ingested_at_ns: 0,
         mcrl_version: "t".into(),
         files: None,
+        absent_channels: Vec::new(),
     }
 }
 

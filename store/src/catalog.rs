@@ -81,6 +81,8 @@ pub struct CatalogEntry {
     /// The frames and triplets files published with this row; `None` in catalogs written
     /// before the column existed (their files are unverified, not damaged).
     pub files: Option<Vec<FileRecord>>,
+    /// Channels the topic map left out: null in this log's frames (SPEC §11).
+    pub absent_channels: Vec<String>,
 }
 
 impl CatalogEntry {
@@ -171,6 +173,11 @@ impl CatalogEntry {
             }
             None => files.append(false),
         }
+        let mut absent = ListBuilder::new(StringBuilder::new());
+        for channel in &self.absent_channels {
+            absent.values().append_value(channel);
+        }
+        absent.append(true);
         let columns: Vec<ArrayRef> = vec![
             s(&self.log_id),
             s(&self.source_path),
@@ -194,6 +201,7 @@ impl CatalogEntry {
             i(self.ingested_at_ns),
             s(&self.mcrl_version),
             Arc::new(files.finish()),
+            Arc::new(absent.finish()),
         ];
         RecordBatch::try_new(logs_schema(), columns).map_err(|source| StoreError::Arrow {
             context: format!("building the catalog row of {}", self.log_id),
@@ -316,6 +324,7 @@ impl CatalogEntry {
                 ingested_at_ns: at.value(row),
                 mcrl_version: version.value(row).to_string(),
                 files: records,
+                absent_channels: absent_channels(batch, row)?,
             });
         }
         Ok(out)
@@ -327,6 +336,21 @@ impl CatalogEntry {
         write_file(path, logs_schema(), TableKind::Logs, &[], &[batch])?;
         Ok(())
     }
+}
+
+/// A row's `absent_channels` (empty in catalogs from before the column).
+fn absent_channels(batch: &RecordBatch, row: usize) -> Result<Vec<String>, StoreError> {
+    let Some(column) = batch.column_by_name("absent_channels") else {
+        return Ok(Vec::new());
+    };
+    let bad = || StoreError::Invalid("catalog column absent_channels is not a list of text".into());
+    let list = column.as_list_opt::<i32>().ok_or_else(bad)?;
+    if !list.is_valid(row) {
+        return Ok(Vec::new());
+    }
+    let values = list.value(row);
+    let names = values.as_string_opt::<i32>().ok_or_else(bad)?;
+    Ok(names.iter().flatten().map(str::to_string).collect())
 }
 
 /// Catalog files that cannot be read: `(log id from the file name, what is wrong)`.
@@ -494,6 +518,7 @@ pub(crate) mod tests {
                 blake3: "ab".repeat(32),
                 rows: 3,
             }]),
+            absent_channels: vec!["shock_fl".into()],
         }
     }
 

@@ -105,6 +105,7 @@ fn catalog_entry(f: &LogFrames, split: &str) -> CatalogEntry {
         ingested_at_ns: 0,
         mcrl_version: "test".into(),
         files: None,
+        absent_channels: Vec::new(),
     }
 }
 
