@@ -122,6 +122,8 @@ pub struct LogReport {
     pub dropped_no_image_windows: u64,
     pub dropped_samples: u64,
     pub topics: Vec<TopicStats>,
+    /// Channels the topic map leaves out: null in this log's frames (SPEC §11).
+    pub absent_channels: Vec<String>,
     pub warnings: Vec<String>,
 }
 
@@ -144,6 +146,7 @@ impl LogReport {
             dropped_no_image_windows: 0,
             dropped_samples: 0,
             topics: Vec::new(),
+            absent_channels: Vec::new(),
             warnings: Vec::new(),
         }
     }
@@ -274,6 +277,9 @@ fn build_plans(
     (specs, plans)
 }
 
+/// The chosen alternative per mapped channel, and the camera topic (None: frames only).
+type SourceChoice = (HashMap<String, usize>, Option<String>);
+
 /// A decoded sample waiting for topic resolution.
 struct Pending {
     topic: Arc<str>,
@@ -401,6 +407,21 @@ impl<'a> LogIngest<'a> {
         if self.chosen.is_some() {
             return Ok(true);
         }
+        let Some((chosen, camera)) = self.choose_sources(now_ns, final_call, listed)? else {
+            return Ok(false);
+        };
+        self.start_streams(chosen, camera)?;
+        Ok(true)
+    }
+
+    /// The chosen alternative of every mapped channel and the camera topic; None while a
+    /// better choice may still come.
+    fn choose_sources(
+        &self,
+        now_ns: i64,
+        final_call: bool,
+        listed: Option<&HashSet<String>>,
+    ) -> Result<Option<SourceChoice>, IngestError> {
         let map = &self.opts.topic_map;
         let known = |topic: &str| -> bool {
             match listed {
@@ -414,64 +435,70 @@ impl<'a> LogIngest<'a> {
         let patient = listed.is_none() && !final_call && waited < self.opts.topic_grace_ns;
         let give_up = final_call || listed.is_some() || waited > MISSING_TOPIC_WAIT_NS;
         let mut chosen = HashMap::default();
-        let mut missing: Option<(String, String)> = None;
         for (name, source) in &map.channels {
             match source.sources.iter().position(|s| known(&s.topic)) {
                 Some(0) => {
                     chosen.insert(name.clone(), 0);
                 }
-                Some(_) if patient => return Ok(false),
+                Some(_) if patient => return Ok(None),
                 Some(k) => {
                     chosen.insert(name.clone(), k);
                 }
-                None if !give_up => return Ok(false),
+                None if !give_up => return Ok(None),
                 None => {
-                    let wanted = source
-                        .sources
-                        .iter()
-                        .map(|s| s.topic.as_str())
-                        .collect::<Vec<_>>();
-                    missing = Some((name.clone(), wanted.join(" or ")));
-                    break;
+                    let wanted = source.sources.iter().map(|s| s.topic.as_str());
+                    return Err(self.missing_topic(listed, name, wanted));
                 }
             }
         }
         let camera = map
-            .camera
-            .sources
+            .camera_sources()
             .iter()
             .find(|c| known(&c.topic))
             .map(|c| c.topic.clone());
-        if missing.is_none() && camera.is_none() {
+        // A map without [camera] reads frames only; one that names a camera needs it.
+        if camera.is_none() && !map.camera_sources().is_empty() {
             if !give_up {
-                return Ok(false);
+                return Ok(None);
             }
-            let wanted = map
-                .camera
-                .sources
-                .iter()
-                .map(|c| c.topic.as_str())
-                .collect::<Vec<_>>();
-            missing = Some(("camera".into(), wanted.join(" or ")));
+            let wanted = map.camera_sources().iter().map(|c| c.topic.as_str());
+            return Err(self.missing_topic(listed, "camera", wanted));
         }
-        if let Some((channel, wanted)) = missing {
-            let mut present: Vec<String> = match listed {
-                Some(list) => list.iter().cloned().collect(),
-                None => self.seen.keys().cloned().collect(),
-            };
-            present.sort();
-            return Err(IngestError::MissingTopic {
-                path: self.path.clone(),
-                channel,
-                wanted,
-                present: if present.is_empty() {
-                    "none".into()
-                } else {
-                    present.join(", ")
-                },
-            });
+        Ok(Some((chosen, camera)))
+    }
+
+    /// The error for a channel none of whose topics the log has, naming the topics it has.
+    fn missing_topic<'t>(
+        &self,
+        listed: Option<&HashSet<String>>,
+        channel: &str,
+        wanted: impl Iterator<Item = &'t str>,
+    ) -> IngestError {
+        let mut present: Vec<String> = match listed {
+            Some(list) => list.iter().cloned().collect(),
+            None => self.seen.keys().cloned().collect(),
+        };
+        present.sort();
+        IngestError::MissingTopic {
+            path: self.path.clone(),
+            channel: channel.to_string(),
+            wanted: wanted.collect::<Vec<_>>().join(" or "),
+            present: if present.is_empty() {
+                "none".into()
+            } else {
+                present.join(", ")
+            },
         }
-        let (specs, plans) = build_plans(map, &chosen);
+    }
+
+    /// Builds the resampler for the chosen sources and replays what was decoded while waiting,
+    /// dropping the alternatives not chosen.
+    fn start_streams(
+        &mut self,
+        chosen: HashMap<String, usize>,
+        camera: Option<String>,
+    ) -> Result<(), IngestError> {
+        let (specs, plans) = build_plans(&self.opts.topic_map, &chosen);
         self.resampler = Some(Resampler::new(specs, &self.opts.params));
         self.plans = plans;
         self.slots = self
@@ -481,7 +508,6 @@ impl<'a> LogIngest<'a> {
             .collect();
         self.chosen = Some(chosen);
         self.camera_topic = camera;
-        // Replay what was decoded while waiting, dropping the alternatives not chosen.
         for p in std::mem::take(&mut self.pending_samples) {
             if let Some(slots) = self.candidate_slots(&p.topic) {
                 let values: Vec<f64> = slots
@@ -499,7 +525,7 @@ impl<'a> LogIngest<'a> {
                 self.windows.push_camera(frame);
             }
         }
-        Ok(true)
+        Ok(())
     }
 
     /// For a topic, the indices (into its candidate field list) of the fields its plan needs.
@@ -576,13 +602,7 @@ impl<'a> LogIngest<'a> {
             }
         }
         for frame in frames.drain(..) {
-            self.frames.push(&frame);
-            if self.frames.is_full() {
-                self.flush_frames()?;
-            }
-            if let Some(window) = self.windows.push_frame(frame) {
-                self.observe(window)?;
-            }
+            self.route_frame(frame)?;
         }
         self.frame_buf = frames;
         Ok(())
@@ -597,13 +617,22 @@ impl<'a> LogIngest<'a> {
             self.report.warnings.extend(r.take_warnings());
         }
         for frame in frames {
-            self.frames.push(&frame);
-            if self.frames.is_full() {
-                self.flush_frames()?;
-            }
-            if let Some(window) = self.windows.push_frame(frame) {
-                self.observe(window)?;
-            }
+            self.route_frame(frame)?;
+        }
+        Ok(())
+    }
+
+    /// A frame goes to the frames table and, when the map reads a camera, to the windows.
+    fn route_frame(&mut self, frame: Frame) -> Result<(), IngestError> {
+        self.frames.push(&frame);
+        if self.frames.is_full() {
+            self.flush_frames()?;
+        }
+        if self.opts.topic_map.camera_sources().is_empty() {
+            return Ok(());
+        }
+        if let Some(window) = self.windows.push_frame(frame) {
+            self.observe(window)?;
         }
         Ok(())
     }
@@ -736,8 +765,7 @@ impl<'a> LogIngest<'a> {
         let is_camera = self
             .opts
             .topic_map
-            .camera
-            .sources
+            .camera_sources()
             .iter()
             .any(|c| *c.topic == *msg.topic);
         let stamp = if is_channel || is_camera {
@@ -918,6 +946,382 @@ pub fn ingest_log(
     report
 }
 
+/// What ingest knows of a log file before reading it.
+struct SourceFacts {
+    len: u64,
+    /// Its modification time, when readable.
+    mtime_ns: Option<i64>,
+    /// The modification time recorded in the catalog: only one old enough to have settled.
+    settled_mtime_ns: Option<i64>,
+    split: String,
+}
+
+impl SourceFacts {
+    fn of(path: &Path, opts: &IngestOptions, log_id: &str) -> Result<SourceFacts, IngestError> {
+        let looked_at = SystemTime::now();
+        let meta = std::fs::metadata(path).map_err(|source| IngestError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let mtime = meta.modified().ok();
+        let settled = mtime.filter(|m| {
+            looked_at
+                .duration_since(*m)
+                .is_ok_and(|age| age >= MTIME_SETTLED)
+        });
+        Ok(SourceFacts {
+            len: meta.len(),
+            mtime_ns: mtime.and_then(nanos_since_epoch),
+            settled_mtime_ns: settled.and_then(nanos_since_epoch),
+            split: opts.split.split_of(log_id),
+        })
+    }
+}
+
+/// The skip decision, and the content hash if it had to read the file for it.
+struct SkipDecision {
+    skipped: bool,
+    known_hash: Option<String>,
+}
+
+/// The skip decision: only a log in the catalog with the same split and size can be
+/// unchanged. If its modification time is also the one recorded (recorded only once settled),
+/// it is skipped unread; otherwise it is hashed before it is read. A log that is not skipped
+/// is hashed by the one read that decodes it.
+fn decide_skip(
+    store: &Store,
+    path: &Path,
+    log_id: &str,
+    opts: &IngestOptions,
+    facts: &SourceFacts,
+    report: &mut LogReport,
+) -> Result<SkipDecision, IngestError> {
+    let store_err = |source| IngestError::Store {
+        path: path.to_path_buf(),
+        source,
+    };
+    let not_skipped = |known_hash| SkipDecision {
+        skipped: false,
+        known_hash,
+    };
+    if opts.force {
+        return Ok(not_skipped(None));
+    }
+    let Some(entry) = store.catalog_entry(log_id).map_err(store_err)? else {
+        return Ok(not_skipped(None));
+    };
+    // Also redone when the synchronisation parameters differ (say, --sync reference).
+    let same_params =
+        serde_json::from_str::<SyncParams>(&entry.sync_params).is_ok_and(|p| p == opts.params);
+    if entry.split != facts.split || entry.size_bytes != facts.len as i64 || !same_params {
+        return Ok(not_skipped(None));
+    }
+    let same_mtime = entry.source_mtime_ns.is_some() && entry.source_mtime_ns == facts.mtime_ns;
+    let mut known_hash = None;
+    let check = if same_mtime && !opts.rehash {
+        Some(SkipCheck::SizeAndMtime)
+    } else {
+        let hash = content_hash(path)?;
+        let same = entry.content_hash == hash;
+        known_hash = Some(hash);
+        same.then_some(SkipCheck::ContentHash)
+    };
+    if check == Some(SkipCheck::ContentHash) {
+        record_settled_mtime(store, path, &entry, facts, report);
+    }
+    // The log's published files must still be those recorded: their sizes are checked on
+    // every skip (a stat each), their checksums when the source was hashed anyway (it changed
+    // its mtime, or --rehash). Damage is re-ingested.
+    let damage = match check {
+        Some(c) => store.check_log_files(
+            &entry,
+            opts.published.as_deref(),
+            c == SkipCheck::ContentHash,
+        ),
+        None => Vec::new(),
+    };
+    if !damage.is_empty() {
+        let what: Vec<String> = damage.iter().map(|p| p.to_string()).collect();
+        report.warnings.push(format!(
+            "{}: re-ingested, unchanged but its published files are damaged: {}",
+            path.display(),
+            what.join("; ")
+        ));
+        return Ok(not_skipped(known_hash));
+    }
+    let Some(check) = check else {
+        return Ok(not_skipped(known_hash));
+    };
+    report.skip_check = Some(check);
+    report.frames = entry.n_frames as u64;
+    report.valid_frames = entry.n_valid_frames as u64;
+    report.triplets = entry.n_triplets as u64;
+    report.topics = entry.topics;
+    report.absent_channels = entry.absent_channels;
+    Ok(SkipDecision {
+        skipped: true,
+        known_hash,
+    })
+}
+
+/// An unchanged log that was touched (or copied without its mtime): the new mtime is recorded
+/// so that the next run skips it unread instead of hashing it again.
+fn record_settled_mtime(
+    store: &Store,
+    path: &Path,
+    entry: &CatalogEntry,
+    facts: &SourceFacts,
+    report: &mut LogReport,
+) {
+    if facts.settled_mtime_ns.is_none() || entry.source_mtime_ns == facts.settled_mtime_ns {
+        return;
+    }
+    let updated = CatalogEntry {
+        source_mtime_ns: facts.settled_mtime_ns,
+        ..entry.clone()
+    };
+    if let Err(e) = store.update_catalog_entry(entry, &updated) {
+        report.warnings.push(format!(
+            "{}: unchanged, but its new modification time could not be recorded \
+             in the catalog, so the next run will hash it again: {e}",
+            path.display()
+        ));
+    }
+}
+
+/// The topics with messages, when the file's summary or index counts every topic.
+fn listed_topics(src: &dyn source::MessageSource) -> Option<HashSet<String>> {
+    let topics = src.topics();
+    if topics.is_empty() || topics.iter().any(|t| t.message_count.is_none()) {
+        return None;
+    }
+    Some(
+        topics
+            .iter()
+            .filter(|t| t.message_count.unwrap_or(0) > 0)
+            .map(|t| t.topic.clone())
+            .collect(),
+    )
+}
+
+impl<'a> LogIngest<'a> {
+    /// A log's ingest state, writing into `staging`.
+    fn new(
+        path: &Path,
+        log_id: &str,
+        opts: &'a IngestOptions,
+        staging: &LogStaging,
+    ) -> Result<LogIngest<'a>, IngestError> {
+        let store_err = |source| IngestError::Store {
+            path: path.to_path_buf(),
+            source,
+        };
+        let metadata = parquet_metadata(opts);
+        let frames_file = staging.frames_file();
+        let frames_sink =
+            ParquetSink::create(&frames_file, frames_schema(), TableKind::Frames, &metadata)
+                .map_err(store_err)?;
+        let triplets_file = staging.triplets_file();
+        let triplets_sink = ParquetSink::create(
+            &triplets_file,
+            triplets_schema(),
+            TableKind::Triplets,
+            &metadata,
+        )
+        .map_err(store_err)?;
+        Ok(LogIngest {
+            path: path.to_path_buf(),
+            log_id: log_id.to_string(),
+            opts,
+            chosen: None,
+            camera_topic: None,
+            plans: HashMap::default(),
+            resampler: None,
+            windows: WindowAssembler::new(&opts.params),
+            observing: VecDeque::new(),
+            triplet_rows: Vec::new(),
+            frames: FramesBatcher::new(log_id, &opts.topic_map.absent_channels()),
+            frames_sink,
+            triplets_sink,
+            pending_samples: Vec::new(),
+            pending_camera: Vec::new(),
+            encoding: None,
+            candidate_extractors: candidate_extractors(&opts.topic_map),
+            layouts: HashMap::default(),
+            seen: HashMap::default(),
+            first_log_ns: None,
+            frame_buf: Vec::new(),
+            slots: HashMap::default(),
+            values_buf: Vec::new(),
+            plan_values_buf: Vec::new(),
+            feed_buf: Vec::new(),
+            report: LogReport::new(path, log_id),
+            triplets_written: 0,
+            staging_t0: None,
+        })
+    }
+
+    /// Every message of the source, then the end of the synchronisation and the last writes.
+    fn read_all(
+        &mut self,
+        src: &mut dyn source::MessageSource,
+        listed: Option<&HashSet<String>>,
+        total_bytes: u64,
+        progress: &(dyn Fn(u64) + Sync),
+    ) -> Result<(), IngestError> {
+        if listed.is_some() {
+            self.try_resolve(0, false, listed)?;
+        }
+        let mut reported = 0u64;
+        let mut count = 0u64;
+        while let Some(msg) = src.next_message() {
+            self.handle(msg?, listed)?;
+            count += 1;
+            if count.is_multiple_of(1024) {
+                let read = src.bytes_read();
+                progress(read.saturating_sub(reported));
+                reported = read;
+            }
+        }
+        progress(total_bytes.saturating_sub(reported));
+        Ok(())
+    }
+
+    /// Fails a log some of whose mapped streams never had a sample, or that is too short for
+    /// one window; returns (frames, valid frames, t0, t1).
+    fn check_outcome(&self) -> Result<(u64, u64, i64, i64), IngestError> {
+        let resampler = self.resampler.as_ref();
+        if let Some(silent) = resampler
+            .map(|r| r.silent_streams())
+            .filter(|s| !s.is_empty())
+        {
+            let mut present: Vec<String> = self.seen.keys().cloned().collect();
+            present.sort();
+            return Err(IngestError::MissingTopic {
+                path: self.path.clone(),
+                channel: "its mapped channels".into(),
+                wanted: silent.join(", "),
+                present: present.join(", "),
+            });
+        }
+        let (n_frames, n_valid) = resampler.map(|r| r.frames_emitted()).unwrap_or((0, 0));
+        let (t0, t1) = resampler
+            .map(|r| (r.t0().unwrap_or(0), r.t1().unwrap_or(0)))
+            .unwrap_or((0, 0));
+        let window_s = self.opts.params.window_frames as f64 * FRAME_STEP_NS as f64 / 1e9;
+        if (n_frames as usize) < self.opts.params.window_frames {
+            return Err(IngestError::TooShort {
+                path: self.path.clone(),
+                seconds: n_frames as f64 * FRAME_STEP_NS as f64 / 1e9,
+                window_s,
+            });
+        }
+        Ok((n_frames, n_valid, t0, t1))
+    }
+
+    /// Per-topic message counts and rates (by stamp), sorted by topic.
+    fn topic_stats(&self) -> Vec<TopicStats> {
+        let mut topics: Vec<TopicStats> = self
+            .seen
+            .iter()
+            .map(|(topic, c)| {
+                let span = (c.last_ns - c.first_ns) as f64 / 1e9;
+                TopicStats {
+                    topic: topic.clone(),
+                    type_name: c.type_name.clone(),
+                    messages: c.messages,
+                    rate_hz: if c.messages > 1 && span > 0.0 {
+                        (c.messages - 1) as f64 / span
+                    } else {
+                        0.0
+                    },
+                }
+            })
+            .collect();
+        topics.sort_by(|a, b| a.topic.cmp(&b.topic));
+        topics
+    }
+}
+
+/// Every field each candidate topic of the map may be read for.
+fn candidate_extractors(map: &TopicMap) -> HashMap<String, (Vec<String>, Option<FieldExtractor>)> {
+    let mut extractors: HashMap<String, (Vec<String>, Option<FieldExtractor>)> = HashMap::default();
+    for source in map.channels.values() {
+        for fs in &source.sources {
+            let entry = extractors
+                .entry(fs.topic.clone())
+                .or_insert_with(|| (Vec::new(), None));
+            if !entry.0.contains(&fs.field) {
+                entry.0.push(fs.field.clone());
+            }
+        }
+    }
+    extractors
+}
+
+/// What a finished log's catalog row records beyond the facts of its source.
+struct LogOutcome {
+    hash: String,
+    format: LogFormat,
+    encoding: Option<MessageEncoding>,
+    frames: (u64, u64),
+    span: (i64, i64),
+    triplets: u64,
+    counts: WindowCounts,
+    camera_topic: String,
+    topics: Vec<TopicStats>,
+    files: Vec<FileRecord>,
+    absent: Vec<String>,
+}
+
+fn catalog_entry(
+    path: &Path,
+    log_id: &str,
+    opts: &IngestOptions,
+    facts: &SourceFacts,
+    outcome: LogOutcome,
+) -> CatalogEntry {
+    let (t0, t1) = outcome.span;
+    CatalogEntry {
+        log_id: log_id.to_string(),
+        source_path: path
+            .canonicalize()
+            .unwrap_or_else(|_| path.to_path_buf())
+            .display()
+            .to_string(),
+        content_hash: outcome.hash,
+        size_bytes: facts.len as i64,
+        source_mtime_ns: facts.settled_mtime_ns,
+        format: match outcome.format {
+            LogFormat::Mcap => "mcap".into(),
+            LogFormat::Bag => "bag".into(),
+        },
+        message_encoding: match outcome.encoding {
+            Some(MessageEncoding::Cdr) => "cdr".into(),
+            _ => "ros1".into(),
+        },
+        split: facts.split.clone(),
+        t0_ns: t0,
+        t1_ns: t1,
+        duration_s: (t1 - t0) as f64 / 1e9,
+        n_frames: outcome.frames.0 as i64,
+        n_valid_frames: outcome.frames.1 as i64,
+        n_triplets: outcome.triplets as i64,
+        dropped_invalid_windows: outcome.counts.dropped_invalid as i64,
+        dropped_no_image_windows: outcome.counts.dropped_no_image as i64,
+        camera_topic: outcome.camera_topic,
+        topics: outcome.topics,
+        sync_params: serde_json::to_string(&opts.params).unwrap_or_default(),
+        ingested_at_ns: SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .map(|d| d.as_nanos() as i64)
+            .unwrap_or(0),
+        mcrl_version: env!("CARGO_PKG_VERSION").into(),
+        files: Some(outcome.files),
+        absent_channels: outcome.absent,
+    }
+}
+
 fn ingest_log_inner(
     store: &Store,
     path: &Path,
@@ -930,184 +1334,21 @@ fn ingest_log_inner(
         path: path.to_path_buf(),
         source,
     };
-    let looked_at = SystemTime::now();
-    let meta = std::fs::metadata(path).map_err(|source| IngestError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    report.bytes = meta.len();
-    let mtime = meta.modified().ok();
-    let mtime_ns = mtime.and_then(nanos_since_epoch);
-    let settled_mtime_ns = mtime
-        .filter(|m| {
-            looked_at
-                .duration_since(*m)
-                .is_ok_and(|age| age >= MTIME_SETTLED)
-        })
-        .and_then(nanos_since_epoch);
-    let split = opts.split.split_of(log_id);
-    report.split = split.clone();
-    // The skip decision: only a log in the catalog with the same split and size can be
-    // unchanged. If its modification time is also the one recorded (recorded only once settled),
-    // it is skipped unread; otherwise it is hashed before it is read. A log that is not skipped
-    // is hashed by the one read that decodes it.
-    let mut known_hash = None;
-    if !opts.force {
-        if let Some(entry) = store.catalog_entry(log_id).map_err(store_err)? {
-            // Also redone when the synchronisation parameters differ (say, --sync reference).
-            let same_params = serde_json::from_str::<SyncParams>(&entry.sync_params)
-                .is_ok_and(|p| p == opts.params);
-            if entry.split == split && entry.size_bytes == meta.len() as i64 && same_params {
-                let same_mtime =
-                    entry.source_mtime_ns.is_some() && entry.source_mtime_ns == mtime_ns;
-                let check = if same_mtime && !opts.rehash {
-                    Some(SkipCheck::SizeAndMtime)
-                } else {
-                    let hash = content_hash(path)?;
-                    let same = entry.content_hash == hash;
-                    known_hash = Some(hash);
-                    same.then_some(SkipCheck::ContentHash)
-                };
-                if check == Some(SkipCheck::ContentHash)
-                    && settled_mtime_ns.is_some()
-                    && entry.source_mtime_ns != settled_mtime_ns
-                {
-                    // Unchanged but touched (or copied without its mtime): record the new mtime
-                    // so that the next run skips the log unread instead of hashing it again.
-                    let updated = CatalogEntry {
-                        source_mtime_ns: settled_mtime_ns,
-                        ..entry.clone()
-                    };
-                    if let Err(e) = store.update_catalog_entry(&entry, &updated) {
-                        report.warnings.push(format!(
-                            "{}: unchanged, but its new modification time could not be recorded \
-                             in the catalog, so the next run will hash it again: {e}",
-                            path.display()
-                        ));
-                    }
-                }
-                // The log's published files must still be those recorded: their sizes are
-                // checked on every skip (a stat each), their checksums when the source was
-                // hashed anyway (it changed its mtime, or --rehash). Damage is re-ingested.
-                let damage = match check {
-                    Some(c) => store.check_log_files(
-                        &entry,
-                        opts.published.as_deref(),
-                        c == SkipCheck::ContentHash,
-                    ),
-                    None => Vec::new(),
-                };
-                if !damage.is_empty() {
-                    let what: Vec<String> = damage.iter().map(|p| p.to_string()).collect();
-                    report.warnings.push(format!(
-                        "{}: re-ingested, unchanged but its published files are damaged: {}",
-                        path.display(),
-                        what.join("; ")
-                    ));
-                }
-                if let Some(check) = check.filter(|_| damage.is_empty()) {
-                    progress(meta.len());
-                    report.skip_check = Some(check);
-                    report.frames = entry.n_frames as u64;
-                    report.valid_frames = entry.n_valid_frames as u64;
-                    report.triplets = entry.n_triplets as u64;
-                    report.topics = entry.topics;
-                    return Ok(LogStatus::Skipped);
-                }
-            }
-        }
+    let facts = SourceFacts::of(path, opts, log_id)?;
+    report.bytes = facts.len;
+    report.split = facts.split.clone();
+    let skip = decide_skip(store, path, log_id, opts, &facts, report)?;
+    if skip.skipped {
+        progress(facts.len);
+        return Ok(LogStatus::Skipped);
     }
     let format = source::file_kind(path)?;
     let mut src = source::open(path)?;
-    let listed_topics: Vec<_> = src.topics();
-    let listed: Option<HashSet<String>> =
-        if !listed_topics.is_empty() && listed_topics.iter().all(|t| t.message_count.is_some()) {
-            Some(
-                listed_topics
-                    .iter()
-                    .filter(|t| t.message_count.unwrap_or(0) > 0)
-                    .map(|t| t.topic.clone())
-                    .collect(),
-            )
-        } else {
-            None
-        };
-
+    let listed = listed_topics(&*src);
     let staging = LogStaging::new(store, log_id).map_err(store_err)?;
-    let metadata = parquet_metadata(opts);
-    let frames_sink = ParquetSink::create(
-        &staging.frames_file(),
-        frames_schema(),
-        TableKind::Frames,
-        &metadata,
-    )
-    .map_err(store_err)?;
-    let triplets_sink = ParquetSink::create(
-        &staging.triplets_file(),
-        triplets_schema(),
-        TableKind::Triplets,
-        &metadata,
-    )
-    .map_err(store_err)?;
-
-    let mut candidate_extractors = HashMap::default();
-    for source in opts.topic_map.channels.values() {
-        for fs in &source.sources {
-            let entry: &mut (Vec<String>, Option<FieldExtractor>) = candidate_extractors
-                .entry(fs.topic.clone())
-                .or_insert_with(|| (Vec::new(), None));
-            if !entry.0.contains(&fs.field) {
-                entry.0.push(fs.field.clone());
-            }
-        }
-    }
-    let mut ingest = LogIngest {
-        path: path.to_path_buf(),
-        log_id: log_id.to_string(),
-        opts,
-        chosen: None,
-        camera_topic: None,
-        plans: HashMap::default(),
-        resampler: None,
-        windows: WindowAssembler::new(&opts.params),
-        observing: VecDeque::new(),
-        triplet_rows: Vec::new(),
-        frames: FramesBatcher::new(log_id),
-        frames_sink,
-        triplets_sink,
-        pending_samples: Vec::new(),
-        pending_camera: Vec::new(),
-        encoding: None,
-        candidate_extractors,
-        layouts: HashMap::default(),
-        seen: HashMap::default(),
-        first_log_ns: None,
-        frame_buf: Vec::new(),
-        slots: HashMap::default(),
-        values_buf: Vec::new(),
-        plan_values_buf: Vec::new(),
-        feed_buf: Vec::new(),
-        report: LogReport::new(path, log_id),
-        triplets_written: 0,
-        staging_t0: None,
-    };
-    if listed.is_some() {
-        ingest.try_resolve(0, false, listed.as_ref())?;
-    }
-    let mut reported = 0u64;
-    let mut count = 0u64;
-    while let Some(msg) = src.next_message() {
-        let msg = msg?;
-        ingest.handle(msg, listed.as_ref())?;
-        count += 1;
-        if count.is_multiple_of(1024) {
-            let read = src.bytes_read();
-            progress(read.saturating_sub(reported));
-            reported = read;
-        }
-    }
-    progress(meta.len().saturating_sub(reported));
-    let hash = match known_hash {
+    let mut ingest = LogIngest::new(path, log_id, opts, &staging)?;
+    ingest.read_all(&mut *src, listed.as_ref(), facts.len, progress)?;
+    let hash = match skip.known_hash {
         Some(hash) => hash,
         None => src.content_hash()?,
     };
@@ -1116,129 +1357,77 @@ fn ingest_log_inner(
     ingest.finish_sync()?;
     ingest.flush_frames()?;
     ingest.finish_observations()?;
-
-    let resampler = ingest.resampler.as_ref();
-    if let Some(silent) = resampler
-        .map(|r| r.silent_streams())
-        .filter(|s| !s.is_empty())
-    {
-        let mut present: Vec<String> = ingest.seen.keys().cloned().collect();
-        present.sort();
-        return Err(IngestError::MissingTopic {
-            path: path.to_path_buf(),
-            channel: "its mapped channels".into(),
-            wanted: silent.join(", "),
-            present: present.join(", "),
-        });
-    }
-    let (n_frames, n_valid) = resampler.map(|r| r.frames_emitted()).unwrap_or((0, 0));
-    let (t0, t1) = resampler
-        .map(|r| (r.t0().unwrap_or(0), r.t1().unwrap_or(0)))
-        .unwrap_or((0, 0));
-    let window_s = opts.params.window_frames as f64 * FRAME_STEP_NS as f64 / 1e9;
-    if (n_frames as usize) < opts.params.window_frames {
-        return Err(IngestError::TooShort {
-            path: path.to_path_buf(),
-            seconds: n_frames as f64 * FRAME_STEP_NS as f64 / 1e9,
-            window_s,
-        });
-    }
-    let counts: WindowCounts = ingest.windows.counts.clone();
-    let mut topics: Vec<TopicStats> = ingest
-        .seen
-        .iter()
-        .map(|(topic, c)| {
-            let span = (c.last_ns - c.first_ns) as f64 / 1e9;
-            TopicStats {
-                topic: topic.clone(),
-                type_name: c.type_name.clone(),
-                messages: c.messages,
-                rate_hz: if c.messages > 1 && span > 0.0 {
-                    (c.messages - 1) as f64 / span
-                } else {
-                    0.0
-                },
-            }
-        })
-        .collect();
-    topics.sort_by(|a, b| a.topic.cmp(&b.topic));
+    let (n_frames, n_valid, t0, t1) = ingest.check_outcome()?;
+    let topics = ingest.topic_stats();
     warnings.append(&mut ingest.report.warnings);
-    let camera_topic = ingest.camera_topic.clone().unwrap_or_default();
-    let dropped_samples = ingest.report.dropped_samples;
-    let observation_seconds = ingest.report.observation_seconds;
-    let triplets_written = ingest.triplets_written;
-    let encoding = ingest.encoding;
+    let absent = absent_channels(path, &opts.topic_map, &mut warnings);
+    let outcome = LogOutcome {
+        hash,
+        format,
+        encoding: ingest.encoding,
+        frames: (n_frames, n_valid),
+        span: (t0, t1),
+        triplets: ingest.triplets_written,
+        counts: ingest.windows.counts.clone(),
+        camera_topic: ingest.camera_topic.clone().unwrap_or_default(),
+        topics: topics.clone(),
+        files: Vec::new(),
+        absent: absent.clone(),
+    };
+    report.dropped_samples = ingest.report.dropped_samples;
+    report.observation_seconds = ingest.report.observation_seconds;
+    let files = finish_files(ingest, log_id, &facts.split).map_err(store_err)?;
+    let entry = catalog_entry(path, log_id, opts, &facts, LogOutcome { files, ..outcome });
+    entry.write(&staging.catalog_file()).map_err(store_err)?;
+    staging.publish(store, &facts.split).map_err(store_err)?;
+
+    report.frames = n_frames;
+    report.valid_frames = n_valid;
+    report.triplets = entry.n_triplets as u64;
+    report.dropped_invalid_windows = entry.dropped_invalid_windows as u64;
+    report.dropped_no_image_windows = entry.dropped_no_image_windows as u64;
+    report.topics = topics;
+    report.absent_channels = absent;
+    report.warnings.extend(warnings);
+    Ok(LogStatus::Ingested)
+}
+
+/// The channels the map leaves out; a map without a camera is warned about (no triplets).
+fn absent_channels(path: &Path, map: &TopicMap, warnings: &mut Vec<String>) -> Vec<String> {
+    if map.camera_sources().is_empty() {
+        warnings.push(format!(
+            "{}: the topic map has no [camera]: frames only, no triplets",
+            path.display()
+        ));
+    }
+    map.absent_channels()
+        .into_iter()
+        .map(str::to_string)
+        .collect()
+}
+
+/// Closes the staging Parquet files; returns what `mcrl verify` and the next ingest's skip
+/// decision check the published files against.
+fn finish_files(
+    ingest: LogIngest,
+    log_id: &str,
+    split: &str,
+) -> Result<Vec<FileRecord>, mcrl_store::StoreError> {
     let LogIngest {
         frames_sink,
         triplets_sink,
         ..
     } = ingest;
-    let frames_file = frames_sink.finish_file().map_err(store_err)?;
-    let triplets_file = triplets_sink.finish_file().map_err(store_err)?;
-    // What `mcrl verify` and the next ingest's skip decision check the published files against.
-    let files = vec![
+    let frames_file = frames_sink.finish_file()?;
+    let triplets_file = triplets_sink.finish_file()?;
+    Ok(vec![
         FileRecord::of(
             format!("{}/{}", rel::frames_dir(log_id), part_file_name(0)),
             &frames_file,
         ),
         FileRecord::of(
-            format!(
-                "{}/{}",
-                rel::triplets_dir(&split, log_id),
-                part_file_name(0)
-            ),
+            format!("{}/{}", rel::triplets_dir(split, log_id), part_file_name(0)),
             &triplets_file,
         ),
-    ];
-
-    let entry = CatalogEntry {
-        log_id: log_id.to_string(),
-        source_path: path
-            .canonicalize()
-            .unwrap_or_else(|_| path.to_path_buf())
-            .display()
-            .to_string(),
-        content_hash: hash,
-        size_bytes: meta.len() as i64,
-        source_mtime_ns: settled_mtime_ns,
-        format: match format {
-            LogFormat::Mcap => "mcap".into(),
-            LogFormat::Bag => "bag".into(),
-        },
-        message_encoding: match encoding {
-            Some(MessageEncoding::Cdr) => "cdr".into(),
-            _ => "ros1".into(),
-        },
-        split: split.clone(),
-        t0_ns: t0,
-        t1_ns: t1,
-        duration_s: (t1 - t0) as f64 / 1e9,
-        n_frames: n_frames as i64,
-        n_valid_frames: n_valid as i64,
-        n_triplets: triplets_written as i64,
-        dropped_invalid_windows: counts.dropped_invalid as i64,
-        dropped_no_image_windows: counts.dropped_no_image as i64,
-        camera_topic,
-        topics: topics.clone(),
-        sync_params: serde_json::to_string(&opts.params).unwrap_or_default(),
-        ingested_at_ns: std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_nanos() as i64)
-            .unwrap_or(0),
-        mcrl_version: env!("CARGO_PKG_VERSION").into(),
-        files: Some(files),
-    };
-    entry.write(&staging.catalog_file()).map_err(store_err)?;
-    staging.publish(store, &split).map_err(store_err)?;
-
-    report.frames = n_frames;
-    report.valid_frames = n_valid;
-    report.triplets = triplets_written;
-    report.dropped_invalid_windows = counts.dropped_invalid;
-    report.dropped_no_image_windows = counts.dropped_no_image;
-    report.dropped_samples = dropped_samples;
-    report.observation_seconds = observation_seconds;
-    report.topics = topics;
-    report.warnings.extend(warnings);
-    Ok(LogStatus::Ingested)
+    ])
 }
