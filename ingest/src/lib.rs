@@ -12,6 +12,7 @@ mod background;
 pub mod bench;
 pub mod error;
 pub mod frames;
+pub mod inspect;
 pub mod observation;
 pub mod pipeline;
 pub mod ros;

@@ -9,6 +9,7 @@ use clap::Subcommand;
 pub mod bench;
 pub mod cluster;
 pub mod ingest;
+pub mod inspect;
 pub mod remote;
 // In a build with libtorch, `serve` is `mcrl-train`'s (query encoders need libtorch), and the
 // `mcrl` binary must not even name the API crate, which then links libtorch.
@@ -23,6 +24,7 @@ pub mod verify;
 #[derive(Subcommand)]
 pub enum Command {
     Ingest(ingest::IngestArgs),
+    Inspect(inspect::InspectArgs),
     Sql(sql::SqlArgs),
     Cluster(cluster::ClusterArgs),
     Synth(synth::SynthArgs),
@@ -38,6 +40,7 @@ impl Command {
     pub fn run(self) -> anyhow::Result<ExitCode> {
         match self {
             Command::Ingest(args) => ingest::run(args),
+            Command::Inspect(args) => inspect::run(args),
             Command::Sql(args) => sql::run(args),
             Command::Cluster(args) => cluster::run(args),
             Command::Synth(args) => synth::run(args),

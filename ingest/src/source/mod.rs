@@ -9,7 +9,7 @@
 mod bag;
 mod buffers;
 mod bytes_reader;
-mod chunks;
+pub(crate) mod chunks;
 mod mcap;
 mod read_ahead;
 
