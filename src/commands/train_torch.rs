@@ -180,6 +180,10 @@ pub struct TrainArgs {
     /// --objective simclr: variance of the Gaussian noise added to view 1 (normalised units).
     #[arg(long, default_value_t = mcrl_trainer::simclr::AUTHORS_NOISE_VAR)]
     simclr_noise_var: f64,
+    /// Train on logs whose topic map left channels out, with zeros in those channels
+    /// (recorded in the model's config; without it such logs are refused).
+    #[arg(long, value_name = "zero")]
+    fill_absent: Option<mcrl_trainer::absent::FillAbsent>,
 }
 
 /// Settings of a published evaluation protocol.
@@ -326,6 +330,7 @@ fn train_config(a: &TrainArgs, root: &std::path::Path) -> anyhow::Result<TrainCo
     cfg.objective = a.objective;
     cfg.simclr_loss = a.simclr_loss;
     cfg.simclr_noise_var = a.simclr_noise_var;
+    cfg.fill_absent = a.fill_absent;
     Ok(cfg)
 }
 

@@ -152,17 +152,23 @@ pub fn embed_with(
     let dev = parse_device(&opts.device)?;
     let st = Store::at(store);
     let digest = model_digest(store, model_id)?;
-    if read_model_file(store, model_id)?.model.objective == Objective::Simclr {
+    let model_file = read_model_file(store, model_id)?;
+    if model_file.model.objective == Objective::Simclr {
         return Err(TrainError::LocomotionOnly {
             model_id: model_id.to_string(),
         });
     }
+    // The model's training choice holds for the logs it embeds.
+    let fill = serde_json::from_value(model_file.train["fill_absent"].clone()).unwrap_or(None);
     let catalog: HashMap<String, mcrl_store::CatalogEntry> = st
         .catalog()?
         .into_iter()
         .map(|e| (e.log_id.clone(), e))
         .collect();
     let logs = st.triplet_logs()?;
+    let what = format!("model {model_id}");
+    let chosen = logs.iter().map(|l| l.log_id.as_str());
+    crate::absent::check_absent_channels(store, chosen, fill, &what)?;
     if logs.is_empty() {
         return Err(TrainError::NoTriplets {
             root: store.to_path_buf(),

@@ -18,6 +18,7 @@
 //!
 //! Nothing here needs a GPU; `device = "auto"` uses CUDA when the build and machine have it.
 
+pub mod absent;
 pub mod checkpoint;
 pub mod data;
 mod dist;

@@ -128,6 +128,10 @@ pub struct TrainConfig {
     /// Variance of the Gaussian noise of SimCLR's first view (the authors': 0.001).
     #[serde(default = "default_simclr_noise_var")]
     pub simclr_noise_var: f64,
+    /// What the encoders see in channels a log's topic map left out; None: such logs are
+    /// refused (SPEC §11).
+    #[serde(default)]
+    pub fill_absent: Option<crate::absent::FillAbsent>,
 }
 
 fn default_dist_timeout_s() -> u64 {
@@ -174,6 +178,7 @@ impl TrainConfig {
             objective: Objective::Mcrl4or,
             simclr_loss: None,
             simclr_noise_var: AUTHORS_NOISE_VAR,
+            fill_absent: None,
         }
     }
 
@@ -510,6 +515,8 @@ pub fn train(cfg: &TrainConfig) -> Result<TrainReport, TrainError> {
         tch::set_num_threads(n as i32);
     }
     let files = select_triplets(&cfg.store, &cfg.splits)?;
+    let logs = files.iter().map(|f| f.log.as_str());
+    crate::absent::check_absent_channels(&cfg.store, logs, cfg.fill_absent, "training")?;
     if files.is_empty() {
         return Err(TrainError::NoTriplets {
             root: cfg.store.clone(),
