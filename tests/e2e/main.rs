@@ -14,6 +14,7 @@ mod dynamics;
 mod golden;
 mod independent_writers;
 mod ingest_behaviour;
+mod inspect;
 mod object_store;
 mod reference_protocol;
 mod serve_limits;
