@@ -311,6 +311,9 @@ pub fn run(mut args: IngestArgs) -> anyhow::Result<ExitCode> {
                     log.error.as_deref().unwrap_or("unknown error")
                 ),
             }
+            if !log.absent_channels.is_empty() {
+                eprintln!("  absent (null in frames): {}", log.absent_channels.join(" "));
+            }
             for w in &log.warnings {
                 eprintln!("  warning: {w}");
             }
