@@ -312,7 +312,10 @@ pub fn run(mut args: IngestArgs) -> anyhow::Result<ExitCode> {
                 ),
             }
             if !log.absent_channels.is_empty() {
-                eprintln!("  absent (null in frames): {}", log.absent_channels.join(" "));
+                eprintln!(
+                    "  absent (null in frames): {}",
+                    log.absent_channels.join(" ")
+                );
             }
             for w in &log.warnings {
                 eprintln!("  warning: {w}");

@@ -150,11 +150,10 @@ fn inspect_agrees_with_the_independent_readers_on_real_recordings() {
     assert_eq!(turtles["format"], "bag");
     assert_eq!(turtles["compression"], serde_json::json!(["bz2"]));
     assert_eq!(turtles["counts_from"], "index");
-    // The TartanDrive map finds none of its topics in a turtlesim bag.
-    assert_eq!(
-        turtles["map"]["missing_channels"].as_array().unwrap().len(),
-        25
-    );
+    // The TartanDrive map finds none of its topics, and no camera, in a turtlesim bag.
+    let missing = turtles["map"]["missing_channels"].as_array().unwrap();
+    assert_eq!(missing.len(), 26, "{missing:?}");
+    assert_eq!(missing[25], "camera");
     assert!(turtles["map"]["camera_topic"].is_null());
 }
 

@@ -296,13 +296,7 @@ impl Walk {
         let mut c = Cursor::new(records);
         let mut messages = 0;
         while c.remaining() > 0 {
-            let record = (|| {
-                let header_len = c.u32()? as usize;
-                let header = c.take(header_len)?;
-                let data_len = c.u32()? as usize;
-                let data = c.take(data_len)?;
-                Some((Fields::parse(header)?, data))
-            })();
+            let record = next_record(&mut c);
             let bad = || {
                 file.corrupt(
                     chunk_offset,
@@ -343,6 +337,15 @@ impl Walk {
             self.collected.problem("unsorted_chunks", message);
         }
     }
+}
+
+/// The header fields and data of the next record inside a decompressed chunk.
+fn next_record<'a>(c: &mut Cursor<'a>) -> Option<(Fields<'a>, &'a [u8])> {
+    let header_len = c.u32()? as usize;
+    let header = c.take(header_len)?;
+    let data_len = c.u32()? as usize;
+    let data = c.take(data_len)?;
+    Some((Fields::parse(header)?, data))
 }
 
 /// The header of the record at `offset`, and where its data lies; None when the file ends

@@ -180,9 +180,9 @@ impl Walk {
 
     fn message(&mut self, prefix: &[u8], offset: u64, file: &LogFile) -> Result<(), SourceError> {
         let mut c = Cursor::new(prefix);
-        let header = (|| Some((c.u16()?, c.u32()?, c.u64()?)))();
-        let (channel, _sequence, log_time) =
-            header.ok_or_else(|| file.corrupt(offset, "the message record is too short"))?;
+        let (Some(channel), Some(_sequence), Some(log_time)) = (c.u16(), c.u32(), c.u64()) else {
+            return Err(file.corrupt(offset, "the message record is too short"));
+        };
         self.collected.add_time(u32::from(channel), log_time);
         Ok(())
     }
@@ -227,8 +227,11 @@ impl Walk {
         };
         let head = file.read_at(body, 32.min(len))?.ok_or_else(bad)?;
         let mut c = Cursor::new(&head);
-        let fields = (|| Some((c.u64()?, c.u64()?, c.u64()?, c.u32()?, c.u32()?)))();
-        let (start, end, uncompressed_size, crc, name_len) = fields.ok_or_else(bad)?;
+        let fields = (c.u64(), c.u64(), c.u64(), c.u32(), c.u32());
+        let (Some(start), Some(end), Some(uncompressed_size), Some(crc), Some(name_len)) = fields
+        else {
+            return Err(bad());
+        };
         let name = file
             .read_at(body + 32, u64::from(name_len) + 8)?
             .ok_or_else(bad)?;
@@ -351,12 +354,7 @@ impl Walk {
         let mut c = Cursor::new(records);
         let mut messages = 0;
         while c.remaining() > 0 {
-            let record = (|| {
-                let op = c.u8()?;
-                let len = c.u64()?;
-                Some((op, c.take(usize::try_from(len).ok()?)?))
-            })();
-            let Some((op, body)) = record else {
+            let Some((op, body)) = next_record(&mut c) else {
                 let reason = "a record inside the chunk runs past the chunk's end";
                 return Err(file.corrupt(chunk_offset, reason));
             };
@@ -427,4 +425,11 @@ impl Walk {
         }
         Ok(())
     }
+}
+
+/// The opcode and body of the next record inside a decompressed chunk.
+fn next_record<'a>(c: &mut Cursor<'a>) -> Option<(u8, &'a [u8])> {
+    let op = c.u8()?;
+    let len = usize::try_from(c.u64()?).ok()?;
+    Some((op, c.take(len)?))
 }

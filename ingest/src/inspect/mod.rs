@@ -71,7 +71,8 @@ pub struct MapReport {
     pub camera_topic: Option<String>,
     /// Channels the map leaves out: null in `frames`.
     pub absent_channels: Vec<String>,
-    /// Channels the map names but whose topics the file lacks: ingest refuses the file.
+    /// Channels the map names but whose topics the file lacks (`camera` when it names camera
+    /// topics and the file has none): ingest refuses the file.
     pub missing_channels: Vec<String>,
 }
 
@@ -285,6 +286,9 @@ fn annotate(topics: &mut [TopicReport], map: &TopicMap) -> MapReport {
             },
         }
     }
+    if report.camera_topic.is_none() && !map.camera_sources().is_empty() {
+        report.missing_channels.push("camera".to_string());
+    }
     for topic in topics.iter_mut() {
         topic.channels = feeds
             .iter()
@@ -366,12 +370,15 @@ fn render_map(out: &mut String, map: &MapReport) {
         }
     };
     let _ = writeln!(out, "map:         {}", map.name);
+    let camera_none = if map.missing_channels.iter().any(|c| c == "camera") {
+        "missing (the map names camera topics the file lacks)"
+    } else {
+        "none (frames only, no triplets)"
+    };
     let _ = writeln!(
         out,
         "  camera:    {}",
-        map.camera_topic
-            .as_deref()
-            .unwrap_or("none (frames only, no triplets)")
+        map.camera_topic.as_deref().unwrap_or(camera_none)
     );
     let _ = writeln!(out, "  absent:    {}", list(&map.absent_channels));
     let _ = writeln!(out, "  missing:   {}", list(&map.missing_channels));
