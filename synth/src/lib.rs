@@ -11,6 +11,7 @@ pub mod bag;
 pub mod md5;
 pub mod messages;
 pub mod msgdefs;
+pub mod orfd;
 pub mod render;
 pub mod sim;
 pub mod terrain;
