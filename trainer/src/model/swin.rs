@@ -326,9 +326,13 @@ fn patch_merging(p: nn::Path, dim: i64) -> nn::Func<'static> {
     })
 }
 
-/// The Swin backbone up to the pooled feature: input (B, 3, H, W) float, output (B, out_dim).
-/// `p` is the module's root (torchvision's `features.*` and `norm.*` live directly under it).
-pub fn swin(p: &nn::Path, cfg: &SwinConfig) -> nn::SequentialT {
+/// The backbone's four stages, for dense prediction (segmentation's decoder reads every
+/// stage): stage 0 is the patch embedding and the first blocks, stage `i > 0` the patch merging
+/// and blocks of level `i`. Each maps channel-last maps (B, H, W, C) to (B, H/2, W/2, 2C), but
+/// stage 0, which takes the image (B, 3, H, W) and returns (B, H/4, W/4, C). Variables are
+/// created in the same order and with the same names as [`swin`]'s, so a seed gives both the
+/// same weights and one's variables load into the other.
+pub fn swin_stages(p: &nn::Path, cfg: &SwinConfig) -> Vec<nn::SequentialT> {
     let features = p / "features";
     let c0 = cfg.embed_dim;
     let conv = nn::conv2d(
@@ -342,24 +346,37 @@ pub fn swin(p: &nn::Path, cfg: &SwinConfig) -> nn::SequentialT {
         },
     );
     let ln = layer_norm(&features / "0" / "2", c0);
-    let mut seq = nn::seq_t().add_fn(move |xs| xs.apply(&conv).permute([0, 2, 3, 1]).apply(&ln));
+    let mut stage = nn::seq_t().add_fn(move |xs| xs.apply(&conv).permute([0, 2, 3, 1]).apply(&ln));
+    let mut stages = Vec::with_capacity(cfg.depths.len());
     let total: i64 = cfg.depths.iter().sum();
     let mut block_id = 0i64;
     let mut dim = c0;
-    for (stage, (&depth, &heads)) in cfg.depths.iter().zip(&cfg.num_heads).enumerate() {
-        let sp = &features / (2 * stage + 1).to_string();
+    for (level, (&depth, &heads)) in cfg.depths.iter().zip(&cfg.num_heads).enumerate() {
+        let sp = &features / (2 * level + 1).to_string();
         for j in 0..depth {
             let sd = cfg.stochastic_depth_prob * block_id as f64 / ((total - 1).max(1)) as f64;
             let shift = if j % 2 == 0 { 0 } else { cfg.window_size / 2 };
-            seq = seq.add(swin_block(&sp / j.to_string(), dim, heads, cfg, shift, sd));
+            stage = stage.add(swin_block(&sp / j.to_string(), dim, heads, cfg, shift, sd));
             block_id += 1;
         }
-        if stage + 1 < cfg.depths.len() {
-            seq = seq.add(patch_merging(&features / (2 * stage + 2).to_string(), dim));
+        stages.push(stage);
+        stage = nn::seq_t();
+        if level + 1 < cfg.depths.len() {
+            stage = stage.add(patch_merging(&features / (2 * level + 2).to_string(), dim));
             dim *= 2;
         }
     }
-    let norm = layer_norm(p / "norm", dim);
+    stages
+}
+
+/// The Swin backbone up to the pooled feature: input (B, 3, H, W) float, output (B, out_dim).
+/// `p` is the module's root (torchvision's `features.*` and `norm.*` live directly under it).
+pub fn swin(p: &nn::Path, cfg: &SwinConfig) -> nn::SequentialT {
+    let mut seq = nn::seq_t();
+    for stage in swin_stages(p, cfg) {
+        seq = seq.add(stage);
+    }
+    let norm = layer_norm(p / "norm", cfg.out_dim());
     seq.add_fn(move |xs| {
         xs.apply(&norm)
             .mean_dim([1i64, 2].as_slice(), false, Kind::Float)
