@@ -495,6 +495,33 @@ mod tests {
     }
 
     #[test]
+    fn swin_stages_are_swins_variables_and_feature_maps() {
+        let cfg = SwinConfig::swin_nano();
+        tch::manual_seed(3);
+        let whole = nn::VarStore::new(Device::Cpu);
+        let _w = swin(&whole.root(), &cfg);
+        tch::manual_seed(3);
+        let split = nn::VarStore::new(Device::Cpu);
+        let stages = swin_stages(&split.root(), &cfg);
+        let (a, b) = (whole.variables(), split.variables());
+        // The same weights under the same names, but the final norm, which pooling needs.
+        assert_eq!(a.len(), b.len() + 2);
+        for (k, v) in &b {
+            assert_eq!((v - &a[k]).abs().max().double_value(&[]), 0.0, "{k}");
+        }
+        let mut x = Tensor::rand([1, 3, 32, 64], (Kind::Float, Device::Cpu));
+        let mut shapes = Vec::new();
+        for s in &stages {
+            x = s.forward_t(&x, false);
+            shapes.push(x.size());
+        }
+        assert_eq!(
+            shapes,
+            [vec![1, 8, 16, 16], vec![1, 4, 8, 32], vec![1, 2, 4, 64], vec![1, 1, 2, 128]]
+        );
+    }
+
+    #[test]
     fn swin_t_variable_shapes_match_torchvision() {
         let vs = nn::VarStore::new(Device::Cpu);
         let cfg = SwinConfig::swin_t();
