@@ -37,7 +37,12 @@ fn rgb_tensor(sample: &Sample, width: i64, height: i64) -> Result<Tensor, SegErr
     let img = if img.dimensions() == (width as u32, height as u32) {
         img
     } else {
-        image::imageops::resize(&img, width as u32, height as u32, image::imageops::FilterType::Triangle)
+        image::imageops::resize(
+            &img,
+            width as u32,
+            height as u32,
+            image::imageops::FilterType::Triangle,
+        )
     };
     Ok(Tensor::from_slice(img.as_raw())
         .view([height, width, 3])
@@ -109,6 +114,9 @@ mod tests {
     fn nearest_resize_matches_opencv_indices() {
         let src: Vec<u8> = (0..8).collect(); // 4×2
         assert_eq!(resize_nearest(&src, 4, 2, 2, 1), vec![0, 2]);
-        assert_eq!(resize_nearest(&src, 4, 2, 8, 2), vec![0, 0, 1, 1, 2, 2, 3, 3, 4, 4, 5, 5, 6, 6, 7, 7]);
+        assert_eq!(
+            resize_nearest(&src, 4, 2, 8, 2),
+            vec![0, 0, 1, 1, 2, 2, 3, 3, 4, 4, 5, 5, 6, 6, 7, 7]
+        );
     }
 }

@@ -47,7 +47,11 @@ pub struct SegEvalReport {
 }
 
 /// Loads a trained network from the store.
-pub fn load_network(store: &Path, model_id: &str, device: tch::Device) -> Result<(nn::VarStore, SegNet, StoredConfig), SegError> {
+pub fn load_network(
+    store: &Path,
+    model_id: &str,
+    device: tch::Device,
+) -> Result<(nn::VarStore, SegNet, StoredConfig), SegError> {
     let folder = SegFolder::new(store, model_id)?;
     if !folder.weights_file().is_file() {
         return Err(SegError::NoModel {
@@ -66,21 +70,43 @@ pub fn load_network(store: &Path, model_id: &str, device: tch::Device) -> Result
 }
 
 fn write_mask(path: &Path, width: u32, height: u32, mask: &[bool]) -> Result<(), SegError> {
-    let pixels: Vec<u8> = mask.iter().flat_map(|&t| if t { [255u8; 3] } else { [0u8; 3] }).collect();
+    let pixels: Vec<u8> = mask
+        .iter()
+        .flat_map(|&t| if t { [255u8; 3] } else { [0u8; 3] })
+        .collect();
     let img = image::RgbImage::from_raw(width, height, pixels).ok_or_else(|| SegError::Write {
         path: path.to_path_buf(),
-        reason: format!("a {width}×{height} mask needs {} pixels, not {}", width * height, mask.len()),
+        reason: format!(
+            "a {width}×{height} mask needs {} pixels, not {}",
+            width * height,
+            mask.len()
+        ),
     })?;
-    img.save_with_format(path, image::ImageFormat::Png).map_err(|e| SegError::Write {
-        path: path.to_path_buf(),
-        reason: e.to_string(),
-    })
+    img.save_with_format(path, image::ImageFormat::Png)
+        .map_err(|e| SegError::Write {
+            path: path.to_path_buf(),
+            reason: e.to_string(),
+        })
 }
 
 /// Predicts one test image, adds it to the confusion matrices and writes its mask.
-fn predict_one(net: &SegNet, network: &SegNetConfig, sample: &Sample, staging: &Path, device: tch::Device, model: &mut Confusion, all: &mut Confusion) -> Result<(), SegError> {
+fn predict_one(
+    net: &SegNet,
+    network: &SegNetConfig,
+    sample: &Sample,
+    staging: &Path,
+    device: tch::Device,
+    model: &mut Confusion,
+    all: &mut Confusion,
+) -> Result<(), SegError> {
     let (w, h, truth) = read_label(&sample.label)?;
-    let b = load_batch(&[sample], network.input_width, network.input_height, network.use_normal, device)?;
+    let b = load_batch(
+        &[sample],
+        network.input_width,
+        network.input_height,
+        network.use_normal,
+        device,
+    )?;
     let logits = net.forward_t(&b.rgb, b.normal.as_ref(), false);
     let mask = bools(&predict_masks(&logits, h as i64, w as i64));
     model.add(&truth, &mask);
@@ -111,7 +137,15 @@ pub fn evaluate(cfg: &SegEvalConfig) -> Result<SegEvalReport, SegError> {
     let (mut model, mut all) = (Confusion::default(), Confusion::default());
     let bar = progress_bar(test.len() as u64, cfg.progress, "segment eval");
     for sample in &test {
-        predict_one(&net, &stored.network, sample, &staging, device, &mut model, &mut all)?;
+        predict_one(
+            &net,
+            &stored.network,
+            sample,
+            &staging,
+            device,
+            &mut model,
+            &mut all,
+        )?;
         bar.inc(1);
     }
     bar.finish_and_clear();
@@ -134,7 +168,11 @@ pub fn evaluate(cfg: &SegEvalConfig) -> Result<SegEvalReport, SegError> {
 impl std::fmt::Display for SegEvalReport {
     /// Table 3's row, in percent, with "every pixel traversable" under it.
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        writeln!(f, "{:<24} {:>8} {:>9} {:>8} {:>8} {:>8}", "model", "accuracy", "precision", "recall", "F-score", "IoU")?;
+        writeln!(
+            f,
+            "{:<24} {:>8} {:>9} {:>8} {:>8} {:>8}",
+            "model", "accuracy", "precision", "recall", "F-score", "IoU"
+        )?;
         let row = |f: &mut std::fmt::Formatter<'_>, name: &str, m: &Metrics| {
             writeln!(
                 f,

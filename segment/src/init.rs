@@ -131,8 +131,13 @@ mod tests {
             model: config,
             train: serde_json::json!({}),
         };
-        std::fs::write(folder.config_file(), serde_json::to_vec(&file).expect("json")).expect("config");
-        tch::Tensor::write_safetensors(&named_cpu(&vs), ckpt.join("weights.safetensors")).expect("weights");
+        std::fs::write(
+            folder.config_file(),
+            serde_json::to_vec(&file).expect("json"),
+        )
+        .expect("config");
+        tch::Tensor::write_safetensors(&named_cpu(&vs), ckpt.join("weights.safetensors"))
+            .expect("weights");
         let state = serde_json::to_vec(&TrainerState::default()).expect("state");
         std::fs::write(ckpt.join("state.json"), state).expect("state.json");
         vs
@@ -140,7 +145,10 @@ mod tests {
 
     #[test]
     fn a_models_vision_encoder_loads_into_the_backbone() {
-        for (arch, prefix) in [(Arch::Paper, "vision."), (Arch::Reference, "vision_encoder.0.")] {
+        for (arch, prefix) in [
+            (Arch::Paper, "vision."),
+            (Arch::Reference, "vision_encoder.0."),
+        ] {
             let dir = tempfile::tempdir().expect("tempdir");
             let theirs = stored_mcrl_model(dir.path(), "pre", arch);
             let init = Init::Model("pre".into());

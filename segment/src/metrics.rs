@@ -102,7 +102,10 @@ mod tests {
         let mut none = Confusion::default();
         none.add(&truth, &[false; 4]);
         let m = none.metrics();
-        assert_eq!((m.precision, m.recall, m.f_score, m.iou), (0.0, 0.0, 0.0, 0.0));
+        assert_eq!(
+            (m.precision, m.recall, m.f_score, m.iou),
+            (0.0, 0.0, 0.0, 0.0)
+        );
         assert_eq!(m.accuracy, 0.5);
     }
 }

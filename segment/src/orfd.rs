@@ -81,7 +81,8 @@ pub fn list(root: &Path, split: Split) -> Result<Vec<Sample>, SegError> {
             }
             let depth_file = seq_dir.join("dense_depth").join(format!("{name}.png"));
             let calib_file = seq_dir.join("calib").join(format!("{name}.txt"));
-            let depth = (depth_file.is_file() && calib_file.is_file()).then_some((depth_file, calib_file));
+            let depth =
+                (depth_file.is_file() && calib_file.is_file()).then_some((depth_file, calib_file));
             samples.push(Sample {
                 sequence: sequence.clone(),
                 name,
@@ -171,9 +172,13 @@ mod tests {
                 gt.save(d.join("gt_image").join(format!("{name}_fillcolor.png")))
                     .expect("gt");
                 if depth {
-                    image::ImageBuffer::<image::Luma<u16>, _>::from_pixel(4, 2, image::Luma([2560]))
-                        .save(d.join("dense_depth").join(format!("{name}.png")))
-                        .expect("depth");
+                    image::ImageBuffer::<image::Luma<u16>, _>::from_pixel(
+                        4,
+                        2,
+                        image::Luma([2560]),
+                    )
+                    .save(d.join("dense_depth").join(format!("{name}.png")))
+                    .expect("depth");
                     std::fs::write(
                         d.join("calib").join(format!("{name}.txt")),
                         "cam_K: 1487.75 0.0 625.01 0.0 1471.06 376.48 0.0 0.0 1.0 \ncam_RT: 1 0 0 0\n",
@@ -190,7 +195,10 @@ mod tests {
         fixture(dir.path());
         assert!(list(dir.path(), Split::Training).expect("list").is_empty());
         let s = list(dir.path(), Split::Testing).expect("list");
-        let names: Vec<(&str, &str)> = s.iter().map(|s| (s.sequence.as_str(), s.name.as_str())).collect();
+        let names: Vec<(&str, &str)> = s
+            .iter()
+            .map(|s| (s.sequence.as_str(), s.name.as_str()))
+            .collect();
         assert_eq!(
             names,
             [
@@ -208,15 +216,23 @@ mod tests {
         assert_eq!((dw, dh), (4, 2));
         assert!(depth.iter().all(|&z| z == 10.0));
         let k = read_intrinsics(&s[2].depth.as_ref().expect("calib").1).expect("calib");
-        assert_eq!((k[0], k[2], k[4], k[5], k[8]), (1487.75, 625.01, 1471.06, 376.48, 1.0));
-        assert_eq!(read_rgb(&s[0].image).expect("rgb").get_pixel(1, 1).0, [10, 20, 30]);
+        assert_eq!(
+            (k[0], k[2], k[4], k[5], k[8]),
+            (1487.75, 625.01, 1471.06, 376.48, 1.0)
+        );
+        assert_eq!(
+            read_rgb(&s[0].image).expect("rgb").get_pixel(1, 1).0,
+            [10, 20, 30]
+        );
     }
 
     #[test]
     fn an_image_without_its_label_is_named() {
         let dir = tempfile::tempdir().expect("tempdir");
         fixture(dir.path());
-        let gone = dir.path().join("testing/y0613_1242/gt_image/1623721491895_fillcolor.png");
+        let gone = dir
+            .path()
+            .join("testing/y0613_1242/gt_image/1623721491895_fillcolor.png");
         std::fs::remove_file(&gone).expect("rm");
         let e = list(dir.path(), Split::Testing).expect_err("missing label");
         assert!(e.to_string().contains("1623721491895_fillcolor.png"), "{e}");

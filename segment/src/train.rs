@@ -1,7 +1,8 @@
 //! `mcrl segment train`: OFF-Net's training on the ORFD training split (cross-entropy on the
 //! quarter-resolution label; SGD with momentum 0.9, weight decay 5e-4, learning rate × 0.9
 //! every 25 epochs, as OFF-Net's defaults; AdamW for CPU-sized runs), the validation split's
-//! metrics after each epoch, and the network written to `segmentation/model=<id>/`.
+//! metrics after each epoch, and the network of the best validation F-score (OFF-Net keeps
+//! that one as "best") written to `segmentation/model=<id>/`.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -130,6 +131,9 @@ pub struct SegTrainReport {
     pub parameters: i64,
     pub backbone_tensors_loaded: usize,
     pub epochs: Vec<EpochLog>,
+    /// The epoch whose weights were kept: the best validation F-score (OFF-Net's "best"
+    /// model), or the last epoch without a validation split.
+    pub kept_epoch: usize,
     pub seconds: f64,
 }
 
@@ -141,7 +145,11 @@ pub struct StoredConfig {
 }
 
 fn validate(cfg: &SegTrainConfig) -> Result<(), SegError> {
-    if cfg.input_width % 32 != 0 || cfg.input_height % 32 != 0 || cfg.input_width <= 0 || cfg.input_height <= 0 {
+    if cfg.input_width % 32 != 0
+        || cfg.input_height % 32 != 0
+        || cfg.input_width <= 0
+        || cfg.input_height <= 0
+    {
         return Err(SegError::Input(format!(
             "the input size must be positive multiples of 32 (OFF-Net resizes to 640×352), not {}×{}",
             cfg.input_width, cfg.input_height
@@ -184,13 +192,21 @@ pub(crate) fn progress_bar(len: u64, show: bool, what: &str) -> indicatif::Progr
 }
 
 /// Validation metrics at the label's resolution.
-fn validate_epoch(net: &SegNet, samples: &[Sample], cfg: &SegTrainConfig, normal: bool, device: Device) -> Result<Metrics, SegError> {
+fn validate_epoch(
+    net: &SegNet,
+    samples: &[Sample],
+    cfg: &SegTrainConfig,
+    normal: bool,
+    device: Device,
+) -> Result<Metrics, SegError> {
     let _g = tch::no_grad_guard();
     let mut c = Confusion::default();
     for chunk in samples.chunks(cfg.batch_size) {
         let refs: Vec<&Sample> = chunk.iter().collect();
         let b = load_batch(&refs, cfg.input_width, cfg.input_height, normal, device)?;
-        let pred = net.forward_t(&b.rgb, b.normal.as_ref(), false).argmax(1, false);
+        let pred = net
+            .forward_t(&b.rgb, b.normal.as_ref(), false)
+            .argmax(1, false);
         let truth: Vec<bool> = bools(&b.label.eq(1));
         c.add(&truth, &bools(&pred.eq(1)));
     }
@@ -206,6 +222,71 @@ pub(crate) fn bools(t: &tch::Tensor) -> Vec<bool> {
 }
 
 /// Trains a network (see the module doc) and writes it to the store.
+/// The network for `cfg` on `device`, its backbone loaded from `cfg.init`, and its optimiser;
+/// also how many backbone tensors were loaded.
+fn build(
+    cfg: &SegTrainConfig,
+    network: &SegNetConfig,
+    device: Device,
+) -> Result<(nn::VarStore, SegNet, nn::Optimizer, usize), SegError> {
+    tch::manual_seed(cfg.seed as i64);
+    let vs = nn::VarStore::new(device);
+    let net = SegNet::new(&vs.root(), network);
+    let loaded = load_backbone(&vs, &cfg.init, &cfg.store)?;
+    let opt = match cfg.optimizer {
+        OptimizerKind::Sgd => nn::Sgd {
+            momentum: 0.9,
+            wd: cfg.weight_decay,
+            ..Default::default()
+        }
+        .build(&vs, cfg.lr),
+        OptimizerKind::Adamw => nn::AdamW {
+            wd: cfg.weight_decay,
+            ..Default::default()
+        }
+        .build(&vs, cfg.lr),
+    }
+    .map_err(SegError::torch("building the optimiser"))?;
+    Ok((vs, net, opt, loaded))
+}
+
+/// One pass over `train_set` (in its current order); returns the mean loss per image.
+fn train_epoch(
+    net: &SegNet,
+    opt: &mut nn::Optimizer,
+    train_set: &[Sample],
+    cfg: &SegTrainConfig,
+    normal: bool,
+    device: Device,
+    bar: &indicatif::ProgressBar,
+) -> Result<f64, SegError> {
+    let mut loss_sum = 0.0;
+    for chunk in train_set.chunks(cfg.batch_size) {
+        let refs: Vec<&Sample> = chunk.iter().collect();
+        let b = load_batch(&refs, cfg.input_width, cfg.input_height, normal, device)?;
+        let logits = net.forward_t(&b.rgb, b.normal.as_ref(), true);
+        let loss =
+            logits.cross_entropy_loss::<tch::Tensor>(&b.label, None, Reduction::Mean, -100, 0.0);
+        opt.backward_step(&loss);
+        loss_sum += loss.double_value(&[]) * chunk.len() as f64;
+        bar.inc(1);
+    }
+    Ok(loss_sum / train_set.len().max(1) as f64)
+}
+
+/// The training and validation samples of `cfg.data` (training must have some).
+fn read_splits(cfg: &SegTrainConfig) -> Result<(Vec<Sample>, Vec<Sample>), SegError> {
+    let train_set = list(&cfg.data, Split::Training)?;
+    if train_set.is_empty() {
+        return Err(SegError::Layout {
+            path: cfg.data.clone(),
+            reason: "it has no training/<sequence>/image_data/*.png".into(),
+        });
+    }
+    Ok((train_set, list(&cfg.data, Split::Validation)?))
+}
+
+/// Trains a network (see the module doc) and writes it to the store.
 pub fn train(cfg: &SegTrainConfig) -> Result<SegTrainReport, SegError> {
     validate(cfg)?;
     let started = Instant::now();
@@ -214,14 +295,7 @@ pub fn train(cfg: &SegTrainConfig) -> Result<SegTrainReport, SegError> {
     }
     let device = mcrl_trainer::parse_device(&cfg.device)?;
     let folder = SegFolder::new(&cfg.store, &cfg.model_id)?;
-    let mut train_set = list(&cfg.data, Split::Training)?;
-    if train_set.is_empty() {
-        return Err(SegError::Layout {
-            path: cfg.data.clone(),
-            reason: "it has no training/<sequence>/image_data/*.png".into(),
-        });
-    }
-    let val_set = list(&cfg.data, Split::Validation)?;
+    let (mut train_set, val_set) = read_splits(cfg)?;
     let normal = use_normal(cfg, &train_set)?;
     let (backbone_preset, backbone) = backbone_config(&cfg.init, &cfg.store, cfg.backbone)?;
     let network = SegNetConfig {
@@ -232,79 +306,107 @@ pub fn train(cfg: &SegTrainConfig) -> Result<SegTrainReport, SegError> {
         decoder_dim: cfg.decoder_dim,
         use_normal: normal,
     };
-    tch::manual_seed(cfg.seed as i64);
-    let vs = nn::VarStore::new(device);
-    let net = SegNet::new(&vs.root(), &network);
-    let loaded = load_backbone(&vs, &cfg.init, &cfg.store)?;
-    let mut opt = match cfg.optimizer {
-        OptimizerKind::Sgd => nn::Sgd { momentum: 0.9, wd: cfg.weight_decay, ..Default::default() }.build(&vs, cfg.lr),
-        OptimizerKind::Adamw => nn::AdamW { wd: cfg.weight_decay, ..Default::default() }.build(&vs, cfg.lr),
-    }
-    .map_err(SegError::torch("building the optimiser"))?;
+    let (vs, net, mut opt, loaded) = build(cfg, &network, device)?;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let batches = train_set.len().div_ceil(cfg.batch_size);
     let bar = progress_bar((batches * cfg.epochs) as u64, cfg.progress, "segment train");
     let mut epochs = Vec::with_capacity(cfg.epochs);
+    let mut best: Option<(f64, usize, Vec<(String, tch::Tensor)>)> = None;
     for epoch in 0..cfg.epochs {
         let t0 = Instant::now();
         // OFF-Net's "lambda" policy: × 0.9 every 25 epochs.
         let lr = cfg.lr * 0.9f64.powi(((epoch + 1) / 25) as i32);
         opt.set_lr(lr);
         train_set.shuffle(&mut rng);
-        let mut loss_sum = 0.0;
-        for chunk in train_set.chunks(cfg.batch_size) {
-            let refs: Vec<&Sample> = chunk.iter().collect();
-            let b = load_batch(&refs, cfg.input_width, cfg.input_height, normal, device)?;
-            let logits = net.forward_t(&b.rgb, b.normal.as_ref(), true);
-            let loss = logits.cross_entropy_loss::<tch::Tensor>(&b.label, None, Reduction::Mean, -100, 0.0);
-            opt.backward_step(&loss);
-            loss_sum += loss.double_value(&[]) * chunk.len() as f64;
-            bar.inc(1);
-        }
+        let loss = train_epoch(&net, &mut opt, &train_set, cfg, normal, device, &bar)?;
         let validation = if val_set.is_empty() {
             None
         } else {
             Some(validate_epoch(&net, &val_set, cfg, normal, device)?)
         };
-        let log = EpochLog {
+        bar.set_message(format!("loss {loss:.4}"));
+        if let Some(m) = validation {
+            if best.as_ref().is_none_or(|(f, _, _)| m.f_score > *f) {
+                best = Some((m.f_score, epoch + 1, snapshot(&vs)));
+            }
+        }
+        epochs.push(EpochLog {
             epoch: epoch + 1,
-            loss: loss_sum / train_set.len() as f64,
+            loss,
             lr,
             validation,
             images_per_s: train_set.len() as f64 / t0.elapsed().as_secs_f64().max(1e-9),
-        };
-        bar.set_message(format!("loss {:.4}", log.loss));
-        epochs.push(log);
+        });
     }
     bar.finish_and_clear();
+    let kept_epoch = match best {
+        Some((_, epoch, weights)) => {
+            restore(&vs, &weights);
+            epoch
+        }
+        None => cfg.epochs,
+    };
     let report = SegTrainReport {
         model_id: cfg.model_id.clone(),
         init: cfg.init.clone(),
         network: network.clone(),
         train_images: train_set.len(),
         validation_images: val_set.len(),
-        parameters: vs.trainable_variables().iter().map(|t| t.numel() as i64).sum(),
+        parameters: vs
+            .trainable_variables()
+            .iter()
+            .map(|t| t.numel() as i64)
+            .sum(),
         backbone_tensors_loaded: loaded,
         epochs,
+        kept_epoch,
         seconds: started.elapsed().as_secs_f64(),
     };
     save(&folder, &vs, &network, cfg, &report)?;
     Ok(report)
 }
 
-fn save(folder: &SegFolder, vs: &nn::VarStore, network: &SegNetConfig, cfg: &SegTrainConfig, report: &SegTrainReport) -> Result<(), SegError> {
+/// A copy of every variable, to keep the best epoch's weights while training goes on.
+fn snapshot(vs: &nn::VarStore) -> Vec<(String, tch::Tensor)> {
+    vs.variables()
+        .into_iter()
+        .map(|(name, t)| (name, t.detach().copy()))
+        .collect()
+}
+
+fn restore(vs: &nn::VarStore, weights: &[(String, tch::Tensor)]) {
+    let _g = tch::no_grad_guard();
+    let mut vars = vs.variables();
+    for (name, saved) in weights {
+        if let Some(v) = vars.get_mut(name) {
+            v.copy_(saved);
+        }
+    }
+}
+
+fn save(
+    folder: &SegFolder,
+    vs: &nn::VarStore,
+    network: &SegNetConfig,
+    cfg: &SegTrainConfig,
+    report: &SegTrainReport,
+) -> Result<(), SegError> {
     std::fs::create_dir_all(folder.dir()).map_err(SegError::write(folder.dir()))?;
     let weights = folder.weights_file();
     // The extension tells tch to write safetensors.
     let tmp = weights.with_extension("partial.safetensors");
-    vs.save(&tmp).map_err(SegError::torch("saving the weights"))?;
+    vs.save(&tmp)
+        .map_err(SegError::torch("saving the weights"))?;
     std::fs::rename(&tmp, &weights).map_err(SegError::write(&weights))?;
     let config = StoredConfig {
         network: network.clone(),
         train: cfg.clone(),
     };
     write_atomic(&folder.config_file(), pretty(&config, folder)?.as_bytes())?;
-    write_atomic(&folder.train_report_file(), pretty(report, folder)?.as_bytes())
+    write_atomic(
+        &folder.train_report_file(),
+        pretty(report, folder)?.as_bytes(),
+    )
 }
 
 pub(crate) fn pretty<T: Serialize>(value: &T, folder: &SegFolder) -> Result<String, SegError> {
@@ -326,7 +428,7 @@ mod tests {
         let dir = tempfile::tempdir().expect("tempdir");
         let data = dir.path().join("orfd");
         let synth = mcrl_synth::orfd::OrfdConfig {
-            images: 24,
+            images: 48,
             width: 96,
             height: 48,
             images_per_sequence: 4,
@@ -345,6 +447,14 @@ mod tests {
         assert_eq!(r.train_images, written.images[0]);
         let (first, last) = (r.epochs[0].loss, r.epochs[r.epochs.len() - 1].loss);
         assert!(last < first, "loss {first} → {last}");
+        let best = r.epochs[r.kept_epoch - 1]
+            .validation
+            .expect("validation")
+            .f_score;
+        assert!(r
+            .epochs
+            .iter()
+            .all(|e| e.validation.is_some_and(|m| m.f_score <= best)));
         let e = evaluate(&SegEvalConfig {
             data,
             store: store.clone(),

@@ -1,4 +1,4 @@
-//! `mcrl-train`: the half of mcrl that links libtorch — `train`, `embed`, `eval`, `dynamics`, and `serve`
+//! `mcrl-train`: the half of mcrl that links libtorch — `train`, `embed`, `eval`, `dynamics`, `segment`, and `serve`
 //! with query encoders — plus every other command, so it is a complete mcrl on its own. Users
 //! run `mcrl`, which execs this binary for the commands listed in `commands/torch.rs`; keeping
 //! libtorch out of `mcrl` saves its start-up (≈0.3 s of static initialisers) for everything else.
@@ -7,6 +7,8 @@
 mod commands;
 #[path = "../commands/dynamics.rs"]
 mod dynamics;
+#[path = "../commands/segment.rs"]
+mod segment;
 /// `serve` with query encoders (`mcrl` leaves it out when built with libtorch).
 #[path = "../commands/serve.rs"]
 mod serve;
@@ -41,6 +43,8 @@ enum Command {
     Eval(train::EvalArgs),
     #[command(about = about("dynamics"))]
     Dynamics(dynamics::DynamicsArgs),
+    #[command(about = about("segment"))]
+    Segment(segment::SegmentArgs),
     #[command(about = about("serve"))]
     Serve(serve::ServeArgs),
     #[command(flatten)]
@@ -52,7 +56,11 @@ fn main() -> ExitCode {
     commands::init_logging(&cli.log);
     if matches!(
         cli.command,
-        Command::Train(_) | Command::Embed(_) | Command::Eval(_) | Command::Dynamics(_)
+        Command::Train(_)
+            | Command::Embed(_)
+            | Command::Eval(_)
+            | Command::Dynamics(_)
+            | Command::Segment(_)
     ) {
         // Batch work whose every step peaks the same way; not `serve` (see the function).
         mcrl_trainer::memory::keep_freed_tensor_memory();
@@ -62,6 +70,7 @@ fn main() -> ExitCode {
         Command::Embed(args) => train::run_embed(args),
         Command::Eval(args) => train::run_eval(args),
         Command::Dynamics(args) => dynamics::run(args),
+        Command::Segment(args) => segment::run(args),
         Command::Serve(args) => serve::run(args),
         Command::Other(command) => command.run(),
     })

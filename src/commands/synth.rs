@@ -42,12 +42,26 @@ enum CompressionArg {
 ///   mcrl synth --out logs/ --logs 8 --seconds 120 --seed 1
 ///
 ///   mcrl synth --out bags/ --format bag --compression lz4 --image raw
+///
+/// --orfd DIR instead writes a freespace-segmentation dataset in ORFD's layout (images, exact
+/// traversability masks, dense depth, intrinsics; docs/guide/segmentation.md):
+///
+///   mcrl synth --orfd orfd/ --orfd-images 300
 #[derive(Args)]
 #[command(verbatim_doc_comment)]
 pub struct SynthArgs {
-    /// Output folder (created if needed).
-    #[arg(long)]
-    out: PathBuf,
+    /// Output folder for the logs (created if needed).
+    #[arg(long, required_unless_present = "orfd")]
+    out: Option<PathBuf>,
+    /// Write an ORFD-layout segmentation dataset into this folder instead of logs.
+    #[arg(long, conflicts_with = "out")]
+    orfd: Option<PathBuf>,
+    /// Images of the ORFD dataset over training, validation and testing.
+    #[arg(long, default_value_t = 300)]
+    orfd_images: usize,
+    /// ORFD image size, WIDTHxHEIGHT.
+    #[arg(long, default_value = "640x360")]
+    orfd_size: String,
     /// Number of logs.
     #[arg(long, default_value_t = 1)]
     logs: usize,
@@ -82,6 +96,12 @@ pub struct SynthArgs {
 }
 
 pub fn run(args: SynthArgs) -> anyhow::Result<ExitCode> {
+    if let Some(dir) = &args.orfd {
+        return write_orfd(dir, &args);
+    }
+    let Some(out) = &args.out else {
+        anyhow::bail!("mcrl synth needs --out DIR (logs) or --orfd DIR (a segmentation dataset)");
+    };
     let cfg = SynthConfig {
         logs: args.logs,
         seconds: args.seconds,
@@ -110,7 +130,7 @@ pub fn run(args: SynthArgs) -> anyhow::Result<ExitCode> {
         ..SynthConfig::default()
     };
     let bar = super::byte_progress(0, args.json, "synth");
-    let logs = mcrl_synth::write_logs(&args.out, &cfg, &|n| bar.inc(n))?;
+    let logs = mcrl_synth::write_logs(out, &cfg, &|n| bar.inc(n))?;
     bar.finish_and_clear();
     if args.json {
         let rows: Vec<_> = logs
@@ -133,6 +153,41 @@ pub fn run(args: SynthArgs) -> anyhow::Result<ExitCode> {
                 l.bytes as f64 / 1e6
             );
         }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn write_orfd(dir: &std::path::Path, args: &SynthArgs) -> anyhow::Result<ExitCode> {
+    let size = args.orfd_size.to_lowercase();
+    let (w, h) = size
+        .split_once('x')
+        .and_then(|(w, h)| Some((w.parse::<u32>().ok()?, h.parse::<u32>().ok()?)))
+        .ok_or_else(|| {
+            anyhow::anyhow!(
+                "--orfd-size takes WIDTHxHEIGHT (e.g. 640x360), not {}",
+                args.orfd_size
+            )
+        })?;
+    let cfg = mcrl_synth::orfd::OrfdConfig {
+        images: args.orfd_images,
+        width: w,
+        height: h,
+        seed: args.seed,
+        ..Default::default()
+    };
+    let r = mcrl_synth::orfd::write_orfd(dir, &cfg)?;
+    let summary = serde_json::json!({
+        "path": dir, "training": r.images[0], "validation": r.images[1], "testing": r.images[2],
+        "sequences": r.sequences, "traversable_fraction": r.traversable_fraction,
+    });
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        eprintln!(
+            "wrote {} in ORFD's layout: {} training, {} validation, {} testing images in {} sequences ({:.0} % of pixels traversable)",
+            dir.display(), r.images[0], r.images[1], r.images[2], r.sequences,
+            100.0 * r.traversable_fraction
+        );
     }
     Ok(ExitCode::SUCCESS)
 }

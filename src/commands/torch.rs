@@ -44,6 +44,11 @@ pub const TORCH_COMMANDS: &[TorchCommand] = &[
         optional: false,
     },
     TorchCommand {
+        name: "segment",
+        about: "Freespace segmentation (the paper's Task 3, Table 3): train and evaluate OFF-Net on ORFD-layout data",
+        optional: false,
+    },
+    TorchCommand {
         name: "serve",
         about: "Serve kNN cross-modal retrieval and read-only SQL over the store",
         optional: true,

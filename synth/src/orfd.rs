@@ -38,7 +38,7 @@ const DIRT_MEAN: [f32; 3] = [152.0, 117.0, 80.0];
 const MAX_DEPTH_M: f64 = 250.0;
 /// Terrain patches are this many times smaller than in the drive logs, so that one image
 /// shows several classes.
-const MAP_SCALE: f64 = 2.5;
+const MAP_SCALE: f64 = 6.0;
 
 /// What to write.
 #[derive(Debug, Clone)]
@@ -167,7 +167,11 @@ fn render(map: &TerrainMap, seed: u64, view: &View, width: u32, height: u32) -> 
                     ];
                     // The camera frame's depth is the ray parameter times the forward component.
                     let z = t * f;
-                    (c, traversable(class), if z <= MAX_DEPTH_M { z } else { 0.0 })
+                    (
+                        c,
+                        traversable(class),
+                        if z <= MAX_DEPTH_M { z } else { 0.0 },
+                    )
                 } else {
                     (sky_colour(seed, d), false, 0.0)
                 };
@@ -213,25 +217,41 @@ where
 }
 
 /// Writes one image's four files into `seq_dir` under `name`.
-fn write_frame(seq_dir: &Path, name: &str, frame: Frame, cfg: &OrfdConfig) -> Result<(), SynthError> {
+fn write_frame(
+    seq_dir: &Path,
+    name: &str,
+    frame: Frame,
+    cfg: &OrfdConfig,
+) -> Result<(), SynthError> {
     let (w, h) = (cfg.width, cfg.height);
     let too_small = || SynthError::Config(format!("{w}×{h} is not an image size"));
     let rgb = ImageBuffer::<Rgb<u8>, _>::from_raw(w, h, frame.rgb).ok_or_else(too_small)?;
-    save(&rgb, &seq_dir.join("image_data").join(format!("{name}.png")))?;
+    save(
+        &rgb,
+        &seq_dir.join("image_data").join(format!("{name}.png")),
+    )?;
     let mask: Vec<u8> = frame
         .traversable
         .iter()
         .flat_map(|&t| if t { [255u8; 3] } else { [0u8; 3] })
         .collect();
     let mask = ImageBuffer::<Rgb<u8>, _>::from_raw(w, h, mask).ok_or_else(too_small)?;
-    save(&mask, &seq_dir.join("gt_image").join(format!("{name}_fillcolor.png")))?;
+    save(
+        &mask,
+        &seq_dir
+            .join("gt_image")
+            .join(format!("{name}_fillcolor.png")),
+    )?;
     let depth: Vec<u16> = frame
         .depth
         .iter()
         .map(|&z| (z as f64 * 256.0).round().clamp(0.0, 65535.0) as u16)
         .collect();
     let depth = ImageBuffer::<Luma<u16>, _>::from_raw(w, h, depth).ok_or_else(too_small)?;
-    save(&depth, &seq_dir.join("dense_depth").join(format!("{name}.png")))?;
+    save(
+        &depth,
+        &seq_dir.join("dense_depth").join(format!("{name}.png")),
+    )?;
     let f = (w as f64 / 2.0) / (HFOV / 2.0).tan();
     let (cx, cy) = (w as f64 / 2.0, h as f64 / 2.0);
     let calib = format!("cam_K: {f:.6} 0.0 {cx:.6} 0.0 {f:.6} {cy:.6} 0.0 0.0 1.0 \n");
@@ -280,9 +300,13 @@ pub fn write_orfd(dir: &Path, cfg: &OrfdConfig) -> Result<OrfdReport, SynthError
         let seq_dir = dir.join(SPLITS[split]).join(&seq_name);
         for sub in ["image_data", "gt_image", "dense_depth", "calib"] {
             let d: PathBuf = seq_dir.join(sub);
-            std::fs::create_dir_all(&d).map_err(|source| SynthError::CreateDir { path: d, source })?;
+            std::fs::create_dir_all(&d)
+                .map_err(|source| SynthError::CreateDir { path: d, source })?;
         }
-        let map_seed = cfg.seed.wrapping_mul(0x9e37_79b9).wrapping_add(s as u64 + 1);
+        let map_seed = cfg
+            .seed
+            .wrapping_mul(0x9e37_79b9)
+            .wrapping_add(s as u64 + 1);
         let map = TerrainMap::new(map_seed);
         let mut rng = ChaCha8Rng::seed_from_u64(map_seed);
         let images = per_seq.min(cfg.images - s * per_seq);
@@ -302,7 +326,10 @@ pub fn write_orfd(dir: &Path, cfg: &OrfdConfig) -> Result<OrfdReport, SynthError
             let frame = render(&map, map_seed, &view, cfg.width, cfg.height);
             traversable_pixels += frame.traversable.iter().filter(|&&t| t).count();
             // ORFD names images by their millisecond timestamp.
-            let name = format!("{}", 1_600_000_000_000u64 + s as u64 * 100_000 + k as u64 * 100);
+            let name = format!(
+                "{}",
+                1_600_000_000_000u64 + s as u64 * 100_000 + k as u64 * 100
+            );
             write_frame(&seq_dir, &name, frame, cfg)?;
             report.images[split] += 1;
         }
@@ -331,13 +358,22 @@ mod tests {
         let dir = tempfile::tempdir().expect("tempdir");
         let r = write_orfd(dir.path(), &small()).expect("write");
         assert_eq!(r.images, [3, 3, 3]);
-        assert!(r.traversable_fraction > 0.05 && r.traversable_fraction < 0.95, "{r:?}");
+        assert!(
+            r.traversable_fraction > 0.05 && r.traversable_fraction < 0.95,
+            "{r:?}"
+        );
         let seq = dir.path().join("testing").join("synth_30002");
-        let images: Vec<_> = std::fs::read_dir(seq.join("image_data")).expect("image_data").collect();
+        let images: Vec<_> = std::fs::read_dir(seq.join("image_data"))
+            .expect("image_data")
+            .collect();
         assert_eq!(images.len(), 3);
         for entry in images {
             let path = entry.expect("entry").path();
-            let stem = path.file_stem().and_then(|s| s.to_str()).expect("stem").to_string();
+            let stem = path
+                .file_stem()
+                .and_then(|s| s.to_str())
+                .expect("stem")
+                .to_string();
             let rgb = image::open(&path).expect("rgb").to_rgb8();
             assert_eq!(rgb.dimensions(), (96, 48));
             let gt = image::open(seq.join("gt_image").join(format!("{stem}_fillcolor.png")))
@@ -383,9 +419,15 @@ mod tests {
         let (mud_mean, mud_rough) = stats(Terrain::Mud);
         for k in 0..3 {
             let rel = (dirt_mean[k] - mud_mean[k]).abs() / dirt_mean[k];
-            assert!(rel < 0.1, "channel {k}: dirt {dirt_mean:?}, mud {mud_mean:?}");
+            assert!(
+                rel < 0.1,
+                "channel {k}: dirt {dirt_mean:?}, mud {mud_mean:?}"
+            );
         }
-        assert!(mud_rough > 2.0 * dirt_rough, "mud {mud_rough}, dirt {dirt_rough}");
+        assert!(
+            mud_rough > 2.0 * dirt_rough,
+            "mud {mud_rough}, dirt {dirt_rough}"
+        );
         assert!(traversable(Terrain::Dirt) && !traversable(Terrain::Mud));
     }
 }

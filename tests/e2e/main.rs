@@ -16,6 +16,8 @@ mod independent_writers;
 mod ingest_behaviour;
 mod object_store;
 mod reference_protocol;
+#[cfg(feature = "torch")]
+mod segment;
 mod serve_limits;
 mod verify;
 mod watch;
