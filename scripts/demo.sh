@@ -57,8 +57,7 @@ step "7/8 freespace segmentation (paper Task 3, Table 3) on synthetic ORFD data:
 SEG=(--data "$DEMO/orfd" --store "$STORE" --preset tiny --epochs "$SEG_EPOCHS" --device auto -q)
 "$MCRL" segment train --model-id demo-seg-mcrl --init demo "${SEG[@]}"
 "$MCRL" segment train --model-id demo-seg-random --init random --backbone "$VISION" "${SEG[@]}"
-"$MCRL" segment eval --data "$DEMO/orfd" --store "$STORE" --model-id demo-seg-mcrl -q
-"$MCRL" segment eval --data "$DEMO/orfd" --store "$STORE" --model-id demo-seg-random -q | tail -n +2
+"$MCRL" segment eval --data "$DEMO/orfd" --store "$STORE" --model-id demo-seg-mcrl --baseline demo-seg-random -q
 
 step "8/8 serve"
 echo "page:    http://$ADDR/"

@@ -165,28 +165,37 @@ pub fn evaluate(cfg: &SegEvalConfig) -> Result<SegEvalReport, SegError> {
     Ok(report)
 }
 
+/// Table 3: one row per report, in percent, with "every pixel traversable" (of the first
+/// report's test set) under them.
+pub fn table(reports: &[SegEvalReport]) -> String {
+    let mut out = format!(
+        "{:<26} {:>8} {:>9} {:>8} {:>8} {:>8}\n",
+        "model", "accuracy", "precision", "recall", "F-score", "IoU"
+    );
+    let row = |name: &str, m: &Metrics| {
+        format!(
+            "{:<26} {:>8.2} {:>9.2} {:>8.2} {:>8.2} {:>8.2}\n",
+            name,
+            100.0 * m.accuracy,
+            100.0 * m.precision,
+            100.0 * m.recall,
+            100.0 * m.f_score,
+            100.0 * m.iou
+        )
+    };
+    for r in reports {
+        out += &row(&r.model_id, &r.metrics);
+    }
+    if let Some(first) = reports.first() {
+        out += &row("(every pixel traversable)", &first.all_traversable);
+        out += &format!("{} test images, {} pixels", first.images, first.pixels);
+    }
+    out
+}
+
 impl std::fmt::Display for SegEvalReport {
     /// Table 3's row, in percent, with "every pixel traversable" under it.
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        writeln!(
-            f,
-            "{:<24} {:>8} {:>9} {:>8} {:>8} {:>8}",
-            "model", "accuracy", "precision", "recall", "F-score", "IoU"
-        )?;
-        let row = |f: &mut std::fmt::Formatter<'_>, name: &str, m: &Metrics| {
-            writeln!(
-                f,
-                "{:<24} {:>8.2} {:>9.2} {:>8.2} {:>8.2} {:>8.2}",
-                name,
-                100.0 * m.accuracy,
-                100.0 * m.precision,
-                100.0 * m.recall,
-                100.0 * m.f_score,
-                100.0 * m.iou
-            )
-        };
-        row(f, &self.model_id, &self.metrics)?;
-        row(f, "(every pixel traversable)", &self.all_traversable)?;
-        write!(f, "{} test images, {} pixels", self.images, self.pixels)
+        f.write_str(&table(std::slice::from_ref(self)))
     }
 }

@@ -22,7 +22,7 @@ pub mod orfd;
 pub mod train;
 
 pub use error::SegError;
-pub use eval::{evaluate, load_network, SegEvalConfig, SegEvalReport};
+pub use eval::{evaluate, load_network, table, SegEvalConfig, SegEvalReport};
 pub use init::Init;
 pub use metrics::{Confusion, Metrics};
 pub use model::{SegNet, SegNetConfig};

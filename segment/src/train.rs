@@ -311,7 +311,7 @@ pub fn train(cfg: &SegTrainConfig) -> Result<SegTrainReport, SegError> {
     let batches = train_set.len().div_ceil(cfg.batch_size);
     let bar = progress_bar((batches * cfg.epochs) as u64, cfg.progress, "segment train");
     let mut epochs = Vec::with_capacity(cfg.epochs);
-    let mut best: Option<(f64, usize, Vec<(String, tch::Tensor)>)> = None;
+    let mut best: Option<Best> = None;
     for epoch in 0..cfg.epochs {
         let t0 = Instant::now();
         // OFF-Net's "lambda" policy: × 0.9 every 25 epochs.
@@ -326,8 +326,12 @@ pub fn train(cfg: &SegTrainConfig) -> Result<SegTrainReport, SegError> {
         };
         bar.set_message(format!("loss {loss:.4}"));
         if let Some(m) = validation {
-            if best.as_ref().is_none_or(|(f, _, _)| m.f_score > *f) {
-                best = Some((m.f_score, epoch + 1, snapshot(&vs)));
+            if best.as_ref().is_none_or(|b| m.f_score > b.f_score) {
+                best = Some(Best {
+                    f_score: m.f_score,
+                    epoch: epoch + 1,
+                    weights: snapshot(&vs),
+                });
             }
         }
         epochs.push(EpochLog {
@@ -340,9 +344,9 @@ pub fn train(cfg: &SegTrainConfig) -> Result<SegTrainReport, SegError> {
     }
     bar.finish_and_clear();
     let kept_epoch = match best {
-        Some((_, epoch, weights)) => {
-            restore(&vs, &weights);
-            epoch
+        Some(b) => {
+            restore(&vs, &b.weights);
+            b.epoch
         }
         None => cfg.epochs,
     };
@@ -364,6 +368,13 @@ pub fn train(cfg: &SegTrainConfig) -> Result<SegTrainReport, SegError> {
     };
     save(&folder, &vs, &network, cfg, &report)?;
     Ok(report)
+}
+
+/// The epoch with the best validation F-score so far, and a copy of its weights.
+struct Best {
+    f_score: f64,
+    epoch: usize,
+    weights: Vec<(String, tch::Tensor)>,
 }
 
 /// A copy of every variable, to keep the best epoch's weights while training goes on.

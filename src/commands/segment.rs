@@ -126,8 +126,9 @@ mod imp {
     /// and IoU of the traversable class, pixel-wise over every test image at its own size.
     /// Each predicted mask is written as <store>/segmentation/model=<id>/predictions/
     /// <sequence>/<name>.png (white = traversable), metrics.json beside config.json.
+    /// --baseline models are evaluated the same way and printed as rows of the same table.
     ///
-    ///   mcrl segment eval --data orfd/ --store store/ --model-id seg-mcrl
+    ///   mcrl segment eval --data orfd/ --store store/ --model-id seg-mcrl --baseline seg-random
     #[derive(Args)]
     #[command(verbatim_doc_comment)]
     struct EvalArgs {
@@ -137,9 +138,12 @@ mod imp {
         store: String,
         #[arg(long)]
         model_id: String,
+        /// Other segmentation models to evaluate on the same images (repeat or comma-separate).
+        #[arg(long, value_delimiter = ',')]
+        baseline: Vec<String>,
         #[arg(long, default_value = "auto")]
         device: String,
-        /// Print the report as JSON (keys accuracy, precision, recall, f_score, iou, …).
+        /// Print the model's report as JSON (keys accuracy, precision, recall, f_score, iou, …).
         #[arg(long)]
         json: bool,
         #[arg(long, short = 'q')]
@@ -227,17 +231,21 @@ mod imp {
     }
 
     fn eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
-        let r = mcrl_segment::evaluate(&SegEvalConfig {
-            data: a.data.clone(),
-            store: local(&a.store)?,
-            model_id: a.model_id.clone(),
-            device: a.device.clone(),
-            progress: !a.quiet && !a.json,
-        })?;
+        let store = local(&a.store)?;
+        let mut reports = Vec::with_capacity(1 + a.baseline.len());
+        for id in std::iter::once(&a.model_id).chain(&a.baseline) {
+            reports.push(mcrl_segment::evaluate(&SegEvalConfig {
+                data: a.data.clone(),
+                store: store.clone(),
+                model_id: id.clone(),
+                device: a.device.clone(),
+                progress: !a.quiet && !a.json,
+            })?);
+        }
         if a.json {
-            println!("{}", serde_json::to_string_pretty(&r)?);
+            println!("{}", serde_json::to_string_pretty(&reports[0])?);
         } else {
-            println!("{r}");
+            println!("{}", mcrl_segment::table(&reports));
         }
         Ok(ExitCode::SUCCESS)
     }
