@@ -58,7 +58,7 @@ mod imp {
     ///
     /// --init picks the backbone's start: MODEL_ID (the vision encoder of an mcrl model in
     /// --store, which also fixes the backbone's size), random, or a safetensors FILE of
-    /// torchvision's swin_t ImageNet weights. Flags after --preset override it.
+    /// torchvision's swin_t ImageNet weights. Flags given explicitly override the preset's.
     ///
     ///   mcrl synth --orfd orfd/
     ///
@@ -75,6 +75,7 @@ mod imp {
         /// segmentation model written to it.
         #[arg(long)]
         store: String,
+        /// The model's name: it is written to <store>/segmentation/model=<id>/.
         #[arg(long)]
         model_id: String,
         /// MODEL_ID, random or FILE.safetensors.
