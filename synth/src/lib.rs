@@ -12,6 +12,7 @@ mod log_writer;
 pub mod md5;
 pub mod messages;
 pub mod msgdefs;
+pub mod orfd;
 pub mod render;
 pub mod sim;
 pub mod terrain;

@@ -17,6 +17,8 @@ mod ingest_behaviour;
 mod inspect;
 mod object_store;
 mod reference_protocol;
+#[cfg(feature = "torch")]
+mod segment;
 mod serve_limits;
 mod verify;
 mod watch;
