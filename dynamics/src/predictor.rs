@@ -4,7 +4,7 @@
 //! `/v1/predict/trajectory` all go through [`Predictor::predict`].
 
 use mcrl_schemas::channels::{N_ACTION, N_STATE};
-use mcrl_store::{CheckpointFiles, DynamicsFile, Store};
+use mcrl_store::{DynamicsFile, Store};
 use mcrl_trainer::StateEncoder;
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
@@ -144,9 +144,16 @@ impl Predictor {
                     .params,
             ),
             PredictorKind::Gru | PredictorKind::Informer => {
-                let ckpt = store.dynamics(model_id)?.find_checkpoint().ok_or_else(|| {
-                    bad("it has no checkpoint yet (its training has not finished an epoch)".into())
-                })?;
+                let ckpt = store
+                    .dynamics(model_id)?
+                    .folder()
+                    .checkpoint()
+                    .ok_or_else(|| {
+                        bad(
+                            "it has no checkpoint yet (its training has not finished an epoch)"
+                                .into(),
+                        )
+                    })?;
                 let (net_cfg, norm) = match (&file.net, &file.normaliser) {
                     (Some(n), Some(m)) => (n, m),
                     _ => return Err(bad("its config.json lacks the network or normaliser".into())),
@@ -158,7 +165,7 @@ impl Predictor {
                 let mut vs = VarStore::new(device);
                 let net =
                     DynamicsNet::new(&vs.root(), net_cfg, norm, encoder.as_ref().map(|e| e.dim()))?;
-                let weights = CheckpointFiles::of(&ckpt).weights;
+                let weights = ckpt.weights;
                 vs.load(&weights)
                     .map_err(|e| bad(format!("{} does not fit: {e}", weights.display())))?;
                 vs.freeze();

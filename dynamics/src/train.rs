@@ -19,8 +19,8 @@ use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
 use mcrl_schemas::channels::{N_ACTION, N_STATE, WINDOW_FRAMES};
-use mcrl_store::{CheckpointFiles, DynamicsDir, DynamicsFile, LogFrames, PredictionRow, Store};
-use mcrl_trainer::checkpoint::named_cpu;
+use mcrl_store::{DynamicsDir, DynamicsFile, LogFrames, PredictionRow, Store};
+use mcrl_trainer::checkpoint::save_checkpoint;
 use mcrl_trainer::optim::Adam;
 use mcrl_trainer::StateEncoder;
 
@@ -166,19 +166,14 @@ pub struct DynTrainReport {
 /// Epochs a trained network has finished (0 for a KBM or a model without checkpoint).
 pub fn epochs_done(store: &Store, model_id: &str) -> Result<usize, DynError> {
     let dir = store.dynamics(model_id)?;
-    match dir.find_checkpoint() {
-        Some(c) => Ok(read_state(&CheckpointFiles::of(&c).state)?.epochs_done),
+    match dir.folder().checkpoint() {
+        Some(c) => Ok(read_state(&c.state)?.epochs_done),
         None => Ok(0),
     }
 }
 
 fn read_state(path: &std::path::Path) -> Result<TrainState, DynError> {
-    let text = std::fs::read_to_string(path).map_err(|e| mcrl_store::StoreError::Io {
-        action: "cannot read",
-        path: path.to_path_buf(),
-        source: e,
-    })?;
-    serde_json::from_str(&text).map_err(DynError::json(path.display().to_string()))
+    Ok(mcrl_store::ModelDir::read_json(path)?)
 }
 
 /// The frames of every catalog log in `splits`, with their ids.
@@ -308,13 +303,10 @@ fn embed_all(d: &Dataset, enc: &StateEncoder) -> Result<Tensor, DynError> {
 }
 
 fn write_json<T: Serialize>(dir: &DynamicsDir, f: DynamicsFile, v: &T) -> Result<(), DynError> {
-    let text = serde_json::to_string_pretty(v).map_err(DynError::json(format!("{f:?}")))?;
-    dir.write(f, text.as_bytes())?;
-    Ok(())
+    Ok(dir.folder().write_json(f.name(), v)?)
 }
 
 fn write_metrics(dir: &DynamicsDir, m: &[EpochMetrics]) -> Result<(), DynError> {
-    write_json(dir, DynamicsFile::Metrics, &m)?;
     let mut csv = String::from("epoch,steps,samples,loss_mean,lr,seconds,samples_per_s\n");
     for e in m {
         csv.push_str(&format!(
@@ -322,29 +314,7 @@ fn write_metrics(dir: &DynamicsDir, m: &[EpochMetrics]) -> Result<(), DynError> 
             e.epoch, e.steps, e.samples, e.loss_mean, e.lr, e.seconds, e.samples_per_s
         ));
     }
-    dir.write(DynamicsFile::MetricsCsv, csv.as_bytes())?;
-    Ok(())
-}
-
-fn save_checkpoint(
-    dir: &DynamicsDir,
-    vs: &VarStore,
-    opt: &Adam,
-    st: &TrainState,
-) -> Result<(), DynError> {
-    let tmp = dir.begin_checkpoint()?;
-    let f = CheckpointFiles::of(&tmp);
-    Tensor::write_safetensors(&named_cpu(vs), &f.weights)
-        .map_err(DynError::torch("saving the weights"))?;
-    opt.save(&f.optimizer)?;
-    let text = serde_json::to_string_pretty(st).map_err(DynError::json("the training state"))?;
-    std::fs::write(&f.state, text).map_err(|e| mcrl_store::StoreError::Io {
-        action: "cannot write",
-        path: f.state.clone(),
-        source: e,
-    })?;
-    dir.commit_checkpoint()?;
-    Ok(())
+    Ok(dir.folder().write_metrics(m, &csv)?)
 }
 
 fn same_tensors(a: &[(String, Tensor)], b: &[(String, Tensor)]) -> bool {
@@ -539,8 +509,7 @@ fn train_net(
     net.reseed(cfg.seed);
     let mut opt = Adam::new(&vs, cfg.lr);
     let mut state = TrainState::default();
-    if let Some(ckpt) = dir.find_checkpoint().filter(|_| cfg.resume) {
-        let files = CheckpointFiles::of(&ckpt);
+    if let Some(files) = dir.folder().checkpoint().filter(|_| cfg.resume) {
         state = read_state(&files.state)?;
         vs.load(&files.weights).map_err(|e| DynError::BadModel {
             model_id: cfg.model_id.clone(),
@@ -619,7 +588,7 @@ fn train_net(
         state.metrics.push(m);
         state.epochs_done = epoch + 1;
         state.adam_step = opt.step;
-        save_checkpoint(dir, &vs, &opt, &state)?;
+        save_checkpoint(dir.folder(), &vs, &opt, &state)?;
         write_metrics(dir, &state.metrics)?;
     }
     let unchanged = match (&encoder, &frozen_before) {

@@ -177,9 +177,8 @@ pub fn run(mut args: IngestArgs) -> anyhow::Result<ExitCode> {
     };
     let split = match (&args.split, args.split_file.is_empty()) {
         (Some(name), _) => {
-            if name.is_empty() || name.contains(['/', '=']) {
-                bail!("--split {name:?}: a split name must be non-empty and hold no '/' or '='");
-            }
+            mcrl_store::check_name(mcrl_store::NameKind::Split, name)
+                .map_err(|e| anyhow::anyhow!("--split: {e}"))?;
             SplitRule::Fixed(name.clone())
         }
         (None, false) => {

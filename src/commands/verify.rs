@@ -465,7 +465,7 @@ fn reembed(
     model: &str,
     repair: &mut Repair,
 ) {
-    let config = mcrl_store::layout::rel::model_dir(model) + "/config.json";
+    let config = mcrl_store::layout::rel::model_config_file(model);
     let has_model = match &target.local {
         Some(root) => root.join(&config).is_file(),
         None => runtime

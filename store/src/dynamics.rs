@@ -9,9 +9,9 @@
 //!     log_id, t0_ns, step, t_ns, pred FixedSizeList<Float32, 7> (x y z qx qy qz qw)
 //! ```
 //!
-//! Checkpoints are written to `.ckpt-tmp/` and swapped in by renames (the old one renamed
-//! aside first), so a killed run leaves the old or the new one. The predictions of all test
-//! logs are staged under `_staging/` and replace the old `predictions/` folder in one rename.
+//! The folder is a [`ModelDir`], which writes its checkpoints and small files durably (synced,
+//! swapped in by renames). The predictions of all test logs are staged under `_staging/` and
+//! replace the old `predictions/` folder in one rename.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -29,7 +29,9 @@ use mcrl_schemas::tables::{
 };
 
 use crate::error::StoreError;
-use crate::layout::{parquet_files, partition_values, Store};
+use crate::layout::{parquet_files, part_file_name, partition_values, rel, Store};
+use crate::models::ModelDir;
+use crate::name::{check_name, NameKind};
 use crate::publish::{replace_dir, StagedDir};
 use crate::writer::{read_file, write_file, TableKind};
 
@@ -54,65 +56,41 @@ pub enum DynamicsFile {
     Report,
 }
 
-/// The three files of one checkpoint folder.
-#[derive(Clone, Debug)]
-pub struct CheckpointFiles {
-    pub weights: PathBuf,
-    pub optimizer: PathBuf,
-    pub state: PathBuf,
-}
-
-impl CheckpointFiles {
-    pub fn of(dir: &Path) -> Self {
-        Self {
-            weights: dir.join("weights.safetensors"),
-            optimizer: dir.join("optimizer.safetensors"),
-            state: dir.join("state.json"),
+impl DynamicsFile {
+    /// The file's name in the model folder ([`ModelDir`]'s names).
+    pub fn name(self) -> &'static str {
+        match self {
+            DynamicsFile::Config => ModelDir::CONFIG,
+            DynamicsFile::Metrics => ModelDir::METRICS,
+            DynamicsFile::MetricsCsv => ModelDir::METRICS_CSV,
+            DynamicsFile::Report => ModelDir::REPORT,
         }
     }
 }
 
-/// `dynamics/model=<id>/` of one store.
+/// `dynamics/model=<id>/` of one store: a [`ModelDir`] (checkpoint, config, metrics) with
+/// the model's predictions beside.
 #[derive(Clone, Debug)]
 pub struct DynamicsDir {
     store: Store,
     model_id: String,
-    dir: PathBuf,
-}
-
-/// A model id must be a plain folder name (it becomes `model=<id>`).
-pub fn check_model_id(model_id: &str) -> Result<(), StoreError> {
-    let bad = model_id.is_empty()
-        || model_id.starts_with('.')
-        || model_id
-            .chars()
-            .any(|c| !(c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.')));
-    if bad {
-        return Err(StoreError::Invalid(format!(
-            "the model id {model_id:?} must be a plain name of letters, digits, '_', '-' or '.' (not starting with '.')"
-        )));
-    }
-    Ok(())
+    folder: ModelDir,
 }
 
 impl Store {
     /// The folder of dynamics model `model_id` (which need not exist yet).
     pub fn dynamics(&self, model_id: &str) -> Result<DynamicsDir, StoreError> {
-        check_model_id(model_id)?;
-        let dir = self
-            .root()
-            .join(DYNAMICS)
-            .join(format!("{PART_MODEL}={model_id}"));
+        check_name(NameKind::Model, model_id)?;
         Ok(DynamicsDir {
             store: self.clone(),
             model_id: model_id.to_string(),
-            dir,
+            folder: ModelDir::at(self.dynamics_dir(model_id)),
         })
     }
 
     /// Dynamics models with a folder in the store, sorted.
     pub fn dynamics_models(&self) -> Result<Vec<String>, StoreError> {
-        partition_values(&self.root().join(DYNAMICS), PART_MODEL)
+        partition_values(&self.table_dir(DYNAMICS), PART_MODEL)
     }
 }
 
@@ -122,7 +100,13 @@ impl DynamicsDir {
     }
 
     pub fn path(&self) -> &Path {
-        &self.dir
+        self.folder.dir()
+    }
+
+    /// The model folder: checkpoints ([`ModelDir::checkpoint`], [`ModelDir::begin_checkpoint`],
+    /// [`ModelDir::commit_checkpoint`]) and small files.
+    pub fn folder(&self) -> &ModelDir {
+        &self.folder
     }
 
     pub fn exists(&self) -> bool {
@@ -130,25 +114,16 @@ impl DynamicsDir {
     }
 
     pub fn create(&self) -> Result<(), StoreError> {
-        std::fs::create_dir_all(&self.dir).map_err(StoreError::io("cannot create", &self.dir))
+        self.folder.create()
     }
 
     pub fn file(&self, f: DynamicsFile) -> PathBuf {
-        match f {
-            DynamicsFile::Config => self.dir.join("config.json"),
-            DynamicsFile::Metrics => self.dir.join("metrics.json"),
-            DynamicsFile::MetricsCsv => self.dir.join("metrics.csv"),
-            DynamicsFile::Report => self.dir.join("report.json"),
-        }
+        self.folder.file(f.name())
     }
 
-    /// Writes a small file through a temporary name and a rename.
+    /// Writes a small file durably ([`ModelDir::write`]).
     pub fn write(&self, f: DynamicsFile, contents: &[u8]) -> Result<(), StoreError> {
-        self.create()?;
-        let path = self.file(f);
-        let tmp = path.with_extension("tmp");
-        std::fs::write(&tmp, contents).map_err(StoreError::io("cannot write", &tmp))?;
-        std::fs::rename(&tmp, &path).map_err(StoreError::io("cannot rename into place", &path))
+        self.folder.write(f.name(), contents)
     }
 
     pub fn read(&self, f: DynamicsFile) -> Result<String, StoreError> {
@@ -168,55 +143,8 @@ impl DynamicsDir {
         })
     }
 
-    fn ckpt_live(&self) -> PathBuf {
-        self.dir.join("ckpt")
-    }
-
-    fn ckpt_old(&self) -> PathBuf {
-        self.dir.join(".ckpt-old")
-    }
-
-    fn ckpt_tmp(&self) -> PathBuf {
-        self.dir.join(".ckpt-tmp")
-    }
-
-    /// The live checkpoint folder, falling back to the one renamed aside by an interrupted swap.
-    pub fn find_checkpoint(&self) -> Option<PathBuf> {
-        [self.ckpt_live(), self.ckpt_old()].into_iter().find(|d| {
-            let f = CheckpointFiles::of(d);
-            f.state.is_file() && f.weights.is_file()
-        })
-    }
-
-    /// An empty folder to write the next checkpoint into; publish it with
-    /// [`Self::commit_checkpoint`].
-    pub fn begin_checkpoint(&self) -> Result<PathBuf, StoreError> {
-        let tmp = self.ckpt_tmp();
-        if tmp.exists() {
-            std::fs::remove_dir_all(&tmp).map_err(StoreError::io("cannot remove", &tmp))?;
-        }
-        std::fs::create_dir_all(&tmp).map_err(StoreError::io("cannot create", &tmp))?;
-        Ok(tmp)
-    }
-
-    /// Swaps the folder of [`Self::begin_checkpoint`] in as the live checkpoint.
-    pub fn commit_checkpoint(&self) -> Result<(), StoreError> {
-        let (tmp, live, old) = (self.ckpt_tmp(), self.ckpt_live(), self.ckpt_old());
-        if old.exists() {
-            std::fs::remove_dir_all(&old).map_err(StoreError::io("cannot remove", &old))?;
-        }
-        if live.exists() {
-            std::fs::rename(&live, &old).map_err(StoreError::io("cannot move aside", &live))?;
-        }
-        std::fs::rename(&tmp, &live).map_err(StoreError::io("cannot publish", &tmp))?;
-        if old.exists() {
-            std::fs::remove_dir_all(&old).map_err(StoreError::io("cannot remove", &old))?;
-        }
-        Ok(())
-    }
-
     pub fn predictions_dir(&self) -> PathBuf {
-        self.dir.join("predictions")
+        self.store.predictions_dir(&self.model_id)
     }
 
     /// Replaces all predictions of the model by `rows`, one file per log, in one rename; every
@@ -236,8 +164,8 @@ impl DynamicsDir {
         for (log_id, rows) in &by_log {
             let batch = predictions_batch(rows)?;
             let path = root
-                .join(format!("{PART_LOG}={log_id}"))
-                .join("part-0.parquet");
+                .join(rel::log_partition(log_id))
+                .join(part_file_name(0));
             write_file(
                 &path,
                 predictions_schema(),
@@ -269,7 +197,7 @@ impl DynamicsDir {
         }
         let mut out = Vec::new();
         for log in logs {
-            for path in parquet_files(&dir.join(format!("{PART_LOG}={log}")))? {
+            for path in parquet_files(&dir.join(rel::log_partition(&log)))? {
                 for batch in read_file(&path)? {
                     decode_predictions(&batch, &mut out).map_err(|m| StoreError::ReadParquet {
                         path: path.clone(),
@@ -405,25 +333,53 @@ mod tests {
         assert!(store.dynamics("../x").is_err());
         assert!(store.dynamics("").is_err());
         let d = store.dynamics("g").unwrap();
-        assert!(d.find_checkpoint().is_none());
+        assert!(d.folder().checkpoint().is_none());
         let err = d.read(DynamicsFile::Config).unwrap_err().to_string();
         assert!(err.contains("dynamics model g does not exist"), "{err}");
         for round in 0..2 {
-            let tmp = d.begin_checkpoint().unwrap();
-            let f = CheckpointFiles::of(&tmp);
+            let f = d.folder().begin_checkpoint().unwrap();
             std::fs::write(&f.weights, format!("w{round}")).unwrap();
             std::fs::write(&f.state, "{}").unwrap();
-            d.commit_checkpoint().unwrap();
+            d.folder().commit_checkpoint(f).unwrap();
         }
-        let live = d.find_checkpoint().unwrap();
-        assert_eq!(
-            std::fs::read_to_string(CheckpointFiles::of(&live).weights).unwrap(),
-            "w1"
-        );
+        let live = d.folder().checkpoint().unwrap();
+        assert_eq!(std::fs::read_to_string(&live.weights).unwrap(), "w1");
         d.write(DynamicsFile::Config, b"{\"a\":1}").unwrap();
         assert!(d.exists());
         assert_eq!(store.dynamics_models().unwrap(), vec!["g"]);
         let err = d.read_predictions().unwrap_err().to_string();
         assert!(err.contains("has no predictions"), "{err}");
+    }
+
+    /// A dynamics checkpoint is published the durable way: its files synced before the swap,
+    /// the model folder synced after the rename (the fsyncs a hand-rolled rename would skip).
+    #[test]
+    fn a_dynamics_checkpoint_commit_syncs_its_files_and_folder() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).unwrap();
+        let d = store.dynamics("gru").unwrap();
+        let f = d.folder().begin_checkpoint().unwrap();
+        for path in [&f.weights, &f.optimizer, &f.state] {
+            std::fs::write(path, "x").unwrap();
+        }
+        let staged = [f.weights.clone(), f.optimizer.clone(), f.state.clone()];
+        crate::publish::take_synced();
+        d.folder().commit_checkpoint(f).unwrap();
+        let synced = crate::publish::take_synced();
+        for file in &staged {
+            assert!(
+                synced.contains(file),
+                "{} not synced: {synced:?}",
+                file.display()
+            );
+        }
+        let folder = d.path().to_path_buf();
+        let last_file = synced.iter().rposition(|p| staged.contains(p)).unwrap();
+        let folder_at = synced.iter().rposition(|p| *p == folder);
+        assert!(
+            folder_at.is_some_and(|i| i > last_file),
+            "the model folder was not synced after the files: {synced:?}"
+        );
+        assert!(d.folder().checkpoint().unwrap().is_complete());
     }
 }

@@ -6,7 +6,7 @@
 use std::path::{Path, PathBuf};
 
 use mcrl_schemas::tables::{
-    EMBEDDINGS, FRAMES, LOGS, MODELS, PART_LOG, PART_MODEL, PART_SPLIT, TRIPLETS,
+    DYNAMICS, EMBEDDINGS, FRAMES, LOGS, MODELS, PART_LOG, PART_MODEL, PART_SPLIT, TRIPLETS,
 };
 
 use crate::error::StoreError;
@@ -14,6 +14,10 @@ use crate::error::StoreError;
 /// Name of the folder (under the root) where work in progress is written before it is renamed
 /// into place. Its leading underscore keeps Parquet engines from listing it.
 pub const STAGING: &str = "_staging";
+
+/// Name of the folder (under the root) where `mcrl ingest --watch` keeps its own state; like
+/// [`STAGING`], its underscore hides it from Parquet engines.
+pub const WATCH: &str = "_watch";
 
 /// A store rooted at a local folder.
 #[derive(Clone, Debug)]
@@ -113,6 +117,21 @@ impl Store {
 
     pub fn model_dir(&self, model_id: &str) -> PathBuf {
         self.local(rel::model_dir(model_id))
+    }
+
+    /// `dynamics/model=<model_id>`; see [`Store::dynamics`] for the folder's files.
+    pub fn dynamics_dir(&self, model_id: &str) -> PathBuf {
+        self.local(rel::dynamics_dir(model_id))
+    }
+
+    /// `dynamics/model=<model_id>/predictions`, one `log=<id>` folder per test log.
+    pub fn predictions_dir(&self, model_id: &str) -> PathBuf {
+        self.local(rel::predictions_dir(model_id))
+    }
+
+    /// `_watch/`: where `mcrl ingest --watch` keeps its failures and incoming copies.
+    pub fn watch_dir(&self) -> PathBuf {
+        self.local(rel::watch_dir())
     }
 
     /// The splits present in the triplets table.
@@ -231,6 +250,31 @@ pub mod rel {
 
     pub fn model_dir(model_id: &str) -> String {
         format!("{MODELS}/{model_id}")
+    }
+
+    /// `models/<model_id>/config.json`: the file whose presence makes a model folder a model.
+    pub fn model_config_file(model_id: &str) -> String {
+        format!("{}/{}", model_dir(model_id), crate::ModelDir::CONFIG)
+    }
+
+    /// `dynamics/model=<model_id>`: a dynamics predictor's model folder.
+    pub fn dynamics_dir(model_id: &str) -> String {
+        format!("{DYNAMICS}/{PART_MODEL}={model_id}")
+    }
+
+    /// `dynamics/model=<model_id>/predictions`: the predicted poses, one folder per log.
+    pub fn predictions_dir(model_id: &str) -> String {
+        format!("{}/predictions", dynamics_dir(model_id))
+    }
+
+    /// `log=<log_id>`: the partition folder of one log inside a per-log table folder.
+    pub fn log_partition(log_id: &str) -> String {
+        format!("{PART_LOG}={log_id}")
+    }
+
+    /// `_watch`: the state of `mcrl ingest --watch` (its failures and its incoming copies).
+    pub fn watch_dir() -> String {
+        WATCH.to_string()
     }
 
     /// The value of a `key=value` path segment, if `segment` is one.

@@ -128,7 +128,7 @@ pub fn replace_dir(staged: &Path, target: &Path, graveyard: &Path) -> Result<(),
 /// [`crate::ParquetSink::finish`] does), moves an existing `target` to `aside` (a path that must
 /// not exist; a leftover there is removed), renames `staged` to `target`, syncs the parent, and
 /// removes `aside`. A crash between the two renames leaves the old folder at `aside`, which is
-/// how a checkpoint keeps a fallback (see [`crate::models::ModelFolder::checkpoint`]).
+/// how a checkpoint keeps a fallback (see [`crate::ModelDir::checkpoint`]).
 pub fn replace_dir_via(staged: &Path, target: &Path, aside: &Path) -> Result<(), StoreError> {
     sync_dir(Some(staged));
     if let Some(parent) = target.parent() {
@@ -172,9 +172,51 @@ pub fn retire_dir(target: &Path, graveyard: &Path) -> Result<(), StoreError> {
 pub fn sync_dir(dir: Option<&Path>) {
     if let Some(dir) = dir {
         if let Ok(f) = std::fs::File::open(dir) {
-            let _ = f.sync_all();
+            if f.sync_all().is_ok() {
+                record_sync(dir);
+            }
         }
     }
+}
+
+/// Syncs a file's contents to disk (unlike [`sync_dir`], a failure here is an error: the file
+/// would not survive a power cut).
+pub fn sync_file(path: &Path) -> Result<(), StoreError> {
+    std::fs::File::open(path)
+        .and_then(|f| f.sync_all())
+        .map_err(StoreError::io("cannot sync", path))?;
+    record_sync(path);
+    Ok(())
+}
+
+/// Writes `contents` to `path` so that a reader or a power cut sees the old file or the new one
+/// whole: a synced temporary file beside it, renamed into place, the folder synced.
+pub fn write_file_synced(path: &Path, contents: &[u8]) -> Result<(), StoreError> {
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = PathBuf::from(tmp);
+    std::fs::write(&tmp, contents).map_err(StoreError::io("cannot write", &tmp))?;
+    sync_file(&tmp)?;
+    std::fs::rename(&tmp, path).map_err(StoreError::io("cannot rename into place", path))?;
+    sync_dir(path.parent());
+    Ok(())
+}
+
+#[cfg(test)]
+thread_local! {
+    /// What this thread has synced, in order, for tests that a write goes the durable way.
+    static SYNCED: std::cell::RefCell<Vec<PathBuf>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+fn record_sync(_path: &Path) {
+    #[cfg(test)]
+    SYNCED.with(|s| s.borrow_mut().push(_path.to_path_buf()));
+}
+
+/// The paths this thread synced since the last call (tests only).
+#[cfg(test)]
+pub(crate) fn take_synced() -> Vec<PathBuf> {
+    SYNCED.with(|s| std::mem::take(&mut *s.borrow_mut()))
 }
 
 /// The staged output of one log: `frames/`, `triplets/` and `catalog.parquet` inside a

@@ -9,10 +9,11 @@
 //! export/*.safetensors        PyTorch state dicts (see `model::export`)
 //! ```
 //!
-//! The folder names are the store's ([`mcrl_store::ModelFolder`]). A checkpoint is written to
-//! the folder's staging place and published by the store (the previous one renamed aside
-//! first and removed after, with directory syncs), so a killed run leaves either the old or
-//! the new one.
+//! The folder and file names are the store's ([`mcrl_store::ModelDir`],
+//! [`mcrl_store::CheckpointFiles`]), and so is every write: a checkpoint is written to the
+//! folder's staging place and published by the store (its files synced, the previous one
+//! renamed aside first and removed after, with directory syncs), so a killed run leaves
+//! either the old or the new one; the small files go through a synced rename.
 
 use std::path::{Path, PathBuf};
 
@@ -20,7 +21,7 @@ use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
 use tch::{Device, Tensor};
 
-use mcrl_store::{ModelFolder, Store};
+use mcrl_store::{CheckpointFiles, ModelDir, Store};
 
 use crate::error::TrainError;
 use crate::model::{Mcrl, ModelConfig};
@@ -59,32 +60,17 @@ pub fn model_dir(store: &Path, model_id: &str) -> PathBuf {
 }
 
 /// The store's view of the model folder `dir` (`<store>/models/<id>`).
-fn folder(dir: &Path) -> ModelFolder {
-    ModelFolder::at(dir)
+pub(crate) fn folder(dir: &Path) -> ModelDir {
+    ModelDir::at(dir)
 }
 
 /// The live checkpoint folder, falling back to the one renamed aside by an interrupted swap.
 pub fn find_checkpoint(dir: &Path) -> Option<PathBuf> {
-    folder(dir)
-        .checkpoint(|d| d.join("state.json").is_file() && d.join("weights.safetensors").is_file())
-}
-
-pub(crate) fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), TrainError> {
-    let text = serde_json::to_string_pretty(value).map_err(|source| TrainError::Json {
-        what: path.display().to_string(),
-        source,
-    })?;
-    let tmp = path.with_extension("json.tmp");
-    std::fs::write(&tmp, text).map_err(TrainError::io("write", &tmp))?;
-    std::fs::rename(&tmp, path).map_err(TrainError::io("rename into place", path))
+    folder(dir).checkpoint().map(|c| c.dir().to_path_buf())
 }
 
 pub(crate) fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, TrainError> {
-    let text = std::fs::read_to_string(path).map_err(TrainError::io("read", path))?;
-    serde_json::from_str(&text).map_err(|source| TrainError::Json {
-        what: path.display().to_string(),
-        source,
-    })
+    Ok(ModelDir::read_json(path)?)
 }
 
 /// Every variable of `vs` as CPU tensors, sorted by name.
@@ -98,29 +84,25 @@ pub fn named_cpu(vs: &VarStore) -> Vec<(String, Tensor)> {
     v
 }
 
-pub(crate) fn save_checkpoint(
-    dir: &Path,
+/// Writes the weights of `vs`, the moments of `opt` and `state` as the next checkpoint of
+/// `folder` and publishes it through the store (synced, swapped in). The one way any model of
+/// this workspace (contrastive or dynamics) saves a checkpoint.
+pub fn save_checkpoint<S: Serialize>(
+    folder: &ModelDir,
     vs: &VarStore,
     opt: &crate::optim::Adam,
-    state: &TrainerState,
+    state: &S,
 ) -> Result<(), TrainError> {
-    let folder = folder(dir);
-    let tmp = folder.checkpoint_staging();
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(TrainError::io("remove", &tmp))?;
-    }
-    std::fs::create_dir_all(&tmp).map_err(TrainError::io("create", &tmp))?;
-    Tensor::write_safetensors(&named_cpu(vs), tmp.join("weights.safetensors"))
+    let staged = folder.begin_checkpoint()?;
+    Tensor::write_safetensors(&named_cpu(vs), &staged.weights)
         .map_err(TrainError::torch("saving the weights"))?;
-    opt.save(&tmp.join("optimizer.safetensors"))?;
-    write_json(&tmp.join("state.json"), state)?;
-    for f in ["weights.safetensors", "optimizer.safetensors", "state.json"] {
-        let path = tmp.join(f);
-        std::fs::File::open(&path)
-            .and_then(|f| f.sync_all())
-            .map_err(TrainError::io("sync", &path))?;
-    }
-    Ok(folder.publish_checkpoint()?)
+    opt.save(&staged.optimizer)?;
+    let text = serde_json::to_string_pretty(state).map_err(|source| TrainError::Json {
+        what: staged.state.display().to_string(),
+        source,
+    })?;
+    std::fs::write(&staged.state, text).map_err(TrainError::io("write", &staged.state))?;
+    Ok(folder.commit_checkpoint(staged)?)
 }
 
 /// Copies the saved weights into `vs` (every variable must be present).
@@ -129,7 +111,7 @@ pub(crate) fn load_weights(
     ckpt: &Path,
     model_id: &str,
 ) -> Result<(), TrainError> {
-    let path = ckpt.join("weights.safetensors");
+    let path = CheckpointFiles::of(ckpt).weights;
     vs.load(&path).map_err(|e| TrainError::BadCheckpoint {
         model_id: model_id.to_string(),
         reason: format!("{} does not fit the model: {e}", path.display()),
@@ -164,7 +146,7 @@ pub fn load_model(store: &Path, model_id: &str, device: Device) -> Result<Loaded
         dir: dir.clone(),
     })?;
     let file: ModelFile = read_json(&folder(&dir).config_file())?;
-    let state: TrainerState = read_json(&ckpt.join("state.json"))?;
+    let state: TrainerState = read_json(&CheckpointFiles::of(&ckpt).state)?;
     let mut vs = VarStore::new(device);
     let model = Mcrl::new(&vs.root(), &file.model);
     load_weights(&mut vs, &ckpt, model_id)?;

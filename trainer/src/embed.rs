@@ -26,7 +26,7 @@ use mcrl_schemas::tables::embeddings_schema;
 use mcrl_store::embeddings::{migrate_legacy, read_embedding_files};
 use mcrl_store::{EmbeddingStamp, EmbeddingsWriter, Store, TripletFile};
 
-use crate::checkpoint::{find_checkpoint, load_model, model_dir, read_model_file};
+use crate::checkpoint::{load_model, read_model_file};
 use crate::data::{Loader, LoaderConfig};
 use crate::error::TrainError;
 use crate::model::Objective;
@@ -121,16 +121,15 @@ fn list_array(values: Vec<f32>) -> Result<FixedSizeListArray, TrainError> {
 
 /// A digest of what the model computes with: its checkpoint weights and its configuration.
 pub fn model_digest(store: &Path, model_id: &str) -> Result<String, TrainError> {
-    let dir = model_dir(store, model_id);
-    let ckpt = find_checkpoint(&dir).ok_or_else(|| TrainError::NoCheckpoint {
-        model_id: model_id.to_string(),
-        dir: dir.clone(),
-    })?;
+    let folder = Store::at(store).model(model_id)?;
+    let ckpt = folder
+        .checkpoint()
+        .ok_or_else(|| TrainError::NoCheckpoint {
+            model_id: model_id.to_string(),
+            dir: folder.dir().to_path_buf(),
+        })?;
     let mut hasher = blake3::Hasher::new();
-    for file in [
-        ckpt.join("weights.safetensors"),
-        mcrl_store::ModelFolder::at(&dir).config_file(),
-    ] {
+    for file in [ckpt.weights, folder.config_file()] {
         let mut f = std::fs::File::open(&file).map_err(TrainError::io("open", &file))?;
         std::io::copy(&mut f, &mut hasher).map_err(TrainError::io("read", &file))?;
     }
@@ -169,14 +168,13 @@ pub fn embed_with(
             splits: st.splits()?,
         });
     }
-    let mine = |log_id: &str| opts.shard.is_none_or(|(i, n)| shard_of(log_id, n) == i);
-    let stamp_of =
-        |log: &mcrl_store::TripletLog| -> Result<EmbeddingStamp, mcrl_store::StoreError> {
-            Ok(EmbeddingStamp {
-                triplets: st.triplets_digest(log, catalog.get(&log.log_id))?,
-                model: digest.clone(),
-            })
-        };
+    let job = EmbedJob {
+        st: &st,
+        model_id,
+        digest,
+        catalog,
+        opts,
+    };
     let mut report = EmbedReport {
         model_id: model_id.to_string(),
         path: st.embeddings_dir(model_id),
@@ -191,12 +189,70 @@ pub fn embed_with(
         not_in_shard: 0,
         published_unix_s: None,
     };
+    job.handle_legacy(&logs, &mut report)?;
+    let todo = job.select(&logs, &mut report)?;
+    if !todo.is_empty() {
+        let loaded = load_model(store, model_id, dev)?;
+        let _g = tch::no_grad_guard();
+        for (log, stamp) in todo {
+            report.rows += job.embed_log(&loaded, dev, log, &stamp)?;
+            report.published_unix_s = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .ok()
+                .map(|d| d.as_secs_f64());
+            report.files += 1;
+            tracing::info!(model_id, log = log.log_id, "embedded");
+            report.logs.push(log.log_id.clone());
+        }
+    }
+    report.seconds = t0.elapsed().as_secs_f64();
+    Ok(report)
+}
 
-    // The old single-folder layout: taken as computed from the store as it is (recomputed
-    // anyway with `all`).
-    let legacy = st.legacy_embedding_files(model_id)?;
-    if !legacy.is_empty() {
-        if opts.shard.is_some() {
+/// One embed run's view of the store and the model.
+struct EmbedJob<'a> {
+    st: &'a Store,
+    model_id: &'a str,
+    /// [`model_digest`] of the model.
+    digest: String,
+    catalog: HashMap<String, mcrl_store::CatalogEntry>,
+    opts: &'a EmbedOptions,
+}
+
+impl EmbedJob<'_> {
+    /// What embeddings of `log` computed now would be stamped with.
+    fn stamp_of(
+        &self,
+        log: &mcrl_store::TripletLog,
+    ) -> Result<EmbeddingStamp, mcrl_store::StoreError> {
+        Ok(EmbeddingStamp {
+            triplets: self
+                .st
+                .triplets_digest(log, self.catalog.get(&log.log_id))?,
+            model: self.digest.clone(),
+        })
+    }
+
+    /// The share of the logs this worker embeds.
+    fn mine(&self, log_id: &str) -> bool {
+        self.opts
+            .shard
+            .is_none_or(|(i, n)| shard_of(log_id, n) == i)
+    }
+
+    /// The old single-folder layout: migrated, taken as computed from the store as it is, or
+    /// (with `all`, which recomputes everything anyway) removed.
+    fn handle_legacy(
+        &self,
+        logs: &[mcrl_store::TripletLog],
+        report: &mut EmbedReport,
+    ) -> Result<(), TrainError> {
+        let (st, model_id) = (self.st, self.model_id);
+        let legacy = st.legacy_embedding_files(model_id)?;
+        if legacy.is_empty() {
+            return Ok(());
+        }
+        if self.opts.shard.is_some() {
             // Workers would race on the same folders; one unsharded run migrates.
             return Err(TrainError::Store(mcrl_store::StoreError::Invalid(format!(
                 "{} (without --shard: the workers of a sharded run would race on the same \
@@ -204,63 +260,75 @@ pub fn embed_with(
                 st.legacy_layout_error(model_id)
             ))));
         }
-        if opts.all {
+        if self.opts.all {
             for f in &legacy {
                 std::fs::remove_file(f).map_err(TrainError::io("remove", f))?;
             }
-        } else {
-            let by_id: HashMap<&str, &mcrl_store::TripletLog> =
-                logs.iter().map(|l| (l.log_id.as_str(), l)).collect();
-            let migration = migrate_legacy(&st, model_id, &|log_id| match by_id.get(log_id) {
-                Some(log) => stamp_of(log),
-                // Rows of a log that has no triplets any more: stamped so they never match.
-                None => Ok(EmbeddingStamp {
-                    triplets: String::new(),
-                    model: digest.clone(),
-                }),
-            })?;
-            report.migrated = migration.logs;
-            tracing::info!(
-                model_id,
-                logs = migration.logs,
-                rows = migration.rows,
-                "migrated embeddings from the single-folder layout"
-            );
+            return Ok(());
         }
+        let by_id: HashMap<&str, &mcrl_store::TripletLog> =
+            logs.iter().map(|l| (l.log_id.as_str(), l)).collect();
+        let migration = migrate_legacy(st, model_id, &|log_id| match by_id.get(log_id) {
+            Some(log) => self.stamp_of(log),
+            // Rows of a log that has no triplets any more: stamped so they never match.
+            None => Ok(EmbeddingStamp {
+                triplets: String::new(),
+                model: self.digest.clone(),
+            }),
+        })?;
+        report.migrated = migration.logs;
+        tracing::info!(
+            model_id,
+            logs = migration.logs,
+            rows = migration.rows,
+            "migrated embeddings from the single-folder layout"
+        );
+        Ok(())
     }
 
-    let mut todo = Vec::new();
-    for log in &logs {
-        if !mine(&log.log_id) {
-            report.not_in_shard += 1;
-            continue;
+    /// The logs to embed, with their new stamps; embeddings of logs whose triplets are gone
+    /// are removed on the way.
+    fn select<'l>(
+        &self,
+        logs: &'l [mcrl_store::TripletLog],
+        report: &mut EmbedReport,
+    ) -> Result<Vec<(&'l mcrl_store::TripletLog, EmbeddingStamp)>, TrainError> {
+        let (st, model_id, opts) = (self.st, self.model_id, self.opts);
+        let mut todo = Vec::new();
+        for log in logs {
+            if !self.mine(&log.log_id) {
+                report.not_in_shard += 1;
+                continue;
+            }
+            if !opts.logs.is_empty() && !opts.logs.contains(&log.log_id) {
+                continue;
+            }
+            let stamp = self.stamp_of(log)?;
+            if !opts.all && st.embedding_stamp(model_id, &log.log_id)?.as_ref() == Some(&stamp) {
+                report.up_to_date += 1;
+            } else {
+                todo.push((log, stamp));
+            }
         }
-        if !opts.logs.is_empty() && !opts.logs.contains(&log.log_id) {
-            continue;
+        for log_id in st.embedded_logs(model_id)? {
+            let selected = opts.logs.is_empty() || opts.logs.contains(&log_id);
+            if selected && self.mine(&log_id) && !logs.iter().any(|l| l.log_id == log_id) {
+                st.retire_embeddings(model_id, &log_id)?;
+                report.removed.push(log_id);
+            }
         }
-        let stamp = stamp_of(log)?;
-        if !opts.all && st.embedding_stamp(model_id, &log.log_id)?.as_ref() == Some(&stamp) {
-            report.up_to_date += 1;
-        } else {
-            todo.push((log, stamp));
-        }
-    }
-    for log_id in st.embedded_logs(model_id)? {
-        let selected = opts.logs.is_empty() || opts.logs.contains(&log_id);
-        if selected && mine(&log_id) && !logs.iter().any(|l| l.log_id == log_id) {
-            st.retire_embeddings(model_id, &log_id)?;
-            report.removed.push(log_id);
-        }
-    }
-    if todo.is_empty() {
-        report.seconds = t0.elapsed().as_secs_f64();
-        return Ok(report);
+        Ok(todo)
     }
 
-    let loaded = load_model(store, model_id, dev)?;
-    let cfg = &loaded.config;
-    let _g = tch::no_grad_guard();
-    for (log, stamp) in todo {
+    /// Embeds every triplet of `log` and publishes the log's embeddings; returns the rows.
+    fn embed_log(
+        &self,
+        loaded: &crate::checkpoint::LoadedModel,
+        dev: tch::Device,
+        log: &mcrl_store::TripletLog,
+        stamp: &EmbeddingStamp,
+    ) -> Result<usize, TrainError> {
+        let cfg = &loaded.config;
         let files = log
             .files
             .iter()
@@ -287,7 +355,7 @@ pub fn embed_with(
                 share_len: None,
             },
         )?;
-        let mut out = EmbeddingsWriter::create(&st, model_id, &log.log_id, &stamp)?;
+        let mut out = EmbeddingsWriter::create(self.st, self.model_id, &log.log_id, stamp)?;
         for batch in loader {
             let batch = batch?;
             let e = loaded.model.forward(
@@ -306,17 +374,8 @@ pub fn embed_with(
                 .map_err(|e| TrainError::Input(format!("embedding batch: {e}")))?;
             out.write(&rb)?;
         }
-        report.rows += out.publish(&st)?;
-        report.published_unix_s = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .ok()
-            .map(|d| d.as_secs_f64());
-        report.files += 1;
-        tracing::info!(model_id, log = log.log_id, "embedded");
-        report.logs.push(log.log_id.clone());
+        Ok(out.publish(self.st)?)
     }
-    report.seconds = t0.elapsed().as_secs_f64();
-    Ok(report)
 }
 
 /// The `split=<s>` folders under `triplets/`, sorted.

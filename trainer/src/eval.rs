@@ -13,7 +13,7 @@ use tch::{Device, Kind, Tensor};
 
 use mcrl_schemas::channels::EMBED_DIM;
 
-use crate::checkpoint::{model_dir, write_json};
+use crate::checkpoint::model_dir;
 use crate::embed::read_embeddings;
 use crate::error::TrainError;
 use crate::selection::select_triplets;
@@ -188,10 +188,10 @@ pub fn eval_retrieval(
             .collect(),
         baseline,
     };
-    let dir = model_dir(store, model_id);
-    if dir.is_dir() {
+    let folder = mcrl_store::ModelDir::at(model_dir(store, model_id));
+    if folder.dir().is_dir() {
         let name = split.replace(':', "-");
-        write_json(&dir.join(format!("retrieval-{name}.json")), &report)?;
+        folder.write_json(&format!("retrieval-{name}.json"), &report)?;
     }
     Ok(report)
 }

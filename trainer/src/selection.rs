@@ -41,9 +41,8 @@ impl std::str::FromStr for Selector {
                 ))
             }
         };
-        if split.is_empty() || split.contains(['/', '\\', '=']) || split.starts_with('.') {
-            return Err(format!("`{s}` does not name a split"));
-        }
+        mcrl_store::check_name(mcrl_store::NameKind::Split, split)
+            .map_err(|e| format!("`{s}` does not name a split: {e}"))?;
         Ok(Self {
             split: split.to_string(),
             part,

@@ -27,9 +27,10 @@ use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
 use tch::Device;
 
+use mcrl_store::{check_name, ModelDir, NameKind, Store};
+
 use crate::checkpoint::{
-    self, find_checkpoint, load_weights, model_dir, save_checkpoint, write_json, EpochMetrics,
-    ModelFile, TrainerState,
+    self, load_weights, save_checkpoint, EpochMetrics, ModelFile, TrainerState,
 };
 use crate::data::{load_all, Loader, LoaderConfig, Share};
 use crate::dist::{Backend, DataParallel, Negatives, RankEnv};
@@ -225,12 +226,8 @@ impl TrainConfig {
 
     fn validate(&self) -> Result<(), TrainError> {
         let bad = |m: &str| Err(TrainError::Config(m.to_string()));
-        if self.model_id.is_empty()
-            || self.model_id.contains(['/', '\\'])
-            || self.model_id.starts_with('.')
-        {
-            return bad("the model id must be a plain, non-empty folder name");
-        }
+        check_name(NameKind::Model, &self.model_id)
+            .map_err(|e| TrainError::Config(e.to_string()))?;
         if self.batch_size < 2 {
             return bad("the batch size must be at least 2 (InfoNCE needs negatives)");
         }
@@ -362,8 +359,8 @@ fn all_finite(vs: &VarStore) -> bool {
         .all(|t| t.isfinite().all().int64_value(&[]) == 1)
 }
 
-fn write_metrics(dir: &std::path::Path, metrics: &[EpochMetrics]) -> Result<(), TrainError> {
-    write_json(&dir.join("metrics.json"), &metrics)?;
+/// `metrics.json` and `metrics.csv` of the model (one row per finished epoch).
+fn write_metrics(folder: &ModelDir, metrics: &[EpochMetrics]) -> Result<(), TrainError> {
     let mut csv = String::from(
         "epoch,steps,samples,loss_mean,loss_last,temperature,lr,grad_norm_mean,seconds,samples_per_s,loader_wait_s\n",
     );
@@ -383,8 +380,7 @@ fn write_metrics(dir: &std::path::Path, metrics: &[EpochMetrics]) -> Result<(), 
             m.loader_wait_s
         ));
     }
-    let path = dir.join("metrics.csv");
-    std::fs::write(&path, csv).map_err(TrainError::io("write", &path))
+    Ok(folder.write_metrics(metrics, &csv)?)
 }
 
 fn total_rows(files: &[crate::data::TripletFile]) -> Result<u64, TrainError> {
@@ -399,15 +395,16 @@ struct Run {
     state: TrainerState,
     mcfg: ModelConfig,
     device: Device,
-    dir: PathBuf,
+    folder: ModelDir,
     /// Whether this process writes the model folder (rank 0, or the only process).
     writer: bool,
 }
 
 /// Opens (or resumes) the model of `cfg` on `device`; only the writer touches the folder.
 fn open_run(cfg: &TrainConfig, device: Device, writer: bool) -> Result<Run, TrainError> {
-    let dir = model_dir(&cfg.store, &cfg.model_id);
-    let existing = find_checkpoint(&dir);
+    let folder = Store::at(&cfg.store).model(&cfg.model_id)?;
+    let dir = folder.dir().to_path_buf();
+    let existing = folder.checkpoint();
     let mcfg = cfg.model_config();
     if existing.is_some() && !cfg.resume {
         return Err(TrainError::Config(format!(
@@ -425,7 +422,7 @@ fn open_run(cfg: &TrainConfig, device: Device, writer: bool) -> Result<Run, Trai
     let mut opt = Adam::new(&vs, cfg.lr_at(0));
     let mut state = TrainerState::default();
     if let Some(ckpt) = existing.as_ref().filter(|_| cfg.resume) {
-        let saved: ModelFile = checkpoint::read_json(&dir.join("config.json"))?;
+        let saved: ModelFile = checkpoint::read_json(&folder.config_file())?;
         if saved.model != mcfg {
             return Err(TrainError::Resume {
                 model_id: cfg.model_id.clone(),
@@ -439,9 +436,9 @@ fn open_run(cfg: &TrainConfig, device: Device, writer: bool) -> Result<Run, Trai
                 ),
             });
         }
-        state = checkpoint::read_json(&ckpt.join("state.json"))?;
-        load_weights(&mut vs, ckpt, &cfg.model_id)?;
-        opt.load(&ckpt.join("optimizer.safetensors"), state.adam_step)
+        state = checkpoint::read_json(&ckpt.state)?;
+        load_weights(&mut vs, ckpt.dir(), &cfg.model_id)?;
+        opt.load(&ckpt.optimizer, state.adam_step)
             .map_err(|e| TrainError::Resume {
                 model_id: cfg.model_id.clone(),
                 reason: e.to_string(),
@@ -452,14 +449,13 @@ fn open_run(cfg: &TrainConfig, device: Device, writer: bool) -> Result<Run, Trai
         tracing::info!(tensors = n, path = %path.display(), "loaded ImageNet Swin-T weights");
     }
     if writer {
-        std::fs::create_dir_all(&dir).map_err(TrainError::io("create", &dir))?;
         // The SimCLR loss as it runs, not as left to the architecture's default.
         let mut saved = cfg.clone();
         if cfg.objective == Objective::Simclr {
             saved.simclr_loss = Some(cfg.simclr_loss());
         }
-        write_json(
-            &dir.join("config.json"),
+        folder.write_json(
+            ModelDir::CONFIG,
             &ModelFile {
                 model: mcfg.clone(),
                 train: serde_json::to_value(&saved).map_err(|source| TrainError::Json {
@@ -476,7 +472,7 @@ fn open_run(cfg: &TrainConfig, device: Device, writer: bool) -> Result<Run, Trai
         state,
         mcfg,
         device,
-        dir,
+        folder,
         writer,
     })
 }
@@ -516,20 +512,7 @@ pub fn train(cfg: &TrainConfig) -> Result<TrainReport, TrainError> {
             splits: cfg.splits.clone(),
         });
     }
-    let timeout = std::time::Duration::from_secs(cfg.dist_timeout_s);
-    if cfg.objective == Objective::Simclr && env.as_ref().is_some_and(|e| e.world_size > 1) {
-        return Err(TrainError::Config(
-            "--objective simclr trains in one process; data-parallel SimCLR is not implemented (drop --nproc-per-node / the launcher)".into(),
-        ));
-    }
-    let mut dp = match &env {
-        Some(e) if e.world_size > 1 => {
-            let backend = Backend::choose(cfg.dist_backend, device)?;
-            let dp = DataParallel::join_over(e, timeout, cfg.negatives(), backend)?;
-            Some(dp.with_sync_bn(cfg.sync_bn))
-        }
-        _ => None,
-    };
+    let mut dp = join_ranks(cfg, env.as_ref(), device)?;
     let share = dp.as_ref().map_or(Share::WHOLE, |d| Share {
         rank: d.rank(),
         world: d.world(),
@@ -549,33 +532,119 @@ pub fn train(cfg: &TrainConfig) -> Result<TrainReport, TrainError> {
         Some(m) => m.len() as u64,
         None => total_rows(&files)?,
     };
-    let per_rank = rows / share.world as u64;
-    let steps_per_epoch = per_rank / cfg.batch_size as u64;
-    if steps_per_epoch == 0 {
-        return Err(TrainError::Config(format!(
-            "split(s) {:?} hold {rows} triplets, fewer than one batch of {} for each of {} rank(s)",
-            cfg.splits, cfg.batch_size, share.world
-        )));
-    }
-    let global_batch = cfg.batch_size * share.world;
-    let dropped_per_epoch = rows - steps_per_epoch * global_batch as u64;
-    if share.rank == 0 && share.world > 1 {
-        tracing::info!(
-            world_size = share.world,
-            batch_per_rank = cfg.batch_size,
-            global_batch,
-            negatives = cfg.negatives().name(),
-            dropped_per_epoch,
-            "data-parallel training"
-        );
-    }
-    let mut run_samples = 0u64;
-    let mut run_seconds = 0f64;
+    let plan = EpochPlan::new(cfg, rows, share)?;
+    let (mut run_samples, mut run_seconds) = (0u64, 0f64);
     for epoch in start_epoch..cfg.epochs {
         if cfg.max_steps.is_some_and(|m| run.state.global_step >= m) {
             break;
         }
-        let lcfg = LoaderConfig {
+        let lcfg = plan.loader_config(cfg, &run.mcfg, epoch);
+        let loader = match &memory {
+            Some(m) => Loader::from_memory(Arc::clone(m), lcfg)?,
+            None => Loader::start(files.clone(), lcfg)?,
+        };
+        let m = run_epoch(
+            cfg,
+            &mut run,
+            loader,
+            dp.as_mut(),
+            epoch,
+            plan.steps_per_epoch,
+        )?;
+        if let Some(dp) = dp.as_mut() {
+            perturb_for_test(&run.vs, share.rank, epoch);
+            dp.check_parameters(&run.vs, epoch)?;
+        }
+        run_samples += m.samples;
+        run_seconds += m.seconds;
+        end_epoch(&mut run, m, epoch)?;
+    }
+    let done = finish_run(cfg, run, dp)?;
+    Ok(TrainReport {
+        model_id: cfg.model_id.clone(),
+        model_dir: done.dir,
+        device: device_name(device),
+        start_epoch,
+        epochs_done: done.state.epochs_done,
+        global_step: done.state.global_step,
+        metrics: done.state.metrics,
+        samples_per_s: run_samples as f64 / run_seconds.max(1e-9),
+        parameters,
+        world_size: share.world,
+        global_batch: plan.global_batch,
+        negatives: if share.world > 1 {
+            cfg.negatives()
+        } else {
+            Negatives::Global
+        },
+        dropped_per_epoch: plan.dropped_per_epoch,
+        embed: done.embed,
+    })
+}
+
+/// Joins the other ranks when a launcher started several (None when training alone).
+fn join_ranks(
+    cfg: &TrainConfig,
+    env: Option<&RankEnv>,
+    device: Device,
+) -> Result<Option<DataParallel>, TrainError> {
+    let Some(e) = env.filter(|e| e.world_size > 1) else {
+        return Ok(None);
+    };
+    if cfg.objective == Objective::Simclr {
+        return Err(TrainError::Config(
+            "--objective simclr trains in one process; data-parallel SimCLR is not implemented (drop --nproc-per-node / the launcher)".into(),
+        ));
+    }
+    let timeout = std::time::Duration::from_secs(cfg.dist_timeout_s);
+    let backend = Backend::choose(cfg.dist_backend, device)?;
+    let dp = DataParallel::join_over(e, timeout, cfg.negatives(), backend)?;
+    Ok(Some(dp.with_sync_bn(cfg.sync_bn)))
+}
+
+/// How the triplets divide into the ranks' epochs.
+struct EpochPlan {
+    share: Share,
+    /// Triplets each rank reads per epoch.
+    per_rank: u64,
+    steps_per_epoch: u64,
+    global_batch: usize,
+    dropped_per_epoch: u64,
+}
+
+impl EpochPlan {
+    fn new(cfg: &TrainConfig, rows: u64, share: Share) -> Result<EpochPlan, TrainError> {
+        let per_rank = rows / share.world as u64;
+        let steps_per_epoch = per_rank / cfg.batch_size as u64;
+        if steps_per_epoch == 0 {
+            return Err(TrainError::Config(format!(
+                "split(s) {:?} hold {rows} triplets, fewer than one batch of {} for each of {} rank(s)",
+                cfg.splits, cfg.batch_size, share.world
+            )));
+        }
+        let global_batch = cfg.batch_size * share.world;
+        let dropped_per_epoch = rows - steps_per_epoch * global_batch as u64;
+        if share.rank == 0 && share.world > 1 {
+            tracing::info!(
+                world_size = share.world,
+                batch_per_rank = cfg.batch_size,
+                global_batch,
+                negatives = cfg.negatives().name(),
+                dropped_per_epoch,
+                "data-parallel training"
+            );
+        }
+        Ok(EpochPlan {
+            share,
+            per_rank,
+            steps_per_epoch,
+            global_batch,
+            dropped_per_epoch,
+        })
+    }
+
+    fn loader_config(&self, cfg: &TrainConfig, mcfg: &ModelConfig, epoch: usize) -> LoaderConfig {
+        LoaderConfig {
             batch_size: cfg.batch_size,
             shuffle_buffer: cfg.shuffle_buffer,
             seed: cfg.seed,
@@ -583,38 +652,52 @@ pub fn train(cfg: &TrainConfig) -> Result<TrainReport, TrainError> {
             drop_last: true,
             threads: cfg.loader_threads,
             prefetch: cfg.prefetch,
-            image_height: run.mcfg.vision.image_height as u32,
-            image_width: run.mcfg.vision.image_width as u32,
-            share,
-            share_len: Some(per_rank as usize),
-        };
-        let loader = match &memory {
-            Some(m) => Loader::from_memory(Arc::clone(m), lcfg)?,
-            None => Loader::start(files.clone(), lcfg)?,
-        };
-        let m = run_epoch(cfg, &mut run, loader, dp.as_mut(), epoch, steps_per_epoch)?;
-        if let Some(dp) = dp.as_mut() {
-            perturb_for_test(&run.vs, share.rank, epoch);
-            dp.check_parameters(&run.vs, epoch)?;
-        }
-        run_samples += m.samples;
-        run_seconds += m.seconds;
-        run.state.metrics.push(m);
-        run.state.epochs_done = epoch + 1;
-        run.state.adam_step = run.opt.step;
-        if run.writer {
-            save_checkpoint(&run.dir, &run.vs, &run.opt, &run.state)?;
-            write_metrics(&run.dir, &run.state.metrics)?;
+            image_height: mcfg.vision.image_height as u32,
+            image_width: mcfg.vision.image_width as u32,
+            share: self.share,
+            share_len: Some(self.per_rank as usize),
         }
     }
+}
+
+/// Records a finished epoch; the writer checkpoints it and rewrites the metrics.
+fn end_epoch(run: &mut Run, m: EpochMetrics, epoch: usize) -> Result<(), TrainError> {
+    run.state.metrics.push(m);
+    run.state.epochs_done = epoch + 1;
+    run.state.adam_step = run.opt.step;
     if run.writer {
-        export::export(&run.dir, &run.vs, &run.mcfg, run.state.global_step as i64)?;
+        save_checkpoint(&run.folder, &run.vs, &run.opt, &run.state)?;
+        write_metrics(&run.folder, &run.state.metrics)?;
+    }
+    Ok(())
+}
+
+/// What is left of a run once it is over.
+struct FinishedRun {
+    dir: PathBuf,
+    state: TrainerState,
+    embed: Option<EmbedReport>,
+}
+
+/// Exports the model (writer only), lets every rank finish together, then embeds if asked.
+fn finish_run(
+    cfg: &TrainConfig,
+    run: Run,
+    mut dp: Option<DataParallel>,
+) -> Result<FinishedRun, TrainError> {
+    if run.writer {
+        export::export(
+            &run.folder,
+            &run.vs,
+            &run.mcfg,
+            run.state.global_step as i64,
+        )?;
     }
     let Run {
         vs,
         model,
         state,
-        dir,
+        folder,
         writer,
         ..
     } = run;
@@ -633,24 +716,9 @@ pub fn train(cfg: &TrainConfig) -> Result<TrainReport, TrainError> {
     } else {
         None
     };
-    Ok(TrainReport {
-        model_id: cfg.model_id.clone(),
-        model_dir: dir,
-        device: device_name(device),
-        start_epoch,
-        epochs_done: state.epochs_done,
-        global_step: state.global_step,
-        metrics: state.metrics,
-        samples_per_s: run_samples as f64 / run_seconds.max(1e-9),
-        parameters,
-        world_size: share.world,
-        global_batch,
-        negatives: if share.world > 1 {
-            cfg.negatives()
-        } else {
-            Negatives::Global
-        },
-        dropped_per_epoch,
+    Ok(FinishedRun {
+        dir: folder.dir().to_path_buf(),
+        state,
         embed,
     })
 }
@@ -679,70 +747,40 @@ fn run_epoch(
         cfg.epochs,
     );
     let t0 = Instant::now();
-    let mut wait = 0f64;
-    let (mut steps, mut samples, mut loss_sum, mut loss_last, mut gn_sum) =
-        (0u64, 0u64, 0f64, f64::NAN, 0f64);
-    let mut losses = Vec::with_capacity(steps_per_epoch as usize);
+    let mut tally = EpochTally::new(steps_per_epoch);
     let last_good = run.state.epochs_done.checked_sub(1);
     let mut tw = Instant::now();
     for batch in loader {
         let batch = batch?;
-        wait += tw.elapsed().as_secs_f64();
+        tally.wait += tw.elapsed().as_secs_f64();
         let n = batch.len() as u64 * world;
-        if let Some(dp) = dp.as_deref_mut() {
-            dp.broadcast_buffers(&run.vs)?;
-        }
-        let images = batch.images.to_device(run.device);
-        let st = batch.state.to_device(run.device);
-        let ac = batch.action.to_device(run.device);
-        let stepped = match dp.as_deref_mut() {
-            _ if cfg.objective == Objective::Simclr => {
-                let loss = simclr::batch_loss(
-                    &run.model,
-                    &st,
-                    cfg.simclr_loss(),
-                    cfg.simclr_noise_var,
-                    true,
-                );
-                run.opt.guarded_step(&loss, cfg.grad_clip)
-            }
-            Some(dp) => {
-                let loss = dp.batch_loss(&run.model, &images, &st, &ac)?;
-                dp.step(&mut run.opt, &loss, cfg.grad_clip)?
-            }
-            None => {
-                let e = run.model.forward(&images, &st, &ac, true);
-                run.opt.guarded_step(&run.model.loss(&e), cfg.grad_clip)
-            }
-        };
-        let (lv, gn) = stepped.map_err(|d| TrainError::NonFinite {
-            epoch,
-            step: run.state.global_step,
-            what: d.what,
-            value: d.value,
-            last_good,
+        let (lv, gn) = train_step(cfg, run, dp.as_deref_mut(), &batch).map_err(|d| match d {
+            StepError::Train(e) => e,
+            StepError::Diverged(d) => TrainError::NonFinite {
+                epoch,
+                step: run.state.global_step,
+                what: d.what,
+                value: d.value,
+                last_good,
+            },
         })?;
         run.state.global_step += 1;
-        steps += 1;
-        samples += n;
-        loss_sum += lv;
-        loss_last = lv;
-        gn_sum += gn;
-        losses.push(lv);
-        let el = t0.elapsed().as_secs_f64();
+        tally.add(n, lv, gn);
         pb.set_message(format!(
             "loss {lv:.4} T {:.4} {:.1} samples/s",
             temperature(cfg, &run.model),
-            samples as f64 / el.max(1e-9)
+            tally.samples as f64 / t0.elapsed().as_secs_f64().max(1e-9)
         ));
         pb.inc(1);
-        if cfg.max_steps.is_some_and(|m| run.state.global_step >= m) || steps == steps_per_epoch {
+        if cfg.max_steps.is_some_and(|m| run.state.global_step >= m)
+            || tally.steps == steps_per_epoch
+        {
             break;
         }
         tw = Instant::now();
     }
     pb.finish_and_clear();
-    if steps == 0 {
+    if tally.steps == 0 {
         return Err(TrainError::Config(format!(
             "split(s) {:?} gave no full batch of {} this epoch",
             cfg.splits, cfg.batch_size
@@ -757,21 +795,7 @@ fn run_epoch(
             last_good,
         });
     }
-    let seconds = t0.elapsed().as_secs_f64();
-    let m = EpochMetrics {
-        epoch,
-        steps,
-        samples,
-        loss_mean: loss_sum / steps as f64,
-        loss_last,
-        temperature: temperature(cfg, &run.model),
-        lr: run.opt.lr,
-        grad_norm_mean: gn_sum / steps as f64,
-        seconds,
-        samples_per_s: samples as f64 / seconds.max(1e-9),
-        loader_wait_s: wait,
-        losses,
-    };
+    let m = tally.metrics(epoch, temperature(cfg, &run.model), run.opt.lr, t0);
     tracing::info!(
         epoch,
         loss = m.loss_mean,
@@ -780,6 +804,107 @@ fn run_epoch(
         "epoch done"
     );
     Ok(m)
+}
+
+/// Why a training step did not step: an error, or a loss or gradient that is not finite.
+enum StepError {
+    Train(TrainError),
+    Diverged(crate::optim::Divergence),
+}
+
+impl From<TrainError> for StepError {
+    fn from(e: TrainError) -> Self {
+        StepError::Train(e)
+    }
+}
+
+/// One optimiser step on `batch` (data-parallel when `dp` is given); its loss and gradient norm.
+fn train_step(
+    cfg: &TrainConfig,
+    run: &mut Run,
+    mut dp: Option<&mut DataParallel>,
+    batch: &crate::data::Batch,
+) -> Result<(f64, f64), StepError> {
+    if let Some(dp) = dp.as_deref_mut() {
+        dp.broadcast_buffers(&run.vs)?;
+    }
+    let images = batch.images.to_device(run.device);
+    let st = batch.state.to_device(run.device);
+    let ac = batch.action.to_device(run.device);
+    let stepped = match dp {
+        _ if cfg.objective == Objective::Simclr => {
+            let loss = simclr::batch_loss(
+                &run.model,
+                &st,
+                cfg.simclr_loss(),
+                cfg.simclr_noise_var,
+                true,
+            );
+            run.opt.guarded_step(&loss, cfg.grad_clip)
+        }
+        Some(dp) => {
+            let loss = dp.batch_loss(&run.model, &images, &st, &ac)?;
+            dp.step(&mut run.opt, &loss, cfg.grad_clip)?
+        }
+        None => {
+            let e = run.model.forward(&images, &st, &ac, true);
+            run.opt.guarded_step(&run.model.loss(&e), cfg.grad_clip)
+        }
+    };
+    stepped.map_err(StepError::Diverged)
+}
+
+/// The running sums of one epoch.
+struct EpochTally {
+    steps: u64,
+    samples: u64,
+    loss_sum: f64,
+    loss_last: f64,
+    grad_norm_sum: f64,
+    losses: Vec<f64>,
+    /// Seconds the step waited for the loader.
+    wait: f64,
+}
+
+impl EpochTally {
+    fn new(steps_per_epoch: u64) -> EpochTally {
+        EpochTally {
+            steps: 0,
+            samples: 0,
+            loss_sum: 0.0,
+            loss_last: f64::NAN,
+            grad_norm_sum: 0.0,
+            losses: Vec::with_capacity(steps_per_epoch as usize),
+            wait: 0.0,
+        }
+    }
+
+    fn add(&mut self, samples: u64, loss: f64, grad_norm: f64) {
+        self.steps += 1;
+        self.samples += samples;
+        self.loss_sum += loss;
+        self.loss_last = loss;
+        self.grad_norm_sum += grad_norm;
+        self.losses.push(loss);
+    }
+
+    fn metrics(self, epoch: usize, temperature: f64, lr: f64, t0: Instant) -> EpochMetrics {
+        let seconds = t0.elapsed().as_secs_f64();
+        EpochMetrics {
+            epoch,
+            steps: self.steps,
+            samples: self.samples,
+            loss_mean: self.loss_sum / self.steps as f64,
+            loss_last: self.loss_last,
+            temperature,
+            lr,
+            grad_norm_mean: self.grad_norm_sum / self.steps as f64,
+            seconds,
+            samples_per_s: self.samples as f64 / seconds.max(1e-9),
+            loader_wait_s: self.wait,
+            losses: self.losses,
+        }
+    }
 }
 
 /// The temperature of the run's loss (1 under the authors' SimCLR loss, which has none).

@@ -226,9 +226,11 @@ fn resume_continues_exactly_and_the_nan_guard_keeps_the_last_checkpoint() {
     let state: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(
             Store::at(root)
-                .model_folder("resumed")
-                .checkpoint_dir()
-                .join("state.json"),
+                .model("resumed")
+                .expect("model id")
+                .checkpoint()
+                .expect("a checkpoint")
+                .state,
         )
         .expect("state"),
     )

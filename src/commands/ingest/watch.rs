@@ -199,7 +199,7 @@ pub fn run(opts: WatchOptions, mut ingest: IngestOptions) -> anyhow::Result<()> 
         }
         remote => Source::Bucket(Remote::from_url(&remote)?),
     };
-    let failures_file = target.store.root().join("_watch").join("failures.json");
+    let failures_file = target.store.watch_dir().join("failures.json");
     let failures: BTreeMap<String, Failure> = std::fs::read(&failures_file)
         .ok()
         .and_then(|b| serde_json::from_slice(&b).ok())
@@ -489,7 +489,7 @@ impl Watcher {
 
         // Bucket objects are downloaded under their own names first.
         let t_fetch = Instant::now();
-        let incoming = self.target.store.root().join("_watch").join("incoming");
+        let incoming = self.target.store.watch_dir().join("incoming");
         let mut paths = Vec::with_capacity(ready.len());
         let mut by_path: HashMap<String, usize> = HashMap::new();
         for (i, c) in ready.iter().enumerate() {

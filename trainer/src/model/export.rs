@@ -12,12 +12,14 @@
 //!   `state_encoder.safetensors`, `action_encoder.safetensors` (names below the encoder), and
 //!   `heads.safetensors` (projectors, fusion, `logit_scale`, full names).
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use tch::nn::VarStore;
 use tch::{Kind, Tensor};
 
 use super::{swin, Arch, ModelConfig};
+use mcrl_store::ModelDir;
+
 use crate::checkpoint::named_cpu;
 use crate::error::TrainError;
 
@@ -61,12 +63,12 @@ pub fn state_dict(
 
 /// Writes every file of the module doc into `<model dir>/export/`.
 pub fn export(
-    dir: &Path,
+    folder: &ModelDir,
     vs: &VarStore,
     config: &ModelConfig,
     batches_tracked: i64,
 ) -> Result<PathBuf, TrainError> {
-    let out = mcrl_store::ModelFolder::at(dir).export_dir();
+    let out = folder.export_dir();
     std::fs::create_dir_all(&out).map_err(TrainError::io("create", &out))?;
     let all = state_dict(vs, config, batches_tracked);
     let write = |file: &str, tensors: &[(String, Tensor)]| {
@@ -98,5 +100,5 @@ pub fn export(
     write("state_encoder.safetensors", &state)?;
     write("action_encoder.safetensors", &action)?;
     write("heads.safetensors", &heads)?;
-    Ok(out)
+    Ok(folder.sync_export()?)
 }
