@@ -88,6 +88,40 @@ impl CatalogEntry {
         let s = |v: &str| -> ArrayRef { Arc::new(StringArray::from(vec![v.to_string()])) };
         let i = |v: i64| -> ArrayRef { Arc::new(Int64Array::from(vec![v])) };
         let f = |v: f64| -> ArrayRef { Arc::new(Float64Array::from(vec![v])) };
+        let topics = self.topics_column()?;
+        let files = self.files_column()?;
+        let columns: Vec<ArrayRef> = vec![
+            s(&self.log_id),
+            s(&self.source_path),
+            s(&self.content_hash),
+            i(self.size_bytes),
+            Arc::new(Int64Array::from(vec![self.source_mtime_ns])),
+            s(&self.format),
+            s(&self.message_encoding),
+            s(&self.split),
+            i(self.t0_ns),
+            i(self.t1_ns),
+            f(self.duration_s),
+            i(self.n_frames),
+            i(self.n_valid_frames),
+            i(self.n_triplets),
+            i(self.dropped_invalid_windows),
+            i(self.dropped_no_image_windows),
+            s(&self.camera_topic),
+            topics,
+            s(&self.sync_params),
+            i(self.ingested_at_ns),
+            s(&self.mcrl_version),
+            files,
+        ];
+        RecordBatch::try_new(logs_schema(), columns).map_err(|source| StoreError::Arrow {
+            context: format!("building the catalog row of {}", self.log_id),
+            source,
+        })
+    }
+
+    /// The `topics` column of the row: one list of topic statistics.
+    fn topics_column(&self) -> Result<ArrayRef, StoreError> {
         let fields = match topic_stats_type() {
             arrow::datatypes::DataType::Struct(fields) => fields,
             _ => {
@@ -127,6 +161,11 @@ impl CatalogEntry {
             st.append(true);
         }
         topics.append(true);
+        Ok(Arc::new(topics.finish()))
+    }
+
+    /// The `files` column of the row: the list of published files, null when unknown.
+    fn files_column(&self) -> Result<ArrayRef, StoreError> {
         let record_fields = match file_record_type() {
             arrow::datatypes::DataType::Struct(fields) => fields,
             _ => {
@@ -171,34 +210,7 @@ impl CatalogEntry {
             }
             None => files.append(false),
         }
-        let columns: Vec<ArrayRef> = vec![
-            s(&self.log_id),
-            s(&self.source_path),
-            s(&self.content_hash),
-            i(self.size_bytes),
-            Arc::new(Int64Array::from(vec![self.source_mtime_ns])),
-            s(&self.format),
-            s(&self.message_encoding),
-            s(&self.split),
-            i(self.t0_ns),
-            i(self.t1_ns),
-            f(self.duration_s),
-            i(self.n_frames),
-            i(self.n_valid_frames),
-            i(self.n_triplets),
-            i(self.dropped_invalid_windows),
-            i(self.dropped_no_image_windows),
-            s(&self.camera_topic),
-            Arc::new(topics.finish()),
-            s(&self.sync_params),
-            i(self.ingested_at_ns),
-            s(&self.mcrl_version),
-            Arc::new(files.finish()),
-        ];
-        RecordBatch::try_new(logs_schema(), columns).map_err(|source| StoreError::Arrow {
-            context: format!("building the catalog row of {}", self.log_id),
-            source,
-        })
+        Ok(Arc::new(files.finish()))
     }
 
     /// Decodes the rows of a catalog batch (columns looked up by name).
@@ -254,38 +266,14 @@ impl CatalogEntry {
             Some(_) => Some(ints("source_mtime_ns")?),
             None => None,
         };
-        // Optional: absent from catalogs written before it existed.
-        let files =
-            match batch.column_by_name("files") {
-                Some(c) => Some(c.as_list_opt::<i32>().cloned().ok_or_else(|| {
-                    StoreError::Invalid("catalog column files is not a list".into())
-                })?),
-                None => None,
-            };
+        let files = files_column_of(batch)?;
         let topics = col("topics")?
             .as_list_opt::<i32>()
             .cloned()
             .ok_or_else(|| StoreError::Invalid("catalog column topics is not a list".into()))?;
         let mut out = Vec::with_capacity(batch.num_rows());
         for row in 0..batch.num_rows() {
-            let mut stats = Vec::new();
-            if topics.is_valid(row) {
-                let values = topics.value(row);
-                if let Some(st) = values.as_struct_opt() {
-                    let name = st.column(0).as_string::<i32>();
-                    let ty = st.column(1).as_string::<i32>();
-                    let n = st.column(2).as_primitive::<Int64Type>();
-                    let r = st.column(3).as_primitive::<Float64Type>();
-                    for k in 0..st.len() {
-                        stats.push(TopicStats {
-                            topic: name.value(k).to_string(),
-                            type_name: ty.value(k).to_string(),
-                            messages: n.value(k),
-                            rate_hz: r.value(k),
-                        });
-                    }
-                }
-            }
+            let stats = topic_stats_of(&topics, row);
             let records = match &files {
                 Some(f) if f.is_valid(row) => Some(file_records(&f.value(row))?),
                 _ => None,
@@ -331,6 +319,40 @@ impl CatalogEntry {
 
 /// Catalog files that cannot be read: `(log id from the file name, what is wrong)`.
 pub type UnreadableRows = Vec<(String, crate::integrity::Problem)>;
+
+/// The topic statistics of catalog row `row` (none when the row's list is null).
+fn topic_stats_of(topics: &arrow::array::ListArray, row: usize) -> Vec<TopicStats> {
+    let mut stats = Vec::new();
+    if !topics.is_valid(row) {
+        return stats;
+    }
+    let values = topics.value(row);
+    if let Some(st) = values.as_struct_opt() {
+        let name = st.column(0).as_string::<i32>();
+        let ty = st.column(1).as_string::<i32>();
+        let n = st.column(2).as_primitive::<Int64Type>();
+        let r = st.column(3).as_primitive::<Float64Type>();
+        for k in 0..st.len() {
+            stats.push(TopicStats {
+                topic: name.value(k).to_string(),
+                type_name: ty.value(k).to_string(),
+                messages: n.value(k),
+                rate_hz: r.value(k),
+            });
+        }
+    }
+    stats
+}
+
+/// The `files` column of a catalog batch; absent from catalogs written before it existed.
+fn files_column_of(batch: &RecordBatch) -> Result<Option<arrow::array::ListArray>, StoreError> {
+    match batch.column_by_name("files") {
+        Some(c) => Ok(Some(c.as_list_opt::<i32>().cloned().ok_or_else(|| {
+            StoreError::Invalid("catalog column files is not a list".into())
+        })?)),
+        None => Ok(None),
+    }
+}
 
 /// The file records of one catalog row's `files` list.
 fn file_records(values: &ArrayRef) -> Result<Vec<FileRecord>, StoreError> {

@@ -298,6 +298,34 @@ impl Remote {
         Ok((hasher.finalize().to_hex().to_string(), n))
     }
 
+    /// The rows and key-value metadata of a data file's footer, fetched with two ranged reads
+    /// (its length, then the footer itself).
+    async fn read_footer(&self, job: &Job) -> Result<(i64, HashMap<String, String>), Problem> {
+        if job.size < 12 {
+            // Too short for a Parquet file; nothing worth fetching.
+            return decode_footer(&job.rel, job.size, &[], |_, _| None);
+        }
+        let start = job.size - 8;
+        let tail = self
+            .range(&job.rel, start, job.size)
+            .await
+            .map_err(|e| problem(&job.rel, ProblemKind::Unreadable, e.to_string()))?;
+        // The footer is fetched only once its length is known.
+        let footer_range = {
+            let len = if tail.len() >= 8 {
+                u64::from(u32::from_le_bytes([tail[0], tail[1], tail[2], tail[3]]))
+            } else {
+                0
+            };
+            (len + 12 <= job.size).then(|| (job.size - 8 - len, job.size - 8))
+        };
+        let footer = match footer_range {
+            Some((a, b)) => self.range(&job.rel, a, b).await.ok(),
+            None => None,
+        };
+        decode_footer(&job.rel, job.size, &tail, |_, _| footer)
+    }
+
     /// Checks one data file (see the module documentation).
     async fn check_file(&self, job: &Job, level: Level) -> Outcome {
         let mut out = Outcome {
@@ -318,36 +346,7 @@ impl Remote {
                 return out;
             }
         }
-        if job.size < 12 {
-            // Too short for a Parquet file; nothing worth fetching.
-            if let Err(p) = decode_footer(&job.rel, job.size, &[], |_, _| None) {
-                out.problems.push(p);
-            }
-            return out;
-        }
-        let start = job.size - 8;
-        let tail = match self.range(&job.rel, start, job.size).await {
-            Ok(t) => t,
-            Err(e) => {
-                out.problems
-                    .push(problem(&job.rel, ProblemKind::Unreadable, e.to_string()));
-                return out;
-            }
-        };
-        // The footer is fetched only once its length is known.
-        let footer_range = {
-            let len = if tail.len() >= 8 {
-                u64::from(u32::from_le_bytes([tail[0], tail[1], tail[2], tail[3]]))
-            } else {
-                0
-            };
-            (len + 12 <= job.size).then(|| (job.size - 8 - len, job.size - 8))
-        };
-        let footer = match footer_range {
-            Some((a, b)) => self.range(&job.rel, a, b).await.ok(),
-            None => None,
-        };
-        match decode_footer(&job.rel, job.size, &tail, |_, _| footer) {
+        match self.read_footer(job).await {
             Ok((rows, kv)) => {
                 out.rows = Some(rows);
                 out.kv = kv;
@@ -510,32 +509,8 @@ pub async fn verify(
     concurrency: usize,
 ) -> Result<VerifyReport, StoreError> {
     let started = Instant::now();
-    // Every Parquet file of the tables, by path relative to the root, with its size.
-    let mut listed: BTreeMap<String, u64> = BTreeMap::new();
-    for table in [LOGS, FRAMES, TRIPLETS, EMBEDDINGS] {
-        for (rel_path, meta) in remote.list(table).await? {
-            if !hidden(&rel_path) && rel_path.ends_with(".parquet") {
-                listed.insert(rel_path, meta.size);
-            }
-        }
-    }
-    // Catalog rows, by log id (from the file name, `logs/part-<id>.parquet`).
-    let catalog_files: Vec<(String, String)> = listed
-        .keys()
-        .filter_map(|p| {
-            let name = p.strip_prefix(&format!("{LOGS}/"))?;
-            let id = name.strip_prefix("part-")?.strip_suffix(".parquet")?;
-            (!name.contains('/')).then(|| (id.to_string(), p.clone()))
-        })
-        .collect();
-    let checked: Vec<_> = futures::stream::iter(catalog_files.clone())
-        .map(|(id, p)| async move {
-            let row = remote.check_catalog_file(&p, &id, level).await;
-            (id, p, row)
-        })
-        .buffer_unordered(concurrency.max(1))
-        .collect()
-        .await;
+    let listed = list_table_files(remote).await?;
+    let catalog_files = catalog_files_of(&listed);
     let mut report = VerifyReport {
         store: store.to_string(),
         level,
@@ -547,165 +522,245 @@ pub async fn verify(
         damaged: Vec::new(),
         seconds: 0.0,
     };
-    let mut catalog: BTreeMap<String, Result<CatalogEntry, Problem>> = BTreeMap::new();
-    let mut catalog_paths: HashMap<String, String> = HashMap::new();
-    for (id, path, (row, verified, hashed)) in checked {
-        report.files += 1;
-        report.bytes_hashed += hashed;
-        if !verified && row.is_ok() {
-            report.unverified += 1;
-        }
-        catalog.insert(id.clone(), row);
-        catalog_paths.insert(id, path);
-    }
-    // Data files, by log.
+    let rows = check_catalog_rows(remote, catalog_files, level, concurrency, &mut report).await;
     let mut by_log: BTreeMap<String, Vec<(Part, String)>> = BTreeMap::new();
     for p in listed.keys() {
         if let Some((part, log)) = parse_data_path(p) {
             by_log.entry(log).or_default().push((part, p.clone()));
         }
     }
-    let logs: BTreeSet<String> = catalog.keys().chain(by_log.keys()).cloned().collect();
-
-    // The jobs: (log, part, job), and the problems found from the listing alone.
+    let logs: BTreeSet<String> = rows.keys().chain(by_log.keys()).cloned().collect();
     let mut jobs: Vec<(String, Part, Job)> = Vec::new();
     let mut verdicts: BTreeMap<String, LogVerdict> = BTreeMap::new();
     for log in &logs {
         let parts = by_log.get(log).cloned().unwrap_or_default();
-        let mut v = LogVerdict {
-            log_id: log.clone(),
-            split: None,
-            source_path: None,
-            problems: Vec::new(),
-            embedded_by: Vec::new(),
-            damaged_models: Vec::new(),
-            files: catalog_paths.get(log).into_iter().cloned().collect(),
-            entry: None,
-            topic_map: None,
-        };
-        v.files.extend(parts.iter().map(|(_, p)| p.clone()));
-        for (part, _) in &parts {
-            if let Part::Embeddings { model } = part {
-                if !v.embedded_by.contains(model) {
-                    v.embedded_by.push(model.clone());
-                }
-            }
-        }
-        match catalog.get(log) {
-            None => {
-                let catalog_rel = rel::catalog_file(log);
-                for (_, p) in &parts {
-                    v.problems.push(problem(
-                        p,
-                        ProblemKind::Orphan,
-                        format!("log {log} has no catalog row ({catalog_rel}): nothing vouches for this file"),
-                    ));
-                }
-            }
-            Some(Err(p)) => v.problems.push(p.clone()),
-            Some(Ok(entry)) => {
-                v.split = Some(entry.split.clone());
-                v.source_path = Some(entry.source_path.clone());
-                v.entry = Some(entry.clone());
-                let records: HashMap<&str, &FileRecord> = entry
-                    .files
-                    .iter()
-                    .flatten()
-                    .map(|r| (r.path.as_str(), r))
-                    .collect();
-                for (part, p) in &parts {
-                    let size = listed.get(p).copied().unwrap_or(0);
-                    let job = match part {
-                        Part::Embeddings { .. } => Job {
-                            rel: p.clone(),
-                            size,
-                            record: None,
-                        },
-                        _ if entry.files.is_some() => match records.get(p.as_str()) {
-                            Some(r) => Job {
-                                rel: p.clone(),
-                                size,
-                                record: Some((*r).clone()),
-                            },
-                            None => {
-                                v.problems.push(problem(
-                                    p,
-                                    ProblemKind::Unexpected,
-                                    format!(
-                                        "the catalog row of log {log} does not list this file, \
-                                         which SQL reads as part of the log"
-                                    ),
-                                ));
-                                continue;
-                            }
-                        },
-                        Part::Triplets { split } if *split != entry.split => {
-                            v.problems.push(problem(
-                                p,
-                                ProblemKind::Unexpected,
-                                format!(
-                                    "the file is in split={split} while the catalog row of log \
-                                     {log} says split={}",
-                                    entry.split
-                                ),
-                            ));
-                            continue;
-                        }
-                        _ => Job {
-                            rel: p.clone(),
-                            size,
-                            record: None,
-                        },
-                    };
-                    jobs.push((log.clone(), part.clone(), job));
-                }
-                match &entry.files {
-                    Some(files) => {
-                        for r in files {
-                            if !listed.contains_key(&r.path) {
-                                v.problems.push(problem(
-                                    &r.path,
-                                    ProblemKind::Missing,
-                                    format!(
-                                        "the file is missing; the catalog row of log {log} lists \
-                                         it ({} bytes, {} rows)",
-                                        r.size, r.rows
-                                    ),
-                                ));
-                            }
-                        }
-                    }
-                    None => {
-                        let has = |want: &dyn Fn(&Part) -> bool| parts.iter().any(|(p, _)| want(p));
-                        if !has(&|p| *p == Part::Frames) {
-                            v.problems.push(problem(
-                                &format!("{}/", rel::frames_dir(log)),
-                                ProblemKind::Missing,
-                                format!("log {log} has a catalog row but no frames file"),
-                            ));
-                        }
-                        let split = entry.split.clone();
-                        if entry.n_triplets > 0
-                            && !has(&|p| matches!(p, Part::Triplets { split: s } if *s == split))
-                        {
-                            v.problems.push(problem(
-                                &format!("{}/", rel::triplets_dir(&entry.split, log)),
-                                ProblemKind::Missing,
-                                format!(
-                                    "log {log} has a catalog row counting {} triplets but no \
-                                     triplets file",
-                                    entry.n_triplets
-                                ),
-                            ));
-                        }
-                    }
-                }
-            }
-        }
+        let v = plan_log(log, &parts, rows.get(log), &listed, &mut jobs);
         verdicts.insert(log.clone(), v);
     }
+    let outcomes = check_files(remote, &jobs, level, concurrency).await;
+    let sums = tally_outcomes(&jobs, outcomes, &mut verdicts, &mut report);
+    compare_rows(&sums, &mut verdicts);
+    report.damaged = verdicts
+        .into_values()
+        .filter(|v| !v.problems.is_empty())
+        .collect();
+    report.seconds = started.elapsed().as_secs_f64();
+    Ok(report)
+}
 
-    // Check the files, `concurrency` at a time.
+/// Every Parquet file of the four tables, by path relative to the root, with its size.
+async fn list_table_files(remote: &Remote) -> Result<BTreeMap<String, u64>, StoreError> {
+    let mut listed = BTreeMap::new();
+    for table in [LOGS, FRAMES, TRIPLETS, EMBEDDINGS] {
+        for (rel_path, meta) in remote.list(table).await? {
+            if !hidden(&rel_path) && rel_path.ends_with(".parquet") {
+                listed.insert(rel_path, meta.size);
+            }
+        }
+    }
+    Ok(listed)
+}
+
+/// `(log id, path)` of every catalog row (the id from the file name, `logs/part-<id>.parquet`).
+fn catalog_files_of(listed: &BTreeMap<String, u64>) -> Vec<(String, String)> {
+    listed
+        .keys()
+        .filter_map(|p| {
+            let name = p.strip_prefix(&format!("{LOGS}/"))?;
+            let id = name.strip_prefix("part-")?.strip_suffix(".parquet")?;
+            (!name.contains('/')).then(|| (id.to_string(), p.clone()))
+        })
+        .collect()
+}
+
+/// A log's catalog row as read (or why it could not be), with the row's own path.
+struct CatalogRow {
+    row: Result<CatalogEntry, Problem>,
+    path: String,
+}
+
+/// Reads and checks every catalog row, `concurrency` at a time, counting them in `report`.
+async fn check_catalog_rows(
+    remote: &Remote,
+    catalog_files: Vec<(String, String)>,
+    level: Level,
+    concurrency: usize,
+    report: &mut VerifyReport,
+) -> BTreeMap<String, CatalogRow> {
+    let checked: Vec<_> = futures::stream::iter(catalog_files)
+        .map(|(id, p)| async move {
+            let row = remote.check_catalog_file(&p, &id, level).await;
+            (id, p, row)
+        })
+        .buffer_unordered(concurrency.max(1))
+        .collect()
+        .await;
+    let mut rows = BTreeMap::new();
+    for (id, path, (row, verified, hashed)) in checked {
+        report.files += 1;
+        report.bytes_hashed += hashed;
+        if !verified && row.is_ok() {
+            report.unverified += 1;
+        }
+        rows.insert(id, CatalogRow { row, path });
+    }
+    rows
+}
+
+/// The verdict on `log` from the listing alone, and the file checks it needs (into `jobs`).
+fn plan_log(
+    log: &str,
+    parts: &[(Part, String)],
+    row: Option<&CatalogRow>,
+    listed: &BTreeMap<String, u64>,
+    jobs: &mut Vec<(String, Part, Job)>,
+) -> LogVerdict {
+    let mut v = LogVerdict {
+        log_id: log.to_string(),
+        split: None,
+        source_path: None,
+        problems: Vec::new(),
+        embedded_by: Vec::new(),
+        damaged_models: Vec::new(),
+        files: row.map(|r| r.path.clone()).into_iter().collect(),
+        entry: None,
+        topic_map: None,
+    };
+    v.files.extend(parts.iter().map(|(_, p)| p.clone()));
+    for (part, _) in parts {
+        if let Part::Embeddings { model } = part {
+            if !v.embedded_by.contains(model) {
+                v.embedded_by.push(model.clone());
+            }
+        }
+    }
+    match row.map(|r| &r.row) {
+        None => {
+            let catalog_rel = rel::catalog_file(log);
+            for (_, p) in parts {
+                v.problems.push(problem(
+                    p,
+                    ProblemKind::Orphan,
+                    format!("log {log} has no catalog row ({catalog_rel}): nothing vouches for this file"),
+                ));
+            }
+        }
+        Some(Err(p)) => v.problems.push(p.clone()),
+        Some(Ok(entry)) => {
+            v.split = Some(entry.split.clone());
+            v.source_path = Some(entry.source_path.clone());
+            v.entry = Some(entry.clone());
+            for (part, p) in parts {
+                if let Some(job) = job_for(log, entry, part, p, listed, &mut v.problems) {
+                    jobs.push((log.to_string(), part.clone(), job));
+                }
+            }
+            v.problems.extend(missing_files(log, entry, parts, listed));
+        }
+    }
+    v
+}
+
+/// The check of data file `p` of a catalogued log, or the problem (into `problems`) that makes
+/// it a file the row does not vouch for.
+fn job_for(
+    log: &str,
+    entry: &CatalogEntry,
+    part: &Part,
+    p: &str,
+    listed: &BTreeMap<String, u64>,
+    problems: &mut Vec<Problem>,
+) -> Option<Job> {
+    let job = |record: Option<FileRecord>| Job {
+        rel: p.to_string(),
+        size: listed.get(p).copied().unwrap_or(0),
+        record,
+    };
+    match part {
+        Part::Embeddings { .. } => Some(job(None)),
+        _ if entry.files.is_some() => {
+            let record = entry.files.iter().flatten().find(|r| r.path == p);
+            if record.is_none() {
+                problems.push(problem(
+                    p,
+                    ProblemKind::Unexpected,
+                    format!(
+                        "the catalog row of log {log} does not list this file, \
+                         which SQL reads as part of the log"
+                    ),
+                ));
+            }
+            record.map(|r| job(Some(r.clone())))
+        }
+        Part::Triplets { split } if *split != entry.split => {
+            problems.push(problem(
+                p,
+                ProblemKind::Unexpected,
+                format!(
+                    "the file is in split={split} while the catalog row of log \
+                     {log} says split={}",
+                    entry.split
+                ),
+            ));
+            None
+        }
+        _ => Some(job(None)),
+    }
+}
+
+/// Files that the catalog row of `log` lists (or, for a row without a `files` column,
+/// implies) and that the listing lacks.
+fn missing_files(
+    log: &str,
+    entry: &CatalogEntry,
+    parts: &[(Part, String)],
+    listed: &BTreeMap<String, u64>,
+) -> Vec<Problem> {
+    let mut problems = Vec::new();
+    if let Some(files) = &entry.files {
+        for r in files.iter().filter(|r| !listed.contains_key(&r.path)) {
+            problems.push(problem(
+                &r.path,
+                ProblemKind::Missing,
+                format!(
+                    "the file is missing; the catalog row of log {log} lists \
+                     it ({} bytes, {} rows)",
+                    r.size, r.rows
+                ),
+            ));
+        }
+        return problems;
+    }
+    let has = |want: &dyn Fn(&Part) -> bool| parts.iter().any(|(p, _)| want(p));
+    if !has(&|p| *p == Part::Frames) {
+        problems.push(problem(
+            &format!("{}/", rel::frames_dir(log)),
+            ProblemKind::Missing,
+            format!("log {log} has a catalog row but no frames file"),
+        ));
+    }
+    let split = entry.split.clone();
+    if entry.n_triplets > 0 && !has(&|p| matches!(p, Part::Triplets { split: s } if *s == split)) {
+        problems.push(problem(
+            &format!("{}/", rel::triplets_dir(&entry.split, log)),
+            ProblemKind::Missing,
+            format!(
+                "log {log} has a catalog row counting {} triplets but no \
+                 triplets file",
+                entry.n_triplets
+            ),
+        ));
+    }
+    problems
+}
+
+/// Runs the file checks, `concurrency` at a time; the outcomes in the order of `jobs`.
+async fn check_files(
+    remote: &Remote,
+    jobs: &[(String, Part, Job)],
+    level: Level,
+    concurrency: usize,
+) -> Vec<Option<Outcome>> {
     // Owned items: a stream of borrowed ones would not be `Send` for every lifetime, which a
     // caller that spawns this future (the server's SQL runtime) needs.
     let owned: Vec<(usize, Job)> = jobs
@@ -718,21 +773,36 @@ pub async fn verify(
         .buffer_unordered(concurrency.max(1))
         .collect()
         .await;
-    let mut outcomes: Vec<Option<Outcome>> = {
-        let mut v: Vec<Option<Outcome>> = (0..jobs.len()).map(|_| None).collect();
-        for (i, o) in outcomes {
-            v[i] = Some(o);
-        }
-        v
-    };
-
-    // Per log: problems, then rows against the catalog.
-    #[derive(Default)]
-    struct Rows {
-        sum: i64,
-        complete: bool,
+    let mut ordered: Vec<Option<Outcome>> = (0..jobs.len()).map(|_| None).collect();
+    for (i, o) in outcomes {
+        ordered[i] = Some(o);
     }
-    let mut rows: HashMap<(String, String), Rows> = HashMap::new();
+    ordered
+}
+
+/// The rows of one table (or one model's embeddings) of one log, summed over its files;
+/// `complete` is false when a file could not be counted or must not be compared.
+struct RowSum {
+    sum: i64,
+    complete: bool,
+}
+
+/// Which row count of the catalog a file's rows add up to.
+#[derive(Clone, PartialEq, Eq, Hash)]
+enum Counted {
+    Frames,
+    Triplets,
+    Embeddings(String),
+}
+
+/// Adds each outcome to the report and to its log's verdict; returns the row sums per log.
+fn tally_outcomes(
+    jobs: &[(String, Part, Job)],
+    mut outcomes: Vec<Option<Outcome>>,
+    verdicts: &mut BTreeMap<String, LogVerdict>,
+    report: &mut VerifyReport,
+) -> HashMap<(String, Counted), RowSum> {
+    let mut sums: HashMap<(String, Counted), RowSum> = HashMap::new();
     for (i, (log, part, _)) in jobs.iter().enumerate() {
         let Some(o) = outcomes[i].take() else {
             continue;
@@ -748,12 +818,12 @@ pub async fn verify(
         if v.topic_map.is_none() && !matches!(part, Part::Embeddings { .. }) {
             v.topic_map = o.kv.get(META_TOPIC_MAP).cloned();
         }
-        let key = match part {
-            Part::Frames => "frames".to_string(),
-            Part::Triplets { .. } => "triplets".to_string(),
-            Part::Embeddings { model } => format!("embeddings:{model}"),
+        let counted = match part {
+            Part::Frames => Counted::Frames,
+            Part::Triplets { .. } => Counted::Triplets,
+            Part::Embeddings { model } => Counted::Embeddings(model.clone()),
         };
-        let r = rows.entry((log.clone(), key)).or_insert(Rows {
+        let r = sums.entry((log.clone(), counted)).or_insert(RowSum {
             sum: 0,
             complete: true,
         });
@@ -775,7 +845,15 @@ pub async fn verify(
         }
         v.problems.extend(o.problems);
     }
-    for ((log, key), r) in &rows {
+    sums
+}
+
+/// Compares each complete row sum with the count in its log's catalog row.
+fn compare_rows(
+    sums: &HashMap<(String, Counted), RowSum>,
+    verdicts: &mut BTreeMap<String, LogVerdict>,
+) {
+    for ((log, counted), r) in sums {
         let Some(v) = verdicts.get_mut(log) else {
             continue;
         };
@@ -785,48 +863,36 @@ pub async fn verify(
         if !r.complete {
             continue;
         }
-        let (want, what, file) = match key.as_str() {
-            "frames" => (
-                entry.n_frames,
-                "frames",
-                format!("{}/", rel::frames_dir(log)),
-            ),
-            "triplets" => (
+        let (want, what, file) = match counted {
+            Counted::Frames => (entry.n_frames, "frames", rel::frames_dir(log)),
+            Counted::Triplets => (
                 entry.n_triplets,
                 "triplets",
-                format!("{}/", rel::triplets_dir(&entry.split, log)),
+                rel::triplets_dir(&entry.split, log),
             ),
-            other => {
-                let model = other.trim_start_matches("embeddings:");
-                (
-                    entry.n_triplets,
-                    "embeddings",
-                    format!("{}/", rel::embeddings_log_dir(model, log)),
-                )
-            }
+            Counted::Embeddings(model) => (
+                entry.n_triplets,
+                "embeddings",
+                rel::embeddings_log_dir(model, log),
+            ),
         };
-        if r.sum != want {
-            v.problems.push(problem(
-                &file,
-                ProblemKind::Rows,
-                format!(
-                    "the files hold {} {what} rows where the catalog row of log {log} counts {want}",
-                    r.sum
-                ),
-            ));
-            if let Some(model) = key.strip_prefix("embeddings:") {
-                if !v.damaged_models.iter().any(|m| m == model) {
-                    v.damaged_models.push(model.to_string());
-                }
+        if r.sum == want {
+            continue;
+        }
+        v.problems.push(problem(
+            &format!("{file}/"),
+            ProblemKind::Rows,
+            format!(
+                "the files hold {} {what} rows where the catalog row of log {log} counts {want}",
+                r.sum
+            ),
+        ));
+        if let Counted::Embeddings(model) = counted {
+            if !v.damaged_models.contains(model) {
+                v.damaged_models.push(model.clone());
             }
         }
     }
-    report.damaged = verdicts
-        .into_values()
-        .filter(|v| !v.problems.is_empty())
-        .collect();
-    report.seconds = started.elapsed().as_secs_f64();
-    Ok(report)
 }
 
 /// One file moved by a quarantine.
