@@ -19,10 +19,10 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::SystemTime;
 
-use mcrl_store::embeddings::{read_embedding_files, EmbeddingRows};
-use mcrl_store::fingerprint::FileStamp;
-use mcrl_store::triplets::read_triplet_meta_file;
+use mcrl_store::read_triplet_meta_file;
+use mcrl_store::FileStamp;
 use mcrl_store::Store;
+use mcrl_store::{read_embedding_files, EmbeddingRows};
 use serde::Serialize;
 
 use crate::error::ApiError;
@@ -623,7 +623,7 @@ mod tests {
             ],
         )
         .unwrap();
-        mcrl_store::triplets::write_triplets(store, "train", log, &[meta]).unwrap();
+        mcrl_store::write_triplets(store, "train", log, &[meta]).unwrap();
         let vectors = |v: f32| -> ArrayRef {
             let mut values = vec![0f32; n * EMBED_DIM];
             for (i, row) in values.chunks_mut(EMBED_DIM).enumerate() {
@@ -645,7 +645,7 @@ mod tests {
                 Arc::new(StringArray::from(ids)),
                 vectors(1.0),
                 vectors(2.0),
-                mcrl_store::embeddings::null_vectors(n).unwrap(),
+                mcrl_store::null_vectors(n).unwrap(),
             ],
         )
         .unwrap();

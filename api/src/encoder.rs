@@ -43,11 +43,7 @@ impl Encoders {
     pub fn can_encode(&self, model: &str) -> bool {
         #[cfg(feature = "torch")]
         {
-            mcrl_trainer::checkpoint::find_checkpoint(&mcrl_trainer::checkpoint::model_dir(
-                &self.store,
-                model,
-            ))
-            .is_some()
+            mcrl_trainer::find_checkpoint(&mcrl_trainer::model_dir(&self.store, model)).is_some()
         }
         #[cfg(not(feature = "torch"))]
         false

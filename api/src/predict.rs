@@ -174,7 +174,7 @@ mod imp {
     use std::sync::{Arc, Mutex, OnceLock};
     use std::time::SystemTime;
 
-    use mcrl_dynamics::geometry::{quat, quat_err2};
+    use mcrl_dynamics::{quat, quat_err2};
     use mcrl_dynamics::{stored_window, DynError, Pose, Predictor, SampleInput, Store};
     use serde_json::{json, Value};
 

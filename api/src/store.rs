@@ -10,7 +10,7 @@ use mcrl_store::Store;
 
 use crate::error::ApiError;
 
-pub use mcrl_store::triplets::{TripletMeta, WindowData};
+pub use mcrl_store::{TripletMeta, WindowData};
 
 type Result<T> = std::result::Result<T, ApiError>;
 
@@ -28,12 +28,12 @@ pub fn fingerprint(root: &Path) -> u64 {
 
 /// The stored JPEG of one triplet (`None` when the file has no image column).
 pub fn read_image(path: &Path, row: u32) -> Result<Option<Vec<u8>>> {
-    mcrl_store::triplets::read_image(path, row).map_err(store_err)
+    mcrl_store::read_image(path, row).map_err(store_err)
 }
 
 /// The `state` and `action` windows of one triplet, when stored.
 pub fn read_window(path: &Path, row: u32) -> Result<WindowData> {
-    mcrl_store::triplets::read_window(path, row).map_err(store_err)
+    mcrl_store::read_window(path, row).map_err(store_err)
 }
 
 /// Registers the store's tables on a DataFusion context exactly as `mcrl sql` does (the

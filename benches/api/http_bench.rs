@@ -86,7 +86,7 @@ fn make_store(root: &Path, n: usize) -> Vec<String> {
         write(
             &mcrl_store::Store::at(root)
                 .triplets_dir(split, &format!("log{l:02}"))
-                .join(mcrl_store::layout::part_file_name(0)),
+                .join(mcrl_store::part_file_name(0)),
             &batch,
         );
     }
@@ -139,7 +139,7 @@ fn make_store(root: &Path, n: usize) -> Vec<String> {
         write(
             &mcrl_store::Store::at(root)
                 .embeddings_log_dir("bench", &log)
-                .join(mcrl_store::layout::part_file_name(0)),
+                .join(mcrl_store::part_file_name(0)),
             &part,
         );
     }

@@ -20,8 +20,8 @@ use tch::{Device, Kind, Tensor};
 
 use mcrl_schemas::channels::{N_ACTION, N_STATE, WINDOW_FRAMES};
 use mcrl_store::{DynamicsDir, DynamicsFile, LogFrames, PredictionRow, Store};
-use mcrl_trainer::checkpoint::save_checkpoint;
-use mcrl_trainer::optim::Adam;
+use mcrl_trainer::save_checkpoint;
+use mcrl_trainer::Adam;
 use mcrl_trainer::StateEncoder;
 
 use crate::error::DynError;
@@ -224,7 +224,7 @@ fn encoder_objective(
     root: &std::path::Path,
     model_id: &str,
 ) -> Result<mcrl_trainer::Objective, DynError> {
-    use mcrl_trainer::checkpoint::{find_checkpoint, model_dir, read_model_file};
+    use mcrl_trainer::{find_checkpoint, model_dir, read_model_file};
     let dir = model_dir(root, model_id);
     if find_checkpoint(&dir).is_none() {
         return Err(mcrl_trainer::TrainError::NoCheckpoint {

@@ -14,12 +14,12 @@ use arrow::array::{Array, AsArray};
 use arrow::datatypes::{Float32Type, Int32Type, Int64Type};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 
-use mcrl_dynamics::geometry::{wrap, yaw_of};
-use mcrl_dynamics::kbm;
-use mcrl_dynamics::sample::{Dataset, Window};
+use mcrl_dynamics::fit_kbm;
 use mcrl_dynamics::{evaluate, train, DynTrainConfig, Predictor, PredictorKind};
+use mcrl_dynamics::{wrap, yaw_of};
+use mcrl_dynamics::{Dataset, Window};
 use mcrl_store::Store;
-use mcrl_synth::terrain::Terrain;
+use mcrl_synth::Terrain;
 use mcrl_trainer::StateEncoder;
 
 use common::{sim_log, sim_store, tiny_encoder_model, write_log};
@@ -42,7 +42,7 @@ fn quick(root: &std::path::Path, id: &str, p: PredictorKind) -> DynTrainConfig {
 
 /// The KBM's mean final-step heading error (rad) and position error (m) over the samples of
 /// `logs` (2 s history, 2 s horizon).
-fn kbm_errors(fit: &kbm::KbmParams, logs: &[mcrl_store::LogFrames]) -> (f64, f64) {
+fn kbm_errors(fit: &mcrl_dynamics::KbmParams, logs: &[mcrl_store::LogFrames]) -> (f64, f64) {
     let w = Window::from_seconds(2.0, 2.0, 0.5).unwrap();
     let d = Dataset::cut(logs.to_vec(), w);
     let (mut yaw, mut pos) = (0.0, 0.0);
@@ -67,12 +67,12 @@ fn a_kbm_fitted_on_every_terrain_errs_clearly_more_on_mud() {
     let mixed: Vec<_> = (0..4)
         .map(|i| sim_log(&format!("m{i}"), 100 + i, 90.0, None))
         .collect();
-    let all = kbm::fit(&mixed).unwrap().params;
+    let all = fit_kbm(&mixed).unwrap().params;
     let excess = |t: Terrain| {
         let logs: Vec<_> = (0..2)
             .map(|i| sim_log(&format!("{t:?}{i}"), 200 + i, 60.0, Some(t)))
             .collect();
-        let own = kbm::fit(&logs).unwrap().params;
+        let own = fit_kbm(&logs).unwrap().params;
         let (ya, pa) = kbm_errors(&all, &logs);
         let (yo, po) = kbm_errors(&own, &logs);
         println!("{t:?}: heading error {ya:.3} rad (own fit {yo:.3}), position {pa:.3} m (own fit {po:.3})");
@@ -223,10 +223,10 @@ fn kbm_predictions_in_parquet_reproduce_the_reported_metric() {
         "dynamics/model=kbm/predictions/log={}/part-0.parquet",
         rep.report.logs[0]
     ));
-    let kv = mcrl_store::read::key_value_metadata(&file).unwrap();
+    let kv = mcrl_store::key_value_metadata(&file).unwrap();
     let meta: serde_json::Value = kv
         .iter()
-        .find(|(k, _)| k == mcrl_dynamics::eval::METRICS_METADATA_KEY)
+        .find(|(k, _)| k == mcrl_dynamics::METRICS_METADATA_KEY)
         .map(|(_, v)| serde_json::from_str(v).unwrap())
         .unwrap_or_else(|| panic!("no metrics in {kv:?}"));
     let m = &row.metrics;
@@ -265,7 +265,7 @@ fn the_frozen_encoder_is_bit_for_bit_unchanged_by_training() {
 
     let mut cfg = quick(root, "gru-m", PredictorKind::Gru);
     cfg.encoder = Some("m".into());
-    cfg.net = Some(mcrl_dynamics::nets::NetConfig::Gru {
+    cfg.net = Some(mcrl_dynamics::NetConfig::Gru {
         hidden: 16,
         action_embed: 8,
     });
@@ -279,14 +279,14 @@ fn the_frozen_encoder_is_bit_for_bit_unchanged_by_training() {
     let mut ic = quick(root, "inf-m", PredictorKind::Informer);
     ic.encoder = Some("m".into());
     ic.epochs = 1;
-    ic.net = Some(mcrl_dynamics::nets::NetConfig::Informer(
-        mcrl_dynamics::informer::InformerConfig {
+    ic.net = Some(mcrl_dynamics::NetConfig::Informer(
+        mcrl_dynamics::InformerConfig {
             d_model: dim,
             n_heads: 2,
             e_layers: 2,
             d_layers: 1,
             d_ff: 32,
-            ..mcrl_dynamics::informer::InformerConfig::authors(0, 0)
+            ..mcrl_dynamics::InformerConfig::authors(0, 0)
         },
     ));
     let rep = train(&ic).unwrap();
@@ -345,7 +345,7 @@ fn gru_and_informer_train_resume_and_evaluate_together() {
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path();
     sim_store(root, 2, 1, 30.0);
-    let small_gru = mcrl_dynamics::nets::NetConfig::Gru {
+    let small_gru = mcrl_dynamics::NetConfig::Gru {
         hidden: 16,
         action_embed: 8,
     };
@@ -373,14 +373,14 @@ fn gru_and_informer_train_resume_and_evaluate_together() {
 
     let mut i = quick(root, "inf", PredictorKind::Informer);
     // seq_len and pred_len follow the window.
-    i.net = Some(mcrl_dynamics::nets::NetConfig::Informer(
-        mcrl_dynamics::informer::InformerConfig {
+    i.net = Some(mcrl_dynamics::NetConfig::Informer(
+        mcrl_dynamics::InformerConfig {
             d_model: 16,
             n_heads: 2,
             e_layers: 2,
             d_layers: 1,
             d_ff: 32,
-            ..mcrl_dynamics::informer::InformerConfig::authors(0, 0)
+            ..mcrl_dynamics::InformerConfig::authors(0, 0)
         },
     ));
     i.epochs = 1;

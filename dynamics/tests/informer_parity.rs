@@ -19,7 +19,7 @@ use std::path::PathBuf;
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
-use mcrl_dynamics::informer::{Activation, AttnKind, Informer, InformerConfig, KeySampler};
+use mcrl_dynamics::{Activation, AttnKind, Informer, InformerConfig, KeySampler};
 
 const TOL: f64 = 1e-5;
 

@@ -4,21 +4,25 @@
 //! (SPEC §1–5).
 //!
 //! - [`source`] reads containers, [`ros`] decodes messages;
-//! - [`sync`] is the resampler ([`sync_reference`] the reference code's alignment), [`triplets`]
-//!   the windowing, [`observation`] the images;
-//! - [`pipeline`] runs one log, and [`ingest_paths`] a batch of them in parallel.
+//! - `sync` is the resampler ([`Resampler`]; [`dtw_match`] the reference code's alignment),
+//!   [`triplets`] the windowing, [`observation`] the images;
+//! - [`ingest_log`] runs one log, and [`ingest_paths`] a batch of them in parallel.
 
 mod background;
+/// Read floors for `mcrl bench` (how fast the containers can be read at all); the CLI's
+/// benchmark uses them, so they are not a test-only fixture.
 pub mod bench;
-pub mod error;
-pub mod frames;
+mod error;
+mod frames;
+mod pipeline;
+mod split;
+mod sync;
+mod sync_reference;
+// Still public: made private they show unused items (`ros::cache::LayoutCache`,
+// `set_lookahead`, `solid_jpeg`, …) that are removed in their own change.
 pub mod observation;
-pub mod pipeline;
 pub mod ros;
 pub mod source;
-pub mod split;
-pub mod sync;
-pub mod sync_reference;
 pub mod triplets;
 
 use std::path::{Path, PathBuf};
@@ -28,9 +32,12 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 pub use error::IngestError;
-pub use pipeline::{ingest_log, IngestOptions, LogReport, LogStatus, SkipCheck};
+pub use pipeline::{
+    content_hash, ingest_log, log_id_of, IngestOptions, LogReport, LogStatus, SkipCheck,
+};
 pub use split::SplitRule;
-pub use sync::{SyncMode, SyncParams, WindowCount};
+pub use sync::{Resampler, StreamSpec, SyncMode, SyncParams, WindowCount};
+pub use sync_reference::dtw_match;
 
 /// `--shard i/n`: this worker takes the logs whose stable hash of the log id is `i` modulo `n`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -127,7 +134,7 @@ pub fn ingest_paths(
     progress: &(dyn Fn(u64) + Sync),
 ) -> Result<IngestSummary, String> {
     let started = std::time::Instant::now();
-    let stale = mcrl_store::publish::clean_stale_staging(store).map_err(|e| e.to_string())?;
+    let stale = mcrl_store::clean_stale_staging(store).map_err(|e| e.to_string())?;
     let ids: Vec<(PathBuf, String)> = files
         .iter()
         .map(|p| (p.clone(), pipeline::log_id_of(p)))

@@ -18,8 +18,8 @@ use mcrl_schemas::tables::{
     frames_schema, triplets_schema, META_CHANNELS, META_SYNC, META_TOPIC_MAP, META_VERSION,
 };
 use mcrl_schemas::{TopicMap, Upsampling, CHANNELS};
-use mcrl_store::catalog::TopicStats;
-use mcrl_store::layout::{part_file_name, rel};
+use mcrl_store::TopicStats;
+use mcrl_store::{part_file_name, rel};
 use mcrl_store::{
     CatalogEntry, FileRecord, LogStaging, ParquetSink, PublishedFiles, Store, TableKind,
 };

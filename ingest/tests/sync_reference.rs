@@ -7,8 +7,8 @@
 use std::collections::HashMap;
 use std::path::PathBuf;
 
-use mcrl_ingest::sync::{Resampler, StreamSpec, SyncMode, SyncParams};
-use mcrl_ingest::sync_reference::dtw_match;
+use mcrl_ingest::dtw_match;
+use mcrl_ingest::{Resampler, StreamSpec, SyncMode, SyncParams};
 use mcrl_schemas::channels::channel_index;
 use mcrl_schemas::Upsampling;
 

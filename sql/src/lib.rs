@@ -30,7 +30,7 @@ use mcrl_schemas::tables::{
     embeddings_schema, frames_schema, logs_schema, triplets_schema, EMBEDDINGS, FRAMES, LOGS,
     PART_LOG, PART_MODEL, PART_SPLIT, TRIPLETS,
 };
-use mcrl_store::verify::{verify, Level};
+use mcrl_store::{verify, Level};
 use mcrl_store::{Remote, Store, StoreError, StoreUrl};
 
 pub mod object_stores;

@@ -4,7 +4,7 @@
 
 use std::sync::Arc;
 
-use mcrl_store::writer::write_file;
+use mcrl_store::write_file;
 use mcrl_store::{CatalogEntry, TableKind};
 use object_store::memory::InMemory;
 use url::Url;

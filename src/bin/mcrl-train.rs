@@ -55,7 +55,7 @@ fn main() -> ExitCode {
         Command::Train(_) | Command::Embed(_) | Command::Eval(_) | Command::Dynamics(_)
     ) {
         // Batch work whose every step peaks the same way; not `serve` (see the function).
-        mcrl_trainer::memory::keep_freed_tensor_memory();
+        mcrl_trainer::keep_freed_tensor_memory();
     }
     commands::exit_code(match cli.command {
         Command::Train(args) => train::run_train(args),

@@ -133,7 +133,7 @@ fn hash(args: HashBench) -> anyhow::Result<ExitCode> {
         let started = Instant::now();
         one_core
             .install(|| {
-                mcrl_ingest::pipeline::content_hash(f).map_err(|e| e.to_string())?;
+                mcrl_ingest::content_hash(f).map_err(|e| e.to_string())?;
                 mcrl_ingest::bench::source_floor(f)
             })
             .map_err(anyhow::Error::msg)?;

@@ -17,8 +17,8 @@ use arrow::array::RecordBatch;
 use arrow::datatypes::SchemaRef;
 use mcrl_ingest::{IngestSummary, LogStatus};
 use mcrl_schemas::tables::{FRAMES, LOGS, TRIPLETS};
-use mcrl_store::remote::{ALL_TABLES, STALE_STAGING_AGE};
 use mcrl_store::{PublishedFiles, Remote, Store, StoreUrl};
+use mcrl_store::{ALL_TABLES, STALE_STAGING_AGE};
 
 /// The store an ingest writes to, with the bucket it mirrors when `--store` is `s3://`.
 pub struct Ingesting {

@@ -98,13 +98,7 @@ pub fn run(args: SqlArgs) -> anyhow::Result<ExitCode> {
                 anyhow::bail!("--format parquet needs --output FILE");
             };
             drop(out);
-            mcrl_store::writer::write_file(
-                path,
-                schema,
-                mcrl_store::TableKind::Logs,
-                &[],
-                &batches,
-            )?;
+            mcrl_store::write_file(path, schema, mcrl_store::TableKind::Logs, &[], &batches)?;
         }
     }
     Ok(ExitCode::SUCCESS)

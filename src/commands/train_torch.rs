@@ -178,7 +178,7 @@ pub struct TrainArgs {
     #[arg(long)]
     simclr_loss: Option<SimclrLoss>,
     /// --objective simclr: variance of the Gaussian noise added to view 1 (normalised units).
-    #[arg(long, default_value_t = mcrl_trainer::simclr::AUTHORS_NOISE_VAR)]
+    #[arg(long, default_value_t = mcrl_trainer::AUTHORS_NOISE_VAR)]
     simclr_noise_var: f64,
 }
 

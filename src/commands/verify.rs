@@ -12,7 +12,7 @@ use anyhow::Context;
 use clap::Args;
 use mcrl_ingest::{IngestOptions, LogStatus, SplitRule, SyncParams};
 use mcrl_schemas::TopicMap;
-use mcrl_store::verify::{quarantine, verify, Level, LogVerdict, QuarantineRecord, VerifyReport};
+use mcrl_store::{quarantine, verify, Level, LogVerdict, QuarantineRecord, VerifyReport};
 use mcrl_store::{ProblemKind, Remote, Store, StoreUrl};
 use serde::Serialize;
 
@@ -394,7 +394,7 @@ fn reingest(
     entry: &mcrl_store::CatalogEntry,
     path: &Path,
 ) -> anyhow::Result<Vec<String>> {
-    let id = mcrl_ingest::pipeline::log_id_of(path);
+    let id = mcrl_ingest::log_id_of(path);
     anyhow::ensure!(
         id == verdict.log_id,
         "{} would be log {id}, not {}",
@@ -465,15 +465,11 @@ fn reembed(
     model: &str,
     repair: &mut Repair,
 ) {
-    let config = mcrl_store::layout::rel::model_config_file(model);
+    let config = mcrl_store::rel::model_config_file(model);
     let has_model = match &target.local {
         Some(root) => root.join(&config).is_file(),
         None => runtime
-            .block_on(
-                target
-                    .remote
-                    .list(&mcrl_store::layout::rel::model_dir(model)),
-            )
+            .block_on(target.remote.list(&mcrl_store::rel::model_dir(model)))
             .is_ok_and(|keys| keys.contains_key(&config)),
     };
     if !has_model {

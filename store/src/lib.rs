@@ -9,35 +9,46 @@
 //! `mcrl-sql` registers these tables with DataFusion, so that ingest does not build or link a
 //! query engine.
 
-pub mod catalog;
-pub mod dynamics;
-pub mod embeddings;
-pub mod error;
-pub mod fingerprint;
-pub mod frames;
-pub mod integrity;
-pub mod layout;
-pub mod models;
-pub mod name;
-pub mod publish;
-pub mod read;
-pub mod remote;
-pub mod triplets;
-pub mod url;
-pub mod verify;
-pub mod writer;
+mod catalog;
+mod dynamics;
+mod embeddings;
+mod error;
+mod fingerprint;
+mod frames;
+mod integrity;
+mod layout;
+mod models;
+mod name;
+mod publish;
+mod read;
+mod remote;
+mod triplets;
+mod url;
+mod verify;
+mod writer;
 
-pub use catalog::{CatalogEntry, FileRecord};
+pub use catalog::{CatalogEntry, FileRecord, TopicStats};
 pub use dynamics::{DynamicsDir, DynamicsFile, PredictionRow};
-pub use embeddings::{EmbeddingRows, EmbeddingStamp, EmbeddingsWriter};
+pub use embeddings::{
+    migrate_legacy, null_vectors, read_embedding_files, EmbeddingRows, EmbeddingStamp,
+    EmbeddingsWriter,
+};
 pub use error::StoreError;
+pub use fingerprint::FileStamp;
 pub use frames::LogFrames;
 pub use integrity::{Problem, ProblemKind, PublishedFiles};
-pub use layout::{Store, TripletLog};
+/// Paths relative to the store root (the keys under a bucket prefix).
+pub use layout::rel;
+pub use layout::{part_file_name, Store, TripletLog};
 pub use models::{CheckpointFiles, ModelDir};
 pub use name::{check_name, NameKind, PartitionName};
-pub use publish::{LogStaging, StagedDir};
-pub use remote::{prepare_local, Remote};
-pub use triplets::{TrainingRow, TripletFile, TripletMeta};
+pub use publish::{clean_stale_staging, LogStaging, StagedDir};
+pub use read::key_value_metadata;
+pub use remote::{prepare_local, ObjectMeta, Remote, ALL_TABLES, STALE_STAGING_AGE};
+pub use triplets::{
+    read_image, read_triplet_ids, read_triplet_meta, read_triplet_meta_file, read_window,
+    training_rows, write_triplets, TrainingRow, TripletFile, TripletMeta, WindowData,
+};
 pub use url::StoreUrl;
-pub use writer::{ParquetSink, TableKind, WrittenFile};
+pub use verify::{quarantine, verify, Level, LogVerdict, QuarantineRecord, VerifyReport};
+pub use writer::{write_file, ParquetSink, TableKind, WrittenFile};

@@ -1,20 +1,24 @@
 //! mcrl-synth: realistic synthetic TartanDrive-like drive logs.
 //!
-//! A vehicle ([`sim`]) drives over a procedural terrain map ([`terrain`]) under a smooth random
-//! policy; every TartanDrive topic is sampled from the 400 Hz simulation at its own rate, start
-//! offset and timing jitter, encoded as ROS 1 or CDR ([`wire`], [`messages`]) with the message
-//! definitions ROS ships ([`msgdefs`]), and written as MCAP (the `mcap` crate) or as a ROS 1
-//! bag v2.0 ([`bag`]). The camera ([`render`]) shows the terrain ahead, so locomotion is
+//! A vehicle ([`Sim`]) drives over a procedural terrain map ([`TerrainMap`]) under a smooth
+//! random policy; every TartanDrive topic is sampled from the 400 Hz simulation at its own rate,
+//! start offset and timing jitter, encoded as ROS 1 or CDR (`wire`, `messages`) with the message
+//! definitions ROS ships (`msgdefs`), and written as MCAP (the `mcap` crate) or as a ROS 1
+//! bag v2.0 (`bag`). The camera ([`render()`]) shows the terrain ahead, so locomotion is
 //! predictable from image + action together. Output is a pure function of the configuration.
 
-pub mod bag;
-pub mod md5;
-pub mod messages;
-pub mod msgdefs;
-pub mod render;
-pub mod sim;
-pub mod terrain;
-pub mod wire;
+mod bag;
+mod md5;
+mod messages;
+mod msgdefs;
+mod render;
+mod sim;
+mod terrain;
+mod wire;
+
+pub use render::{render, Pose};
+pub use sim::Sim;
+pub use terrain::{Terrain, TerrainMap};
 
 use bag::{BagCompression, BagWriter};
 use rand::{Rng, SeedableRng};

@@ -370,7 +370,7 @@ fn train_and_eval_on_an_s3_compatible_server() {
     assert!(
         keys.iter().any(|k| k.starts_with(&format!(
             "store/{}/",
-            mcrl_store::layout::rel::embeddings_dir("tiny")
+            mcrl_store::rel::embeddings_dir("tiny")
         )) && k.ends_with(".parquet")),
         "no embeddings in {keys:#?}"
     );

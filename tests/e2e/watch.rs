@@ -206,8 +206,8 @@ fn embed_is_incremental_per_log() {
     for (i, log) in s.embedded_logs("tiny").unwrap().iter().enumerate() {
         let dir = s.embeddings_log_dir("tiny", log);
         std::fs::rename(
-            dir.join(mcrl_store::layout::part_file_name(0)),
-            model_dir.join(mcrl_store::layout::part_file_name(i)),
+            dir.join(mcrl_store::part_file_name(0)),
+            model_dir.join(mcrl_store::part_file_name(i)),
         )
         .unwrap();
         std::fs::remove_dir(&dir).unwrap();
@@ -598,7 +598,7 @@ fn watch_a_bucket_prefix_into_an_s3_store() {
                         .unwrap()
                         .to_string_lossy()
                         .to_string();
-                    let key = format!("store/{}/{rel}", mcrl_store::layout::rel::model_dir("tiny"));
+                    let key = format!("store/{}/{rel}", mcrl_store::rel::model_dir("tiny"));
                     put_object(&moto, bucket, &key, &p);
                 }
             }
@@ -625,7 +625,7 @@ fn watch_a_bucket_prefix_into_an_s3_store() {
         assert!(
             keys.contains(&format!(
                 "store/{}",
-                mcrl_store::layout::rel::catalog_file(&log_id(f))
+                mcrl_store::rel::catalog_file(&log_id(f))
             )),
             "{keys:#?}"
         );
@@ -633,7 +633,7 @@ fn watch_a_bucket_prefix_into_an_s3_store() {
         assert!(
             keys.iter().any(|k| k.starts_with(&format!(
                 "store/{}/",
-                mcrl_store::layout::rel::embeddings_log_dir("tiny", &log_id(f))
+                mcrl_store::rel::embeddings_log_dir("tiny", &log_id(f))
             ))),
             "no embeddings of {} in {keys:#?}",
             log_id(f)

@@ -25,11 +25,11 @@
 
 use std::time::Instant;
 
-use mcrl_trainer::data::{triplet_files, Loader, LoaderConfig};
-use mcrl_trainer::memory::keep_freed_tensor_memory;
-use mcrl_trainer::model::{Arch, Mcrl, ModelConfig, VisionPreset};
-use mcrl_trainer::optim::Adam;
+use mcrl_trainer::keep_freed_tensor_memory;
+use mcrl_trainer::Adam;
 use mcrl_trainer::{parse_device, Backend, DataParallel, Negatives, RankEnv};
+use mcrl_trainer::{triplet_files, Loader, LoaderConfig};
+use mcrl_trainer::{Arch, Mcrl, ModelConfig, VisionPreset};
 use tch::{nn, Kind, Tensor};
 
 fn arg(args: &[String], name: &str) -> Option<String> {
@@ -170,7 +170,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 prefetch: 4,
                 image_height: h as u32,
                 image_width: w as u32,
-                share: mcrl_trainer::data::Share::WHOLE,
+                share: mcrl_trainer::Share::WHOLE,
                 share_len: None,
             },
         )? {

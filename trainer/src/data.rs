@@ -47,7 +47,7 @@ pub fn read_triplets(
     batch_rows: usize,
     mut f: impl FnMut(Vec<RawTriplet>) -> Result<(), TrainError>,
 ) -> Result<(), TrainError> {
-    for rows in mcrl_store::triplets::training_rows(path, batch_rows.max(1))? {
+    for rows in mcrl_store::training_rows(path, batch_rows.max(1))? {
         f(rows?)?;
     }
     Ok(())

@@ -23,7 +23,7 @@ use tch::{Kind, Tensor};
 
 use mcrl_schemas::channels::EMBED_DIM;
 use mcrl_schemas::tables::embeddings_schema;
-use mcrl_store::embeddings::{migrate_legacy, read_embedding_files};
+use mcrl_store::{migrate_legacy, read_embedding_files};
 use mcrl_store::{EmbeddingStamp, EmbeddingsWriter, Store, TripletFile};
 
 use crate::checkpoint::{load_model, read_model_file};
@@ -376,11 +376,6 @@ impl EmbedJob<'_> {
         }
         Ok(out.publish(self.st)?)
     }
-}
-
-/// The `split=<s>` folders under `triplets/`, sorted.
-pub fn list_splits(store: &Path) -> Result<Vec<String>, TrainError> {
-    Ok(Store::at(store).splits()?)
 }
 
 /// A model's stored embeddings: triplet id → (locomotion, scene, vision?).

@@ -102,7 +102,7 @@ pub fn rank_accuracy(ranks: &[usize], ks: &[usize]) -> Vec<f64> {
 fn split_ids(store: &Path, split: &str) -> Result<Vec<String>, TrainError> {
     let mut ids = Vec::new();
     for f in select_triplets(store, &[split.to_string()])? {
-        let all = mcrl_store::triplets::read_triplet_ids(&f.path)?;
+        let all = mcrl_store::read_triplet_ids(&f.path)?;
         match &f.rows {
             Some(r) => ids.extend(
                 all.into_iter()

@@ -18,29 +18,40 @@
 //!
 //! Nothing here needs a GPU; `device = "auto"` uses CUDA when the build and machine have it.
 
-pub mod checkpoint;
-pub mod data;
+mod checkpoint;
+mod data;
 mod dist;
-pub mod embed;
-pub mod error;
-pub mod eval;
-pub mod memory;
-pub mod model;
-pub mod optim;
-pub mod query;
-pub mod selection;
-pub mod simclr;
-pub mod state_encoder;
+mod embed;
+mod error;
+mod eval;
+mod memory;
+mod model;
+mod optim;
+mod query;
+mod selection;
+mod simclr;
+mod state_encoder;
+/// Synthetic stores for tests, examples and benchmarks (the `fixtures` feature).
+#[cfg(feature = "fixtures")]
 pub mod synthetic;
-pub mod train;
+mod train;
 
-pub use checkpoint::{EpochMetrics, TrainerState};
+pub use checkpoint::{
+    find_checkpoint, load_model, model_dir, named_cpu, read_model_file, save_checkpoint,
+    EpochMetrics, LoadedModel, ModelFile, TrainerState,
+};
+pub use data::{read_triplets, triplet_files, Batch, Loader, LoaderConfig, Share};
 pub use dist::{launch, nccl_built, Backend, DataParallel, Negatives, ProcessGroup, RankEnv};
 pub use embed::{embed, embed_with, read_embeddings, EmbedOptions, EmbedReport, StoredEmbeddings};
 pub use error::TrainError;
 pub use eval::{eval_retrieval, RetrievalReport};
-pub use model::{Arch, ModelConfig, Objective, VisionPreset};
+pub use memory::keep_freed_tensor_memory;
+/// The model's building blocks, for the PyTorch parity tests (the `fixtures` feature).
+#[cfg(feature = "fixtures")]
+pub use model::{export, sensor, swin};
+pub use model::{info_nce, Arch, Mcrl, ModelConfig, Objective, SwinConfig, VisionPreset};
+pub use optim::Adam;
 pub use query::QueryEncoder;
-pub use simclr::SimclrLoss;
+pub use simclr::{SimclrLoss, AUTHORS_NOISE_VAR};
 pub use state_encoder::StateEncoder;
 pub use train::{parse_device, rank_device_spec, train, Shuffle, TrainConfig, TrainReport};

@@ -137,7 +137,7 @@ pub fn write_log(
     let batch = RecordBatch::try_new(triplets_schema(), cols).map_err(synth_err)?;
     let dir = mcrl_store::Store::at(root).triplets_dir(split, log);
     std::fs::create_dir_all(&dir).map_err(TrainError::io("create", &dir))?;
-    let path = dir.join(mcrl_store::layout::part_file_name(0));
+    let path = dir.join(mcrl_store::part_file_name(0));
     let file = File::create(&path).map_err(TrainError::io("create", &path))?;
     let props = parquet::file::properties::WriterProperties::builder()
         .set_max_row_group_row_count(Some(16))

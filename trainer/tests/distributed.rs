@@ -9,9 +9,9 @@ use std::time::Duration;
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
-use mcrl_trainer::model::{Mcrl, ModelConfig};
-use mcrl_trainer::optim::Adam;
+use mcrl_trainer::Adam;
 use mcrl_trainer::{Arch, DataParallel, Negatives, RankEnv, VisionPreset};
+use mcrl_trainer::{Mcrl, ModelConfig};
 
 const STEPS: usize = 3;
 
@@ -186,7 +186,7 @@ fn one_process_whole_batch(arch: Arch, per_half: bool) -> Trained {
         let loss = if per_half {
             let halves: Vec<Tensor> = (0..2)
                 .map(|r| {
-                    mcrl_trainer::model::info_nce(
+                    mcrl_trainer::info_nce(
                         &half(&e.locomotion, r),
                         &half(&e.scene, r),
                         &m.logit_scale,
@@ -263,7 +263,7 @@ fn synchronised_batchnorm_normalises_over_every_ranks_samples() {
 
 #[test]
 fn a_streamed_epoch_is_dealt_out_to_the_ranks_as_the_permuted_one_is() {
-    use mcrl_trainer::data::{triplet_files, Loader, LoaderConfig, Share};
+    use mcrl_trainer::{triplet_files, Loader, LoaderConfig, Share};
     let dir = tempfile::tempdir().expect("tempdir");
     mcrl_trainer::synthetic::make_store(dir.path(), 2, 0, 21).expect("store");
     let files = triplet_files(dir.path(), &["train".to_string()]).expect("shards");

@@ -73,9 +73,9 @@ fn a_reference_export_loads_strict_into_clip4or_and_reproduces_mcrl_embed() {
     // The API's query path gives the stored embeddings for this architecture too.
     let q = mcrl_trainer::QueryEncoder::load(root, "ref", "cpu").expect("query encoder");
     let stored = mcrl_trainer::read_embeddings(root, "ref").expect("embeddings");
-    let files = mcrl_trainer::data::triplet_files(root, &["test".to_string()]).expect("shards");
+    let files = mcrl_trainer::triplet_files(root, &["test".to_string()]).expect("shards");
     let mut first = None;
-    mcrl_trainer::data::read_triplets(&files[0].path, 4, |rows| {
+    mcrl_trainer::read_triplets(&files[0].path, 4, |rows| {
         first = first.take().or(rows.into_iter().next());
         Ok(())
     })

@@ -17,9 +17,9 @@ use std::path::PathBuf;
 use tch::nn::{self, ModuleT, VarStore};
 use tch::{Device, Kind, Tensor};
 
-use mcrl_trainer::model::sensor::{mlp2, normalise_window, ref_projector, Imu2clip, RefSensorCnn};
-use mcrl_trainer::model::{export, swin, Arch, Mcrl, ModelConfig, SwinConfig, VisionPreset};
-use mcrl_trainer::optim::Adam;
+use mcrl_trainer::sensor::{mlp2, normalise_window, ref_projector, Imu2clip, RefSensorCnn};
+use mcrl_trainer::Adam;
+use mcrl_trainer::{export, swin, Arch, Mcrl, ModelConfig, SwinConfig, VisionPreset};
 
 fn fixtures() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/parity/fixtures")

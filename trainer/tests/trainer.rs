@@ -26,7 +26,7 @@ use mcrl_trainer::{
 fn test_shard(root: &Path) -> std::path::PathBuf {
     Store::at(root)
         .triplets_dir("test", "20211010_00")
-        .join(mcrl_store::layout::part_file_name(0))
+        .join(mcrl_store::part_file_name(0))
 }
 
 /// Training seeds libtorch's one process-wide generator (init, dropout, drop-path), and cargo
@@ -135,7 +135,7 @@ fn training_beats_random_mask_a_and_an_untrained_model() {
     assert!(stored.vision.is_some());
     let q = QueryEncoder::load(root, "ours", "cpu").expect("load the query encoder");
     let mut first_test = None;
-    mcrl_trainer::data::read_triplets(&test_shard(root), 4, |rows| {
+    mcrl_trainer::read_triplets(&test_shard(root), 4, |rows| {
         if first_test.is_none() {
             first_test = rows.into_iter().next();
         }
@@ -309,7 +309,7 @@ fn embeddings_replace_atomically_and_eval_matches_a_hand_computation() {
     // Hand case: overwrite model=hand with 3 test triplets in 2-d (padded to 128).
     let ids: Vec<String> = {
         let mut v = Vec::new();
-        mcrl_trainer::data::read_triplets(&test_shard(root), 64, |rows| {
+        mcrl_trainer::read_triplets(&test_shard(root), 64, |rows| {
             v.extend(rows.into_iter().map(|r| r.id));
             Ok(())
         })
@@ -346,7 +346,7 @@ fn embeddings_replace_atomically_and_eval_matches_a_hand_computation() {
     ];
     let batch = RecordBatch::try_new(embeddings_schema(), cols).expect("batch");
     let mut w = ArrowWriter::try_new(
-        File::create(out.join(mcrl_store::layout::part_file_name(0))).expect("file"),
+        File::create(out.join(mcrl_store::part_file_name(0))).expect("file"),
         embeddings_schema(),
         None,
     )

@@ -21,7 +21,7 @@ use arrow::datatypes::{DataType, Field, Schema};
 use mcrl_api::{ServeConfig, Server};
 use mcrl_schemas::channels::{channel_index, EMBED_DIM, N_ACTION, N_STATE, WINDOW_FRAMES};
 use mcrl_schemas::tables::{embeddings_schema, triplets_schema, SUMMARY_COLUMNS};
-use mcrl_store::layout::part_file_name;
+use mcrl_store::part_file_name;
 use parquet::arrow::ArrowWriter;
 
 pub const DIM: usize = EMBED_DIM;

@@ -609,7 +609,7 @@ fn reload_on_change_and_by_admin_endpoint() {
     // A broken file is left out of the index and reported; the rest of m3 stays.
     let broken = mcrl_store::Store::at(dir.path())
         .embeddings_log_dir("m3", LOGS[0].0)
-        .join(mcrl_store::layout::part_file_name(1));
+        .join(mcrl_store::part_file_name(1));
     std::fs::write(&broken, b"not parquet").expect("write");
     let r = srv.post_json("/v1/admin/reload", &json!({}));
     assert_eq!(r.status, 200, "{}", r.text());

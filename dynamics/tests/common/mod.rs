@@ -11,11 +11,11 @@ use std::sync::Arc;
 use arrow::array::{ArrayRef, Float32Array, Int64Array, RecordBatch, StringArray};
 use mcrl_schemas::channels::N_CHANNELS;
 use mcrl_schemas::tables::frames_schema;
-use mcrl_store::catalog::CatalogEntry;
-use mcrl_store::writer::{write_file, TableKind};
+use mcrl_store::CatalogEntry;
+use mcrl_store::{write_file, TableKind};
 use mcrl_store::{LogFrames, Store};
-use mcrl_synth::sim::Sim;
-use mcrl_synth::terrain::{Terrain, TerrainMap};
+use mcrl_synth::Sim;
+use mcrl_synth::{Terrain, TerrainMap};
 
 pub const FRAME_NS: i64 = 25_000_000;
 

@@ -535,8 +535,8 @@ mod tests {
 
     /// A camera frame as `mcrl synth` renders it (terrain, sky, texture), in bgr8.
     fn rendered_bgr(seed: u64, width: u32, height: u32) -> Vec<u8> {
-        let map = mcrl_synth::terrain::TerrainMap::new(seed);
-        let pose = mcrl_synth::render::Pose {
+        let map = mcrl_synth::TerrainMap::new(seed);
+        let pose = mcrl_synth::Pose {
             x: 20.0 + seed as f64,
             y: -5.0,
             roll: 0.02,
@@ -544,7 +544,7 @@ mod tests {
             yaw: 0.3 * seed as f64,
         };
         let mut out = Vec::new();
-        mcrl_synth::render::render(&map, &pose, width, height, true, &mut out);
+        mcrl_synth::render(&map, &pose, width, height, true, &mut out);
         out
     }
 

@@ -81,7 +81,7 @@ struct Candidate {
     version: Version,
     /// Local sources: the file; bucket sources: the object to download.
     local: Option<PathBuf>,
-    object: Option<mcrl_store::remote::ObjectMeta>,
+    object: Option<mcrl_store::ObjectMeta>,
     modified: Option<SystemTime>,
 }
 
@@ -354,7 +354,7 @@ impl Watcher {
 
     /// Whether the catalog already has this file's log from the same source, unchanged since.
     fn in_catalog(&self, c: &Candidate) -> anyhow::Result<bool> {
-        let log_id = mcrl_ingest::pipeline::log_id_of(Path::new(&c.name));
+        let log_id = mcrl_ingest::log_id_of(Path::new(&c.name));
         let Some(entry) = self.target.store.catalog_entry(&log_id)? else {
             return Ok(false);
         };
@@ -453,7 +453,7 @@ impl Watcher {
             match self.ready(&c) {
                 Ok(()) => {
                     // Two files of one log id wait for separate rounds.
-                    let id = mcrl_ingest::pipeline::log_id_of(Path::new(&c.name));
+                    let id = mcrl_ingest::log_id_of(Path::new(&c.name));
                     if ids.insert(id) {
                         ready.push(c);
                     }
