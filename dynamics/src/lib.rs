@@ -29,7 +29,7 @@ mod train;
 
 pub use error::DynError;
 pub use eval::{evaluate, Report, METRICS_METADATA_KEY};
-pub use geometry::{quat, quat_err2, wrap, yaw_of, Pose};
+pub use geometry::{quat, quat_err2, wrap, yaw_of, Anchor, Pose};
 pub use informer::{Activation, AttnKind, Informer, InformerConfig, KeySampler};
 pub use kbm::{fit as fit_kbm, KbmFit, KbmParams};
 /// The store types a caller of this crate needs (the API opens the store through these).
