@@ -15,11 +15,11 @@ use tch::nn;
 
 use crate::data::load_batch;
 use crate::error::SegError;
-use crate::folder::{read_json, write_atomic, SegFolder};
+use crate::folder::{read_json, SegFolder};
 use crate::metrics::{Confusion, Metrics};
 use crate::model::{predict_masks, SegNet, SegNetConfig};
 use crate::orfd::{list, read_label, Sample, Split};
-use crate::train::{bools, pretty, progress_bar, StoredConfig};
+use crate::train::{bools, progress_bar, StoredConfig};
 
 #[derive(Clone, Debug)]
 pub struct SegEvalConfig {
@@ -129,10 +129,7 @@ pub fn evaluate(cfg: &SegEvalConfig) -> Result<SegEvalReport, SegError> {
             reason: "it has no testing/<sequence>/image_data/*.png".into(),
         });
     }
-    let staging = folder.predictions_staging();
-    if staging.exists() {
-        std::fs::remove_dir_all(&staging).map_err(SegError::write(&staging))?;
-    }
+    let staging = folder.begin_predictions()?;
     let _g = tch::no_grad_guard();
     let (mut model, mut all) = (Confusion::default(), Confusion::default());
     let bar = progress_bar(test.len() as u64, cfg.progress, "segment eval");
@@ -161,7 +158,7 @@ pub fn evaluate(cfg: &SegEvalConfig) -> Result<SegEvalReport, SegError> {
         network: stored.network,
         seconds: started.elapsed().as_secs_f64(),
     };
-    write_atomic(&folder.metrics_file(), pretty(&report, &folder)?.as_bytes())?;
+    folder.write_json(SegFolder::METRICS, &report)?;
     Ok(report)
 }
 

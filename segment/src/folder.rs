@@ -8,87 +8,88 @@
 //! predictions/<sequence>/<name>.png   each test image's mask, traversable white, else black
 //! ```
 //!
-//! Files are written beside their final name and renamed into place, and the predictions
-//! folder is swapped whole, so a reader never sees half a file or a mix of two evaluations.
+//! The folder is the store's [`ModelDir`]: files are synced beside their final name and
+//! renamed into place, and the predictions folder is swapped whole, so a reader never sees half
+//! a file or a mix of two evaluations, even after a power loss.
 
 use std::path::{Path, PathBuf};
+
+use mcrl_store::{ModelDir, Store};
+use serde::Serialize;
 
 use crate::error::SegError;
 
 pub struct SegFolder {
-    dir: PathBuf,
+    folder: ModelDir,
 }
 
 impl SegFolder {
+    pub const WEIGHTS: &'static str = "weights.safetensors";
+    pub const TRAIN_REPORT: &'static str = "train.json";
+    pub const METRICS: &'static str = "metrics.json";
+    pub const PREDICTIONS: &'static str = "predictions";
+
     pub fn new(store: &Path, model_id: &str) -> Result<Self, SegError> {
-        mcrl_store::dynamics::check_model_id(model_id)?;
         Ok(Self {
-            dir: store.join("segmentation").join(format!("model={model_id}")),
+            folder: Store::at(store).segmentation(model_id)?,
         })
     }
 
     pub fn dir(&self) -> &Path {
-        &self.dir
+        self.folder.dir()
     }
 
     pub fn config_file(&self) -> PathBuf {
-        self.dir.join("config.json")
+        self.folder.config_file()
     }
 
     pub fn weights_file(&self) -> PathBuf {
-        self.dir.join("weights.safetensors")
+        self.folder.file(Self::WEIGHTS)
     }
 
     pub fn train_report_file(&self) -> PathBuf {
-        self.dir.join("train.json")
+        self.folder.file(Self::TRAIN_REPORT)
     }
 
     pub fn metrics_file(&self) -> PathBuf {
-        self.dir.join("metrics.json")
+        self.folder.file(Self::METRICS)
     }
 
     pub fn predictions_dir(&self) -> PathBuf {
-        self.dir.join("predictions")
+        self.folder.file(Self::PREDICTIONS)
     }
 
-    /// Where a new set of predictions is written before [`Self::publish_predictions`].
-    pub fn predictions_staging(&self) -> PathBuf {
-        self.dir.join(".predictions.staging")
+    /// An empty folder to write a new set of predictions into before
+    /// [`Self::publish_predictions`].
+    pub fn begin_predictions(&self) -> Result<PathBuf, SegError> {
+        Ok(self.folder.begin_folder(Self::PREDICTIONS)?)
     }
 
-    /// Replaces `predictions/` by the staging folder.
+    /// Replaces `predictions/` by the folder from [`Self::begin_predictions`].
     pub fn publish_predictions(&self) -> Result<(), SegError> {
-        let live = self.predictions_dir();
-        let old = self.dir.join(".predictions.old");
-        if old.exists() {
-            std::fs::remove_dir_all(&old).map_err(SegError::write(&old))?;
-        }
-        if live.exists() {
-            std::fs::rename(&live, &old).map_err(SegError::write(&live))?;
-        }
-        std::fs::rename(self.predictions_staging(), &live).map_err(SegError::write(&live))?;
-        if old.exists() {
-            std::fs::remove_dir_all(&old).map_err(SegError::write(&old))?;
-        }
+        self.folder.commit_folder(Self::PREDICTIONS)?;
+        Ok(())
+    }
+
+    /// Writes the small file `name` (`config.json`, `train.json`, `metrics.json`) durably as
+    /// pretty JSON.
+    pub fn write_json<T: Serialize + ?Sized>(&self, name: &str, value: &T) -> Result<(), SegError> {
+        Ok(self.folder.write_json(name, value)?)
+    }
+
+    /// Writes the weights: synced, then renamed into place.
+    pub fn write_weights(&self, vs: &tch::nn::VarStore) -> Result<(), SegError> {
+        self.folder.create()?;
+        // The extension tells tch to write safetensors.
+        let staged = self.folder.file(".weights.tmp.safetensors");
+        vs.save(&staged)
+            .map_err(SegError::torch("saving the weights"))?;
+        self.folder.publish_file(&staged, Self::WEIGHTS)?;
         Ok(())
     }
 }
 
-/// Writes `bytes` to `path` through a temporary file beside it.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), SegError> {
-    if let Some(parent) = path.parent() {
-        std::fs::create_dir_all(parent).map_err(SegError::write(parent))?;
-    }
-    let tmp = path.with_extension("partial");
-    std::fs::write(&tmp, bytes).map_err(SegError::write(&tmp))?;
-    std::fs::rename(&tmp, path).map_err(SegError::write(path))
-}
-
 /// Reads a JSON file of the folder.
 pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, SegError> {
-    let bytes = std::fs::read(path).map_err(SegError::read(path))?;
-    serde_json::from_slice(&bytes).map_err(|e| SegError::Read {
-        path: path.to_path_buf(),
-        reason: format!("it is not the JSON mcrl wrote ({e})"),
-    })
+    Ok(ModelDir::read_json(path)?)
 }

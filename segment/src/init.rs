@@ -1,6 +1,6 @@
 //! Where the backbone's weights start (`--init`): a trained mcrl model's vision encoder (its
 //! last checkpoint in the store's `models/<id>/`), ImageNet weights in a safetensors file
-//! (torchvision's `swin_t` state dict, see `mcrl_trainer::model::swin::load_torchvision`), or
+//! (torchvision's `swin_t` state dict, see `mcrl_trainer::load_torchvision`), or
 //! random (torchvision's initialisation).
 
 use std::path::{Path, PathBuf};
@@ -8,9 +8,8 @@ use std::path::{Path, PathBuf};
 use tch::nn::VarStore;
 use tch::Device;
 
-use mcrl_trainer::checkpoint::{load_model, read_model_file};
-use mcrl_trainer::model::swin::{load_torchvision, SwinConfig};
 use mcrl_trainer::VisionPreset;
+use mcrl_trainer::{load_model, load_torchvision, read_model_file, SwinConfig};
 
 use crate::error::SegError;
 use crate::model::BACKBONE;
@@ -114,8 +113,7 @@ fn copy_from_model(vs: &VarStore, store: &Path, model_id: &str) -> Result<usize,
 mod tests {
     use super::*;
     use crate::model::{SegNet, SegNetConfig};
-    use mcrl_trainer::checkpoint::{named_cpu, ModelFile, TrainerState};
-    use mcrl_trainer::model::{Arch, Mcrl, ModelConfig};
+    use mcrl_trainer::{named_cpu, Arch, Mcrl, ModelConfig, ModelFile, TrainerState};
 
     /// A model folder as `mcrl train` leaves it: config.json and a checkpoint of an MCRL4OR
     /// model with random weights.
@@ -124,22 +122,19 @@ mod tests {
         let vs = VarStore::new(Device::Cpu);
         let config = ModelConfig::new(arch, VisionPreset::SwinNano, false);
         let _model = Mcrl::new(&vs.root(), &config);
-        let folder = mcrl_store::ModelFolder::at(store.join("models").join(id));
-        let ckpt = folder.checkpoint_dir();
-        std::fs::create_dir_all(&ckpt).expect("mkdir");
+        let folder = mcrl_store::Store::at(store).model(id).expect("model id");
+        let ckpt = folder.begin_checkpoint().expect("checkpoint");
         let file = ModelFile {
             model: config,
             train: serde_json::json!({}),
         };
-        std::fs::write(
-            folder.config_file(),
-            serde_json::to_vec(&file).expect("json"),
-        )
-        .expect("config");
-        tch::Tensor::write_safetensors(&named_cpu(&vs), ckpt.join("weights.safetensors"))
-            .expect("weights");
+        folder
+            .write_json(mcrl_store::ModelDir::CONFIG, &file)
+            .expect("config");
+        tch::Tensor::write_safetensors(&named_cpu(&vs), &ckpt.weights).expect("weights");
         let state = serde_json::to_vec(&TrainerState::default()).expect("state");
-        std::fs::write(ckpt.join("state.json"), state).expect("state.json");
+        std::fs::write(&ckpt.state, state).expect("state.json");
+        folder.commit_checkpoint(ckpt).expect("commit");
         vs
     }
 

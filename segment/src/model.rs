@@ -1,4 +1,4 @@
-//! OFF-Net's encoder-decoder on the trainer's Swin backbone (`mcrl_trainer::model::swin`), as
+//! OFF-Net's encoder-decoder on the trainer's Swin backbone (`mcrl_trainer::swin_stages`), as
 //! the authors ran it for Table 3 (OFF-Net's `MixVisionTransformer` with `only_extra_v_encoder`):
 //! the four Swin stages give features at 1/4, 1/8, 1/16 and 1/32 of the input; the decoder
 //! (OFF-Net's `Head`, SegFormer's all-MLP head) maps each to `decoder_dim` channels, upsamples
@@ -19,8 +19,8 @@ use serde::{Deserialize, Serialize};
 use tch::nn::{self, ModuleT};
 use tch::{Kind, Tensor};
 
-use mcrl_trainer::model::swin::{swin_stages, SwinConfig};
 use mcrl_trainer::VisionPreset;
+use mcrl_trainer::{swin_stages, SwinConfig};
 
 /// Where the backbone's variables live.
 pub const BACKBONE: &str = "backbone";

@@ -18,7 +18,7 @@ use mcrl_trainer::VisionPreset;
 
 use crate::data::load_batch;
 use crate::error::SegError;
-use crate::folder::{write_atomic, SegFolder};
+use crate::folder::SegFolder;
 use crate::init::{backbone_config, load_backbone, Init};
 use crate::metrics::{Confusion, Metrics};
 use crate::model::{SegNet, SegNetConfig};
@@ -402,29 +402,13 @@ fn save(
     cfg: &SegTrainConfig,
     report: &SegTrainReport,
 ) -> Result<(), SegError> {
-    std::fs::create_dir_all(folder.dir()).map_err(SegError::write(folder.dir()))?;
-    let weights = folder.weights_file();
-    // The extension tells tch to write safetensors.
-    let tmp = weights.with_extension("partial.safetensors");
-    vs.save(&tmp)
-        .map_err(SegError::torch("saving the weights"))?;
-    std::fs::rename(&tmp, &weights).map_err(SegError::write(&weights))?;
+    folder.write_weights(vs)?;
     let config = StoredConfig {
         network: network.clone(),
         train: cfg.clone(),
     };
-    write_atomic(&folder.config_file(), pretty(&config, folder)?.as_bytes())?;
-    write_atomic(
-        &folder.train_report_file(),
-        pretty(report, folder)?.as_bytes(),
-    )
-}
-
-pub(crate) fn pretty<T: Serialize>(value: &T, folder: &SegFolder) -> Result<String, SegError> {
-    serde_json::to_string_pretty(value).map_err(|e| SegError::Write {
-        path: folder.dir().to_path_buf(),
-        reason: format!("its JSON could not be written ({e})"),
-    })
+    folder.write_json(mcrl_store::ModelDir::CONFIG, &config)?;
+    folder.write_json(SegFolder::TRAIN_REPORT, report)
 }
 
 #[cfg(test)]
@@ -438,14 +422,14 @@ mod tests {
     fn a_tiny_run_learns_and_writes_its_predictions() {
         let dir = tempfile::tempdir().expect("tempdir");
         let data = dir.path().join("orfd");
-        let synth = mcrl_synth::orfd::OrfdConfig {
+        let synth = mcrl_synth::OrfdConfig {
             images: 48,
             width: 96,
             height: 48,
             images_per_sequence: 4,
             seed: 1,
         };
-        let written = mcrl_synth::orfd::write_orfd(&data, &synth).expect("synth");
+        let written = mcrl_synth::write_orfd(&data, &synth).expect("synth");
         let store = dir.path().join("store");
         let mut cfg = SegTrainConfig::tiny(data.clone(), store.clone(), "tiny", Init::Random);
         cfg.device = "cpu".into();

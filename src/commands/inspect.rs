@@ -1,4 +1,4 @@
-//! `mcrl inspect`: what is in a log file before ingesting it (see `mcrl_ingest::inspect`).
+//! `mcrl inspect`: what is in a log file before ingesting it (see `mcrl_ingest::inspect_file`).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -52,7 +52,7 @@ pub fn run(args: InspectArgs) -> anyhow::Result<ExitCode> {
     let mut reports = Vec::new();
     let mut failed = false;
     for file in &files {
-        match mcrl_ingest::inspect::inspect_file(file, &map, args.verify) {
+        match mcrl_ingest::inspect_file(file, &map, args.verify) {
             Ok(report) => {
                 failed |= report.problems.iter().any(|p| p.kind == "crc");
                 reports.push(report);
@@ -73,7 +73,7 @@ pub fn run(args: InspectArgs) -> anyhow::Result<ExitCode> {
     } else {
         let texts: Vec<String> = reports
             .iter()
-            .map(mcrl_ingest::inspect::render_text)
+            .map(mcrl_ingest::render_text)
             .collect();
         print!("{}", texts.join("\n"));
     }

@@ -168,14 +168,14 @@ fn write_orfd(dir: &std::path::Path, args: &SynthArgs) -> anyhow::Result<ExitCod
                 args.orfd_size
             )
         })?;
-    let cfg = mcrl_synth::orfd::OrfdConfig {
+    let cfg = mcrl_synth::OrfdConfig {
         images: args.orfd_images,
         width: w,
         height: h,
         seed: args.seed,
         ..Default::default()
     };
-    let r = mcrl_synth::orfd::write_orfd(dir, &cfg)?;
+    let r = mcrl_synth::write_orfd(dir, &cfg)?;
     let summary = serde_json::json!({
         "path": dir, "training": r.images[0], "validation": r.images[1], "testing": r.images[2],
         "sequences": r.sequences, "traversable_fraction": r.traversable_fraction,

@@ -178,12 +178,12 @@ pub struct TrainArgs {
     #[arg(long)]
     simclr_loss: Option<SimclrLoss>,
     /// --objective simclr: variance of the Gaussian noise added to view 1 (normalised units).
-    #[arg(long, default_value_t = mcrl_trainer::simclr::AUTHORS_NOISE_VAR)]
+    #[arg(long, default_value_t = mcrl_trainer::AUTHORS_NOISE_VAR)]
     simclr_noise_var: f64,
     /// Train on logs whose topic map left channels out, with zeros in those channels
     /// (recorded in the model's config; without it such logs are refused).
     #[arg(long, value_name = "zero")]
-    fill_absent: Option<mcrl_trainer::absent::FillAbsent>,
+    fill_absent: Option<mcrl_trainer::FillAbsent>,
 }
 
 /// Settings of a published evaluation protocol.

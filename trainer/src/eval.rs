@@ -13,7 +13,7 @@ use tch::{Device, Kind, Tensor};
 
 use mcrl_schemas::channels::EMBED_DIM;
 
-use crate::checkpoint::{model_dir, write_json};
+use crate::checkpoint::model_dir;
 use crate::embed::read_embeddings;
 use crate::error::TrainError;
 use crate::selection::select_triplets;
@@ -102,7 +102,7 @@ pub fn rank_accuracy(ranks: &[usize], ks: &[usize]) -> Vec<f64> {
 fn split_ids(store: &Path, split: &str) -> Result<Vec<String>, TrainError> {
     let mut ids = Vec::new();
     for f in select_triplets(store, &[split.to_string()])? {
-        let all = mcrl_store::triplets::read_triplet_ids(&f.path)?;
+        let all = mcrl_store::read_triplet_ids(&f.path)?;
         match &f.rows {
             Some(r) => ids.extend(
                 all.into_iter()
@@ -188,10 +188,10 @@ pub fn eval_retrieval(
             .collect(),
         baseline,
     };
-    let dir = model_dir(store, model_id);
-    if dir.is_dir() {
+    let folder = mcrl_store::ModelDir::at(model_dir(store, model_id));
+    if folder.dir().is_dir() {
         let name = split.replace(':', "-");
-        write_json(&dir.join(format!("retrieval-{name}.json")), &report)?;
+        folder.write_json(&format!("retrieval-{name}.json"), &report)?;
     }
     Ok(report)
 }

@@ -81,7 +81,7 @@ struct Candidate {
     version: Version,
     /// Local sources: the file; bucket sources: the object to download.
     local: Option<PathBuf>,
-    object: Option<mcrl_store::remote::ObjectMeta>,
+    object: Option<mcrl_store::ObjectMeta>,
     modified: Option<SystemTime>,
 }
 
@@ -199,7 +199,7 @@ pub fn run(opts: WatchOptions, mut ingest: IngestOptions) -> anyhow::Result<()> 
         }
         remote => Source::Bucket(Remote::from_url(&remote)?),
     };
-    let failures_file = target.store.root().join("_watch").join("failures.json");
+    let failures_file = target.store.watch_dir().join("failures.json");
     let failures: BTreeMap<String, Failure> = std::fs::read(&failures_file)
         .ok()
         .and_then(|b| serde_json::from_slice(&b).ok())
@@ -354,7 +354,7 @@ impl Watcher {
 
     /// Whether the catalog already has this file's log from the same source, unchanged since.
     fn in_catalog(&self, c: &Candidate) -> anyhow::Result<bool> {
-        let log_id = mcrl_ingest::pipeline::log_id_of(Path::new(&c.name));
+        let log_id = mcrl_ingest::log_id_of(Path::new(&c.name));
         let Some(entry) = self.target.store.catalog_entry(&log_id)? else {
             return Ok(false);
         };
@@ -453,7 +453,7 @@ impl Watcher {
             match self.ready(&c) {
                 Ok(()) => {
                     // Two files of one log id wait for separate rounds.
-                    let id = mcrl_ingest::pipeline::log_id_of(Path::new(&c.name));
+                    let id = mcrl_ingest::log_id_of(Path::new(&c.name));
                     if ids.insert(id) {
                         ready.push(c);
                     }
@@ -489,7 +489,7 @@ impl Watcher {
 
         // Bucket objects are downloaded under their own names first.
         let t_fetch = Instant::now();
-        let incoming = self.target.store.root().join("_watch").join("incoming");
+        let incoming = self.target.store.watch_dir().join("incoming");
         let mut paths = Vec::with_capacity(ready.len());
         let mut by_path: HashMap<String, usize> = HashMap::new();
         for (i, c) in ready.iter().enumerate() {
