@@ -1,6 +1,8 @@
 //! mcrl-dynamics: off-road dynamics prediction, the paper's Task 2 (MCRL4OR §4.2, §5.1 and the
 //! appendix "Dynamics Prediction"; TartanDrive's setup; SPEC §8), as a job on the store.
 //!
+//! - [`authors`]: the MCRL4OR authors' sampling of a 6 s window (their `exp.py`), beside the
+//!   paper's text.
 //! - [`sample`]: samples cut from the 40 Hz `frames` table (history of state and action, future
 //!   actions, future poses), never across an invalid frame or a log boundary.
 //! - [`kbm`]: the kinematic bicycle model fitted on the train logs by least squares.
@@ -13,6 +15,7 @@
 //!   "hold still" and "constant velocity" baselines.
 //! - [`Predictor`]: a trained model for the API (`POST /v1/predict/trajectory`).
 
+pub mod authors;
 pub mod baselines;
 pub mod error;
 pub mod eval;
