@@ -244,12 +244,12 @@ pub fn metrics_metadata(report: &Report, model_id: &str) -> Vec<(String, String)
     vec![(METRICS_METADATA_KEY.to_string(), value.to_string())]
 }
 
-fn evaluate_with(
+/// The model files of `model_id` and its baselines (each once), all of one horizon.
+fn model_files(
     store: &Store,
     model_id: &str,
     baselines: &[String],
-    own: Option<Vec<PredictionRow>>,
-) -> Result<Report, DynError> {
+) -> Result<(Vec<String>, Vec<ModelFile>), DynError> {
     let mut ids = vec![model_id.to_string()];
     for b in baselines {
         if !ids.contains(b) {
@@ -261,19 +261,28 @@ fn evaluate_with(
         .map(|id| read_model_file(store, id))
         .collect::<Result<_, _>>()?;
     let main = &files[0];
-    let horizon = main.window.horizon;
     for f in &files[1..] {
-        if f.window.horizon != horizon {
+        if f.window.horizon != main.window.horizon {
             return Err(DynError::Config(format!(
                 "model {} predicts {} steps and {} predicts {}: a report compares one horizon",
-                main.model_id, horizon, f.model_id, f.window.horizon
+                main.model_id, main.window.horizon, f.model_id, f.window.horizon
             )));
         }
     }
-    // The main model's rows as given, or from the store like every baseline's.
+    Ok((ids, files))
+}
+
+/// Every model's predictions by sample: the main model's rows as given (`own`), or from the
+/// store like every baseline's; and the samples all of them predicted completely, in order.
+fn common_predictions(
+    store: &Store,
+    ids: &[String],
+    own: Option<Vec<PredictionRow>>,
+    horizon: usize,
+) -> Result<(Vec<HashMap<Key, Steps>>, Vec<Key>), DynError> {
     let mut own = own;
     let mut preds = Vec::with_capacity(ids.len());
-    for id in &ids {
+    for id in ids {
         let rows = match own.take() {
             Some(rows) => rows,
             None => store.dynamics(id)?.read_predictions()?,
@@ -296,68 +305,116 @@ fn evaluate_with(
             ),
         });
     }
-    let h = main.window.history;
+    Ok((preds, keys))
+}
+
+/// The frame index of sample `key`'s anchor in `fr`, checked to lie on valid frames with
+/// `h` frames of history and `horizon` after.
+fn anchor_frame(
+    fr: &LogFrames,
+    key: &Key,
+    model_id: &str,
+    h: usize,
+    horizon: usize,
+) -> Result<usize, DynError> {
+    let (log, t0) = key;
+    let bad = |why: &str| DynError::BadModel {
+        model_id: model_id.to_string(),
+        reason: format!("a prediction for log {log}, t0_ns {t0} {why}"),
+    };
+    let e = fr
+        .index_of(*t0)
+        .ok_or_else(|| bad("is not anchored on a frame of the log"))?;
+    if e + horizon >= fr.len() || e + 1 < h || !contiguous(fr, e + 1 - h, e + 1 + horizon) {
+        return Err(bad("does not lie on valid frames of the log"));
+    }
+    Ok(e)
+}
+
+/// One model's predicted poses of a sample anchored at frame `e`, each step checked to be
+/// at its frame's time.
+fn predicted_poses(
+    fr: &LogFrames,
+    key: &Key,
+    e: usize,
+    steps: &Steps,
+    model_id: &str,
+) -> Result<Vec<Pose>, DynError> {
+    let mut poses: Vec<Pose> = Vec::with_capacity(steps.len());
+    for (k, s) in steps.iter().enumerate() {
+        let Some((t_ns, p)) = s else { continue };
+        if *t_ns != fr.t_ns[e + k + 1] {
+            return Err(DynError::BadModel {
+                model_id: model_id.to_string(),
+                reason: format!(
+                    "its step {} of log {}, t0_ns {} says t_ns {t_ns}, the frame is at {}",
+                    k + 1,
+                    key.0,
+                    key.1,
+                    fr.t_ns[e + k + 1]
+                ),
+            });
+        }
+        poses.push(p.map(|v| v as f64));
+    }
+    Ok(poses)
+}
+
+/// The accumulated errors of every model (`ids`, whose files are `files`), then of "hold
+/// still" and "constant velocity", over `keys`; and the frames of the logs read.
+fn score(
+    store: &Store,
+    ids: &[String],
+    files: &[ModelFile],
+    preds: &[HashMap<Key, Steps>],
+    keys: &[Key],
+) -> Result<(Vec<Accum>, BTreeMap<String, LogFrames>), DynError> {
+    let (h, horizon) = (files[0].window.history, files[0].window.horizon);
+    let n = files.len();
     let mut frames: BTreeMap<String, LogFrames> = BTreeMap::new();
-    let mut acc: Vec<Accum> = (0..ids.len() + 2).map(|_| Accum::new(horizon)).collect();
-    for (log, t0) in &keys {
+    let mut acc: Vec<Accum> = (0..n + 2).map(|_| Accum::new(horizon)).collect();
+    for key in keys {
+        let log = &key.0;
         if !frames.contains_key(log) {
             frames.insert(log.clone(), store.read_frames(log)?);
         }
         let fr = &frames[log];
-        let bad = |why: String| DynError::BadModel {
-            model_id: model_id.to_string(),
-            reason: format!("a prediction for log {log}, t0_ns {t0} {why}"),
-        };
-        let e = fr
-            .index_of(*t0)
-            .ok_or_else(|| bad("is not anchored on a frame of the log".into()))?;
-        if e + horizon >= fr.len() || e + 1 < h || !contiguous(fr, e + 1 - h, e + 1 + horizon) {
-            return Err(bad("does not lie on valid frames of the log".into()));
-        }
+        let e = anchor_frame(fr, key, &ids[0], h, horizon)?;
         let truth: Vec<Pose> = (1..=horizon).map(|k| frame_pose(fr.frame(e + k))).collect();
         for (mi, m) in preds.iter().enumerate() {
-            let steps = &m[&(log.clone(), *t0)];
-            let mut poses: Vec<Pose> = Vec::with_capacity(horizon);
-            for (k, s) in steps.iter().enumerate() {
-                let Some((t_ns, p)) = s else { continue };
-                if *t_ns != fr.t_ns[e + k + 1] {
-                    return Err(DynError::BadModel {
-                        model_id: ids[mi].clone(),
-                        reason: format!(
-                            "its step {} of log {log}, t0_ns {t0} says t_ns {t_ns}, the frame is at {}",
-                            k + 1,
-                            fr.t_ns[e + k + 1]
-                        ),
-                    });
-                }
-                poses.push(p.map(|v| v as f64));
-            }
+            let poses = predicted_poses(fr, key, e, &m[key], &ids[mi])?;
             acc[mi].add_trajectory(&poses, &truth);
         }
         let input = input_at(fr, e, h, horizon);
-        let n = ids.len();
         acc[n].add_trajectory(&baseline_poses(&input, false), &truth);
         acc[n + 1].add_trajectory(&baseline_poses(&input, true), &truth);
     }
-    let mut rows: Vec<(u8, Row)> = Vec::new();
-    let n = ids.len();
-    for (name, a) in [("hold still", &acc[n]), ("constant velocity", &acc[n + 1])] {
-        rows.push((
-            if name == "hold still" { 0 } else { 1 },
-            Row {
-                method: name.into(),
-                backbone: "-".into(),
-                model_id: None,
-                predictor: None,
-                encoder: None,
-                encoder_objective: None,
-                epochs: None,
-                paper: Vec::new(),
-                paper_epochs: None,
-                metrics: a.finish(),
-            },
-        ));
+    Ok((acc, frames))
+}
+
+/// A reference baseline's row ("hold still" or "constant velocity").
+fn baseline_row(name: &str, metrics: Metrics) -> Row {
+    Row {
+        method: name.into(),
+        backbone: "-".into(),
+        model_id: None,
+        predictor: None,
+        encoder: None,
+        encoder_objective: None,
+        epochs: None,
+        paper: Vec::new(),
+        paper_epochs: None,
+        metrics,
     }
+}
+
+/// The rows of the report in the paper's order: the two reference baselines, then the models.
+fn report_rows(store: &Store, files: &[ModelFile], acc: &[Accum]) -> Result<Vec<Row>, DynError> {
+    let n = files.len();
+    let mut rows: Vec<(u8, Row)> = vec![
+        (0, baseline_row("hold still", acc[n].finish())),
+        (1, baseline_row("constant velocity", acc[n + 1].finish())),
+    ];
     for (i, f) in files.iter().enumerate() {
         let epochs = match f.predictor {
             PredictorKind::Kbm => None,
@@ -381,7 +438,21 @@ fn evaluate_with(
         ));
     }
     rows.sort_by_key(|(r, _)| *r);
-    let rows: Vec<Row> = rows.into_iter().map(|(_, r)| r).collect();
+    Ok(rows.into_iter().map(|(_, r)| r).collect())
+}
+
+fn evaluate_with(
+    store: &Store,
+    model_id: &str,
+    baselines: &[String],
+    own: Option<Vec<PredictionRow>>,
+) -> Result<Report, DynError> {
+    let (ids, files) = model_files(store, model_id, baselines)?;
+    let main = &files[0];
+    let horizon = main.window.horizon;
+    let (preds, keys) = common_predictions(store, &ids, own, horizon)?;
+    let (acc, frames) = score(store, &ids, &files, &preds, &keys)?;
+    let rows = report_rows(store, &files, &acc)?;
     let notes = order_notes(&rows);
     Ok(Report {
         split: main.test_splits.join(","),
@@ -396,8 +467,6 @@ fn evaluate_with(
     })
 }
 
-/// Checks the order the issue asks for: GRU + frozen encoder < GRU from scratch < KBM < hold
-/// still (on `rmse_pooled`), for the rows present.
 fn order_notes(rows: &[Row]) -> Vec<String> {
     let find = |pred: &dyn Fn(&Row) -> bool| rows.iter().find(|r| pred(r));
     let chain = [
@@ -466,20 +535,9 @@ fn paper_cell(r: &Row, metric: &str, history_s: f64) -> String {
     }
 }
 
-impl fmt::Display for Report {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        writeln!(
-            f,
-            "Dynamics prediction (paper Table 2), split={}: {} samples from {} logs, history {} s, horizon {} s ({} steps at 40 Hz)",
-            self.split,
-            self.samples,
-            self.logs.len(),
-            self.history_s,
-            self.horizon_s,
-            self.steps
-        )?;
-        writeln!(f, "{}", self.rmse_definition)?;
-        writeln!(f)?;
+impl Report {
+    /// The table: one row per method, the paper's figures beside the metric of each.
+    fn write_table(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         // The method and model columns are as wide as their longest entries.
         let w = self
             .rows
@@ -515,24 +573,28 @@ impl fmt::Display for Report {
         for r in &self.rows {
             let m = &r.metrics;
             writeln!(
-                f,
-                "{:<w$} {:<19} {:<wm$} {:>6} {:>8.4} {:>11.4} {:>13} {:>8.4} {:>13} {:>8.4} {:>8.4} {:>8.3} {:>8}",
-                r.method,
-                r.backbone,
-                r.model_id.as_deref().unwrap_or("-"),
-                r.epochs.map_or("-".into(), |e| e.to_string()),
-                m.rmse_pooled,
-                m.rmse_tartandrive,
-                paper_cell(r, "rmse_tartandrive", self.history_s),
-                m.rmse_authors,
-                paper_cell(r, "rmse_authors", self.history_s),
-                m.pos_rmse_m,
-                m.orient_rmse,
-                m.orient_rmse_deg,
-                r.paper_epochs.map_or("-".into(), |e| e.to_string()),
-            )?;
+            f,
+            "{:<w$} {:<19} {:<wm$} {:>6} {:>8.4} {:>11.4} {:>13} {:>8.4} {:>13} {:>8.4} {:>8.4} {:>8.3} {:>8}",
+            r.method,
+            r.backbone,
+            r.model_id.as_deref().unwrap_or("-"),
+            r.epochs.map_or("-".into(), |e| e.to_string()),
+            m.rmse_pooled,
+            m.rmse_tartandrive,
+            paper_cell(r, "rmse_tartandrive", self.history_s),
+            m.rmse_authors,
+            paper_cell(r, "rmse_authors", self.history_s),
+            m.pos_rmse_m,
+            m.orient_rmse,
+            m.orient_rmse_deg,
+            r.paper_epochs.map_or("-".into(), |e| e.to_string()),
+        )?;
         }
-        writeln!(f)?;
+        Ok(())
+    }
+
+    /// Pooled RMSE (and position RMSE) every 10 horizon steps and at the last, per row.
+    fn write_per_step(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         writeln!(
             f,
             "pooled RMSE by horizon step (position RMSE in m in brackets):"
@@ -556,6 +618,27 @@ impl fmt::Display for Report {
             }
             writeln!(f)?;
         }
+        Ok(())
+    }
+}
+
+impl fmt::Display for Report {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(
+            f,
+            "Dynamics prediction (paper Table 2), split={}: {} samples from {} logs, history {} s, horizon {} s ({} steps at 40 Hz)",
+            self.split,
+            self.samples,
+            self.logs.len(),
+            self.history_s,
+            self.horizon_s,
+            self.steps
+        )?;
+        writeln!(f, "{}", self.rmse_definition)?;
+        writeln!(f)?;
+        self.write_table(f)?;
+        writeln!(f)?;
+        self.write_per_step(f)?;
         writeln!(f)?;
         writeln!(
             f,

@@ -222,10 +222,11 @@ fn r2(sse: f64, ys: impl Iterator<Item = f64> + Clone) -> f64 {
     }
 }
 
-/// Fits the KBM to the frames of `logs` (see the module doc).
-pub fn fit(logs: &[LogFrames]) -> Result<KbmFit, DynError> {
+/// Longitudinal rows `([throttle, −v, −1], dv/dt)` of the moving frames (v > 0.5 m/s) and
+/// lateral rows `(v, steer, yaw rate)` of the frames above 1 m/s, from every log.
+fn fit_rows(logs: &[LogFrames]) -> (Vec<([f64; 3], f64)>, Vec<(f64, f64, f64)>) {
     let mut long: Vec<([f64; 3], f64)> = Vec::new();
-    let mut lat: Vec<(f64, f64, f64)> = Vec::new(); // (v, steer, yaw rate)
+    let mut lat: Vec<(f64, f64, f64)> = Vec::new();
     for f in logs {
         let k = kinematics(f);
         for j in 1..f.len().saturating_sub(1) {
@@ -244,6 +245,59 @@ pub fn fit(logs: &[LogFrames]) -> Result<KbmFit, DynError> {
             }
         }
     }
+    (long, lat)
+}
+
+/// The lateral fit's squared error and closed-form `1/L` at steering gain `ks` and limit `lim`.
+fn lateral_sse(lat: &[(f64, f64, f64)], ks: f64, lim: f64) -> (f64, f64) {
+    let (mut rg, mut gg, mut rr) = (0.0, 0.0, 0.0);
+    for &(v, s, r) in lat {
+        let g = v * (ks * s).clamp(-lim, lim).tan();
+        rg += r * g;
+        gg += g * g;
+        rr += r * r;
+    }
+    if gg <= 0.0 {
+        return (f64::INFINITY, 0.0);
+    }
+    let c = rg / gg;
+    (rr - c * rg, c)
+}
+
+/// The lateral fit: `(sse, K_s, δ_max, 1/L)` of the best (K_s, δ_max) on a coarse grid (0.05
+/// rad) and then a fine one (0.005 rad) around it.
+fn fit_lateral(lat: &[(f64, f64, f64)]) -> (f64, f64, f64, f64) {
+    // Only K_s / L is identifiable at small angles, so K_s and δ_max are kept in a plausible
+    // range (0.2–1.2 rad, 11–69°) instead of letting the grid wander to a 3 cm wheelbase.
+    let (lo, hi) = (0.2, 1.2);
+    let mut best = (f64::INFINITY, 0.5, 0.6, 0.0); // (sse, ks, lim, 1/L)
+    let try_point = |ks: f64, lim: f64, best: &mut (f64, f64, f64, f64)| {
+        let (sse, c) = lateral_sse(lat, ks, lim);
+        if sse < best.0 - 1e-12 {
+            *best = (sse, ks, lim, c);
+        }
+    };
+    for i in 0..=20 {
+        for j in 0..=20 {
+            try_point(lo + 0.05 * i as f64, lo + 0.05 * j as f64, &mut best);
+        }
+    }
+    let (_, ks0, lim0, _) = best;
+    for i in -10..=10 {
+        let ks = ks0 + 0.005 * i as f64;
+        for j in -10..=10 {
+            let lim = lim0 + 0.005 * j as f64;
+            if (lo..=hi).contains(&ks) && (lo..=hi).contains(&lim) {
+                try_point(ks, lim, &mut best);
+            }
+        }
+    }
+    best
+}
+
+/// Fits the KBM to the frames of `logs` (see the module doc).
+pub fn fit(logs: &[LogFrames]) -> Result<KbmFit, DynError> {
+    let (long, lat) = fit_rows(logs);
     if long.len() < 10 || lat.len() < 10 {
         return Err(DynError::NoData {
             root: "the train logs".into(),
@@ -261,51 +315,7 @@ pub fn fit(logs: &[LogFrames]) -> Result<KbmFit, DynError> {
         .iter()
         .map(|(x, y)| (ku * x[0] + kv * x[1] + k0 * x[2] - y).powi(2))
         .sum();
-
-    // Lateral: grid over (K_s, δ_max), closed-form 1/L.
-    let eval = |ks: f64, lim: f64| -> (f64, f64) {
-        let (mut rg, mut gg, mut rr) = (0.0, 0.0, 0.0);
-        for &(v, s, r) in &lat {
-            let g = v * (ks * s).clamp(-lim, lim).tan();
-            rg += r * g;
-            gg += g * g;
-            rr += r * r;
-        }
-        if gg <= 0.0 {
-            return (f64::INFINITY, 0.0);
-        }
-        let c = rg / gg;
-        (rr - c * rg, c)
-    };
-    // Only K_s / L is identifiable at small angles, so K_s and δ_max are kept in a plausible
-    // range (0.2–1.2 rad, 11–69°) instead of letting the grid wander to a 3 cm wheelbase.
-    let (lo, hi) = (0.2, 1.2);
-    let mut best = (f64::INFINITY, 0.5, 0.6, 0.0); // (sse, ks, lim, 1/L)
-    for i in 0..=20 {
-        let ks = lo + 0.05 * i as f64;
-        for j in 0..=20 {
-            let lim = lo + 0.05 * j as f64;
-            let (sse, c) = eval(ks, lim);
-            if sse < best.0 - 1e-12 {
-                best = (sse, ks, lim, c);
-            }
-        }
-    }
-    let (_, ks0, lim0, _) = best;
-    for i in -10..=10 {
-        let ks = ks0 + 0.005 * i as f64;
-        for j in -10..=10 {
-            let lim = lim0 + 0.005 * j as f64;
-            if !(lo..=hi).contains(&ks) || !(lo..=hi).contains(&lim) {
-                continue;
-            }
-            let (sse, c) = eval(ks, lim);
-            if sse < best.0 - 1e-12 {
-                best = (sse, ks, lim, c);
-            }
-        }
-    }
-    let (sse_lat, ks, lim, inv_l) = best;
+    let (sse_lat, ks, lim, inv_l) = fit_lateral(&lat);
     if inv_l.is_nan() || inv_l <= 0.0 {
         return Err(DynError::Config(
             "the lateral KBM fit found no positive wheelbase (does steering turn the vehicle?)"

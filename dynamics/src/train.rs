@@ -354,54 +354,73 @@ fn same_tensors(a: &[(String, Tensor)], b: &[(String, Tensor)]) -> bool {
             .all(|((na, ta), (nb, tb))| na == nb && ta.equal(tb))
 }
 
-/// Trains `cfg.model_id`; see the module doc.
-pub fn train(cfg: &DynTrainConfig) -> Result<DynTrainReport, DynError> {
-    let t_start = Instant::now();
-    let window = cfg.validate()?;
-    let store = Store::open_existing(&cfg.store)?;
-    let dir = store.dynamics(&cfg.model_id)?;
-    let root = store.root().display().to_string();
-    if dir.exists() && !cfg.resume {
+/// The model already in the store, when `cfg` resumes it; an error when it exists and `cfg`
+/// does not resume, or when it was trained otherwise than `cfg` asks.
+fn previous_model(
+    cfg: &DynTrainConfig,
+    store: &Store,
+    dir: &DynamicsDir,
+    window: Window,
+) -> Result<Option<ModelFile>, DynError> {
+    if !dir.exists() {
+        return Ok(None);
+    }
+    if !cfg.resume {
         return Err(DynError::Config(format!(
             "dynamics model `{}` already exists in {}; pass --resume to continue it, or pick another --model-id",
             cfg.model_id,
             dir.path().display()
         )));
     }
-    let previous = if dir.exists() {
-        Some(read_model_file(&store, &cfg.model_id)?)
-    } else {
-        None
-    };
-    if let Some(p) = &previous {
-        let same = p.predictor == cfg.predictor
-            && p.encoder == cfg.encoder
-            && p.window == window
-            && (cfg.predictor == PredictorKind::Kbm
-                || p.net.as_ref() == Some(&cfg.net_config(&window)));
-        if !same {
-            return Err(DynError::Config(format!(
-                "cannot resume `{}`: it was trained as {} (encoder {:?}, history {} s, horizon {} s, stride {} s), not as asked",
-                cfg.model_id,
-                p.predictor.name(),
-                p.encoder,
-                p.window.history_s(),
-                p.window.horizon_s(),
-                p.window.stride as f64 * crate::sample::FRAME_DT
-            )));
-        }
+    let p = read_model_file(store, &cfg.model_id)?;
+    let same = p.predictor == cfg.predictor
+        && p.encoder == cfg.encoder
+        && p.window == window
+        && (cfg.predictor == PredictorKind::Kbm
+            || p.net.as_ref() == Some(&cfg.net_config(&window)));
+    if !same {
+        return Err(DynError::Config(format!(
+            "cannot resume `{}`: it was trained as {} (encoder {:?}, history {} s, horizon {} s, stride {} s), not as asked",
+            cfg.model_id,
+            p.predictor.name(),
+            p.encoder,
+            p.window.history_s(),
+            p.window.horizon_s(),
+            p.window.stride as f64 * crate::sample::FRAME_DT
+        )));
     }
-    let train_logs = load_split(&store, &cfg.train_splits)?;
-    let test_logs = load_split(&store, &cfg.test_splits)?;
-    let train_ids: Vec<String> = train_logs.iter().map(|f| f.log_id.clone()).collect();
-    let test_ids: Vec<String> = test_logs.iter().map(|f| f.log_id.clone()).collect();
-    let train_ds = cut(train_logs, window, "train", &root)?;
-    let test_ds = cut(test_logs, window, "test", &root)?;
+    Ok(Some(p))
+}
+
+/// The train and test samples, cut from the catalog's splits.
+fn datasets(
+    cfg: &DynTrainConfig,
+    store: &Store,
+    window: Window,
+) -> Result<(Dataset, Dataset), DynError> {
+    let root = store.root().display().to_string();
+    let train_logs = load_split(store, &cfg.train_splits)?;
+    let test_logs = load_split(store, &cfg.test_splits)?;
+    Ok((
+        cut(train_logs, window, "train", &root)?,
+        cut(test_logs, window, "test", &root)?,
+    ))
+}
+
+/// The model's `config.json` before fitting: what it is and what it is trained on.
+fn model_file(
+    cfg: &DynTrainConfig,
+    store: &Store,
+    window: Window,
+    train_ds: &Dataset,
+    test_ds: &Dataset,
+) -> Result<ModelFile, DynError> {
+    let ids = |d: &Dataset| d.logs.iter().map(|f| f.log_id.clone()).collect::<Vec<_>>();
     let encoder_objective = match &cfg.encoder {
         Some(m) => Some(encoder_objective(store.root(), m)?),
         None => None,
     };
-    let mut file = ModelFile {
+    Ok(ModelFile {
         model_id: cfg.model_id.clone(),
         predictor: cfg.predictor,
         encoder: cfg.encoder.clone(),
@@ -413,8 +432,8 @@ pub fn train(cfg: &DynTrainConfig) -> Result<DynTrainReport, DynError> {
         normaliser: None,
         train_splits: cfg.train_splits.clone(),
         test_splits: cfg.test_splits.clone(),
-        train_logs: train_ids.clone(),
-        test_logs: test_ids,
+        train_logs: ids(train_ds),
+        test_logs: ids(test_ds),
         train_samples: train_ds.len(),
         test_samples: test_ds.len(),
         epochs: cfg.epochs,
@@ -422,32 +441,43 @@ pub fn train(cfg: &DynTrainConfig) -> Result<DynTrainReport, DynError> {
         lr: cfg.lr,
         seed: cfg.seed,
         parameters: 0,
-    };
-    let device = mcrl_trainer::parse_device(&cfg.device)?;
-    let (predictor, state, start_epoch, encoder_unchanged) = match cfg.predictor {
-        PredictorKind::Kbm => {
-            let fit = kbm::fit(&train_ds.logs)?;
-            tracing::info!(?fit, "fitted the KBM");
-            let params = fit.params;
-            file.kbm = Some(fit);
-            write_json(&dir, DynamicsFile::Config, &file)?;
-            (
-                Predictor::from_parts(file.clone(), Inner::Kbm(params), device),
-                TrainState::default(),
-                0,
-                None,
-            )
-        }
-        PredictorKind::Gru | PredictorKind::Informer => {
-            let (p, st, start, unchanged) =
-                train_net(cfg, &store, &dir, &mut file, previous, &train_ds, device)?;
-            (p, st, start, Some(unchanged))
-        }
-    };
-    // Predict every test sample and publish the predictions, then score them from the store.
+    })
+}
+
+/// What fitting or training leaves: the predictor, its training state, the epoch it started
+/// from and whether the frozen encoder stayed unchanged (None: a KBM, which has none).
+struct Trained {
+    predictor: Predictor,
+    state: TrainState,
+    start_epoch: usize,
+    encoder_unchanged: Option<bool>,
+}
+
+/// Fits the KBM on the train logs' frames.
+fn fit_kbm(
+    dir: &DynamicsDir,
+    file: &mut ModelFile,
+    train_ds: &Dataset,
+    device: Device,
+) -> Result<Trained, DynError> {
+    let fit = kbm::fit(&train_ds.logs)?;
+    tracing::info!(?fit, "fitted the KBM");
+    let params = fit.params;
+    file.kbm = Some(fit);
+    write_json(dir, DynamicsFile::Config, &*file)?;
+    Ok(Trained {
+        predictor: Predictor::from_parts(file.clone(), Inner::Kbm(params), device),
+        state: TrainState::default(),
+        start_epoch: 0,
+        encoder_unchanged: None,
+    })
+}
+
+/// The prediction rows of every test sample (horizon steps 1..=f of each).
+fn predict_test(predictor: &Predictor, test_ds: &Dataset) -> Result<Vec<PredictionRow>, DynError> {
     let inputs: Vec<_> = (0..test_ds.len()).map(|i| test_ds.input(i)).collect();
     let poses = predictor.predict(&inputs)?;
-    let mut rows = Vec::with_capacity(test_ds.len() * window.horizon);
+    let mut rows = Vec::with_capacity(test_ds.len() * test_ds.window.horizon);
     for (i, traj) in poses.iter().enumerate() {
         for (k, p) in traj.iter().enumerate() {
             rows.push(PredictionRow {
@@ -459,6 +489,32 @@ pub fn train(cfg: &DynTrainConfig) -> Result<DynTrainReport, DynError> {
             });
         }
     }
+    Ok(rows)
+}
+
+/// Trains `cfg.model_id`; see the module doc.
+pub fn train(cfg: &DynTrainConfig) -> Result<DynTrainReport, DynError> {
+    let t_start = Instant::now();
+    let window = cfg.validate()?;
+    let store = Store::open_existing(&cfg.store)?;
+    let dir = store.dynamics(&cfg.model_id)?;
+    let previous = previous_model(cfg, &store, &dir, window)?;
+    let (train_ds, test_ds) = datasets(cfg, &store, window)?;
+    let mut file = model_file(cfg, &store, window, &train_ds, &test_ds)?;
+    let device = mcrl_trainer::parse_device(&cfg.device)?;
+    let trained = match cfg.predictor {
+        PredictorKind::Kbm => fit_kbm(&dir, &mut file, &train_ds, device)?,
+        PredictorKind::Gru | PredictorKind::Informer => {
+            train_net(cfg, &store, &dir, &mut file, previous, &train_ds, device)?
+        }
+    };
+    let Trained {
+        predictor,
+        state,
+        start_epoch,
+        encoder_unchanged,
+    } = trained;
+    let rows = predict_test(&predictor, &test_ds)?;
     // Scored before they are published, so that their files carry the figures (SPEC §8).
     let report = evaluate_predictions(&store, &cfg.model_id, rows.clone())?;
     let predictions = dir.write_predictions(&rows, &metrics_metadata(&report, &cfg.model_id))?;
@@ -468,7 +524,7 @@ pub fn train(cfg: &DynTrainConfig) -> Result<DynTrainReport, DynError> {
         predictor: cfg.predictor,
         encoder: cfg.encoder.clone(),
         device: format!("{device:?}").to_lowercase(),
-        train_logs: train_ids.len(),
+        train_logs: train_ds.logs.len(),
         train_samples: train_ds.len(),
         test_samples: test_ds.len(),
         start_epoch,
@@ -483,7 +539,152 @@ pub fn train(cfg: &DynTrainConfig) -> Result<DynTrainReport, DynError> {
     })
 }
 
-#[allow(clippy::too_many_arguments)]
+/// The whole train set as tensors on the CPU, and the loss weights on the device.
+struct TrainTensors {
+    n: i64,
+    hist: Tensor,
+    fut: Tensor,
+    tgt: Tensor,
+    /// The frozen encoder's embeddings of every sample's history.
+    emb: Option<Tensor>,
+    /// Per pose component, `1 / target_std²`.
+    weights: Tensor,
+}
+
+impl TrainTensors {
+    fn new(
+        a: Arrays,
+        ds: &Dataset,
+        norm: &Normaliser,
+        emb: Option<Tensor>,
+        device: Device,
+    ) -> Self {
+        let (h, f) = (ds.window.history as i64, ds.window.horizon as i64);
+        let n = ds.len() as i64;
+        let inv_var: Vec<f32> = norm.target_std.iter().map(|s| 1.0 / (s * s)).collect();
+        Self {
+            n,
+            hist: Tensor::from_slice(&a.hist).view([n, h, N_FEAT as i64]),
+            fut: Tensor::from_slice(&a.fut).view([n, f, N_ACTION as i64]),
+            tgt: Tensor::from_slice(&a.tgt).view([n, f, POSE_LEN as i64]),
+            emb,
+            weights: Tensor::from_slice(&inv_var).to_device(device),
+        }
+    }
+
+    /// The batch of samples `idx` on `device`, and its targets.
+    fn batch(&self, idx: &[i64], device: Device) -> (NetInput, Tensor) {
+        let ix = Tensor::from_slice(idx);
+        let x = NetInput {
+            hist: self.hist.index_select(0, &ix).to_device(device),
+            fut: self.fut.index_select(0, &ix).to_device(device),
+            emb: self
+                .emb
+                .as_ref()
+                .map(|e| e.index_select(0, &ix).to_device(device)),
+        };
+        (x, self.tgt.index_select(0, &ix).to_device(device))
+    }
+}
+
+/// Continues the model's last checkpoint into `vs` and `opt` when `cfg` resumes.
+fn resume(
+    cfg: &DynTrainConfig,
+    dir: &DynamicsDir,
+    vs: &mut VarStore,
+    opt: &mut Adam,
+) -> Result<TrainState, DynError> {
+    let Some(ckpt) = dir.find_checkpoint().filter(|_| cfg.resume) else {
+        return Ok(TrainState::default());
+    };
+    let files = CheckpointFiles::of(&ckpt);
+    let state = read_state(&files.state)?;
+    vs.load(&files.weights).map_err(|e| DynError::BadModel {
+        model_id: cfg.model_id.clone(),
+        reason: format!("{} does not fit the network: {e}", files.weights.display()),
+    })?;
+    opt.load(&files.optimizer, state.adam_step)?;
+    tracing::info!(model = %cfg.model_id, epochs_done = state.epochs_done, "resuming");
+    Ok(state)
+}
+
+/// One epoch over the train set in a seeded order; its metrics.
+fn run_epoch(
+    cfg: &DynTrainConfig,
+    net: &DynamicsNet,
+    opt: &mut Adam,
+    data: &TrainTensors,
+    epoch: usize,
+    state: &mut TrainState,
+) -> Result<EpochMetrics, DynError> {
+    let t0 = Instant::now();
+    let device = data.weights.device();
+    let mut order: Vec<i64> = (0..data.n).collect();
+    order.shuffle(&mut ChaCha8Rng::seed_from_u64(
+        cfg.seed.wrapping_mul(1_000_003).wrapping_add(epoch as u64),
+    ));
+    let bs = cfg.batch_size;
+    let pb = progress(
+        cfg.progress,
+        order.len().div_ceil(bs) as u64,
+        epoch,
+        cfg.epochs,
+    );
+    let (mut steps, mut loss_sum) = (0u64, 0f64);
+    for idx in order.chunks(bs) {
+        let (x, tgt) = data.batch(idx, device);
+        let pred = net.forward_t(&x, true)?;
+        let loss = ((pred - tgt).square() * &data.weights).mean(Kind::Float);
+        let (lv, _) = opt
+            .guarded_step(&loss, cfg.grad_clip)
+            .map_err(|d| DynError::NonFinite {
+                epoch,
+                step: state.global_step,
+                what: d.what,
+                value: d.value,
+            })?;
+        state.global_step += 1;
+        steps += 1;
+        loss_sum += lv;
+        pb.set_message(format!("loss {lv:.4}"));
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    let seconds = t0.elapsed().as_secs_f64();
+    Ok(EpochMetrics {
+        epoch,
+        steps,
+        samples: data.n as u64,
+        loss_mean: loss_sum / steps.max(1) as f64,
+        lr: opt.lr,
+        seconds,
+        samples_per_s: data.n as f64 / seconds.max(1e-9),
+    })
+}
+
+/// Whether the frozen encoder's variables are what was loaded (an error when they are not).
+fn check_frozen(
+    cfg: &DynTrainConfig,
+    encoder: Option<&StateEncoder>,
+    before: Option<&[(String, Tensor)]>,
+) -> Result<bool, DynError> {
+    let (Some(e), Some(before)) = (encoder, before) else {
+        return Ok(true);
+    };
+    if same_tensors(before, &e.parameters()) && !e.any_trainable() {
+        return Ok(true);
+    }
+    Err(DynError::BadModel {
+        model_id: cfg.model_id.clone(),
+        reason: format!(
+            "the frozen encoder of {} changed during training",
+            e.model_id()
+        ),
+    })
+}
+
+/// Trains a GRU or Informer network: normaliser, frozen embeddings, network, optimiser (from
+/// the last checkpoint on `--resume`), then the epochs, a checkpoint after each.
 fn train_net(
     cfg: &DynTrainConfig,
     store: &Store,
@@ -492,12 +693,10 @@ fn train_net(
     previous: Option<ModelFile>,
     ds: &Dataset,
     device: Device,
-) -> Result<(Predictor, TrainState, usize, bool), DynError> {
+) -> Result<Trained, DynError> {
     if let Some(n) = cfg.torch_threads {
         tch::set_num_threads(n as i32);
     }
-    let (h, f) = (ds.window.history as i64, ds.window.horizon as i64);
-    let n = ds.len() as i64;
     let a = arrays(ds);
     // Resuming keeps the statistics the weights were trained with.
     let norm = match previous.as_ref().and_then(|p| p.normaliser.clone()) {
@@ -509,22 +708,8 @@ fn train_net(
         None => None,
     };
     let frozen_before = encoder.as_ref().map(|e| e.parameters());
-    let emb_all = match &encoder {
-        Some(e) => Some(embed_all(ds, e)?),
-        None => None,
-    };
-    let hist_all = Tensor::from_slice(&a.hist).view([n, h, N_FEAT as i64]);
-    let fut_all = Tensor::from_slice(&a.fut).view([n, f, N_ACTION as i64]);
-    let tgt_all = Tensor::from_slice(&a.tgt).view([n, f, POSE_LEN as i64]);
-    drop(a);
-    let weights = Tensor::from_slice(
-        &norm
-            .target_std
-            .iter()
-            .map(|s| 1.0 / (s * s))
-            .collect::<Vec<f32>>(),
-    )
-    .to_device(device);
+    let emb = encoder.as_ref().map(|e| embed_all(ds, e)).transpose()?;
+    let data = TrainTensors::new(a, ds, &norm, emb, device);
 
     let net_cfg = cfg.net_config(&ds.window);
     tch::manual_seed(cfg.seed as i64);
@@ -538,17 +723,7 @@ fn train_net(
     // ProbSparse key samples: a stream from --seed (restarted, not continued, on --resume).
     net.reseed(cfg.seed);
     let mut opt = Adam::new(&vs, cfg.lr);
-    let mut state = TrainState::default();
-    if let Some(ckpt) = dir.find_checkpoint().filter(|_| cfg.resume) {
-        let files = CheckpointFiles::of(&ckpt);
-        state = read_state(&files.state)?;
-        vs.load(&files.weights).map_err(|e| DynError::BadModel {
-            model_id: cfg.model_id.clone(),
-            reason: format!("{} does not fit the network: {e}", files.weights.display()),
-        })?;
-        opt.load(&files.optimizer, state.adam_step)?;
-        tracing::info!(model = %cfg.model_id, epochs_done = state.epochs_done, "resuming");
-    }
+    let mut state = resume(cfg, dir, &mut vs, &mut opt)?;
     file.net = Some(net_cfg);
     file.normaliser = Some(norm);
     file.parameters = vs
@@ -559,57 +734,8 @@ fn train_net(
     write_json(dir, DynamicsFile::Config, &*file)?;
 
     let start_epoch = state.epochs_done;
-    let bs = cfg.batch_size;
     for epoch in start_epoch..cfg.epochs {
-        let t0 = Instant::now();
-        let mut order: Vec<i64> = (0..n).collect();
-        order.shuffle(&mut ChaCha8Rng::seed_from_u64(
-            cfg.seed.wrapping_mul(1_000_003).wrapping_add(epoch as u64),
-        ));
-        let pb = progress(
-            cfg.progress,
-            order.len().div_ceil(bs) as u64,
-            epoch,
-            cfg.epochs,
-        );
-        let (mut steps, mut loss_sum) = (0u64, 0f64);
-        for idx in order.chunks(bs) {
-            let ix = Tensor::from_slice(idx);
-            let x = NetInput {
-                hist: hist_all.index_select(0, &ix).to_device(device),
-                fut: fut_all.index_select(0, &ix).to_device(device),
-                emb: emb_all
-                    .as_ref()
-                    .map(|e| e.index_select(0, &ix).to_device(device)),
-            };
-            let tgt = tgt_all.index_select(0, &ix).to_device(device);
-            let pred = net.forward_t(&x, true)?;
-            let loss = ((pred - tgt).square() * &weights).mean(Kind::Float);
-            let (lv, _) =
-                opt.guarded_step(&loss, cfg.grad_clip)
-                    .map_err(|d| DynError::NonFinite {
-                        epoch,
-                        step: state.global_step,
-                        what: d.what,
-                        value: d.value,
-                    })?;
-            state.global_step += 1;
-            steps += 1;
-            loss_sum += lv;
-            pb.set_message(format!("loss {lv:.4}"));
-            pb.inc(1);
-        }
-        pb.finish_and_clear();
-        let seconds = t0.elapsed().as_secs_f64();
-        let m = EpochMetrics {
-            epoch,
-            steps,
-            samples: n as u64,
-            loss_mean: loss_sum / steps.max(1) as f64,
-            lr: opt.lr,
-            seconds,
-            samples_per_s: n as f64 / seconds.max(1e-9),
-        };
+        let m = run_epoch(cfg, &net, &mut opt, &data, epoch, &mut state)?;
         tracing::info!(
             epoch,
             loss = m.loss_mean,
@@ -622,33 +748,19 @@ fn train_net(
         save_checkpoint(dir, &vs, &opt, &state)?;
         write_metrics(dir, &state.metrics)?;
     }
-    let unchanged = match (&encoder, &frozen_before) {
-        (Some(e), Some(before)) => {
-            let same = same_tensors(before, &e.parameters()) && !e.any_trainable();
-            if !same {
-                return Err(DynError::BadModel {
-                    model_id: cfg.model_id.clone(),
-                    reason: format!(
-                        "the frozen encoder of {} changed during training",
-                        e.model_id()
-                    ),
-                });
-            }
-            same
-        }
-        _ => true,
-    };
+    let unchanged = check_frozen(cfg, encoder.as_ref(), frozen_before.as_deref())?;
     vs.freeze();
-    let p = Predictor::from_parts(
-        file.clone(),
-        Inner::Net(Box::new(NetParts {
-            _vs: vs,
-            net,
-            encoder,
-        })),
-        device,
-    );
-    Ok((p, state, start_epoch, unchanged))
+    let parts = NetParts {
+        _vs: vs,
+        net,
+        encoder,
+    };
+    Ok(Trained {
+        predictor: Predictor::from_parts(file.clone(), Inner::Net(Box::new(parts)), device),
+        state,
+        start_epoch,
+        encoder_unchanged: Some(unchanged),
+    })
 }
 
 fn progress(on: bool, steps: u64, epoch: usize, epochs: usize) -> indicatif::ProgressBar {
