@@ -1,15 +1,33 @@
 //! `http_bench`: `POST /v1/search/scenes` by triplet id against a real `mcrl serve` (in this
-//! process, on a loopback port) over a generated store of `--n` embeddings, driven by a small
-//! keep-alive load generator (`--conns` connections for `--secs` seconds, random ids). Prints
-//! p50 / p90 / p99 latency, requests/s and the error count.
+//! process, on a loopback port) over a generated store of `--n` clustered unit embeddings,
+//! searched exactly or through HNSW (`--index`).
+//!
+//! Two measurements:
+//! - **latency at fixed offered loads** (`--rates`, requests/s, open loop): request `i` is due
+//!   at `t0 + i / rate` whatever happened before; latency runs from that scheduled time to the
+//!   end of the response, so a request that waits for a free connection or a slow server is
+//!   counted with its wait (no coordinated omission). p50 / p90 / p99 / p99.9 per rate.
+//! - **saturation throughput** (closed loop): `--conns` keep-alive connections, each sending
+//!   its next request as soon as the last one is answered, for `--secs` seconds.
+//!
+//! The load generator shares the machine's cores with the server, so it is built not to take
+//! them: every request is formatted before the clock starts; the open-loop connections are
+//! plain threads that block in `sleep` until a request is due and in `read` while the server
+//! works (no spinning, no async runtime of its own); a connection takes the next due request
+//! only when its last one is answered (`--open-conns` of them, so at most that many are in
+//! flight). Requests sent more than 1 ms after their scheduled time — every connection busy,
+//! or a thread woken late — are counted as "late"; their wait is in their latency, so a slow
+//! generator makes the server look slower, never faster.
 //!
 //! ```text
-//! cargo run -p mcrl-api --example http_bench -- [--n 100000] [--conns 8] [--secs 10] [--k 10]
+//! cargo run -p mcrl-api --example http_bench -- [--n 100000] [--index exact|hnsw]
+//!     [--rates 50,100,200] [--rate-secs 10] [--open-conns 16] [--conns 8] [--secs 10] [--k 10]
 //! ```
 
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::{SocketAddr, TcpStream};
 use std::path::Path;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -18,17 +36,25 @@ use arrow::array::{
 };
 use arrow::datatypes::{DataType, Field, Schema};
 use mcrl_api::search;
-use mcrl_api::ServeConfig;
+use mcrl_api::{IndexKind, ServeConfig};
 use parquet::arrow::ArrowWriter;
 
 const DIM: usize = 128;
 
-fn arg(name: &str, default: usize) -> usize {
+fn arg_text(name: &str) -> Option<String> {
     let args: Vec<String> = std::env::args().collect();
     args.iter()
         .position(|a| a == name)
         .and_then(|i| args.get(i + 1))
-        .map(|v| v.parse().expect("number"))
+        .cloned()
+}
+
+fn arg(name: &str, default: usize) -> usize {
+    arg_text(name)
+        .map(|v| {
+            v.parse()
+                .unwrap_or_else(|_| panic!("{name} takes a number, not {v}"))
+        })
         .unwrap_or(default)
 }
 
@@ -50,6 +76,35 @@ fn list(values: Vec<f32>) -> ArrayRef {
         FixedSizeListArray::try_new(f, DIM as i32, Arc::new(Float32Array::from(values)), None)
             .expect("list"),
     )
+}
+
+/// `n` unit vectors around `n / 256` random centres, `normalize(c + 0.6·u)` with `u` a random
+/// unit vector: clustered like real embeddings (uniform noise is the worst case for a graph
+/// index, and what an exact scan costs does not depend on the data).
+fn clustered(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed;
+    let mut rnd = || {
+        s = s.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = s;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        ((z ^ (z >> 31)) >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+    };
+    let mut unit = |out: &mut [f32]| {
+        out.iter_mut().for_each(|v| *v = rnd());
+        search::normalize(out);
+    };
+    let n_centres = (n / 256).max(1);
+    let mut centres = vec![0f32; n_centres * DIM];
+    centres.chunks_mut(DIM).for_each(&mut unit);
+    let mut out = vec![0f32; n * DIM];
+    for (i, row) in out.chunks_mut(DIM).enumerate() {
+        unit(row);
+        let c = &centres[(i * 7919 % n_centres) * DIM..][..DIM];
+        row.iter_mut().zip(c).for_each(|(x, c)| *x = c + 0.6 * *x);
+        search::normalize(row);
+    }
+    out
 }
 
 /// Metadata-only triplets (10 logs, split by log) and one model of random unit embeddings.
@@ -90,22 +145,8 @@ fn make_store(root: &Path, n: usize) -> Vec<String> {
             &batch,
         );
     }
-    let mut s = 12345u64;
-    let mut rnd = || {
-        s = s.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = s;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        ((z ^ (z >> 31)) >> 40) as f32 / (1u64 << 24) as f32 - 0.5
-    };
-    let mut loco: Vec<f32> = (0..n * DIM).map(|_| rnd()).collect();
-    let mut scene: Vec<f32> = (0..n * DIM).map(|_| rnd()).collect();
-    loco.chunks_mut(DIM).for_each(|r| {
-        search::normalize(r);
-    });
-    scene.chunks_mut(DIM).for_each(|r| {
-        search::normalize(r);
-    });
+    let loco = clustered(n, 12345);
+    let scene = clustered(n, 54321);
     let schema = Arc::new(Schema::new(vec![
         Field::new("triplet_id", DataType::Utf8, false),
         Field::new("locomotion", mcrl_schemas::tables::embedding_type(), false),
@@ -123,8 +164,9 @@ fn make_store(root: &Path, n: usize) -> Vec<String> {
     // Per-log embeddings (SPEC §5): the rows of log NN go to its own folder.
     for l in 0..logs {
         let log = format!("log{l:02}");
+        let prefix = format!("{log}:");
         let rows: Vec<u32> = (0..ids.len() as u32)
-            .filter(|&i| ids[i as usize].starts_with(&format!("{log}:")))
+            .filter(|&i| ids[i as usize].starts_with(&prefix))
             .collect();
         if rows.is_empty() {
             continue;
@@ -146,84 +188,202 @@ fn make_store(root: &Path, n: usize) -> Vec<String> {
     ids
 }
 
-/// One keep-alive connection sending requests until `until`; returns latencies (µs), errors.
-fn client(
-    addr: SocketAddr,
-    ids: Arc<Vec<String>>,
-    k: usize,
-    until: Instant,
-    seed: u64,
-) -> (Vec<u32>, usize) {
-    let mut lat = Vec::new();
-    let mut errors = 0;
+/// The request bytes of a search by a random triplet id (an LCG on `seed`), `count` of them.
+fn requests(addr: SocketAddr, ids: &[String], k: usize, count: usize, seed: u64) -> Vec<Vec<u8>> {
     let mut s = seed;
-    let connect = || {
-        let c = TcpStream::connect(addr).expect("connect");
-        c.set_nodelay(true).expect("nodelay");
-        BufReader::new(c)
-    };
-    let mut conn = connect();
-    while Instant::now() < until {
-        s = s
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        let id = &ids[(s >> 33) as usize % ids.len()];
-        let body = format!("{{\"triplet_id\":\"{id}\",\"k\":{k}}}");
-        let req = format!(
-            "POST /v1/search/scenes HTTP/1.1\r\nHost: {addr}\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
-            body.len()
-        );
-        let t = Instant::now();
-        let ok = (|| -> std::io::Result<bool> {
-            conn.get_mut().write_all(req.as_bytes())?;
-            let mut line = String::new();
-            conn.read_line(&mut line)?;
-            let status_ok = line.split_whitespace().nth(1) == Some("200");
-            let mut len = 0usize;
-            loop {
-                line.clear();
-                conn.read_line(&mut line)?;
-                if line == "\r\n" || line.is_empty() {
-                    break;
-                }
-                if let Some((k, v)) = line.split_once(':') {
-                    if k.eq_ignore_ascii_case("content-length") {
-                        len = v.trim().parse().unwrap_or(0);
-                    }
-                }
-            }
-            let mut buf = vec![0u8; len];
-            conn.read_exact(&mut buf)?;
-            Ok(status_ok)
-        })();
-        match ok {
-            Ok(true) => lat.push(t.elapsed().as_micros() as u32),
-            Ok(false) => errors += 1,
-            Err(_) => {
-                errors += 1;
-                conn = connect();
+    (0..count)
+        .map(|_| {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            let id = &ids[(s >> 33) as usize % ids.len()];
+            let body = format!("{{\"triplet_id\":\"{id}\",\"k\":{k}}}");
+            format!(
+                "POST /v1/search/scenes HTTP/1.1\r\nHost: {addr}\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
+                body.len()
+            )
+            .into_bytes()
+        })
+        .collect()
+}
+
+fn connect(addr: SocketAddr) -> BufReader<TcpStream> {
+    let c = TcpStream::connect(addr).expect("connect to the bench server");
+    c.set_nodelay(true).expect("nodelay");
+    BufReader::new(c)
+}
+
+/// Sends one request and reads its whole response; whether the status was 200.
+fn exchange(
+    conn: &mut BufReader<TcpStream>,
+    req: &[u8],
+    line: &mut String,
+    body: &mut Vec<u8>,
+) -> std::io::Result<bool> {
+    conn.get_mut().write_all(req)?;
+    line.clear();
+    conn.read_line(line)?;
+    let status_ok = line.split_whitespace().nth(1) == Some("200");
+    let mut len = 0usize;
+    loop {
+        line.clear();
+        conn.read_line(line)?;
+        if line == "\r\n" || line.is_empty() {
+            break;
+        }
+        if let Some((k, v)) = line.split_once(':') {
+            if k.eq_ignore_ascii_case("content-length") {
+                len = v.trim().parse().unwrap_or(0);
             }
         }
     }
-    (lat, errors)
+    body.resize(len, 0);
+    conn.read_exact(body)?;
+    Ok(status_ok)
 }
 
-fn main() {
-    let n = arg("--n", 100_000);
-    let conns = arg("--conns", 8);
-    let secs = arg("--secs", 10);
-    let k = arg("--k", 10);
-    let dir = tempfile::tempdir().expect("tempdir");
-    let t = Instant::now();
-    let ids = Arc::new(make_store(dir.path(), n));
-    println!(
-        "http_bench: store of {n} embeddings written in {:.1} s",
-        t.elapsed().as_secs_f64()
-    );
+/// Latencies (µs) of the answered requests, the error count and the late sends of one run.
+#[derive(Default)]
+struct Run {
+    lat: Vec<u32>,
+    errors: usize,
+    late: usize,
+}
 
-    let mut cfg = ServeConfig::new(dir.path());
+impl Run {
+    fn merge(&mut self, other: Run) {
+        self.lat.extend(other.lat);
+        self.errors += other.errors;
+        self.late += other.late;
+    }
+
+    /// The `p` quantile in ms (of sorted latencies).
+    fn pct(&self, p: f64) -> f64 {
+        let i = ((self.lat.len() as f64 * p) as usize).min(self.lat.len().saturating_sub(1));
+        self.lat.get(i).copied().unwrap_or(0) as f64 / 1e3
+    }
+}
+
+/// Closed loop: one keep-alive connection sending `reqs` in turn until `until`.
+fn closed_loop_client(addr: SocketAddr, reqs: &[Vec<u8>], until: Instant) -> Run {
+    let mut run = Run::default();
+    let (mut line, mut body) = (String::new(), Vec::new());
+    let mut conn = connect(addr);
+    for req in reqs.iter().cycle() {
+        if Instant::now() >= until {
+            break;
+        }
+        let t = Instant::now();
+        match exchange(&mut conn, req, &mut line, &mut body) {
+            Ok(true) => run.lat.push(t.elapsed().as_micros() as u32),
+            Ok(false) => run.errors += 1,
+            Err(_) => {
+                run.errors += 1;
+                conn = connect(addr);
+            }
+        }
+    }
+    run
+}
+
+/// Open loop: request `i` of `reqs` is due at `t0 + i / rate`; each connection takes the next
+/// due request when it is free, sleeps until it is due, and measures from the due time.
+fn open_loop_client(
+    addr: SocketAddr,
+    reqs: &[Vec<u8>],
+    next: &AtomicUsize,
+    t0: Instant,
+    rate: f64,
+) -> Run {
+    let mut run = Run::default();
+    let (mut line, mut body) = (String::new(), Vec::new());
+    let mut conn = connect(addr);
+    loop {
+        let i = next.fetch_add(1, Ordering::Relaxed);
+        let Some(req) = reqs.get(i) else { break };
+        let due = t0 + Duration::from_secs_f64(i as f64 / rate);
+        let now = Instant::now();
+        if due > now {
+            std::thread::sleep(due - now);
+        } else if now - due > Duration::from_millis(1) {
+            run.late += 1;
+        }
+        match exchange(&mut conn, req, &mut line, &mut body) {
+            Ok(true) => run.lat.push(due.elapsed().as_micros() as u32),
+            Ok(false) => run.errors += 1,
+            Err(_) => {
+                run.errors += 1;
+                conn = connect(addr);
+            }
+        }
+    }
+    run
+}
+
+/// Offered load `rate` for `secs` seconds over `conns` connections.
+fn open_loop(
+    addr: SocketAddr,
+    ids: &[String],
+    k: usize,
+    rate: f64,
+    secs: f64,
+    conns: usize,
+) -> Run {
+    let reqs = Arc::new(requests(
+        addr,
+        ids,
+        k,
+        (rate * secs).round() as usize,
+        rate as u64,
+    ));
+    let next = Arc::new(AtomicUsize::new(0));
+    let t0 = Instant::now() + Duration::from_millis(50);
+    let handles: Vec<_> = (0..conns)
+        .map(|_| {
+            let (reqs, next) = (reqs.clone(), next.clone());
+            std::thread::spawn(move || open_loop_client(addr, &reqs, &next, t0, rate))
+        })
+        .collect();
+    let mut run = Run::default();
+    for h in handles {
+        run.merge(h.join().expect("load generator thread"));
+    }
+    run.lat.sort_unstable();
+    run
+}
+
+/// Saturation: `conns` closed-loop connections for `secs` seconds; the run and its wall time.
+fn closed_loop(addr: SocketAddr, ids: &[String], k: usize, secs: f64, conns: usize) -> (Run, f64) {
+    let until = Instant::now() + Duration::from_secs_f64(secs);
+    let t0 = Instant::now();
+    let handles: Vec<_> = (0..conns)
+        .map(|c| {
+            let reqs = requests(addr, ids, k, 4096, 1000 + c as u64);
+            std::thread::spawn(move || closed_loop_client(addr, &reqs, until))
+        })
+        .collect();
+    let mut run = Run::default();
+    for h in handles {
+        run.merge(h.join().expect("load generator thread"));
+    }
+    run.lat.sort_unstable();
+    (run, t0.elapsed().as_secs_f64())
+}
+
+/// Starts the server on a loopback port in its own thread (a multi-threaded tokio runtime, as
+/// `mcrl serve` has); its address, the stop signal and the thread.
+fn start_server(
+    store: &Path,
+    index: IndexKind,
+) -> (
+    SocketAddr,
+    tokio::sync::oneshot::Sender<()>,
+    std::thread::JoinHandle<()>,
+) {
+    let mut cfg = ServeConfig::new(store);
     cfg.addr = "127.0.0.1:0".parse().expect("addr");
     cfg.reload_interval = None;
+    cfg.index = index;
     let (tx, rx) = std::sync::mpsc::channel();
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let server = std::thread::spawn(move || {
@@ -238,87 +398,111 @@ fn main() {
             .expect("serve");
         });
     });
-    let addr = rx.recv().expect("server address");
-    println!("server on {addr} (load {:.1} s)", t.elapsed().as_secs_f64());
+    (rx.recv().expect("server address"), stop_tx, server)
+}
 
-    // Warm-up.
-    let _ = client(
-        addr,
-        ids.clone(),
-        k,
-        Instant::now() + Duration::from_millis(500),
-        1,
-    );
-    let until = Instant::now() + Duration::from_secs(secs as u64);
-    let t0 = Instant::now();
-    let handles: Vec<_> = (0..conns)
-        .map(|c| {
-            let ids = ids.clone();
-            std::thread::spawn(move || client(addr, ids, k, until, 1000 + c as u64))
+/// The first three fields of /proc/loadavg ("?" where there is none).
+fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_else(|_| "?".into())
+}
+
+fn main() {
+    let n = arg("--n", 100_000);
+    let conns = arg("--conns", 8);
+    let secs = arg("--secs", 10) as f64;
+    let rate_secs = arg("--rate-secs", 10) as f64;
+    let open_conns = arg("--open-conns", 16);
+    let k = arg("--k", 10);
+    let index = match arg_text("--index").as_deref() {
+        None | Some("exact") => IndexKind::Exact,
+        Some("hnsw") => IndexKind::Hnsw,
+        Some(other) => panic!("--index takes exact or hnsw, not {other}"),
+    };
+    let rates: Vec<f64> = arg_text("--rates")
+        .unwrap_or_else(|| "50,100,200".into())
+        .split(',')
+        .map(|r| {
+            r.parse()
+                .expect("--rates: requests per second, comma-separated")
         })
         .collect();
-    let mut lat = Vec::new();
-    let mut errors = 0;
-    for h in handles {
-        let (l, e) = h.join().expect("client");
-        lat.extend(l);
-        errors += e;
-    }
-    let wall = t0.elapsed().as_secs_f64();
-    lat.sort_unstable();
-    let pct = |p: f64| {
-        lat.get(((lat.len() as f64 * p) as usize).min(lat.len().saturating_sub(1)))
-            .copied()
-            .unwrap_or(0) as f64
-            / 1e3
-    };
     println!(
-        "POST /v1/search/scenes by id, k {k}, {n} embeddings, {conns} connections, {secs} s: \
-         {} ok, {errors} errors, {:.0} req/s, latency p50 {:.2} ms, p90 {:.2} ms, p99 {:.2} ms",
-        lat.len(),
-        lat.len() as f64 / wall,
-        pct(0.5),
-        pct(0.9),
-        pct(0.99)
+        "http_bench: load average {} on {} cores",
+        load_average(),
+        std::thread::available_parallelism().map_or(1, |c| c.get())
     );
-    // Where the tail is: the server's own latency histogram (handler entry to response,
-    // /metrics) against what the clients saw, and the slowest client requests.
-    if let Some(text) = get(addr, "/metrics") {
-        let buckets: Vec<(f64, f64)> = text
-            .lines()
-            .filter_map(|l| {
-                let rest = l.strip_prefix(
-                    "mcrl_http_request_duration_seconds_bucket{route=\"/v1/search/scenes\",le=\"",
-                )?;
-                let (le, count) = rest.split_once("\"} ")?;
-                Some((
-                    le.parse().unwrap_or(f64::INFINITY),
-                    count.trim().parse().ok()?,
-                ))
-            })
-            .collect();
-        let total = buckets.last().map_or(0.0, |b| b.1);
-        let within = |p: f64| {
-            buckets
-                .iter()
-                .find(|(_, c)| *c >= p * total)
-                .map_or(f64::INFINITY, |(le, _)| *le * 1e3)
-        };
+    let dir = tempfile::tempdir().expect("tempdir");
+    let t = Instant::now();
+    let ids = make_store(dir.path(), n);
+    println!(
+        "store of {n} clustered embeddings written in {:.1} s",
+        t.elapsed().as_secs_f64()
+    );
+    let t = Instant::now();
+    let (addr, stop, server) = start_server(dir.path(), index);
+    println!(
+        "server on {addr}, {index:?} index, loaded in {:.1} s",
+        t.elapsed().as_secs_f64()
+    );
+    let _ = closed_loop(addr, &ids, k, 1.0, 2); // warm-up
+    let label = format!("POST /v1/search/scenes by id, k {k}, {n} embeddings, {index:?}");
+    for &rate in &rates {
+        let run = open_loop(addr, &ids, k, rate, rate_secs, open_conns);
         println!(
-            "server-side (handler) latency: p50 <= {} ms, p90 <= {} ms, p99 <= {} ms \
-             ({total} requests incl. warm-up; bucket bounds)",
-            within(0.5),
-            within(0.9),
-            within(0.99)
+            "{label}, open loop {rate:.0} req/s offered for {rate_secs} s ({open_conns} connections): \
+             {} ok, {} errors, {} late sends; latency from the scheduled send p50 {:.2} ms, p90 {:.2} ms, \
+             p99 {:.2} ms, p99.9 {:.2} ms, max {:.2} ms",
+            run.lat.len(), run.errors, run.late, run.pct(0.5), run.pct(0.9), run.pct(0.99), run.pct(0.999),
+            run.lat.last().copied().unwrap_or(0) as f64 / 1e3
         );
     }
+    let (run, wall) = closed_loop(addr, &ids, k, secs, conns);
     println!(
-        "client latency: p99.9 {:.2} ms, max {:.2} ms",
-        pct(0.999),
-        lat.last().copied().unwrap_or(0) as f64 / 1e3
+        "{label}, saturation (closed loop, {conns} connections, {secs} s): {:.0} req/s, {} ok, {} errors, \
+         latency p50 {:.2} ms, p99 {:.2} ms",
+        run.lat.len() as f64 / wall, run.lat.len(), run.errors, run.pct(0.5), run.pct(0.99)
     );
-    let _ = stop_tx.send(());
+    print_server_histogram(addr);
+    println!("load average after: {}", load_average());
+    let _ = stop.send(());
     let _ = server.join();
+}
+
+/// The server's own latency histogram (handler entry to response, `/metrics`), over every
+/// request of the run: where the tail is, against what the clients saw.
+fn print_server_histogram(addr: SocketAddr) {
+    let Some(text) = get(addr, "/metrics") else {
+        return;
+    };
+    let buckets: Vec<(f64, f64)> = text
+        .lines()
+        .filter_map(|l| {
+            let rest = l.strip_prefix(
+                "mcrl_http_request_duration_seconds_bucket{route=\"/v1/search/scenes\",le=\"",
+            )?;
+            let (le, count) = rest.split_once("\"} ")?;
+            Some((
+                le.parse().unwrap_or(f64::INFINITY),
+                count.trim().parse().ok()?,
+            ))
+        })
+        .collect();
+    let total = buckets.last().map_or(0.0, |b| b.1);
+    let within = |p: f64| {
+        buckets
+            .iter()
+            .find(|(_, c)| *c >= p * total)
+            .map_or(f64::INFINITY, |(le, _)| *le * 1e3)
+    };
+    println!(
+        "server-side (handler) latency over the whole run: p50 <= {} ms, p90 <= {} ms, p99 <= {} ms \
+         ({total} requests; bucket bounds)",
+        within(0.5),
+        within(0.9),
+        within(0.99)
+    );
 }
 
 /// One GET on a fresh connection; the body as text.

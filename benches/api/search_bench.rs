@@ -1,10 +1,17 @@
 //! `search_bench`: exact top-k search of `mcrl_search` over random unit 128-d vectors
-//! (one query at a time, and batches), against FAISS `IndexFlatIP` on the same data files and
-//! thread count (`faiss_baseline.py`, run as a subprocess), plus HNSW recall@10 and speed-up
-//! over exact search at the largest size.
+//! against FAISS `IndexFlatIP` on the same data files (`faiss_baseline.py`, run as a
+//! subprocess), plus HNSW recall@10 and speed-up over exact search at `--hnsw-n`.
+//!
+//! Single queries are compared at equal threads per query (`--per-query-threads`, default 1
+//! and `--threads`): ours in a rayon pool of that many threads, over which the scan of one
+//! query splits; FAISS with `omp_set_num_threads` at that count. FAISS's flat index
+//! parallelises over queries, so one query uses one of its threads whatever the count: the
+//! 1-thread row is the like-for-like comparison, the 2-thread row shows what splitting one
+//! query's scan buys. Batches are compared at `--threads` on both sides.
 //!
 //! ```text
-//! cargo run -p mcrl-search --example search_bench -- [--n 100000,1000000] [--threads N] [--k 50]
+//! cargo run -p mcrl-search --example search_bench -- [--n 100000,1000000] [--threads N]
+//!     [--per-query-threads 1,N] [--k 50]
 //!     [--batch 64] [--single 100] [--reps 5] [--no-faiss] [--hnsw-n 1000000] [--dir /tmp/x]
 //! ```
 //! Build with optimisation (`--release`, or the `--config` overrides in the README).
@@ -22,6 +29,8 @@ const DIM: usize = 128;
 struct Args {
     sizes: Vec<usize>,
     threads: usize,
+    /// Thread counts per single query (ours: the scan's rayon pool; FAISS: OpenMP threads).
+    per_query_threads: Vec<usize>,
     k: usize,
     batch: usize,
     single: usize,
@@ -37,6 +46,7 @@ fn args() -> Args {
     let mut a = Args {
         sizes: vec![100_000, 1_000_000],
         threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
+        per_query_threads: Vec::new(),
         k: 50,
         batch: 64,
         single: 100,
@@ -58,6 +68,12 @@ fn args() -> Args {
                     .collect()
             }
             "--threads" => a.threads = val().parse().expect("--threads"),
+            "--per-query-threads" => {
+                a.per_query_threads = val()
+                    .split(',')
+                    .map(|s| s.parse().expect("--per-query-threads: numbers"))
+                    .collect()
+            }
             "--k" => a.k = val().parse().expect("--k"),
             "--batch" => a.batch = val().parse().expect("--batch"),
             "--single" => a.single = val().parse().expect("--single"),
@@ -72,6 +88,13 @@ fn args() -> Args {
             "--dir" => a.dir = PathBuf::from(val()),
             other => panic!("unknown flag {other}"),
         }
+    }
+    if a.per_query_threads.is_empty() {
+        a.per_query_threads = if a.threads > 1 {
+            vec![1, a.threads]
+        } else {
+            vec![1]
+        };
     }
     a
 }
@@ -131,7 +154,8 @@ fn ms(t: Instant) -> f64 {
 }
 
 struct Faiss {
-    single_ms: f64,
+    /// Per query, one at a time, at each of `--per-query-threads` (same order).
+    single_ms: Vec<f64>,
     batch_ms: f64,
     top_ids: Vec<u64>,
     version: String,
@@ -141,12 +165,14 @@ fn run_faiss(a: &Args, base: &Path, queries: &Path) -> Option<Faiss> {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../benches/api/faiss_baseline.py");
     // The test venv has faiss-cpu; MCRL_PYTHON names it (the Makefile exports it).
     let python = std::env::var("MCRL_PYTHON").unwrap_or_else(|_| "python3".into());
+    let per_query: Vec<String> = a.per_query_threads.iter().map(|t| t.to_string()).collect();
     let out = Command::new(python)
         .arg(script)
         .args(["--base", &base.display().to_string()])
         .args(["--queries", &queries.display().to_string()])
         .args(["--dim", &DIM.to_string(), "--k", &a.k.to_string()])
         .args(["--threads", &a.threads.to_string()])
+        .args(["--single-threads", &per_query.join(",")])
         .args(["--single", &a.single.to_string()])
         .args([
             "--batch",
@@ -165,24 +191,18 @@ fn run_faiss(a: &Args, base: &Path, queries: &Path) -> Option<Faiss> {
         return None;
     }
     let line = String::from_utf8_lossy(&out.stdout);
-    let j = parse_json_line(line.trim())?;
-    Some(Faiss {
-        single_ms: j.0,
-        batch_ms: j.1,
-        top_ids: j.2,
-        version: j.3,
-    })
+    parse_faiss_line(line.trim(), &a.per_query_threads)
 }
 
-/// Pulls the four fields out of the baseline's JSON line (no JSON crate needed here).
-fn parse_json_line(s: &str) -> Option<(f64, f64, Vec<u64>, String)> {
+/// Pulls the fields out of the baseline's JSON line (no JSON crate needed here).
+fn parse_faiss_line(s: &str, per_query_threads: &[usize]) -> Option<Faiss> {
     let num = |key: &str| -> Option<f64> {
         let i = s.find(&format!("\"{key}\": "))? + key.len() + 4;
         let rest = &s[i..];
         let end = rest.find([',', '}'])?;
         rest[..end].trim().parse().ok()
     };
-    let ids = {
+    let top_ids = {
         let i = s.find("\"top_ids\": [")? + 12;
         let end = s[i..].find(']')? + i;
         s[i..end]
@@ -195,7 +215,166 @@ fn parse_json_line(s: &str) -> Option<(f64, f64, Vec<u64>, String)> {
         let end = s[i..].find('"')? + i;
         s[i..end].to_string()
     };
-    Some((num("single_ms")?, num("batch_ms")?, ids, version))
+    let single_ms = per_query_threads
+        .iter()
+        .map(|t| num(&format!("single_ms_t{t}")))
+        .collect::<Option<Vec<f64>>>()?;
+    Some(Faiss {
+        single_ms,
+        batch_ms: num("batch_ms")?,
+        top_ids,
+        version,
+    })
+}
+
+/// Mean ms per query of `a.single` queries run one at a time inside a rayon pool of
+/// `threads` threads: the scan splits over the pool's threads, so this is ours at `threads`
+/// threads per query.
+fn single_query_ms(a: &Args, m: &Matrix, queries: &[f32], threads: usize) -> f64 {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .expect("rayon pool");
+    pool.install(|| {
+        let _ = search::top_k(m, &queries[..DIM], a.k, None);
+        let t = Instant::now();
+        for q in queries.chunks(DIM).take(a.single) {
+            std::hint::black_box(search::top_k(m, q, a.k, None));
+        }
+        ms(t) / a.single as f64
+    })
+}
+
+/// Mean ms per batch of `a.batch` queries, `a.reps` batches, on the global pool.
+fn batch_ms(a: &Args, m: &Matrix, queries: &[f32]) -> f64 {
+    let _ = search::top_k_batch(m, &queries[..a.batch * DIM], a.k, None);
+    let t = Instant::now();
+    for r in 0..a.reps {
+        let off = r * a.batch * DIM;
+        std::hint::black_box(search::top_k_batch(
+            m,
+            &queries[off..off + a.batch * DIM],
+            a.k,
+            None,
+        ));
+    }
+    ms(t) / a.reps as f64
+}
+
+/// Exact top-k of ours against FAISS at `n` random vectors: single queries at each thread
+/// count per query, and batches at `a.threads`.
+fn exact_against_faiss(a: &Args, n: usize, queries: &[f32], qpath: &Path) {
+    let t = Instant::now();
+    let base = random_unit(n, 1000 + n as u64);
+    let m = Matrix::from_rows(&base, DIM);
+    println!("\n== n = {n} (data {:.0} ms)", ms(t));
+    let singles: Vec<f64> = a
+        .per_query_threads
+        .iter()
+        .map(|&th| single_query_ms(a, &m, queries, th))
+        .collect();
+    let batch = batch_ms(a, &m, queries);
+    for (th, s) in a.per_query_threads.iter().zip(&singles) {
+        println!("mcrl exact   single query, {th} thread(s) per query {s:8.3} ms");
+    }
+    println!(
+        "mcrl exact   batch of {} {batch:8.2} ms ({:.3} ms/query, {} threads)",
+        a.batch,
+        batch / a.batch as f64,
+        a.threads
+    );
+    let ours_top: Vec<u64> = search::top_k(&m, &queries[..DIM], a.k, None)
+        .iter()
+        .map(|h| h.index as u64)
+        .collect();
+    drop(m);
+    if !a.faiss {
+        return;
+    }
+    let bpath = a.dir.join(format!("base_{n}.f32"));
+    write_f32(&bpath, &base);
+    drop(base);
+    match run_faiss(a, &bpath, qpath) {
+        Some(f) => {
+            for ((th, ours), theirs) in a.per_query_threads.iter().zip(&singles).zip(&f.single_ms) {
+                println!(
+                    "faiss {} IndexFlatIP single query, {th} OpenMP thread(s) {theirs:8.3} ms   \
+                     ratio mcrl/faiss at {th} thread(s) per query: {:.2}×",
+                    f.version,
+                    ours / theirs
+                );
+            }
+            println!(
+                "faiss {} IndexFlatIP batch of {} {:8.2} ms ({:.3} ms/query)   ratio mcrl/faiss: {:.2}×",
+                f.version,
+                a.batch,
+                f.batch_ms,
+                f.batch_ms / a.batch as f64,
+                batch / f.batch_ms
+            );
+            println!(
+                "top-{} agree: {}/{} (≤ 1.0× is the goal)",
+                a.k,
+                ours_top.iter().filter(|i| f.top_ids.contains(i)).count(),
+                a.k
+            );
+        }
+        None => println!("faiss baseline unavailable"),
+    }
+    let _ = std::fs::remove_file(&bpath);
+}
+
+/// HNSW recall@10 and latency against exact top-10 on `n` clustered vectors.
+fn hnsw_against_exact(a: &Args, n: usize) {
+    let centers = random_unit((n / 256).max(1), 77);
+    let data = clustered(&centers, n, a.sigma, 78);
+    let queries = clustered(&centers, a.hnsw_queries, a.sigma, 79);
+    let m = Matrix::from_rows(&data, DIM);
+    drop(data);
+    println!(
+        "hnsw data: {n} clustered unit vectors ({} centres, σ {})",
+        centers.len() / DIM,
+        a.sigma
+    );
+    let t = Instant::now();
+    let idx = HnswIndex::build(&m, HnswParams::default());
+    let build_s = ms(t) / 1e3;
+    let qs: Vec<&[f32]> = queries.chunks(DIM).take(a.hnsw_queries).collect();
+    let exact: Vec<Vec<u32>> = qs
+        .iter()
+        .map(|q| {
+            search::top_k(&m, q, 10, None)
+                .iter()
+                .map(|h| h.index)
+                .collect()
+        })
+        .collect();
+    let t = Instant::now();
+    let approx: Vec<Vec<u32>> = qs
+        .iter()
+        .map(|q| idx.search(q, 10, None).iter().map(|h| h.index).collect())
+        .collect();
+    let hnsw_ms = ms(t) / qs.len() as f64;
+    let found: usize = approx
+        .iter()
+        .zip(&exact)
+        .map(|(a, e)| a.iter().filter(|i| e.contains(i)).count())
+        .sum();
+    let recall = found as f64 / (10 * qs.len()) as f64;
+    let t = Instant::now();
+    for q in &qs {
+        std::hint::black_box(search::top_k(&m, q, 10, None));
+    }
+    let exact10_ms = ms(t) / qs.len() as f64;
+    println!(
+        "hnsw (M {}, ef_construction {}, ef_search {}): build {build_s:.1} s, recall@10 {recall:.3}, \
+         {hnsw_ms:.3} ms/query vs exact top-10 {exact10_ms:.3} ms/query ({} threads): speed-up {:.1}×",
+        idx.params().m,
+        idx.params().ef_construction,
+        idx.params().ef_search,
+        a.threads,
+        exact10_ms / hnsw_ms
+    );
 }
 
 fn main() {
@@ -206,126 +385,32 @@ fn main() {
         .expect("rayon pool");
     std::fs::create_dir_all(&a.dir).expect("bench dir");
     println!(
-        "search_bench: dim {DIM}, k {}, threads {}, batch {}, {} single queries, {} batches",
-        a.k, a.threads, a.batch, a.single, a.reps
+        "search_bench: dim {DIM}, k {}, threads {} (single queries at {:?} per query), batch {}, \
+         {} single queries, {} batches; load average {}",
+        a.k,
+        a.threads,
+        a.per_query_threads,
+        a.batch,
+        a.single,
+        a.reps,
+        load_average()
     );
     let nq = a.single.max(a.batch * a.reps).max(a.hnsw_queries);
     let queries = random_unit(nq, 42);
     let qpath = a.dir.join("queries.f32");
     write_f32(&qpath, &queries);
-
     for &n in &a.sizes {
-        let t = Instant::now();
-        let base = random_unit(n, 1000 + n as u64);
-        let m = Matrix::from_rows(&base, DIM);
-        println!("\n== n = {n} (data {:.0} ms)", ms(t));
-
-        // Warm-up.
-        let _ = search::top_k(&m, &queries[..DIM], a.k, None);
-        let t = Instant::now();
-        for q in queries.chunks(DIM).take(a.single) {
-            std::hint::black_box(search::top_k(&m, q, a.k, None));
-        }
-        let single = ms(t) / a.single as f64;
-        let _ = search::top_k_batch(&m, &queries[..a.batch * DIM], a.k, None);
-        let t = Instant::now();
-        for r in 0..a.reps {
-            let off = r * a.batch * DIM;
-            std::hint::black_box(search::top_k_batch(
-                &m,
-                &queries[off..off + a.batch * DIM],
-                a.k,
-                None,
-            ));
-        }
-        let batch = ms(t) / a.reps as f64;
-        println!(
-            "mcrl exact   single query {single:8.3} ms   batch of {} {batch:8.2} ms ({:.3} ms/query)",
-            a.batch,
-            batch / a.batch as f64
-        );
-        let ours_top: Vec<u64> = search::top_k(&m, &queries[..DIM], a.k, None)
-            .iter()
-            .map(|h| h.index as u64)
-            .collect();
-        if a.faiss {
-            let bpath = a.dir.join(format!("base_{n}.f32"));
-            write_f32(&bpath, &base);
-            match run_faiss(&a, &bpath, &qpath) {
-                Some(f) => {
-                    println!(
-                        "faiss {} IndexFlatIP single query {:8.3} ms   batch of {} {:8.2} ms ({:.3} ms/query)",
-                        f.version,
-                        f.single_ms,
-                        a.batch,
-                        f.batch_ms,
-                        f.batch_ms / a.batch as f64
-                    );
-                    println!(
-                        "ratio mcrl/faiss (≤ 1.0 is the goal): single {:.2}×   batch {:.2}×   top-{} agree: {}/{}",
-                        single / f.single_ms,
-                        batch / f.batch_ms,
-                        a.k,
-                        ours_top.iter().filter(|i| f.top_ids.contains(i)).count(),
-                        a.k
-                    );
-                }
-                None => println!("faiss baseline unavailable"),
-            }
-            let _ = std::fs::remove_file(&bpath);
-        }
-
+        exact_against_faiss(&a, n, &queries, &qpath);
         if a.hnsw_n == Some(n) {
-            drop(m);
-            let centers = random_unit((n / 256).max(1), 77);
-            let data = clustered(&centers, n, a.sigma, 78);
-            let queries = clustered(&centers, a.hnsw_queries, a.sigma, 79);
-            let m = Matrix::from_rows(&data, DIM);
-            drop(data);
-            println!(
-                "hnsw data: {n} clustered unit vectors ({} centres, σ {})",
-                centers.len() / DIM,
-                a.sigma
-            );
-            let t = Instant::now();
-            let idx = HnswIndex::build(&m, HnswParams::default());
-            let build_s = ms(t) / 1e3;
-            let qs: Vec<&[f32]> = queries.chunks(DIM).take(a.hnsw_queries).collect();
-            let exact: Vec<Vec<u32>> = qs
-                .iter()
-                .map(|q| {
-                    search::top_k(&m, q, 10, None)
-                        .iter()
-                        .map(|h| h.index)
-                        .collect()
-                })
-                .collect();
-            let t = Instant::now();
-            let approx: Vec<Vec<u32>> = qs
-                .iter()
-                .map(|q| idx.search(q, 10, None).iter().map(|h| h.index).collect())
-                .collect();
-            let hnsw_ms = ms(t) / qs.len() as f64;
-            let found: usize = approx
-                .iter()
-                .zip(&exact)
-                .map(|(a, e)| a.iter().filter(|i| e.contains(i)).count())
-                .sum();
-            let recall = found as f64 / (10 * qs.len()) as f64;
-            let t = Instant::now();
-            for q in &qs {
-                std::hint::black_box(search::top_k(&m, q, 10, None));
-            }
-            let exact10_ms = ms(t) / qs.len() as f64;
-            println!(
-                "hnsw (M {}, ef_construction {}, ef_search {}): build {build_s:.1} s, recall@10 {recall:.3}, \
-                 {hnsw_ms:.3} ms/query vs exact top-10 {exact10_ms:.3} ms/query ({} threads): speed-up {:.1}×",
-                idx.params().m,
-                idx.params().ef_construction,
-                idx.params().ef_search,
-                a.threads,
-                exact10_ms / hnsw_ms
-            );
+            hnsw_against_exact(&a, n);
         }
     }
+    println!("load average after: {}", load_average());
+}
+
+/// The first three fields of /proc/loadavg ("?" where there is none).
+fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_else(|_| "?".into())
 }

@@ -6,6 +6,12 @@ pyarrow: decode every mapped topic, interpolate onto the 400 Hz grid, average to
 and write frames and triplets Parquet files with zstd.
 
   python_baseline.py OUT_DIR LOG.mcap [LOG.mcap ...]     prints {"seconds": ..., "bytes": ...}
+
+"seconds" is what the script times itself: `time.perf_counter()` around the loop over the logs
+(reading, decoding, resampling, the JPEG work and writing the Parquet files), after the
+interpreter has started and numpy, pyarrow, Pillow and mcap are imported; neither is in it.
+`scripts/bench.sh` also times the whole process (exec to exit), as it times `mcrl ingest`, and
+reports both.
 """
 
 from __future__ import annotations
