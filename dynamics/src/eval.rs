@@ -160,6 +160,9 @@ type Key = (String, i64);
 /// Per horizon step (index k − 1): the frame time and predicted pose, once read.
 type Steps = Vec<Option<(i64, [f32; 7])>>;
 
+/// One model's predictions by sample.
+type ByKey = HashMap<Key, Steps>;
+
 /// A model's predictions by sample: per step (1-based, index k − 1) the frame time and pose.
 fn predictions_by_sample(
     rows: Vec<PredictionRow>,
@@ -279,7 +282,7 @@ fn common_predictions(
     ids: &[String],
     own: Option<Vec<PredictionRow>>,
     horizon: usize,
-) -> Result<(Vec<HashMap<Key, Steps>>, Vec<Key>), DynError> {
+) -> Result<(Vec<ByKey>, Vec<Key>), DynError> {
     let mut own = own;
     let mut preds = Vec::with_capacity(ids.len());
     for id in ids {

@@ -222,11 +222,16 @@ fn r2(sse: f64, ys: impl Iterator<Item = f64> + Clone) -> f64 {
     }
 }
 
-/// Longitudinal rows `([throttle, −v, −1], dv/dt)` of the moving frames (v > 0.5 m/s) and
-/// lateral rows `(v, steer, yaw rate)` of the frames above 1 m/s, from every log.
-fn fit_rows(logs: &[LogFrames]) -> (Vec<([f64; 3], f64)>, Vec<(f64, f64, f64)>) {
-    let mut long: Vec<([f64; 3], f64)> = Vec::new();
-    let mut lat: Vec<(f64, f64, f64)> = Vec::new();
+/// A longitudinal fit row: `([throttle, −v, −1], dv/dt)`.
+type LongRow = ([f64; 3], f64);
+/// A lateral fit row: `(v, steer, yaw rate)`.
+type LatRow = (f64, f64, f64);
+
+/// Longitudinal rows of the moving frames (v > 0.5 m/s) and lateral rows of the frames above
+/// 1 m/s, from every log.
+fn fit_rows(logs: &[LogFrames]) -> (Vec<LongRow>, Vec<LatRow>) {
+    let mut long: Vec<LongRow> = Vec::new();
+    let mut lat: Vec<LatRow> = Vec::new();
     for f in logs {
         let k = kinematics(f);
         for j in 1..f.len().saturating_sub(1) {
@@ -249,7 +254,7 @@ fn fit_rows(logs: &[LogFrames]) -> (Vec<([f64; 3], f64)>, Vec<(f64, f64, f64)>) 
 }
 
 /// The lateral fit's squared error and closed-form `1/L` at steering gain `ks` and limit `lim`.
-fn lateral_sse(lat: &[(f64, f64, f64)], ks: f64, lim: f64) -> (f64, f64) {
+fn lateral_sse(lat: &[LatRow], ks: f64, lim: f64) -> (f64, f64) {
     let (mut rg, mut gg, mut rr) = (0.0, 0.0, 0.0);
     for &(v, s, r) in lat {
         let g = v * (ks * s).clamp(-lim, lim).tan();
@@ -266,7 +271,7 @@ fn lateral_sse(lat: &[(f64, f64, f64)], ks: f64, lim: f64) -> (f64, f64) {
 
 /// The lateral fit: `(sse, K_s, δ_max, 1/L)` of the best (K_s, δ_max) on a coarse grid (0.05
 /// rad) and then a fine one (0.005 rad) around it.
-fn fit_lateral(lat: &[(f64, f64, f64)]) -> (f64, f64, f64, f64) {
+fn fit_lateral(lat: &[LatRow]) -> (f64, f64, f64, f64) {
     // Only K_s / L is identifiable at small angles, so K_s and δ_max are kept in a plausible
     // range (0.2–1.2 rad, 11–69°) instead of letting the grid wander to a 3 cm wheelbase.
     let (lo, hi) = (0.2, 1.2);
