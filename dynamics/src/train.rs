@@ -63,6 +63,29 @@ pub struct DynTrainConfig {
     pub progress: bool,
 }
 
+/// The defaults of `mcrl dynamics train`: [`DynTrainConfig::new`] starts from them, and the
+/// command line shows and reads them from here.
+impl DynTrainConfig {
+    /// TartanDrive's 2 s (the paper also reports 4).
+    pub const DEFAULT_HISTORY_S: f64 = 2.0;
+    pub const DEFAULT_HORIZON_S: f64 = 2.0;
+    pub const DEFAULT_STRIDE_S: f64 = 0.25;
+    /// The paper fine-tunes 240 epochs.
+    pub const DEFAULT_EPOCHS: usize = 240;
+    pub const DEFAULT_BATCH_SIZE: usize = 64;
+    pub const DEFAULT_LR: f64 = 1e-3;
+    /// One 25 ms frame.
+    pub const DEFAULT_DT: f64 = 0.025;
+    pub const DEFAULT_SEED: u64 = 0;
+    pub const DEFAULT_DEVICE: &'static str = "auto";
+    pub const DEFAULT_TRAIN_SPLIT: &'static str = "train";
+    pub const DEFAULT_TEST_SPLIT: &'static str = "test";
+    pub const DEFAULT_GRAD_CLIP: f64 = 1.0;
+    // The networks are small: one libtorch thread beats several that spin-wait for cores
+    // other jobs hold (16 s against 215 s per GRU epoch on a loaded 2-core VM).
+    pub const DEFAULT_TORCH_THREADS: usize = 1;
+}
+
 impl DynTrainConfig {
     pub fn new(
         store: impl Into<PathBuf>,
@@ -74,22 +97,20 @@ impl DynTrainConfig {
             model_id: model_id.into(),
             predictor,
             encoder: None,
-            history_s: 2.0,
-            horizon_s: 2.0,
-            stride_s: 0.25,
-            epochs: 240,
-            batch_size: 64,
-            lr: 1e-3,
-            dt: 0.025,
-            seed: 0,
+            history_s: Self::DEFAULT_HISTORY_S,
+            horizon_s: Self::DEFAULT_HORIZON_S,
+            stride_s: Self::DEFAULT_STRIDE_S,
+            epochs: Self::DEFAULT_EPOCHS,
+            batch_size: Self::DEFAULT_BATCH_SIZE,
+            lr: Self::DEFAULT_LR,
+            dt: Self::DEFAULT_DT,
+            seed: Self::DEFAULT_SEED,
             resume: false,
-            device: "auto".into(),
-            train_splits: vec!["train".into()],
-            test_splits: vec!["test".into()],
-            grad_clip: Some(1.0),
-            // The networks are small: one libtorch thread beats several that spin-wait for
-            // cores other jobs hold (16 s against 215 s per GRU epoch on a loaded 2-core VM).
-            torch_threads: Some(1),
+            device: Self::DEFAULT_DEVICE.into(),
+            train_splits: vec![Self::DEFAULT_TRAIN_SPLIT.into()],
+            test_splits: vec![Self::DEFAULT_TEST_SPLIT.into()],
+            grad_clip: Some(Self::DEFAULT_GRAD_CLIP),
+            torch_threads: Some(Self::DEFAULT_TORCH_THREADS),
             net: None,
             progress: true,
         }

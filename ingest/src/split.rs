@@ -19,11 +19,16 @@ pub enum SplitRule {
 
 impl Default for SplitRule {
     fn default() -> Self {
-        SplitRule::Hash { train_percent: 75 }
+        SplitRule::Hash {
+            train_percent: Self::DEFAULT_TRAIN_PERCENT,
+        }
     }
 }
 
 impl SplitRule {
+    /// Share of logs that the hash split sends to `train` unless told otherwise.
+    pub const DEFAULT_TRAIN_PERCENT: u8 = 75;
+
     pub fn split_of(&self, log_id: &str) -> String {
         match self {
             SplitRule::Fixed(name) => name.clone(),

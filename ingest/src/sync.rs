@@ -98,11 +98,11 @@ impl Default for SyncParams {
         SyncParams {
             sync: SyncMode::Average,
             grid_hz: 400.0,
-            frame_hz: 40.0,
-            max_gap_s: mcrl_schemas::channels::DEFAULT_MAX_GAP_S,
+            frame_hz: Self::FRAME_HZ,
+            max_gap_s: Self::DEFAULT_MAX_GAP_S,
             window_frames: mcrl_schemas::channels::WINDOW_FRAMES,
             stride_frames: mcrl_schemas::channels::DEFAULT_STRIDE_FRAMES,
-            image_offset_s: 0.0,
+            image_offset_s: Self::DEFAULT_IMAGE_OFFSET_S,
             image_width: mcrl_schemas::channels::IMAGE_WIDTH,
             image_height: mcrl_schemas::channels::IMAGE_HEIGHT,
             window_count: WindowCount::Fit,
@@ -110,7 +110,22 @@ impl Default for SyncParams {
     }
 }
 
+/// The defaults and limits of the settings a user chooses (`mcrl ingest` reads them from here).
 impl SyncParams {
+    /// Frames a second (the paper's 40 Hz).
+    pub const FRAME_HZ: f64 = 40.0;
+    pub const DEFAULT_MAX_GAP_S: f64 = mcrl_schemas::channels::DEFAULT_MAX_GAP_S;
+    /// The paper's stride (2 s).
+    pub const DEFAULT_STRIDE_S: f64 =
+        mcrl_schemas::channels::DEFAULT_STRIDE_FRAMES as f64 / Self::FRAME_HZ;
+    pub const DEFAULT_IMAGE_OFFSET_S: f64 = 0.0;
+    /// The window's length; the image is picked inside it.
+    pub const WINDOW_S: f64 = mcrl_schemas::channels::WINDOW_FRAMES as f64 / Self::FRAME_HZ;
+    /// Strides from one frame to the longest that the frame index can step.
+    pub const STRIDE_FRAMES: std::ops::RangeInclusive<usize> = 1..=100_000;
+    /// Either side of the stored observation, in pixels.
+    pub const IMAGE_SIDE_PX: std::ops::RangeInclusive<u32> = 8..=4096;
+
     pub fn max_gap_ns(&self) -> i64 {
         (self.max_gap_s * 1e9).round() as i64
     }

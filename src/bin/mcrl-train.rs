@@ -1,13 +1,16 @@
-//! `mcrl-train`: the half of mcrl that links libtorch — `train`, `embed`, `eval`, `dynamics`, and `serve`
-//! with query encoders — plus every other command, so it is a complete mcrl on its own. Users
-//! run `mcrl`, which execs this binary for the commands listed in `commands/torch.rs`; keeping
-//! libtorch out of `mcrl` saves its start-up (≈0.3 s of static initialisers) for everything else.
+//! `mcrl-train`: the build of mcrl that links libtorch — `train`, `embed`, `eval`, `dynamics`, and
+//! `serve` with query encoders — plus every other command of the library's [`mcrl::Cli`], so it
+//! is a complete mcrl on its own. Users run `mcrl`, which execs this binary for the commands
+//! listed in `commands/torch.rs`; keeping libtorch out of `mcrl` saves its start-up (≈0.3 s of
+//! static initialisers) for everything else.
+//!
+//! The libtorch commands are this binary's own modules, compiled here only: the library must not
+//! name libtorch's crates, or `mcrl` would link libtorch too. Their files stay in `src/commands/`
+//! beside the others.
 
-#[path = "../commands/mod.rs"]
-mod commands;
 #[path = "../commands/dynamics.rs"]
 mod dynamics;
-/// `serve` with query encoders (`mcrl` leaves it out when built with libtorch).
+/// `serve` with query encoders (the library leaves it out when built with libtorch).
 #[path = "../commands/serve.rs"]
 mod serve;
 #[path = "../commands/train_torch.rs"]
@@ -15,24 +18,14 @@ mod train;
 
 use std::process::ExitCode;
 
-use clap::{Parser, Subcommand};
-use commands::torch::about;
+use clap::{CommandFactory, FromArgMatches, Subcommand};
+// The modules above name `crate::commands::remote`, the library's.
+use mcrl::commands::{self, torch::about};
 
-/// Streaming dataset preparation and feature store for multimodal off-road driving logs
-/// (the build with libtorch; run it as `mcrl`).
-#[derive(Parser)]
-#[command(name = "mcrl", bin_name = "mcrl", version)]
-struct Cli {
-    #[command(subcommand)]
-    command: Command,
-    /// Log level for diagnostics on stderr (error, warn, info, debug, trace); RUST_LOG also works.
-    #[arg(long, global = true, default_value = "warn")]
-    log: String,
-}
-
-/// Keep in step with `commands::torch::TORCH_COMMANDS` (the test below checks).
+/// The libtorch subcommands. Keep in step with `commands::torch::TORCH_COMMANDS` (the test
+/// below checks).
 #[derive(Subcommand)]
-enum Command {
+enum LibtorchCommand {
     #[command(about = about("train"))]
     Train(train::TrainArgs),
     #[command(about = about("embed"))]
@@ -43,39 +36,55 @@ enum Command {
     Dynamics(dynamics::DynamicsArgs),
     #[command(about = about("serve"))]
     Serve(serve::ServeArgs),
-    #[command(flatten)]
-    Other(commands::Command),
+}
+
+impl LibtorchCommand {
+    fn run(self) -> anyhow::Result<ExitCode> {
+        if !matches!(self, LibtorchCommand::Serve(_)) {
+            // Batch work whose every step peaks the same way; not `serve` (see the function).
+            mcrl_trainer::memory::keep_freed_tensor_memory();
+        }
+        match self {
+            LibtorchCommand::Train(args) => train::run_train(args),
+            LibtorchCommand::Embed(args) => train::run_embed(args),
+            LibtorchCommand::Eval(args) => train::run_eval(args),
+            LibtorchCommand::Dynamics(args) => dynamics::run(args),
+            LibtorchCommand::Serve(args) => serve::run(args),
+        }
+    }
+}
+
+/// The library's command line with the libtorch commands added.
+fn cli() -> clap::Command {
+    LibtorchCommand::augment_subcommands(mcrl::Cli::command())
 }
 
 fn main() -> ExitCode {
-    let cli = Cli::parse();
-    commands::init_logging(&cli.log);
-    if matches!(
-        cli.command,
-        Command::Train(_) | Command::Embed(_) | Command::Eval(_) | Command::Dynamics(_)
-    ) {
-        // Batch work whose every step peaks the same way; not `serve` (see the function).
-        mcrl_trainer::memory::keep_freed_tensor_memory();
+    let matches = cli().get_matches();
+    let libtorch = matches
+        .subcommand_name()
+        .is_some_and(LibtorchCommand::has_subcommand);
+    if !libtorch {
+        return mcrl::Cli::run_matches(&matches);
     }
-    commands::exit_code(match cli.command {
-        Command::Train(args) => train::run_train(args),
-        Command::Embed(args) => train::run_embed(args),
-        Command::Eval(args) => train::run_eval(args),
-        Command::Dynamics(args) => dynamics::run(args),
-        Command::Serve(args) => serve::run(args),
-        Command::Other(command) => command.run(),
-    })
+    let command = match LibtorchCommand::from_arg_matches(&matches) {
+        Ok(command) => command,
+        Err(e) => e.exit(),
+    };
+    let level = matches
+        .get_one::<String>("log")
+        .map_or("warn", String::as_str);
+    commands::init_logging(level);
+    commands::exit_code(command.run())
 }
 
 #[cfg(test)]
 mod tests {
-    use clap::CommandFactory;
-
     use super::*;
 
     #[test]
     fn the_torch_commands_table_lists_exactly_this_binarys_own_commands() {
-        let cli = Cli::command();
+        let cli = cli();
         for command in commands::torch::TORCH_COMMANDS {
             let sub = cli.find_subcommand(command.name).unwrap_or_else(|| {
                 panic!(
@@ -90,7 +99,7 @@ mod tests {
                 command.name
             );
         }
-        let light = <commands::Command as Subcommand>::augment_subcommands(clap::Command::new("x"));
+        let light = mcrl::Cli::command();
         for sub in cli.get_subcommands() {
             let name = sub.get_name();
             let in_table = commands::torch::TORCH_COMMANDS

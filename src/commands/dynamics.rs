@@ -1,6 +1,7 @@
 //! `mcrl dynamics train` and `mcrl dynamics eval`: off-road dynamics prediction (the paper's
-//! Task 2, SPEC §8) on the store's frames. They need libtorch, so this module is compiled into
-//! `mcrl-train` only (listed in `commands/torch.rs`); `mcrl` execs it.
+//! Task 2, SPEC §8) on the store's frames. They need libtorch, so this module is compiled only
+//! with the `torch` feature and runs in `mcrl-train` (listed in `commands/torch.rs`), which
+//! `mcrl` execs.
 
 mod imp {
     use std::path::PathBuf;
@@ -51,44 +52,44 @@ mod imp {
         #[arg(long)]
         encoder: Option<String>,
         /// Seconds of history (TartanDrive: 2; the paper also reports 4).
-        #[arg(long, default_value_t = 2.0)]
+        #[arg(long, default_value_t = DynTrainConfig::DEFAULT_HISTORY_S)]
         history_s: f64,
         /// Seconds predicted.
-        #[arg(long, default_value_t = 2.0)]
+        #[arg(long, default_value_t = DynTrainConfig::DEFAULT_HORIZON_S)]
         horizon_s: f64,
         /// Seconds between the starts of consecutive samples.
-        #[arg(long, default_value_t = 0.25)]
+        #[arg(long, default_value_t = DynTrainConfig::DEFAULT_STRIDE_S)]
         stride_s: f64,
         /// Epochs (the paper fine-tunes 240).
-        #[arg(long, default_value_t = 240)]
+        #[arg(long, default_value_t = DynTrainConfig::DEFAULT_EPOCHS)]
         epochs: usize,
-        #[arg(long, default_value_t = 64)]
+        #[arg(long, default_value_t = DynTrainConfig::DEFAULT_BATCH_SIZE)]
         batch_size: usize,
-        #[arg(long, default_value_t = 1e-3)]
+        #[arg(long, default_value_t = DynTrainConfig::DEFAULT_LR)]
         lr: f64,
         /// KBM integration step in seconds (a whole fraction of the 25 ms frame).
-        #[arg(long, default_value_t = 0.025)]
+        #[arg(long, default_value_t = DynTrainConfig::DEFAULT_DT)]
         dt: f64,
-        #[arg(long, default_value_t = 0)]
+        #[arg(long, default_value_t = DynTrainConfig::DEFAULT_SEED)]
         seed: u64,
         /// Continue the model's last checkpoint.
         #[arg(long)]
         resume: bool,
         /// auto (CUDA when available), cpu, cuda or cuda:N.
-        #[arg(long, default_value = "auto")]
+        #[arg(long, default_value = DynTrainConfig::DEFAULT_DEVICE)]
         device: String,
         /// Splits of the catalog to train on.
-        #[arg(long, default_value = "train", value_delimiter = ',')]
+        #[arg(long, default_value = DynTrainConfig::DEFAULT_TRAIN_SPLIT, value_delimiter = ',')]
         train_split: Vec<String>,
         /// Splits of the catalog to predict and evaluate.
-        #[arg(long, default_value = "test", value_delimiter = ',')]
+        #[arg(long, default_value = DynTrainConfig::DEFAULT_TEST_SPLIT, value_delimiter = ',')]
         test_split: Vec<String>,
         /// Gradient-norm clip (0 disables).
-        #[arg(long, default_value_t = 1.0)]
+        #[arg(long, default_value_t = DynTrainConfig::DEFAULT_GRAD_CLIP)]
         grad_clip: f64,
         /// libtorch threads; 0 is libtorch's choice (one per core). The networks are small, so
         /// one thread is usually fastest on a shared CPU.
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, default_value_t = DynTrainConfig::DEFAULT_TORCH_THREADS)]
         torch_threads: usize,
         /// Print the report as JSON on stdout.
         #[arg(long)]

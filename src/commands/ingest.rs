@@ -58,10 +58,10 @@ pub struct IngestArgs {
     #[arg(long, value_name = "DIR|s3://bucket/prefix")]
     watch: Option<String>,
     /// Seconds between two looks at the watched folder or bucket.
-    #[arg(long, default_value_t = 2.0, requires = "watch")]
+    #[arg(long, default_value_t = watch::WatchOptions::DEFAULT_POLL_S, requires = "watch")]
     poll_s: f64,
     /// Seconds a bag's size must stay the same before it is taken as complete.
-    #[arg(long, default_value_t = 5.0, requires = "watch")]
+    #[arg(long, default_value_t = watch::WatchOptions::DEFAULT_SETTLE_S, requires = "watch")]
     settle_s: f64,
     /// Embed each new log's triplets with this model right after it lands (runs `mcrl embed`,
     /// which needs libtorch).
@@ -88,7 +88,11 @@ pub struct IngestArgs {
     #[arg(long)]
     split_file: Vec<PathBuf>,
     /// Share of logs that the stable hash split sends to `train` (the rest go to `test`).
-    #[arg(long, default_value_t = 75, value_parser = clap::value_parser!(u8).range(0..=100))]
+    #[arg(
+        long,
+        default_value_t = SplitRule::DEFAULT_TRAIN_PERCENT,
+        value_parser = clap::value_parser!(u8).range(0..=100)
+    )]
     train_percent: u8,
     /// Redo logs that are already in the catalog with the same content hash.
     #[arg(long)]
@@ -108,13 +112,13 @@ pub struct IngestArgs {
     #[arg(long)]
     shard: Option<Shard>,
     /// Longest interval between two samples that interpolation may bridge, in seconds.
-    #[arg(long, default_value_t = mcrl_schemas::channels::DEFAULT_MAX_GAP_S)]
+    #[arg(long, default_value_t = SyncParams::DEFAULT_MAX_GAP_S)]
     max_gap_s: f64,
     /// Window stride in seconds (the paper uses 2 s; the reference code 0.25 s).
-    #[arg(long, default_value_t = 2.0)]
+    #[arg(long, default_value_t = SyncParams::DEFAULT_STRIDE_S)]
     stride_s: f64,
     /// Pick the camera frame this long after the window start (the reference code uses 4 s).
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = SyncParams::DEFAULT_IMAGE_OFFSET_S)]
     image_offset_s: f64,
     /// average: the paper's 400 Hz interpolation and 40 Hz means (SPEC §3); reference: the
     /// authors' code, every stream aligned onto the IMU stamps by a per-second DTW, then every
@@ -131,7 +135,7 @@ pub struct IngestArgs {
     #[arg(long, conflicts_with_all = ["split", "split_file", "stride_s", "image_offset_s"])]
     protocol: Option<Protocol>,
     /// Stored observation size, WIDTHxHEIGHT.
-    #[arg(long, default_value = "448x112")]
+    #[arg(long, default_value_t = default_image_size())]
     image_size: String,
     /// Print the summary as JSON on stdout (for scripts).
     #[arg(long)]
@@ -151,90 +155,38 @@ pub enum Protocol {
 /// Split, stride (s), image offset (s) and sync of `--protocol table1`.
 const TABLE1: (&str, f64, f64, SyncMode) = ("table1", 0.25, 4.0, SyncMode::Reference);
 
+/// The stored observation size of [`SyncParams::default`], as `--image-size` writes it.
+fn default_image_size() -> String {
+    let params = SyncParams::default();
+    format!("{}x{}", params.image_width, params.image_height)
+}
+
 fn parse_size(s: &str) -> anyhow::Result<(u32, u32)> {
     let (w, h) = s
         .split_once(['x', 'X'])
         .with_context(|| format!("--image-size takes WIDTHxHEIGHT, got {s:?}"))?;
     let (w, h): (u32, u32) = (w.trim().parse()?, h.trim().parse()?);
-    if w < 8 || h < 8 || w > 4096 || h > 4096 {
-        bail!("--image-size {s}: each side must be between 8 and 4096 pixels");
+    let sides = SyncParams::IMAGE_SIDE_PX;
+    if !sides.contains(&w) || !sides.contains(&h) {
+        bail!(
+            "--image-size {s}: each side must be between {} and {} pixels",
+            sides.start(),
+            sides.end()
+        );
     }
     Ok((w, h))
 }
 
 pub fn run(mut args: IngestArgs) -> anyhow::Result<ExitCode> {
-    let mut sync = args.sync.unwrap_or_default();
-    if let Some(Protocol::Table1) = args.protocol {
-        let (split, stride_s, image_offset_s, protocol_sync) = TABLE1;
-        args.split = Some(split.into());
-        args.stride_s = stride_s;
-        args.image_offset_s = image_offset_s;
-        sync = args.sync.unwrap_or(protocol_sync);
-    }
+    let sync = apply_protocol(&mut args);
     let topic_map = match &args.topics {
         Some(path) => TopicMap::from_file(path)?,
         None => TopicMap::tartandrive(),
     };
-    let split = match (&args.split, args.split_file.is_empty()) {
-        (Some(name), _) => {
-            if name.is_empty() || name.contains(['/', '=']) {
-                bail!("--split {name:?}: a split name must be non-empty and hold no '/' or '='");
-            }
-            SplitRule::Fixed(name.clone())
-        }
-        (None, false) => {
-            match SplitRule::from_files(&args.split_file).map_err(anyhow::Error::msg)? {
-                SplitRule::Files { assignment, .. } => SplitRule::Files {
-                    assignment,
-                    train_percent: args.train_percent,
-                },
-                other => other,
-            }
-        }
-        (None, true) => SplitRule::Hash {
-            train_percent: args.train_percent,
-        },
-    };
-    let stride_frames = (args.stride_s * 40.0).round();
-    if !(1.0..=100_000.0).contains(&stride_frames) {
-        bail!(
-            "--stride-s {}: must be at least one frame (0.025 s)",
-            args.stride_s
-        );
-    }
-    if !(args.max_gap_s > 0.0 && args.max_gap_s.is_finite()) {
-        bail!(
-            "--max-gap-s {}: must be a positive number of seconds",
-            args.max_gap_s
-        );
-    }
-    if !(args.image_offset_s >= 0.0 && args.image_offset_s < 6.0) {
-        bail!(
-            "--image-offset-s {}: must be within the 6 s window",
-            args.image_offset_s
-        );
-    }
-    let (image_width, image_height) = parse_size(&args.image_size)?;
-    let params = SyncParams {
-        sync,
-        max_gap_s: args.max_gap_s,
-        stride_frames: stride_frames as usize,
-        image_offset_s: args.image_offset_s,
-        image_width,
-        image_height,
-        // The authors' count of windows goes with their data path (SPEC §8); ours, every window
-        // that fits, with the paper's.
-        window_count: if args.protocol == Some(Protocol::Table1) || sync == SyncMode::Reference {
-            WindowCount::Authors
-        } else {
-            WindowCount::Fit
-        },
-        ..SyncParams::default()
-    };
     let mut opts = IngestOptions {
         topic_map,
-        params,
-        split,
+        params: sync_params(&args, sync)?,
+        split: split_rule(&args)?,
         force: args.force,
         rehash: args.rehash,
         lenient: args.lenient,
@@ -246,27 +198,7 @@ pub fn run(mut args: IngestArgs) -> anyhow::Result<ExitCode> {
             .unwrap_or(1)
     });
     if let Some(source) = &args.watch {
-        let seconds = |flag: &str, v: f64| -> anyhow::Result<std::time::Duration> {
-            anyhow::ensure!(
-                (0.0..86_400.0).contains(&v),
-                "{flag} {v}: must be between 0 and 86400 seconds"
-            );
-            Ok(std::time::Duration::from_secs_f64(v))
-        };
-        let watch_opts = watch::WatchOptions {
-            source: source.clone(),
-            store: args.store.clone(),
-            work_dir: args.work_dir.clone(),
-            poll: seconds("--poll-s", args.poll_s)?.max(std::time::Duration::from_millis(50)),
-            settle: seconds("--settle-s", args.settle_s)?,
-            embed_with: args.embed_with.clone(),
-            embed_device: args.embed_device.clone(),
-            jobs,
-            shard: args.shard,
-            json: args.json,
-            quiet: args.quiet,
-        };
-        watch::run(watch_opts, opts)?;
+        watch::run(watch_options(&args, source, jobs)?, opts)?;
         return Ok(ExitCode::SUCCESS);
     }
     let target = super::remote::Ingesting::open(&args.store, args.work_dir.as_deref())?;
@@ -290,45 +222,157 @@ pub fn run(mut args: IngestArgs) -> anyhow::Result<ExitCode> {
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
-        for log in &summary.logs {
-            match log.status {
-                LogStatus::Ingested => eprintln!(
-                    "ingested {} → split={} ({} frames, {} triplets; dropped {} invalid and {} imageless windows)",
-                    log.log_id, log.split, log.frames, log.triplets,
-                    log.dropped_invalid_windows, log.dropped_no_image_windows
-                ),
-                LogStatus::Skipped => eprintln!(
-                    "skipped {} (unchanged since its last ingest: {}; --force redoes it)",
-                    log.log_id,
-                    match log.skip_check {
-                        Some(SkipCheck::SizeAndMtime) => "same size and modification time",
-                        _ => "same content hash",
-                    }
-                ),
-                LogStatus::Failed => eprintln!(
-                    "FAILED {}: {}",
-                    log.log_id,
-                    log.error.as_deref().unwrap_or("unknown error")
-                ),
-            }
-            for w in &log.warnings {
-                eprintln!("  warning: {w}");
-            }
-        }
-        eprintln!(
-            "{} ingested, {} skipped, {} failed; {:.1} MB in {:.1} s ({:.1} MB/s), {} triplets",
-            summary.ingested,
-            summary.skipped,
-            summary.failed,
-            summary.bytes as f64 / 1e6,
-            summary.seconds,
-            summary.mb_per_s,
-            summary.triplets
-        );
+        print_summary(&summary);
     }
     Ok(if summary.failed > 0 {
         ExitCode::FAILURE
     } else {
         ExitCode::SUCCESS
     })
+}
+
+/// Sets what `--protocol` implies and returns the sync to run.
+fn apply_protocol(args: &mut IngestArgs) -> SyncMode {
+    let Some(Protocol::Table1) = args.protocol else {
+        return args.sync.unwrap_or_default();
+    };
+    let (split, stride_s, image_offset_s, protocol_sync) = TABLE1;
+    args.split = Some(split.into());
+    args.stride_s = stride_s;
+    args.image_offset_s = image_offset_s;
+    args.sync.unwrap_or(protocol_sync)
+}
+
+/// The split rule of `--split`, `--split-file` and `--train-percent`.
+fn split_rule(args: &IngestArgs) -> anyhow::Result<SplitRule> {
+    Ok(match (&args.split, args.split_file.is_empty()) {
+        (Some(name), _) => {
+            if name.is_empty() || name.contains(['/', '=']) {
+                bail!("--split {name:?}: a split name must be non-empty and hold no '/' or '='");
+            }
+            SplitRule::Fixed(name.clone())
+        }
+        (None, false) => {
+            match SplitRule::from_files(&args.split_file).map_err(anyhow::Error::msg)? {
+                SplitRule::Files { assignment, .. } => SplitRule::Files {
+                    assignment,
+                    train_percent: args.train_percent,
+                },
+                other => other,
+            }
+        }
+        (None, true) => SplitRule::Hash {
+            train_percent: args.train_percent,
+        },
+    })
+}
+
+/// The synchronisation settings of the command line, each checked against its limits.
+fn sync_params(args: &IngestArgs, sync: SyncMode) -> anyhow::Result<SyncParams> {
+    let stride_frames = (args.stride_s * SyncParams::FRAME_HZ).round();
+    let strides = SyncParams::STRIDE_FRAMES;
+    if !(*strides.start() as f64..=*strides.end() as f64).contains(&stride_frames) {
+        bail!(
+            "--stride-s {}: must be at least one frame (0.025 s)",
+            args.stride_s
+        );
+    }
+    if !(args.max_gap_s > 0.0 && args.max_gap_s.is_finite()) {
+        bail!(
+            "--max-gap-s {}: must be a positive number of seconds",
+            args.max_gap_s
+        );
+    }
+    if !(args.image_offset_s >= 0.0 && args.image_offset_s < SyncParams::WINDOW_S) {
+        bail!(
+            "--image-offset-s {}: must be within the {} s window",
+            args.image_offset_s,
+            SyncParams::WINDOW_S
+        );
+    }
+    let (image_width, image_height) = parse_size(&args.image_size)?;
+    Ok(SyncParams {
+        sync,
+        max_gap_s: args.max_gap_s,
+        stride_frames: stride_frames as usize,
+        image_offset_s: args.image_offset_s,
+        image_width,
+        image_height,
+        // The authors' count of windows goes with their data path (SPEC §8); ours, every window
+        // that fits, with the paper's.
+        window_count: if args.protocol == Some(Protocol::Table1) || sync == SyncMode::Reference {
+            WindowCount::Authors
+        } else {
+            WindowCount::Fit
+        },
+        ..SyncParams::default()
+    })
+}
+
+/// What `--watch` needs besides the ingest options.
+fn watch_options(
+    args: &IngestArgs,
+    source: &str,
+    jobs: usize,
+) -> anyhow::Result<watch::WatchOptions> {
+    let seconds = |flag: &str, v: f64| -> anyhow::Result<std::time::Duration> {
+        anyhow::ensure!(
+            (0.0..watch::WatchOptions::LONGEST_S).contains(&v),
+            "{flag} {v}: must be between 0 and {} seconds",
+            watch::WatchOptions::LONGEST_S
+        );
+        Ok(std::time::Duration::from_secs_f64(v))
+    };
+    Ok(watch::WatchOptions {
+        source: source.to_string(),
+        store: args.store.clone(),
+        work_dir: args.work_dir.clone(),
+        poll: seconds("--poll-s", args.poll_s)?.max(watch::WatchOptions::SHORTEST_POLL),
+        settle: seconds("--settle-s", args.settle_s)?,
+        embed_with: args.embed_with.clone(),
+        embed_device: args.embed_device.clone(),
+        jobs,
+        shard: args.shard,
+        json: args.json,
+        quiet: args.quiet,
+    })
+}
+
+/// One line a log on stderr, then the totals.
+fn print_summary(summary: &mcrl_ingest::IngestSummary) {
+    for log in &summary.logs {
+        match log.status {
+            LogStatus::Ingested => eprintln!(
+                "ingested {} → split={} ({} frames, {} triplets; dropped {} invalid and {} imageless windows)",
+                log.log_id, log.split, log.frames, log.triplets,
+                log.dropped_invalid_windows, log.dropped_no_image_windows
+            ),
+            LogStatus::Skipped => eprintln!(
+                "skipped {} (unchanged since its last ingest: {}; --force redoes it)",
+                log.log_id,
+                match log.skip_check {
+                    Some(SkipCheck::SizeAndMtime) => "same size and modification time",
+                    _ => "same content hash",
+                }
+            ),
+            LogStatus::Failed => eprintln!(
+                "FAILED {}: {}",
+                log.log_id,
+                log.error.as_deref().unwrap_or("unknown error")
+            ),
+        }
+        for w in &log.warnings {
+            eprintln!("  warning: {w}");
+        }
+    }
+    eprintln!(
+        "{} ingested, {} skipped, {} failed; {:.1} MB in {:.1} s ({:.1} MB/s), {} triplets",
+        summary.ingested,
+        summary.skipped,
+        summary.failed,
+        summary.bytes as f64 / 1e6,
+        summary.seconds,
+        summary.mb_per_s,
+        summary.triplets
+    );
 }

@@ -1,27 +1,28 @@
 //! One module per subcommand: argument parsing (clap) and output; the work lives in the crates.
-//! This tree is compiled into both binaries: `mcrl` (no libtorch) and `mcrl-train`, which adds
-//! the libtorch subcommands of [`torch`] (see `src/bin/mcrl-train.rs`).
+//! Compiled once, into the library both binaries link. The libtorch subcommands ([`torch`]
+//! lists them) are `mcrl-train`'s own modules (`src/bin/mcrl-train.rs`): a library that named
+//! libtorch's crates would link libtorch into `mcrl` as well.
 
 use std::process::ExitCode;
 
 use clap::Subcommand;
 
-pub mod bench;
-pub mod cluster;
-pub mod ingest;
+mod bench;
+mod cluster;
+mod ingest;
 pub mod remote;
-// In a build with libtorch, `serve` is `mcrl-train`'s (query encoders need libtorch), and the
-// `mcrl` binary must not even name the API crate, which then links libtorch.
+// With libtorch, `serve` is `mcrl-train`'s (query encoders need libtorch), and this library
+// must not even name the API crate, which then links libtorch.
 #[cfg(not(feature = "torch"))]
-pub mod serve;
-pub mod sql;
-pub mod synth;
+mod serve;
+mod sql;
+mod synth;
 pub mod torch;
-pub mod verify;
+mod verify;
 
 /// The subcommands that do not need libtorch.
 #[derive(Subcommand)]
-pub enum Command {
+pub(crate) enum Command {
     Ingest(ingest::IngestArgs),
     Sql(sql::SqlArgs),
     Cluster(cluster::ClusterArgs),
@@ -35,7 +36,7 @@ pub enum Command {
 
 impl Command {
     /// Runs the command in this process.
-    pub fn run(self) -> anyhow::Result<ExitCode> {
+    pub(crate) fn run(self) -> anyhow::Result<ExitCode> {
         match self {
             Command::Ingest(args) => ingest::run(args),
             Command::Sql(args) => sql::run(args),

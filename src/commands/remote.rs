@@ -131,8 +131,6 @@ pub async fn pull_for_reading(
 }
 
 /// Pulls again every `every` (new embeddings, new logs) until the process ends.
-// serve's; in a build with libtorch only mcrl-train has serve.
-#[cfg_attr(feature = "torch", allow(dead_code))]
 pub fn keep_pulling(store: Store, remote: Remote, every: Duration) {
     tokio::spawn(async move {
         loop {
@@ -158,16 +156,13 @@ pub async fn query(url: &str, sql: &str) -> anyhow::Result<(SchemaRef, Vec<Recor
 /// A local copy of the store for the training commands (train, embed, eval), which are
 /// synchronous: for an `s3://` store every table is pulled into the work folder on open, and
 /// [`Mirrored::push_model`] sends a trained model folder and its embeddings back.
-///
-// Used by train/embed/eval, which only the mcrl-train binary has.
-#[allow(dead_code)]
+#[cfg(feature = "torch")]
 pub struct Mirrored {
     root: PathBuf,
     remote: Option<(Store, Remote, tokio::runtime::Runtime)>,
 }
 
-// Used by train/embed/eval, which only the mcrl-train binary has.
-#[allow(dead_code)]
+#[cfg(feature = "torch")]
 impl Mirrored {
     /// Opens a local store as it is, or pulls an `s3://` store into its work folder. Call it
     /// outside any tokio runtime.

@@ -1,4 +1,4 @@
-//! The subcommands that need libtorch, declared once for both binaries.
+//! The subcommands that need libtorch: the table that `mcrl` routes by and lists in its help.
 //!
 //! `mcrl` does not link libtorch, so it starts in milliseconds; the commands below live in a
 //! second binary, `mcrl-train` (built with the `torch` feature, installed next to `mcrl`), which
@@ -6,11 +6,9 @@
 //! these commands with the text below, and `mcrl train --help` shows `mcrl-train`'s full help.
 //!
 //! To add a libtorch subcommand: add a line to [`TORCH_COMMANDS`] and the variant to the
-//! `Command` enum of `src/bin/mcrl-train.rs`; a test there checks that the two agree.
+//! `LibtorchCommand` enum of `src/bin/mcrl-train.rs`; a test there checks that the two agree.
 
 /// A subcommand that runs in `mcrl-train`.
-// `mcrl-train` reads only the name and the help line.
-#[allow(dead_code)]
 pub struct TorchCommand {
     pub name: &'static str,
     /// One line for `mcrl --help` (the same as `mcrl-train`'s).

@@ -69,13 +69,13 @@ pub struct TrainArgs {
     #[arg(long)]
     model_id: String,
     /// auto (CUDA when available), cpu, cuda or cuda:N.
-    #[arg(long, default_value = "auto")]
+    #[arg(long, default_value = TrainConfig::DEFAULT_DEVICE)]
     device: String,
     /// paper (the paper's text) or reference (the authors' CLIP4OR module and preprocessing).
-    #[arg(long, default_value = "paper")]
+    #[arg(long, default_value = TrainConfig::DEFAULT_ARCH.name())]
     arch: Arch,
     /// swin-t (the paper), swin-micro (CPU-sized), swin-nano (tests); --arch reference: swin-t.
-    #[arg(long, default_value = "swin-t")]
+    #[arg(long, default_value = TrainConfig::DEFAULT_VISION.name())]
     vision: VisionPreset,
     /// torchvision swin_t ImageNet weights exported as safetensors (swin-t only).
     #[arg(long)]
@@ -87,7 +87,7 @@ pub struct TrainArgs {
     /// Default: 20 (paper), 10 (reference).
     #[arg(long)]
     epochs: Option<usize>,
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, default_value_t = TrainConfig::DEFAULT_BATCH_SIZE)]
     batch_size: usize,
     /// Default: 1e-4 (both).
     #[arg(long)]
@@ -101,7 +101,7 @@ pub struct TrainArgs {
     /// Train the "mask a" baseline: the action embedding is zeroed in training and queries.
     #[arg(long)]
     mask_action: bool,
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = TrainConfig::DEFAULT_SEED)]
     seed: u64,
     /// Continue from the model's last checkpoint.
     #[arg(long)]
@@ -110,7 +110,7 @@ pub struct TrainArgs {
     /// sorted log order (the reference split).
     #[arg(
         long,
-        default_value = "train",
+        default_value = TrainConfig::DEFAULT_SPLIT,
         value_delimiter = ',',
         conflicts_with = "protocol"
     )]
@@ -121,13 +121,13 @@ pub struct TrainArgs {
     protocol: Option<Protocol>,
     /// full: a random permutation of the whole training set every epoch (held in memory);
     /// buffer: streamed through --shuffle-buffer samples.
-    #[arg(long, default_value = "full")]
+    #[arg(long, default_value = TrainConfig::DEFAULT_SHUFFLE.name())]
     shuffle: Shuffle,
     /// Samples in the shuffle buffer (--shuffle buffer only).
     #[arg(long)]
     shuffle_buffer: Option<usize>,
     /// JPEG decode threads.
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = TrainConfig::DEFAULT_LOADER_THREADS)]
     loader_threads: usize,
     /// libtorch threads (default: libtorch's choice).
     #[arg(long)]
@@ -158,7 +158,7 @@ pub struct TrainArgs {
     negatives: Option<Negatives>,
     /// Seconds a rank waits for the others (rendezvous, each collective) before it stops with
     /// an error that names the lost rank.
-    #[arg(long, default_value_t = 300, value_name = "S")]
+    #[arg(long, default_value_t = TrainConfig::DEFAULT_DIST_TIMEOUT_S, value_name = "S")]
     dist_timeout_s: u64,
     /// With several ranks and --arch reference: BatchNorm statistics over the whole global
     /// batch, forward and backward (PyTorch's SyncBatchNorm), instead of per rank.
@@ -170,7 +170,7 @@ pub struct TrainArgs {
     dist_backend: Option<Backend>,
     /// mcrl4or (cross-modal alignment) or simclr (the appendix's single-modal baseline: the
     /// state encoder alone, on two augmented views of each state window).
-    #[arg(long, default_value = "mcrl4or")]
+    #[arg(long, default_value = TrainConfig::DEFAULT_OBJECTIVE.name())]
     objective: Objective,
     /// --objective simclr: nt-xent (SimCLR's, over the 2B views, learnable temperature) or
     /// authors (exp.py: cross-entropy of view 1 against view 2, temperature 1). Default:
@@ -178,7 +178,7 @@ pub struct TrainArgs {
     #[arg(long)]
     simclr_loss: Option<SimclrLoss>,
     /// --objective simclr: variance of the Gaussian noise added to view 1 (normalised units).
-    #[arg(long, default_value_t = mcrl_trainer::simclr::AUTHORS_NOISE_VAR)]
+    #[arg(long, default_value_t = TrainConfig::DEFAULT_SIMCLR_NOISE_VAR)]
     simclr_noise_var: f64,
 }
 
@@ -221,7 +221,7 @@ pub struct EmbedArgs {
     store: StoreArgs,
     #[arg(long)]
     model_id: String,
-    #[arg(long, default_value = "auto")]
+    #[arg(long, default_value = TrainConfig::DEFAULT_DEVICE)]
     device: String,
     /// Embed every log again, even those whose embeddings are up to date.
     #[arg(long)]

@@ -280,44 +280,11 @@ fn repair_log(
         errors: Vec::new(),
         quarantined: Vec::new(),
     };
-    let move_out = |files: &[String], repair: &mut Repair| -> bool {
-        match runtime.block_on(quarantine(&target.remote, verdict, files)) {
-            Ok(record) => {
-                if let Some(root) = &target.local {
-                    for m in &record.moved {
-                        prune_empty_parents(root, &m.from);
-                    }
-                }
-                repair.quarantined.push(record);
-                true
-            }
-            Err(e) => {
-                repair.errors.push(format!("cannot quarantine: {e}"));
-                false
-            }
-        }
-    };
-
     // Damaged embeddings alone: out of the tables, then computed again.
     if verdict.entry.is_some() && verdict.only_embeddings_damaged() {
-        repair.action = "reembedded";
-        for model in &verdict.damaged_models {
-            if move_out(&verdict.embedding_files(model), &mut repair) {
-                reembed(args, target, runtime, verdict, model, &mut repair);
-            }
-        }
-        repair.detail = format!(
-            "quarantined the damaged embeddings of {} and computed them again with {}",
-            verdict.damaged_models.join(", "),
-            if repair.reembedded.is_empty() {
-                "no model (see the errors)".to_string()
-            } else {
-                repair.reembedded.join(", ")
-            }
-        );
+        reembed_damaged(args, target, runtime, verdict, &mut repair);
         return repair;
     }
-
     // A source to re-ingest from.
     let source = verdict
         .entry
@@ -329,16 +296,7 @@ fn repair_log(
             Ok(warnings) => {
                 repair.action = "reingested";
                 repair.errors.extend(warnings);
-                for model in &verdict.embedded_by {
-                    // Damaged embeddings go first, so that the embed finds none and computes
-                    // them; sound ones are stale now and the embed replaces them.
-                    if verdict.damaged_models.contains(model)
-                        && !move_out(&verdict.embedding_files(model), &mut repair)
-                    {
-                        continue;
-                    }
-                    reembed(args, target, runtime, verdict, model, &mut repair);
-                }
+                reembed_reingested(args, target, runtime, verdict, &mut repair);
                 repair.detail = format!(
                     "re-ingested from {}{}",
                     path.display(),
@@ -356,9 +314,105 @@ fn repair_log(
             )),
         }
     }
-    let why = match (&verdict.entry, &source) {
-        (Some(e), None) => format!("its source file {} is gone", e.source_path),
-        (Some(_), Some(_)) => "its re-ingest failed".to_string(),
+    quarantine_log(target, runtime, verdict, source.is_some(), &mut repair);
+    repair
+}
+
+/// Moves `files` of the log out of the tables into a quarantine folder, recorded in `repair`;
+/// false (with the error recorded) when they could not be moved.
+fn move_out(
+    target: &Target,
+    runtime: &tokio::runtime::Runtime,
+    verdict: &LogVerdict,
+    files: &[String],
+    repair: &mut Repair,
+) -> bool {
+    match runtime.block_on(quarantine(&target.remote, verdict, files)) {
+        Ok(record) => {
+            if let Some(root) = &target.local {
+                for m in &record.moved {
+                    prune_empty_parents(root, &m.from);
+                }
+            }
+            repair.quarantined.push(record);
+            true
+        }
+        Err(e) => {
+            repair.errors.push(format!("cannot quarantine: {e}"));
+            false
+        }
+    }
+}
+
+/// A log whose only damage is in embeddings: those are quarantined and computed again.
+fn reembed_damaged(
+    args: &VerifyArgs,
+    target: &Target,
+    runtime: &tokio::runtime::Runtime,
+    verdict: &LogVerdict,
+    repair: &mut Repair,
+) {
+    repair.action = "reembedded";
+    for model in &verdict.damaged_models {
+        if move_out(
+            target,
+            runtime,
+            verdict,
+            &verdict.embedding_files(model),
+            repair,
+        ) {
+            reembed(args, target, runtime, verdict, model, repair);
+        }
+    }
+    repair.detail = format!(
+        "quarantined the damaged embeddings of {} and computed them again with {}",
+        verdict.damaged_models.join(", "),
+        if repair.reembedded.is_empty() {
+            "no model (see the errors)".to_string()
+        } else {
+            repair.reembedded.join(", ")
+        }
+    );
+}
+
+/// Embeds a re-ingested log again with every model that had embedded it.
+fn reembed_reingested(
+    args: &VerifyArgs,
+    target: &Target,
+    runtime: &tokio::runtime::Runtime,
+    verdict: &LogVerdict,
+    repair: &mut Repair,
+) {
+    for model in &verdict.embedded_by {
+        // Damaged embeddings go first, so that the embed finds none and computes them; sound
+        // ones are stale now and the embed replaces them.
+        if verdict.damaged_models.contains(model)
+            && !move_out(
+                target,
+                runtime,
+                verdict,
+                &verdict.embedding_files(model),
+                repair,
+            )
+        {
+            continue;
+        }
+        reembed(args, target, runtime, verdict, model, repair);
+    }
+}
+
+/// Quarantines the whole log, which could not be re-ingested (`has_source`: its source file is
+/// there, so the re-ingest failed).
+fn quarantine_log(
+    target: &Target,
+    runtime: &tokio::runtime::Runtime,
+    verdict: &LogVerdict,
+    has_source: bool,
+    repair: &mut Repair,
+) {
+    let why = match (&verdict.entry, has_source) {
+        (Some(e), false) => format!("its source file {} is gone", e.source_path),
+        (Some(_), true) => "its re-ingest failed".to_string(),
         (None, _)
             if verdict
                 .problems
@@ -369,7 +423,7 @@ fn repair_log(
         }
         (None, _) => "it has no catalog row".to_string(),
     };
-    if move_out(&verdict.files, &mut repair) {
+    if move_out(target, runtime, verdict, &verdict.files, repair) {
         let folder = repair
             .quarantined
             .last()
@@ -382,7 +436,6 @@ fn repair_log(
     } else {
         repair.detail = format!("could not be quarantined ({why})");
     }
-    repair
 }
 
 /// Re-ingests one log from `path` into the store, as `mcrl ingest --force` of that file would,

@@ -51,6 +51,15 @@ pub enum Shuffle {
     Buffer,
 }
 
+impl Shuffle {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Full => "full",
+            Self::Buffer => "buffer",
+        }
+    }
+}
+
 impl std::str::FromStr for Shuffle {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
@@ -131,11 +140,27 @@ pub struct TrainConfig {
 }
 
 fn default_dist_timeout_s() -> u64 {
-    300
+    TrainConfig::DEFAULT_DIST_TIMEOUT_S
 }
 
 fn default_simclr_noise_var() -> f64 {
     AUTHORS_NOISE_VAR
+}
+
+/// The defaults of the settings that do not depend on the architecture: [`TrainConfig::new`]
+/// starts from them, and `mcrl train` shows and reads them from here.
+impl TrainConfig {
+    pub const DEFAULT_DEVICE: &'static str = "auto";
+    pub const DEFAULT_ARCH: Arch = Arch::Paper;
+    pub const DEFAULT_VISION: VisionPreset = VisionPreset::SwinT;
+    pub const DEFAULT_BATCH_SIZE: usize = 64;
+    pub const DEFAULT_SEED: u64 = 0;
+    pub const DEFAULT_SPLIT: &'static str = "train";
+    pub const DEFAULT_SHUFFLE: Shuffle = Shuffle::Full;
+    pub const DEFAULT_LOADER_THREADS: usize = 2;
+    pub const DEFAULT_DIST_TIMEOUT_S: u64 = 300;
+    pub const DEFAULT_OBJECTIVE: Objective = Objective::Mcrl4or;
+    pub const DEFAULT_SIMCLR_NOISE_VAR: f64 = AUTHORS_NOISE_VAR;
 }
 
 impl TrainConfig {
@@ -144,23 +169,23 @@ impl TrainConfig {
         Self {
             store: store.into(),
             model_id: model_id.into(),
-            device: "auto".into(),
-            arch: Arch::Paper,
-            vision: VisionPreset::SwinT,
+            device: Self::DEFAULT_DEVICE.into(),
+            arch: Self::DEFAULT_ARCH,
+            vision: Self::DEFAULT_VISION,
             pretrained: None,
             imagenet_norm: true,
             epochs: 20,
-            batch_size: 64,
+            batch_size: Self::DEFAULT_BATCH_SIZE,
             lr_start: 1e-4,
             lr_peak: 1e-3,
             warmup_epochs: 10,
             mask_action: false,
-            seed: 0,
+            seed: Self::DEFAULT_SEED,
             resume: false,
-            splits: vec!["train".into()],
-            shuffle: Shuffle::Full,
+            splits: vec![Self::DEFAULT_SPLIT.into()],
+            shuffle: Self::DEFAULT_SHUFFLE,
             shuffle_buffer: 2048,
-            loader_threads: 2,
+            loader_threads: Self::DEFAULT_LOADER_THREADS,
             prefetch: 4,
             torch_threads: None,
             grad_clip: None,
@@ -171,9 +196,9 @@ impl TrainConfig {
             dist_timeout_s: default_dist_timeout_s(),
             sync_bn: false,
             dist_backend: None,
-            objective: Objective::Mcrl4or,
+            objective: Self::DEFAULT_OBJECTIVE,
             simclr_loss: None,
-            simclr_noise_var: AUTHORS_NOISE_VAR,
+            simclr_noise_var: Self::DEFAULT_SIMCLR_NOISE_VAR,
         }
     }
 

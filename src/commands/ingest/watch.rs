@@ -65,6 +65,17 @@ pub struct WatchOptions {
     pub quiet: bool,
 }
 
+impl WatchOptions {
+    /// Seconds between two looks at the source unless told otherwise.
+    pub const DEFAULT_POLL_S: f64 = 2.0;
+    /// Seconds a bag's size must stay the same unless told otherwise.
+    pub const DEFAULT_SETTLE_S: f64 = 5.0;
+    /// The longest poll or settle time, in seconds (a day).
+    pub const LONGEST_S: f64 = 86_400.0;
+    /// The shortest poll: a busier loop would only spend the CPU that ingest needs.
+    pub const SHORTEST_POLL: Duration = Duration::from_millis(50);
+}
+
 /// What identifies one version of a file: its size and modification time (local) or ETag.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 struct Version {
@@ -184,68 +195,10 @@ fn stopping() -> bool {
 }
 
 /// Runs the watcher until SIGTERM / Ctrl-C.
-pub fn run(opts: WatchOptions, mut ingest: IngestOptions) -> anyhow::Result<()> {
+pub fn run(opts: WatchOptions, ingest: IngestOptions) -> anyhow::Result<()> {
     install_stop_handler()?;
-    let target = Ingesting::open(&opts.store, opts.work_dir.as_deref())?;
-    ingest.published = target.published.clone();
-    let source = match StoreUrl::parse(&opts.source)? {
-        StoreUrl::Local(dir) => {
-            anyhow::ensure!(
-                dir.is_dir(),
-                "--watch {}: not a folder (give a folder or s3://bucket/prefix)",
-                dir.display()
-            );
-            Source::Folder(dir)
-        }
-        remote => Source::Bucket(Remote::from_url(&remote)?),
-    };
-    let failures_file = target.store.root().join("_watch").join("failures.json");
-    let failures: BTreeMap<String, Failure> = std::fs::read(&failures_file)
-        .ok()
-        .and_then(|b| serde_json::from_slice(&b).ok())
-        .unwrap_or_default();
-    let mut w = Watcher {
-        runtime: tokio::runtime::Runtime::new()?,
-        opts,
-        ingest,
-        target,
-        source,
-        done: HashMap::new(),
-        settling: HashMap::new(),
-        waiting: HashSet::new(),
-        failures,
-        failures_file,
-        to_embed: BTreeSet::new(),
-        embed_failed_at: None,
-        caught_up: false,
-        ingested: 0,
-        failed: 0,
-        embedded: 0,
-    };
-    w.say(
-        json!({"event": "watching", "source": w.opts.source, "store": w.opts.store}),
-        &format!(
-            "watching {} for new logs (every {:.1} s); ingesting into {}{}",
-            w.opts.source,
-            w.opts.poll.as_secs_f64(),
-            w.opts.store,
-            w.opts
-                .embed_with
-                .as_ref()
-                .map(|m| format!(", embedding with {m}"))
-                .unwrap_or_default()
-        ),
-    );
-    if !w.failures.is_empty() {
-        let n = w.failures.len();
-        w.say(
-            json!({"event": "known_failures", "files": n}),
-            &format!(
-                "{n} file(s) failed in an earlier run and stay skipped until they change (see {})",
-                w.failures_file.display()
-            ),
-        );
-    }
+    let mut w = Watcher::open(opts, ingest)?;
+    w.announce();
     // Logs that landed in an earlier run but were not embedded (it was stopped in between).
     if w.opts.embed_with.is_some() && !w.target.store.catalog()?.is_empty() {
         w.embed(None)?;
@@ -272,6 +225,76 @@ pub fn run(opts: WatchOptions, mut ingest: IngestOptions) -> anyhow::Result<()> 
         ),
     );
     Ok(())
+}
+
+impl Watcher {
+    /// Opens the store and the source; failures of an earlier run are remembered.
+    fn open(opts: WatchOptions, mut ingest: IngestOptions) -> anyhow::Result<Watcher> {
+        let target = Ingesting::open(&opts.store, opts.work_dir.as_deref())?;
+        ingest.published = target.published.clone();
+        let source = match StoreUrl::parse(&opts.source)? {
+            StoreUrl::Local(dir) => {
+                anyhow::ensure!(
+                    dir.is_dir(),
+                    "--watch {}: not a folder (give a folder or s3://bucket/prefix)",
+                    dir.display()
+                );
+                Source::Folder(dir)
+            }
+            remote => Source::Bucket(Remote::from_url(&remote)?),
+        };
+        let failures_file = target.store.root().join("_watch").join("failures.json");
+        let failures: BTreeMap<String, Failure> = std::fs::read(&failures_file)
+            .ok()
+            .and_then(|b| serde_json::from_slice(&b).ok())
+            .unwrap_or_default();
+        Ok(Watcher {
+            runtime: tokio::runtime::Runtime::new()?,
+            opts,
+            ingest,
+            target,
+            source,
+            done: HashMap::new(),
+            settling: HashMap::new(),
+            waiting: HashSet::new(),
+            failures,
+            failures_file,
+            to_embed: BTreeSet::new(),
+            embed_failed_at: None,
+            caught_up: false,
+            ingested: 0,
+            failed: 0,
+            embedded: 0,
+        })
+    }
+
+    /// Says what is watched, and how many files stay skipped from an earlier run.
+    fn announce(&self) {
+        self.say(
+            json!({"event": "watching", "source": self.opts.source, "store": self.opts.store}),
+            &format!(
+                "watching {} for new logs (every {:.1} s); ingesting into {}{}",
+                self.opts.source,
+                self.opts.poll.as_secs_f64(),
+                self.opts.store,
+                self.opts
+                    .embed_with
+                    .as_ref()
+                    .map(|m| format!(", embedding with {m}"))
+                    .unwrap_or_default()
+            ),
+        );
+        if !self.failures.is_empty() {
+            let n = self.failures.len();
+            self.say(
+                json!({"event": "known_failures", "files": n}),
+                &format!(
+                    "{n} file(s) failed in an earlier run and stay skipped until they change (see {})",
+                    self.failures_file.display()
+                ),
+            );
+        }
+    }
 }
 
 impl Watcher {
@@ -431,6 +454,79 @@ impl Watcher {
     /// One poll: list, ingest what is complete and new, embed what landed.
     fn round(&mut self) -> anyhow::Result<()> {
         let t_list = Instant::now();
+        let ready = self.ready_candidates()?;
+        let list_s = t_list.elapsed().as_secs_f64();
+        let retry_embed = !self.to_embed.is_empty()
+            && self
+                .embed_failed_at
+                .is_none_or(|t| t.elapsed() >= EMBED_RETRY);
+        if ready.is_empty() || stopping() {
+            if retry_embed && !stopping() {
+                self.embed_pending()?;
+            }
+            if ready.is_empty() && !self.caught_up {
+                self.caught_up = true;
+                self.say(
+                    json!({"event": "caught_up", "list_s": list_s}),
+                    "caught up: every complete log is in the store; watching for new ones",
+                );
+            }
+            return Ok(());
+        }
+
+        // Bucket objects are downloaded under their own names first.
+        let t_fetch = Instant::now();
+        let incoming = self.target.store.root().join("_watch").join("incoming");
+        let (paths, by_path) = self.fetch(&ready, &incoming)?;
+        let fetch_s = t_fetch.elapsed().as_secs_f64();
+
+        let keys: Vec<&str> = ready.iter().map(|c| c.key.as_str()).collect();
+        self.say(
+            json!({"event": "ingesting", "paths": keys}),
+            &format!("ingesting {}", keys.join(", ")),
+        );
+        let t_ingest = Instant::now();
+        let store = self.target.store.clone();
+        let summary = mcrl_ingest::ingest_paths(
+            &store,
+            &paths,
+            &self.ingest,
+            self.opts.shard,
+            self.opts.jobs,
+            &|_| {},
+        )
+        .map_err(anyhow::Error::msg)?;
+        let ingest_s = t_ingest.elapsed().as_secs_f64();
+        let t_push = Instant::now();
+        let summary = self.target.finish(summary);
+        let push_s = t_push.elapsed().as_secs_f64();
+
+        let landed = self.record(&ready, &by_path, &summary);
+        self.save_failures();
+        if matches!(self.source, Source::Bucket(_)) {
+            let _ = std::fs::remove_dir_all(&incoming);
+        }
+        self.to_embed.extend(landed.iter().cloned());
+        let t_embed = Instant::now();
+        // When stopping, the next start embeds what landed (its catch-up embed).
+        if !self.to_embed.is_empty() && !stopping() {
+            self.embed_pending()?;
+        }
+        let embed_s = t_embed.elapsed().as_secs_f64();
+        self.say(
+            json!({"event": "round", "logs": landed, "list_s": list_s, "fetch_s": fetch_s,
+                   "ingest_s": ingest_s, "push_s": push_s, "embed_s": embed_s}),
+            &format!(
+                "round: {} logs landed; list {list_s:.2} s, fetch {fetch_s:.2} s, ingest \
+                 {ingest_s:.2} s, upload {push_s:.2} s, embed {embed_s:.2} s",
+                landed.len()
+            ),
+        );
+        Ok(())
+    }
+
+    /// The files of this poll that are complete and new, one a log id; says which it waits for.
+    fn ready_candidates(&mut self) -> anyhow::Result<Vec<Candidate>> {
         let candidates = self.list()?;
         let mut ready: Vec<Candidate> = Vec::new();
         let mut ids = HashSet::new();
@@ -468,28 +564,16 @@ impl Watcher {
                 }
             }
         }
-        let list_s = t_list.elapsed().as_secs_f64();
-        let retry_embed = !self.to_embed.is_empty()
-            && self
-                .embed_failed_at
-                .is_none_or(|t| t.elapsed() >= EMBED_RETRY);
-        if ready.is_empty() || stopping() {
-            if retry_embed && !stopping() {
-                self.embed_pending()?;
-            }
-            if ready.is_empty() && !self.caught_up {
-                self.caught_up = true;
-                self.say(
-                    json!({"event": "caught_up", "list_s": list_s}),
-                    "caught up: every complete log is in the store; watching for new ones",
-                );
-            }
-            return Ok(());
-        }
+        Ok(ready)
+    }
 
-        // Bucket objects are downloaded under their own names first.
-        let t_fetch = Instant::now();
-        let incoming = self.target.store.root().join("_watch").join("incoming");
+    /// The local path of each ready file (bucket objects downloaded into `incoming`), and the
+    /// index in `ready` of each path.
+    fn fetch(
+        &self,
+        ready: &[Candidate],
+        incoming: &Path,
+    ) -> anyhow::Result<(Vec<PathBuf>, HashMap<String, usize>)> {
         let mut paths = Vec::with_capacity(ready.len());
         let mut by_path: HashMap<String, usize> = HashMap::new();
         for (i, c) in ready.iter().enumerate() {
@@ -507,29 +591,16 @@ impl Watcher {
             by_path.insert(path.display().to_string(), i);
             paths.push(path);
         }
-        let fetch_s = t_fetch.elapsed().as_secs_f64();
+        Ok((paths, by_path))
+    }
 
-        let keys: Vec<&str> = ready.iter().map(|c| c.key.as_str()).collect();
-        self.say(
-            json!({"event": "ingesting", "paths": keys}),
-            &format!("ingesting {}", keys.join(", ")),
-        );
-        let t_ingest = Instant::now();
-        let store = self.target.store.clone();
-        let summary = mcrl_ingest::ingest_paths(
-            &store,
-            &paths,
-            &self.ingest,
-            self.opts.shard,
-            self.opts.jobs,
-            &|_| {},
-        )
-        .map_err(anyhow::Error::msg)?;
-        let ingest_s = t_ingest.elapsed().as_secs_f64();
-        let t_push = Instant::now();
-        let summary = self.target.finish(summary);
-        let push_s = t_push.elapsed().as_secs_f64();
-
+    /// Records and reports what happened to each ready file; returns the logs that landed.
+    fn record(
+        &mut self,
+        ready: &[Candidate],
+        by_path: &HashMap<String, usize>,
+        summary: &mcrl_ingest::IngestSummary,
+    ) -> Vec<String> {
         let mut landed = Vec::new();
         let mut reported = HashSet::new();
         for log in &summary.logs {
@@ -582,27 +653,7 @@ impl Watcher {
                 self.done.insert(c.key.clone(), c.version.clone());
             }
         }
-        self.save_failures();
-        if matches!(self.source, Source::Bucket(_)) {
-            let _ = std::fs::remove_dir_all(&incoming);
-        }
-        self.to_embed.extend(landed.iter().cloned());
-        let t_embed = Instant::now();
-        // When stopping, the next start embeds what landed (its catch-up embed).
-        if !self.to_embed.is_empty() && !stopping() {
-            self.embed_pending()?;
-        }
-        let embed_s = t_embed.elapsed().as_secs_f64();
-        self.say(
-            json!({"event": "round", "logs": landed, "list_s": list_s, "fetch_s": fetch_s,
-                   "ingest_s": ingest_s, "push_s": push_s, "embed_s": embed_s}),
-            &format!(
-                "round: {} logs landed; list {list_s:.2} s, fetch {fetch_s:.2} s, ingest \
-                 {ingest_s:.2} s, upload {push_s:.2} s, embed {embed_s:.2} s",
-                landed.len()
-            ),
-        );
-        Ok(())
+        landed
     }
 
     fn embed_pending(&mut self) -> anyhow::Result<()> {
