@@ -71,10 +71,7 @@ pub fn run(args: InspectArgs) -> anyhow::Result<ExitCode> {
         };
         println!("{}", text.context("rendering the report as JSON")?);
     } else {
-        let texts: Vec<String> = reports
-            .iter()
-            .map(mcrl_ingest::render_text)
-            .collect();
+        let texts: Vec<String> = reports.iter().map(mcrl_ingest::render_text).collect();
         print!("{}", texts.join("\n"));
     }
     Ok(if failed {
