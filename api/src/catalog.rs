@@ -27,7 +27,7 @@ use serde::Serialize;
 
 use crate::error::ApiError;
 use crate::search::{self, Hit, HnswIndex, HnswParams, Matrix};
-use crate::store::{self, store_err, TripletMeta};
+use crate::store::{self, TripletMeta};
 
 /// Which search structure serves queries.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -109,7 +109,7 @@ pub struct ModelIndex {
 }
 
 /// A damaged file that a load left out, with what it took out of the index.
-#[derive(Clone, Debug, PartialEq, Eq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, utoipa::ToSchema)]
 pub struct Damage {
     pub log_id: String,
     /// Relative to the store root.
@@ -250,229 +250,40 @@ impl Catalog {
         prev: Option<&Catalog>,
     ) -> Result<Self, ApiError> {
         let fingerprint = store::fingerprint(root);
-        let st = Store::at(root);
         let empty_cache = LoadCache::default();
-        let old = prev.map(|p| &p.cache).unwrap_or(&empty_cache);
+        let mut load = Load {
+            root,
+            st: Store::at(root),
+            old: prev.map(|p| &p.cache).unwrap_or(&empty_cache),
+            cache: LoadCache::default(),
+            decoded: 0,
+            damaged: Vec::new(),
+            excluded: HashSet::new(),
+        };
+        load.leave_out_damaged_logs()?;
+        let triplets = load.triplets()?;
         // A model index can be kept only if it was built the same way.
         let prev_models = prev.filter(|p| p.kind == kind).map(|p| &p.models);
-        let mut cache = LoadCache::default();
-        let mut decoded = 0usize;
-
-        // Logs left out whole: unreadable catalog rows, and rows whose files are not the size
-        // recorded (a stat each).
-        let relative = |p: &Path| {
-            p.strip_prefix(root)
-                .unwrap_or(p)
-                .to_string_lossy()
-                .replace('\\', "/")
-        };
-        let mut damaged: Vec<Damage> = Vec::new();
-        let mut excluded: HashSet<String> = HashSet::new();
-        let (entries, bad_rows) = st.catalog_checked().map_err(store_err)?;
-        fn leave_out(
-            excluded: &mut HashSet<String>,
-            damaged: &mut Vec<Damage>,
-            log: &str,
-            file: String,
-            problem: String,
-        ) {
-            excluded.insert(log.to_string());
-            damaged.push(Damage {
-                log_id: log.to_string(),
-                file,
-                problem,
-                left_out: "log".into(),
-            });
-        }
-        for (log, p) in bad_rows {
-            leave_out(&mut excluded, &mut damaged, &log, p.file, p.detail);
-        }
-        for e in &entries {
-            for p in st.check_log_files(e, None, false) {
-                leave_out(&mut excluded, &mut damaged, &e.log_id, p.file, p.detail);
-            }
-        }
-
-        let mut loaded = Vec::new();
-        for shard in st.triplet_shards(&[]).map_err(store_err)? {
-            if excluded.contains(&shard.log) {
-                continue;
-            }
-            let stamp = FileStamp::of(&shard.path);
-            let rows = match (stamp, old.triplets.get(&shard.path)) {
-                (Some(s), Some((was, rows))) if *was == s => rows.clone(),
-                _ => {
-                    decoded += 1;
-                    match read_triplet_meta_file(&shard.path, &shard.split, &shard.log, 0) {
-                        Ok(rows) => Arc::new(rows),
-                        Err(e) => {
-                            leave_out(
-                                &mut excluded,
-                                &mut damaged,
-                                &shard.log,
-                                relative(&shard.path),
-                                e.to_string(),
-                            );
-                            continue;
-                        }
-                    }
-                }
-            };
-            loaded.push((shard, stamp, rows));
-        }
-        let mut metas = Vec::new();
-        let mut files = Vec::new();
-        for (shard, stamp, rows) in loaded {
-            // A log with one unreadable shard is left out whole.
-            if excluded.contains(&shard.log) {
-                continue;
-            }
-            let file = files.len() as u32;
-            metas.extend(rows.iter().map(|m| TripletMeta { file, ..m.clone() }));
-            if let Some(s) = stamp {
-                cache.triplets.insert(shard.path.clone(), (s, rows));
-            }
-            files.push(shard.path);
-        }
-        metas.sort_by(|a, b| {
-            (
-                a.split.as_str(),
-                a.log_id.as_str(),
-                a.start_frame,
-                a.triplet_id.as_str(),
-            )
-                .cmp(&(
-                    b.split.as_str(),
-                    b.log_id.as_str(),
-                    b.start_frame,
-                    b.triplet_id.as_str(),
-                ))
-        });
-        let by_id = metas
-            .iter()
-            .enumerate()
-            .map(|(i, m)| (m.triplet_id.clone(), i as u32))
-            .collect::<HashMap<_, _>>();
-        let triplets = TripletTable {
-            metas,
-            by_id,
-            files,
-        };
-
         let mut models = BTreeMap::new();
-        for id in st.embedding_models().map_err(store_err)? {
-            let files: Vec<PathBuf> = st
-                .embedding_files(&id)
-                .map_err(store_err)?
-                .into_iter()
-                .filter(|(log, _)| !excluded.contains(log))
-                .flat_map(|(_, f)| f)
-                .collect();
-            if files.is_empty() {
-                continue;
+        for id in load.st.embedding_models()? {
+            let kept = prev_models.and_then(|m| m.get(&id));
+            if let Some(index) = load.model(&id, kept, kind, &triplets)? {
+                load.damaged.extend(index.left_out.iter().cloned());
+                models.insert(id, index);
             }
-            let stamps: Vec<Option<FileStamp>> = files.iter().map(|f| FileStamp::of(f)).collect();
-            let unchanged = prev_models.and_then(|m| m.get(&id)).filter(|m| {
-                m.files == files && m.stamps == stamps && stamps.iter().all(Option::is_some)
-            });
-            for (f, s) in files.iter().zip(&stamps) {
-                if let (Some(s), Some((was, rows))) = (s, old.embeddings.get(f)) {
-                    if was == s {
-                        cache.embeddings.insert(f.clone(), (*s, rows.clone()));
-                    }
-                }
-            }
-            let index = match unchanged {
-                Some(m) => ModelIndex {
-                    id: id.clone(),
-                    ids: m.ids.clone(),
-                    by_id: m.by_id.clone(),
-                    meta: m
-                        .ids
-                        .iter()
-                        .map(|s| triplets.by_id.get(s).copied())
-                        .collect(),
-                    locomotion_valid: m.locomotion_valid.clone(),
-                    scene_valid: m.scene_valid.clone(),
-                    dim: m.dim,
-                    has_vision: m.has_vision,
-                    locomotion: m.locomotion.clone(),
-                    scene: m.scene.clone(),
-                    files,
-                    stamps,
-                    left_out: m.left_out.clone(),
-                },
-                None => {
-                    let mut parts = Vec::with_capacity(files.len());
-                    let mut left_out = Vec::new();
-                    for (f, s) in files.iter().zip(&stamps) {
-                        let rows = match cache.embeddings.get(f) {
-                            Some((_, rows)) => rows.clone(),
-                            None => {
-                                decoded += 1;
-                                let rows =
-                                    match read_embedding_files(std::slice::from_ref(f), false) {
-                                        Ok(rows) => Arc::new(rows),
-                                        Err(e) => {
-                                            let log = f
-                                                .parent()
-                                                .and_then(|d| d.file_name())
-                                                .map(|n| n.to_string_lossy().to_string())
-                                                .unwrap_or_default();
-                                            left_out.push(Damage {
-                                                log_id: log
-                                                    .strip_prefix("log=")
-                                                    .unwrap_or(&log)
-                                                    .to_string(),
-                                                file: relative(f),
-                                                problem: e.to_string(),
-                                                left_out: format!("embeddings of {id}"),
-                                            });
-                                            continue;
-                                        }
-                                    };
-                                if let Some(s) = s {
-                                    cache.embeddings.insert(f.clone(), (*s, rows.clone()));
-                                }
-                                rows
-                            }
-                        };
-                        parts.push(rows);
-                    }
-                    let mut index = build_model(&id, &parts, files, stamps, kind, &triplets)?;
-                    index.left_out = left_out;
-                    index
-                }
-            };
-            damaged.extend(index.left_out.iter().cloned());
-            models.insert(id, index);
         }
+        let mut damaged = load.damaged;
         damaged.sort_by(|a, b| (&a.log_id, &a.file).cmp(&(&b.log_id, &b.file)));
-        // Default: the model named in the config, else the newest (latest file mtime; ties
-        // go to the larger id).
-        let newest = |m: &ModelIndex| {
-            m.stamps
-                .iter()
-                .filter_map(|s| s.and_then(|s| s.modified))
-                .max()
-        };
-        let default_model = match default_model {
-            Some(m) => Some(m.to_string()),
-            None => models
-                .values()
-                .max_by(|a, b| newest(a).cmp(&newest(b)).then(a.id.cmp(&b.id)))
-                .map(|m| m.id.clone()),
-        };
         Ok(Self {
             triplets,
+            default_model: pick_default_model(&models, default_model),
             models,
-            default_model,
             kind,
             loaded_at: SystemTime::now(),
             fingerprint,
             generation,
-            cache,
-            decoded_files: decoded,
+            cache: load.cache,
+            decoded_files: load.decoded,
             damaged,
         })
     }
@@ -528,6 +339,240 @@ impl Catalog {
     /// Total vectors over all models and spaces (for metrics).
     pub fn vectors(&self) -> usize {
         self.models.values().map(|m| 2 * m.ids.len()).sum()
+    }
+}
+
+/// The model configured, else the newest (latest file mtime; ties go to the larger id).
+fn pick_default_model(
+    models: &BTreeMap<String, ModelIndex>,
+    configured: Option<&str>,
+) -> Option<String> {
+    if let Some(m) = configured {
+        return Some(m.to_string());
+    }
+    let newest = |m: &ModelIndex| {
+        m.stamps
+            .iter()
+            .filter_map(|s| s.and_then(|s| s.modified))
+            .max()
+    };
+    models
+        .values()
+        .max_by(|a, b| newest(a).cmp(&newest(b)).then(a.id.cmp(&b.id)))
+        .map(|m| m.id.clone())
+}
+
+/// One load of the store in progress: what it decoded, cached and left out so far.
+struct Load<'a> {
+    root: &'a Path,
+    st: Store,
+    /// What the previous catalog decoded.
+    old: &'a LoadCache,
+    cache: LoadCache,
+    decoded: usize,
+    damaged: Vec<Damage>,
+    /// Logs left out whole.
+    excluded: HashSet<String>,
+}
+
+impl Load<'_> {
+    fn relative(&self, p: &Path) -> String {
+        p.strip_prefix(self.root)
+            .unwrap_or(p)
+            .to_string_lossy()
+            .replace('\\', "/")
+    }
+
+    fn leave_out(&mut self, log: &str, file: String, problem: String) {
+        self.excluded.insert(log.to_string());
+        self.damaged.push(Damage {
+            log_id: log.to_string(),
+            file,
+            problem,
+            left_out: "log".into(),
+        });
+    }
+
+    /// Logs left out whole: unreadable catalog rows, and rows whose files are not the size
+    /// recorded (a stat each).
+    fn leave_out_damaged_logs(&mut self) -> Result<(), ApiError> {
+        let (entries, bad_rows) = self.st.catalog_checked()?;
+        for (log, p) in bad_rows {
+            self.leave_out(&log, p.file, p.detail);
+        }
+        for e in &entries {
+            let problems = self.st.check_log_files(e, None, false);
+            for p in problems {
+                self.leave_out(&e.log_id, p.file, p.detail);
+            }
+        }
+        Ok(())
+    }
+
+    /// Every readable triplet shard's metadata (a log with one unreadable shard is left out
+    /// whole), sorted by split, log, start frame and id.
+    fn triplets(&mut self) -> Result<TripletTable, ApiError> {
+        let mut loaded = Vec::new();
+        for shard in self.st.triplet_shards(&[])? {
+            if self.excluded.contains(&shard.log) {
+                continue;
+            }
+            let stamp = FileStamp::of(&shard.path);
+            let rows = match (stamp, self.old.triplets.get(&shard.path)) {
+                (Some(s), Some((was, rows))) if *was == s => rows.clone(),
+                _ => {
+                    self.decoded += 1;
+                    match read_triplet_meta_file(&shard.path, &shard.split, &shard.log, 0) {
+                        Ok(rows) => Arc::new(rows),
+                        Err(e) => {
+                            let file = self.relative(&shard.path);
+                            self.leave_out(&shard.log, file, e.to_string());
+                            continue;
+                        }
+                    }
+                }
+            };
+            loaded.push((shard, stamp, rows));
+        }
+        let mut metas = Vec::new();
+        let mut files = Vec::new();
+        for (shard, stamp, rows) in loaded {
+            if self.excluded.contains(&shard.log) {
+                continue;
+            }
+            let file = files.len() as u32;
+            metas.extend(rows.iter().map(|m| TripletMeta { file, ..m.clone() }));
+            if let Some(s) = stamp {
+                self.cache.triplets.insert(shard.path.clone(), (s, rows));
+            }
+            files.push(shard.path);
+        }
+        fn order(m: &TripletMeta) -> (&str, &str, Option<i64>, &str) {
+            (&m.split, &m.log_id, m.start_frame, &m.triplet_id)
+        }
+        metas.sort_by(|a, b| order(a).cmp(&order(b)));
+        let by_id = metas
+            .iter()
+            .enumerate()
+            .map(|(i, m)| (m.triplet_id.clone(), i as u32))
+            .collect::<HashMap<_, _>>();
+        Ok(TripletTable {
+            metas,
+            by_id,
+            files,
+        })
+    }
+
+    /// Model `id`'s index: `prev`'s when none of its files changed, else built from its files
+    /// (decoding only those that changed). `None` when it has no files outside left-out logs.
+    fn model(
+        &mut self,
+        id: &str,
+        prev: Option<&ModelIndex>,
+        kind: IndexKind,
+        triplets: &TripletTable,
+    ) -> Result<Option<ModelIndex>, ApiError> {
+        let files: Vec<PathBuf> = self
+            .st
+            .embedding_files(id)?
+            .into_iter()
+            .filter(|(log, _)| !self.excluded.contains(log))
+            .flat_map(|(_, f)| f)
+            .collect();
+        if files.is_empty() {
+            return Ok(None);
+        }
+        let stamps: Vec<Option<FileStamp>> = files.iter().map(|f| FileStamp::of(f)).collect();
+        let unchanged = prev.filter(|m| {
+            m.files == files && m.stamps == stamps && stamps.iter().all(Option::is_some)
+        });
+        for (f, s) in files.iter().zip(&stamps) {
+            if let (Some(s), Some((was, rows))) = (s, self.old.embeddings.get(f)) {
+                if was == s {
+                    self.cache.embeddings.insert(f.clone(), (*s, rows.clone()));
+                }
+            }
+        }
+        if let Some(m) = unchanged {
+            return Ok(Some(m.kept(files, stamps, triplets)));
+        }
+        let (parts, left_out) = self.embedding_parts(id, &files, &stamps);
+        let mut index = build_model(id, &parts, files, stamps, kind, triplets)?;
+        index.left_out = left_out;
+        Ok(Some(index))
+    }
+
+    /// The decoded rows of each readable embeddings file of model `id` (from the cache when
+    /// unchanged), and the files that could not be read.
+    fn embedding_parts(
+        &mut self,
+        id: &str,
+        files: &[PathBuf],
+        stamps: &[Option<FileStamp>],
+    ) -> (Vec<Arc<EmbeddingRows>>, Vec<Damage>) {
+        let mut parts = Vec::with_capacity(files.len());
+        let mut left_out = Vec::new();
+        for (f, s) in files.iter().zip(stamps) {
+            if let Some((_, rows)) = self.cache.embeddings.get(f) {
+                parts.push(rows.clone());
+                continue;
+            }
+            self.decoded += 1;
+            match read_embedding_files(std::slice::from_ref(f), false) {
+                Ok(rows) => {
+                    let rows = Arc::new(rows);
+                    if let Some(s) = s {
+                        self.cache.embeddings.insert(f.clone(), (*s, rows.clone()));
+                    }
+                    parts.push(rows);
+                }
+                Err(e) => {
+                    let log = f
+                        .parent()
+                        .and_then(|d| d.file_name())
+                        .map(|n| n.to_string_lossy().to_string())
+                        .unwrap_or_default();
+                    left_out.push(Damage {
+                        log_id: log.strip_prefix("log=").unwrap_or(&log).to_string(),
+                        file: self.relative(f),
+                        problem: e.to_string(),
+                        left_out: format!("embeddings of {id}"),
+                    });
+                }
+            }
+        }
+        (parts, left_out)
+    }
+}
+
+impl ModelIndex {
+    /// This index, kept for a reload in which none of its files changed (its rows' metadata
+    /// is looked up again in the new triplet table).
+    fn kept(
+        &self,
+        files: Vec<PathBuf>,
+        stamps: Vec<Option<FileStamp>>,
+        triplets: &TripletTable,
+    ) -> ModelIndex {
+        ModelIndex {
+            id: self.id.clone(),
+            ids: self.ids.clone(),
+            by_id: self.by_id.clone(),
+            meta: self
+                .ids
+                .iter()
+                .map(|s| triplets.by_id.get(s).copied())
+                .collect(),
+            locomotion_valid: self.locomotion_valid.clone(),
+            scene_valid: self.scene_valid.clone(),
+            dim: self.dim,
+            has_vision: self.has_vision,
+            locomotion: self.locomotion.clone(),
+            scene: self.scene.clone(),
+            files,
+            stamps,
+            left_out: self.left_out.clone(),
+        }
     }
 }
 

@@ -2,10 +2,15 @@
 //! failure answers JSON `{"error": "<what was wrong>", "code": "<machine-readable code>"}`.
 //! Anything caused by the request is a 4xx; only a broken store or server is a 5xx.
 
-use axum::extract::rejection::JsonRejection;
-use axum::http::StatusCode;
+use axum::extract::rejection::{JsonRejection, QueryRejection};
+use axum::http::header::{self, InvalidHeaderValue};
+use axum::http::{HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
+use mcrl_sql::SqlError;
+use mcrl_store::StoreError;
+
+use crate::responses::ErrorBody;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ApiError {
@@ -135,29 +140,59 @@ impl From<JsonRejection> for ApiError {
     }
 }
 
+/// Query parameters that do not parse are the request's fault.
+impl From<QueryRejection> for ApiError {
+    fn from(r: QueryRejection) -> Self {
+        ApiError::BadRequest(r.body_text())
+    }
+}
+
+/// A blocking task (store read, search, encoder) that panicked or was cancelled.
+impl From<tokio::task::JoinError> for ApiError {
+    fn from(e: tokio::task::JoinError) -> Self {
+        ApiError::Internal(format!("a background task failed: {e}"))
+    }
+}
+
+impl From<InvalidHeaderValue> for ApiError {
+    fn from(e: InvalidHeaderValue) -> Self {
+        ApiError::Internal(format!("a response header could not be written: {e}"))
+    }
+}
+
+/// Store and SQL-registration errors (a `StoreError` reads the same through `SqlError`, which
+/// wraps it transparently) are the store's, not the client's.
+impl From<SqlError> for ApiError {
+    fn from(e: SqlError) -> Self {
+        ApiError::Store(e.to_string())
+    }
+}
+
+impl From<StoreError> for ApiError {
+    fn from(e: StoreError) -> Self {
+        ApiError::Store(e.to_string())
+    }
+}
+
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         let status = self.status();
         if status.is_server_error() {
             tracing::warn!(error = %self, "request failed");
         }
-        let mut resp = (
-            status,
-            Json(serde_json::json!({ "error": self.to_string(), "code": self.code() })),
-        )
-            .into_response();
+        let body = ErrorBody {
+            error: self.to_string(),
+            code: self.code().to_string(),
+        };
+        let mut resp = (status, Json(body)).into_response();
         match self {
             ApiError::Unauthorized => {
-                resp.headers_mut().insert(
-                    axum::http::header::WWW_AUTHENTICATE,
-                    axum::http::HeaderValue::from_static("Bearer"),
-                );
+                resp.headers_mut()
+                    .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
             }
             ApiError::Busy { retry_after_s, .. } => {
-                resp.headers_mut().insert(
-                    axum::http::header::RETRY_AFTER,
-                    axum::http::HeaderValue::from(retry_after_s),
-                );
+                resp.headers_mut()
+                    .insert(header::RETRY_AFTER, HeaderValue::from(retry_after_s));
             }
             _ => {}
         }

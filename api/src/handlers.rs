@@ -1,7 +1,8 @@
 //! HTTP handlers: each validates its input, asks the catalog / search / SQL modules, and
-//! shapes the JSON answer. No handler panics or answers 5xx on client input.
+//! answers one of the `responses` types. No handler panics or answers 5xx on client input.
+//! Each carries its OpenAPI operation (`utoipa::path`), which `openapi.rs` collects.
 
-use std::collections::HashSet;
+use std::collections::{BTreeMap, HashSet};
 use std::hash::{Hash, Hasher};
 use std::time::UNIX_EPOCH;
 
@@ -11,194 +12,31 @@ use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::response::{Html, IntoResponse, Response};
 use axum::Json;
 use mcrl_schemas::channels::{CHANNELS, FRAME_STEP_NS, N_ACTION, N_STATE, WINDOW_FRAMES};
-use mcrl_schemas::tables::SUMMARY_COLUMNS;
-use serde::Deserialize;
-use serde_json::{json, Value};
 
 use crate::catalog::{Catalog, Filters, ModelIndex, Space};
 use crate::error::ApiError;
+use crate::requests::{
+    ListParams, SearchRequest, SqlFormat, SqlRequest, StringOrList, Window, DEFAULT_K, MAX_K,
+    MAX_LIST_LIMIT, MAX_OFFSET,
+};
+#[allow(unused_imports)] // named by the OpenAPI attributes only
+use crate::responses::{Binary, SqlResult};
+use crate::responses::{
+    Direction, Health, HealthStatus, IndexName, ModelInfo, ModelsResponse, QuerySummary, Reloaded,
+    SearchHit, SearchResponse, TripletDetail, TripletInfo, TripletList, TripletListItem,
+    TripletWindow,
+};
 use crate::search::{self, Hit};
 use crate::sql;
 use crate::state::AppState;
 use crate::store::{self, TripletMeta};
-use crate::util::{base64_decode, path_segment, ApiJson, ApiQuery};
-
-pub const MAX_K: i64 = 1000;
-pub const DEFAULT_K: i64 = 10;
-/// Most ids one `GET /v1/triplets` page returns.
-pub const MAX_LIST_LIMIT: usize = 1000;
-/// Largest `offset` of `GET /v1/triplets`.
-pub const MAX_OFFSET: usize = 1_000_000_000;
+use crate::util::{base64_decode, blocking, ApiJson, ApiQuery};
 
 const INDEX_HTML: &str = include_str!("../static/index.html");
 
-/// A window given either flat (frame-major) or as one array per frame.
-pub enum Window {
-    Flat(Vec<f64>),
-    Nested(Vec<Vec<f64>>),
-}
-
-/// Most numbers a window may have (240 frames × 25 state channels); a longer array is refused
-/// while it is parsed, so that a large body cannot become a much larger parsed value.
-const MAX_WINDOW_NUMBERS: usize = WINDOW_FRAMES * N_STATE;
-
-impl<'de> Deserialize<'de> for Window {
-    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
-        use serde::de::{Error, SeqAccess, Visitor};
-
-        /// One element: a number (flat window) or a frame (nested window).
-        enum Elem {
-            Num(f64),
-            Row(Vec<f64>),
-        }
-        impl<'de> Deserialize<'de> for Elem {
-            fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
-                struct V;
-                impl<'de> Visitor<'de> for V {
-                    type Value = Elem;
-                    fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
-                        f.write_str("a number or an array of numbers")
-                    }
-                    fn visit_f64<E: Error>(self, v: f64) -> Result<Elem, E> {
-                        Ok(Elem::Num(v))
-                    }
-                    fn visit_i64<E: Error>(self, v: i64) -> Result<Elem, E> {
-                        Ok(Elem::Num(v as f64))
-                    }
-                    fn visit_u64<E: Error>(self, v: u64) -> Result<Elem, E> {
-                        Ok(Elem::Num(v as f64))
-                    }
-                    fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Elem, A::Error> {
-                        let mut row = Vec::new();
-                        while let Some(x) = seq.next_element::<f64>()? {
-                            if row.len() == N_STATE {
-                                return Err(A::Error::custom(format!(
-                                    "a frame has at most {N_STATE} numbers"
-                                )));
-                            }
-                            row.push(x);
-                        }
-                        Ok(Elem::Row(row))
-                    }
-                }
-                d.deserialize_any(V)
-            }
-        }
-
-        struct W;
-        impl<'de> Visitor<'de> for W {
-            type Value = Window;
-            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
-                f.write_str("an array of numbers or an array of arrays of numbers")
-            }
-            fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Window, A::Error> {
-                let (mut flat, mut rows) = (Vec::new(), Vec::new());
-                while let Some(e) = seq.next_element::<Elem>()? {
-                    match e {
-                        Elem::Num(x) if rows.is_empty() => flat.push(x),
-                        Elem::Row(r) if flat.is_empty() => rows.push(r),
-                        _ => {
-                            return Err(A::Error::custom(
-                                "a window is all numbers or all arrays, not a mix",
-                            ))
-                        }
-                    }
-                    if flat.len() > MAX_WINDOW_NUMBERS || rows.len() > WINDOW_FRAMES {
-                        return Err(A::Error::custom(format!(
-                            "a window has at most {WINDOW_FRAMES} frames \
-                             ({MAX_WINDOW_NUMBERS} numbers)"
-                        )));
-                    }
-                }
-                Ok(if rows.is_empty() {
-                    Window::Flat(flat)
-                } else {
-                    Window::Nested(rows)
-                })
-            }
-        }
-        d.deserialize_seq(W)
-    }
-}
-
-/// Longest raw embedding accepted while parsing (far above any model's dimension).
-const MAX_EMBEDDING_NUMBERS: usize = 4096;
-
-/// `embedding`: an array of numbers, refused while parsed past [`MAX_EMBEDDING_NUMBERS`].
-fn bounded_numbers<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<Vec<f64>>, D::Error> {
-    use serde::de::{Error, SeqAccess, Visitor};
-    struct V;
-    impl<'de> Visitor<'de> for V {
-        type Value = Option<Vec<f64>>;
-        fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
-            f.write_str("an array of numbers")
-        }
-        fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Self::Value, A::Error> {
-            let mut v = Vec::new();
-            while let Some(x) = seq.next_element::<f64>()? {
-                if v.len() == MAX_EMBEDDING_NUMBERS {
-                    return Err(A::Error::custom(format!(
-                        "an embedding has at most {MAX_EMBEDDING_NUMBERS} numbers"
-                    )));
-                }
-                v.push(x);
-            }
-            Ok(Some(v))
-        }
-    }
-    d.deserialize_seq(V)
-}
-
-#[derive(Deserialize)]
-#[serde(untagged)]
-pub enum OneOrMany {
-    One(String),
-    Many(Vec<String>),
-}
-
-impl OneOrMany {
-    fn into_set(self) -> HashSet<String> {
-        match self {
-            OneOrMany::One(s) => [s].into(),
-            OneOrMany::Many(v) => v.into_iter().collect(),
-        }
-    }
-}
-
-/// A search body. A field that is there must have a value: `null` is refused like any other
-/// wrong type (the OpenAPI description declares none of them nullable).
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct SearchRequest {
-    #[serde(default, deserialize_with = "present")]
-    triplet_id: Option<String>,
-    #[serde(default, deserialize_with = "bounded_numbers")]
-    embedding: Option<Vec<f64>>,
-    #[serde(default, deserialize_with = "present")]
-    state: Option<Window>,
-    #[serde(default, deserialize_with = "present")]
-    image: Option<String>,
-    #[serde(default, deserialize_with = "present")]
-    action: Option<Window>,
-    #[serde(default, deserialize_with = "present")]
-    k: Option<i64>,
-    #[serde(default, deserialize_with = "present")]
-    model: Option<String>,
-    #[serde(default, deserialize_with = "present")]
-    split: Option<OneOrMany>,
-    #[serde(default, deserialize_with = "present")]
-    log: Option<OneOrMany>,
-}
-
-/// An optional field that, when given, must not be `null`.
-fn present<'de, D: serde::Deserializer<'de>, T: Deserialize<'de>>(
-    d: D,
-) -> Result<Option<T>, D::Error> {
-    T::deserialize(d).map(Some)
-}
-
 /// Checks a window's shape (`frames × channels`) and that every number is a finite f32.
-fn window(w: Window, channels: usize, what: &str) -> Result<Vec<f32>, ApiError> {
+fn window<const C: usize>(w: Window<C>, what: &str) -> Result<Vec<f32>, ApiError> {
+    let channels = C;
     let flat: Vec<f64> = match w {
         Window::Flat(v) => v,
         Window::Nested(rows) => {
@@ -242,8 +80,8 @@ fn finite(v: &[f64], what: &str) -> Result<Vec<f32>, ApiError> {
 pub async fn search(
     st: AppState,
     ranked: Space,
-    req: SearchRequest,
-) -> Result<Json<Value>, ApiError> {
+    mut req: SearchRequest,
+) -> Result<Json<SearchResponse>, ApiError> {
     let k = req.k.unwrap_or(DEFAULT_K);
     if !(1..=MAX_K).contains(&k) {
         return Err(ApiError::bad(format!(
@@ -257,10 +95,62 @@ pub async fn search(
     } else {
         None
     };
-    let query_space = match ranked {
-        Space::Scene => Space::Locomotion,
-        Space::Locomotion => Space::Scene,
+    check_query_form(ranked, &req)?;
+    let catalog = st.catalog();
+    let model = catalog.model(req.model.as_deref())?;
+    let query_id = req.triplet_id.clone();
+    let filters = Filters {
+        splits: req.split.take_set(),
+        logs: req.log.take_set(),
     };
+    let (mut q, query) = query_vector(&st, &catalog, model, ranked, req).await?;
+    if q.len() != model.dim {
+        return Err(ApiError::Internal(format!(
+            "encoder returned {} numbers, the model's embeddings have {}",
+            q.len(),
+            model.dim
+        )));
+    }
+    if !search::normalize(&mut q) {
+        return Err(ApiError::bad("the query vector has zero length"));
+    }
+    let (cat, model_id) = (catalog.clone(), model.id.clone());
+    let hits = blocking(move || {
+        let model = cat.model(Some(&model_id))?;
+        let filter = cat.row_filter(model, ranked, &filters);
+        Ok(model.space(ranked).search(&q, k, filter.as_deref()))
+    })
+    .await?;
+    let results = hits
+        .iter()
+        .enumerate()
+        .map(|(rank, h)| search_hit(&catalog, model, rank, h, query_id.as_deref()))
+        .collect();
+    Ok(Json(SearchResponse {
+        model: model.id.clone(),
+        direction: match ranked {
+            Space::Scene => Direction::LocomotionToScene,
+            Space::Locomotion => Direction::SceneToLocomotion,
+        },
+        k,
+        query,
+        results,
+    }))
+}
+
+/// Filters taken out of the request (an absent one allows everything).
+trait TakeSet {
+    fn take_set(&mut self) -> HashSet<String>;
+}
+
+impl TakeSet for Option<StringOrList> {
+    fn take_set(&mut self) -> HashSet<String> {
+        self.take().map(StringOrList::into_set).unwrap_or_default()
+    }
+}
+
+/// Exactly one query form, and one that searches in the `ranked` direction.
+fn check_query_form(ranked: Space, req: &SearchRequest) -> Result<(), ApiError> {
     let given = [
         req.triplet_id.is_some(),
         req.embedding.is_some(),
@@ -284,27 +174,31 @@ pub async fn search(
             "state queries search locomotion → scene: POST /v1/search/scenes",
         ));
     }
-    let catalog = st.catalog();
-    let model = catalog.model(req.model.as_deref())?;
-    let model_id = model.id.clone();
+    Ok(())
+}
 
-    let (mut q, query_desc) = if let Some(id) = &req.triplet_id {
-        let v = model.vector(id, query_space).ok_or_else(|| {
-            if model.by_id.contains_key(id) {
-                ApiError::NotFound(format!(
-                    "triplet '{id}' has no usable {} embedding in model '{model_id}'",
-                    query_space.name()
-                ))
-            } else if catalog.triplets.get(id).is_some() {
-                ApiError::NotFound(format!(
-                    "triplet '{id}' has no embeddings in model '{model_id}'"
-                ))
-            } else {
-                ApiError::NotFound(format!("unknown triplet_id '{id}'"))
-            }
-        })?;
-        (v, json!({ "triplet_id": id }))
-    } else if let Some(e) = &req.embedding {
+/// The query vector of a request whose form was checked, and what it was.
+async fn query_vector(
+    st: &AppState,
+    catalog: &Catalog,
+    model: &ModelIndex,
+    ranked: Space,
+    req: SearchRequest,
+) -> Result<(Vec<f32>, QuerySummary), ApiError> {
+    let query_space = match ranked {
+        Space::Scene => Space::Locomotion,
+        Space::Locomotion => Space::Scene,
+    };
+    let model_id = model.id.clone();
+    if let Some(id) = req.triplet_id {
+        let v = stored_vector(catalog, model, &id, query_space)?;
+        let query = QuerySummary {
+            triplet_id: Some(id),
+            ..Default::default()
+        };
+        return Ok((v, query));
+    }
+    if let Some(e) = req.embedding {
         if e.len() != model.dim {
             return Err(ApiError::bad(format!(
                 "embedding must have {} numbers (model '{model_id}'), got {}",
@@ -312,164 +206,127 @@ pub async fn search(
                 e.len()
             )));
         }
-        (finite(e, "embedding")?, json!({ "embedding": true }))
-    } else if let Some(w) = req.state {
-        let state = window(w, N_STATE, "state")?;
-        let enc_st = st.clone();
-        let m = model_id.clone();
-        let v = tokio::task::spawn_blocking(move || enc_st.encoders.encode_state(&m, &state))
-            .await
-            .map_err(|e| ApiError::Internal(format!("encoder task: {e}")))??;
-        (v, json!({ "state": true }))
-    } else {
-        let (Some(image), Some(action)) = (req.image, req.action) else {
-            return Err(ApiError::bad(
-                "a scene query needs both `image` (base64 JPEG) and `action` (240 × 2)",
-            ));
+        let query = QuerySummary {
+            embedding: Some(true),
+            ..Default::default()
         };
-        let jpeg = base64_decode(&image)
-            .filter(|b| !b.is_empty())
-            .ok_or_else(|| ApiError::bad("`image` must be a non-empty base64-encoded JPEG"))?;
-        let action = window(action, N_ACTION, "action")?;
-        let enc_st = st.clone();
-        let m = model_id.clone();
-        let v =
-            tokio::task::spawn_blocking(move || enc_st.encoders.encode_scene(&m, &jpeg, &action))
-                .await
-                .map_err(|e| ApiError::Internal(format!("encoder task: {e}")))??;
-        (v, json!({ "image": true }))
-    };
-    if q.len() != model.dim {
-        return Err(ApiError::Internal(format!(
-            "encoder returned {} numbers, the model's embeddings have {}",
-            q.len(),
-            model.dim
-        )));
+        return Ok((finite(&e, "embedding")?, query));
     }
-    if !search::normalize(&mut q) {
-        return Err(ApiError::bad("the query vector has zero length"));
+    if let Some(w) = req.state {
+        let state = window(w, "state")?;
+        let st = st.clone();
+        let v = blocking(move || st.encoders.encode_state(&model_id, &state)).await?;
+        let query = QuerySummary {
+            state: Some(true),
+            ..Default::default()
+        };
+        return Ok((v, query));
     }
-    let filters = Filters {
-        splits: req.split.map(OneOrMany::into_set).unwrap_or_default(),
-        logs: req.log.map(OneOrMany::into_set).unwrap_or_default(),
+    let (Some(image), Some(action)) = (req.image, req.action) else {
+        return Err(ApiError::bad(
+            "a scene query needs both `image` (base64 JPEG) and `action` (240 × 2)",
+        ));
     };
-    let cat = catalog.clone();
-    let hits = tokio::task::spawn_blocking(move || {
-        let model = cat.model(Some(&model_id))?;
-        let filter = cat.row_filter(model, ranked, &filters);
-        Ok::<_, ApiError>(model.space(ranked).search(&q, k, filter.as_deref()))
+    let jpeg = base64_decode(&image)
+        .filter(|b| !b.is_empty())
+        .ok_or_else(|| ApiError::bad("`image` must be a non-empty base64-encoded JPEG"))?;
+    let action = window(action, "action")?;
+    let st = st.clone();
+    let v = blocking(move || st.encoders.encode_scene(&model_id, &jpeg, &action)).await?;
+    let query = QuerySummary {
+        image: Some(true),
+        ..Default::default()
+    };
+    Ok((v, query))
+}
+
+/// A stored triplet's embedding in `space`, or a 404 that says what is missing.
+fn stored_vector(
+    catalog: &Catalog,
+    model: &ModelIndex,
+    id: &str,
+    space: Space,
+) -> Result<Vec<f32>, ApiError> {
+    model.vector(id, space).ok_or_else(|| {
+        let model_id = &model.id;
+        if model.by_id.contains_key(id) {
+            ApiError::NotFound(format!(
+                "triplet '{id}' has no usable {} embedding in model '{model_id}'",
+                space.name()
+            ))
+        } else if catalog.triplets.get(id).is_some() {
+            ApiError::NotFound(format!(
+                "triplet '{id}' has no embeddings in model '{model_id}'"
+            ))
+        } else {
+            ApiError::NotFound(format!("unknown triplet_id '{id}'"))
+        }
     })
-    .await
-    .map_err(|e| ApiError::Internal(format!("search task: {e}")))??;
-    let query_id = req.triplet_id.as_deref();
-    let results: Vec<Value> = hits
-        .iter()
-        .enumerate()
-        .map(|(rank, h)| hit_json(&catalog, model, rank, h, query_id))
-        .collect();
-    Ok(Json(json!({
-        "model": model.id,
-        "direction": match ranked {
-            Space::Scene => "locomotion_to_scene",
-            Space::Locomotion => "scene_to_locomotion",
-        },
-        "k": k,
-        "query": query_desc,
-        "results": results,
-    })))
 }
 
-fn summary_json(m: &TripletMeta) -> Value {
-    SUMMARY_COLUMNS
-        .iter()
-        .zip(&m.summary)
-        .map(|(c, v)| (c.to_string(), json!(v)))
-        .collect::<serde_json::Map<_, _>>()
-        .into()
-}
-
-fn meta_json(m: &TripletMeta) -> serde_json::Map<String, Value> {
-    let seg = path_segment(&m.triplet_id);
-    let mut o = serde_json::Map::new();
-    o.insert("triplet_id".into(), json!(m.triplet_id));
-    o.insert("log_id".into(), json!(m.log_id));
-    o.insert("split".into(), json!(m.split));
-    o.insert("window_index".into(), json!(m.window_index));
-    o.insert("start_frame".into(), json!(m.start_frame));
-    o.insert("t_start_ns".into(), json!(m.t_start_ns));
-    o.insert("t_end_ns".into(), json!(m.t_end_ns));
-    o.insert("image_t_ns".into(), json!(m.image_t_ns));
-    o.insert("time_s".into(), json!(m.t_start_ns.map(|t| t as f64 / 1e9)));
-    o.insert("image_width".into(), json!(m.image_width));
-    o.insert("image_height".into(), json!(m.image_height));
-    o.insert("summary".into(), summary_json(m));
-    o.insert("url".into(), json!(format!("/v1/triplets/{seg}")));
-    o.insert(
-        "image_url".into(),
-        json!(format!("/v1/triplets/{seg}/image")),
-    );
-    o
-}
-
-fn hit_json(
+fn search_hit(
     catalog: &Catalog,
     model: &ModelIndex,
     rank: usize,
     h: &Hit,
     query_id: Option<&str>,
-) -> Value {
+) -> SearchHit {
     let row = h.index as usize;
     let id = &model.ids[row];
-    let mut o = match model.meta[row] {
-        Some(i) => meta_json(&catalog.triplets.metas[i as usize]),
-        None => {
-            // Embeddings without stored triplet metadata: what the id itself says.
-            let mut o = serde_json::Map::new();
-            o.insert("triplet_id".into(), json!(id));
-            o.insert(
-                "log_id".into(),
-                json!(mcrl_schemas::tables::parse_triplet_id(id).map(|(l, _)| l)),
-            );
-            o.insert("split".into(), Value::Null);
-            o.insert("image_url".into(), Value::Null);
-            o
-        }
+    let triplet = match model.meta[row] {
+        Some(i) => TripletInfo::stored(&catalog.triplets.metas[i as usize]),
+        None => TripletInfo::bare(id),
     };
-    o.insert("rank".into(), json!(rank + 1));
-    o.insert("score".into(), json!(h.score));
-    o.insert("is_query".into(), json!(query_id == Some(id.as_str())));
-    o.into()
+    SearchHit {
+        rank: rank + 1,
+        score: h.score,
+        is_query: query_id == Some(id.as_str()),
+        triplet,
+    }
 }
 
+#[utoipa::path(
+    post,
+    path = "/v1/search/scenes",
+    summary = "Locomotion -> scene: rank scene embeddings by cosine to a locomotion query",
+    description = "Query by `triplet_id` (its stored locomotion embedding), a raw `embedding` or a raw `state` window (240 x 25).",
+    request_body = SearchRequest,
+    responses((status = 200, description = "Top-k results, best first", body = SearchResponse)),
+)]
 pub async fn search_scenes(
     State(st): State<AppState>,
     ApiJson(req): ApiJson<SearchRequest>,
-) -> Result<Json<Value>, ApiError> {
+) -> Result<Json<SearchResponse>, ApiError> {
     search(st, Space::Scene, req).await
 }
 
+#[utoipa::path(
+    post,
+    path = "/v1/search/locomotion",
+    summary = "Scene -> locomotion: rank locomotion embeddings by cosine to a scene query",
+    description = "Query by `triplet_id` (its stored scene embedding), a raw `embedding` or `image` (base64 JPEG) + `action` (240 x 2).",
+    request_body = SearchRequest,
+    responses((status = 200, description = "Top-k results, best first", body = SearchResponse)),
+)]
 pub async fn search_locomotion(
     State(st): State<AppState>,
     ApiJson(req): ApiJson<SearchRequest>,
-) -> Result<Json<Value>, ApiError> {
+) -> Result<Json<SearchResponse>, ApiError> {
     search(st, Space::Locomotion, req).await
 }
 
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ListParams {
-    split: Option<String>,
-    log: Option<String>,
-    prefix: Option<String>,
-    limit: Option<usize>,
-    offset: Option<usize>,
-}
-
 /// `GET /v1/triplets`: ids and basic metadata, filterable, paged.
+#[utoipa::path(
+    get,
+    path = "/v1/triplets",
+    summary = "List triplet ids (paged, filterable)",
+    params(ListParams),
+    responses((status = 200, description = "Matching triplets", body = TripletList)),
+)]
 pub async fn list_triplets(
     State(st): State<AppState>,
     ApiQuery(p): ApiQuery<ListParams>,
-) -> Result<Json<Value>, ApiError> {
+) -> Result<Json<TripletList>, ApiError> {
     let limit = p.limit.unwrap_or(100);
     if !(1..=MAX_LIST_LIMIT).contains(&limit) {
         return Err(ApiError::bad(format!(
@@ -495,25 +352,35 @@ pub async fn list_triplets(
                 .is_none_or(|x| m.triplet_id.starts_with(x.as_str()))
         })
         .collect();
-    let items: Vec<Value> = matching
+    let triplets = matching
         .iter()
         .skip(offset)
         .take(limit)
-        .map(|m| {
-            json!({
-                "triplet_id": m.triplet_id, "log_id": m.log_id, "split": m.split,
-                "window_index": m.window_index,
-            })
+        .map(|m| TripletListItem {
+            triplet_id: m.triplet_id.clone(),
+            log_id: m.log_id.clone(),
+            split: m.split.clone(),
+            window_index: m.window_index,
         })
         .collect();
-    Ok(Json(json!({ "total": matching.len(), "triplets": items })))
+    Ok(Json(TripletList {
+        total: matching.len(),
+        triplets,
+    }))
 }
 
 /// `GET /v1/triplets/{id}`: metadata and the 40 Hz window, one array per channel.
+#[utoipa::path(
+    get,
+    path = "/v1/triplets/{id}",
+    summary = "Triplet metadata and its 40 Hz window, one array per channel name",
+    params(("id" = String, Path, min_length = 1, description = "a triplet id")),
+    responses((status = 200, description = "The triplet", body = TripletDetail)),
+)]
 pub async fn get_triplet(
     State(st): State<AppState>,
     Path(id): Path<String>,
-) -> Result<Json<Value>, ApiError> {
+) -> Result<Json<TripletDetail>, ApiError> {
     let catalog = st.catalog();
     let meta = catalog
         .triplets
@@ -523,46 +390,67 @@ pub async fn get_triplet(
     let path = catalog.triplets.file(&meta).to_path_buf();
     let row = meta.row;
     let _permit = st.limits.download.enter()?;
-    let store::WindowData { state, action } =
-        tokio::task::spawn_blocking(move || store::read_window(&path, row))
-            .await
-            .map_err(|e| ApiError::Internal(format!("read task: {e}")))??;
-    let mut o = meta_json(&meta);
-    let models: Vec<&str> = catalog
+    let data = blocking(move || store::read_window(&path, row)).await?;
+    let models = catalog
         .models
         .values()
         .filter(|m| m.by_id.contains_key(&id))
-        .map(|m| m.id.as_str())
+        .map(|m| m.id.clone())
         .collect();
-    o.insert("models".into(), json!(models));
-    let window = match (&state, &action) {
-        (None, None) => Value::Null,
-        _ => {
-            let mut channels = serde_json::Map::new();
-            for (c, ch) in CHANNELS.iter().enumerate() {
-                let (src, width, off) = if c < N_ACTION {
-                    (&action, N_ACTION, c)
-                } else {
-                    (&state, N_STATE, c - N_ACTION)
-                };
-                if let Some(v) = src {
-                    let series: Vec<f32> = (0..WINDOW_FRAMES).map(|f| v[f * width + off]).collect();
-                    channels.insert(ch.name.to_string(), json!(series));
-                }
-            }
-            let t_ns: Option<Vec<i64>> = meta.t_start_ns.map(|t0| {
-                (0..WINDOW_FRAMES as i64)
-                    .map(|j| t0 + j * FRAME_STEP_NS)
-                    .collect()
-            });
-            json!({ "hz": 40, "frames": WINDOW_FRAMES, "t_ns": t_ns, "channels": channels })
+    Ok(Json(TripletDetail {
+        triplet: TripletInfo::stored(&meta),
+        models,
+        window: triplet_window(&meta, data),
+    }))
+}
+
+/// The stored window by channel name (`None` when the triplet has neither state nor action).
+fn triplet_window(meta: &TripletMeta, data: store::WindowData) -> Option<TripletWindow> {
+    let store::WindowData { state, action } = data;
+    if state.is_none() && action.is_none() {
+        return None;
+    }
+    let mut channels = BTreeMap::new();
+    for (c, ch) in CHANNELS.iter().enumerate() {
+        let (src, width, off) = if c < N_ACTION {
+            (&action, N_ACTION, c)
+        } else {
+            (&state, N_STATE, c - N_ACTION)
+        };
+        if let Some(v) = src {
+            let series: Vec<f32> = (0..WINDOW_FRAMES).map(|f| v[f * width + off]).collect();
+            channels.insert(ch.name.to_string(), series);
         }
-    };
-    o.insert("window".into(), window);
-    Ok(Json(o.into()))
+    }
+    let t_ns = meta.t_start_ns.map(|t0| {
+        (0..WINDOW_FRAMES as i64)
+            .map(|j| t0 + j * FRAME_STEP_NS)
+            .collect()
+    });
+    Some(TripletWindow {
+        hz: 40,
+        frames: WINDOW_FRAMES,
+        t_ns,
+        channels,
+    })
 }
 
 /// `GET /v1/triplets/{id}/image`: the stored JPEG with an ETag and cache headers.
+#[utoipa::path(
+    get,
+    path = "/v1/triplets/{id}/image",
+    summary = "The stored scene JPEG (ETag, Cache-Control; If-None-Match gives 304)",
+    params(
+        ("id" = String, Path, min_length = 1, description = "a triplet id"),
+        ("If-None-Match" = Option<String>, Header, description = "an ETag of this image"),
+    ),
+    responses(
+        (status = 200, description = "The stored image",
+            content((Binary = "image/jpeg"), (Binary = "image/png")),
+            headers(("ETag" = String), ("Cache-Control" = String))),
+        (status = 304, description = "Not modified (If-None-Match)"),
+    ),
+)]
 pub async fn get_image(
     State(st): State<AppState>,
     Path(id): Path<String>,
@@ -576,15 +464,13 @@ pub async fn get_image(
     let path = catalog.triplets.file(meta).to_path_buf();
     let row = meta.row;
     let _permit = st.limits.download.enter()?;
-    let bytes = tokio::task::spawn_blocking(move || store::read_image(&path, row))
-        .await
-        .map_err(|e| ApiError::Internal(format!("read task: {e}")))??
+    let bytes = blocking(move || store::read_image(&path, row))
+        .await?
         .ok_or_else(|| ApiError::NotFound(format!("triplet '{id}' has no stored image")))?;
     let mut h = std::collections::hash_map::DefaultHasher::new();
     bytes.hash(&mut h);
     let etag = format!("\"{:016x}\"", h.finish());
-    let etag_value =
-        HeaderValue::from_str(&etag).map_err(|e| ApiError::Internal(format!("etag: {e}")))?;
+    let etag_value = HeaderValue::from_str(&etag)?;
     let cache = HeaderValue::from_static("public, max-age=3600");
     if headers
         .get(header::IF_NONE_MATCH)
@@ -619,71 +505,75 @@ fn secs(t: std::time::SystemTime) -> f64 {
 }
 
 /// `GET /v1/models`.
-pub async fn models(State(st): State<AppState>) -> Json<Value> {
+#[utoipa::path(
+    get,
+    path = "/v1/models",
+    summary = "Loaded models",
+    responses((status = 200, description = "Models", body = ModelsResponse)),
+)]
+pub async fn models(State(st): State<AppState>) -> Json<ModelsResponse> {
     let c = st.catalog();
-    let list: Vec<Value> = c
+    let models = c
         .models
         .values()
-        .map(|m| {
-            json!({
-                "id": m.id,
-                "rows": m.ids.len(),
-                "dim": m.dim,
-                "has_vision": m.has_vision,
-                "with_metadata": m.meta.iter().filter(|x| x.is_some()).count(),
-                "default": c.default_model.as_deref() == Some(m.id.as_str()),
-                "index": if m.scene.hnsw.is_some() { "hnsw" } else { "exact" },
-            })
+        .map(|m| ModelInfo {
+            id: m.id.clone(),
+            rows: m.ids.len(),
+            dim: m.dim,
+            has_vision: m.has_vision,
+            with_metadata: m.meta.iter().filter(|x| x.is_some()).count(),
+            default: c.default_model.as_deref() == Some(m.id.as_str()),
+            index: if m.scene.hnsw.is_some() {
+                IndexName::Hnsw
+            } else {
+                IndexName::Exact
+            },
         })
         .collect();
-    Json(json!({
-        "default": c.default_model,
-        "models": list,
-        "generation": c.generation,
-        "loaded_at": secs(c.loaded_at),
-        "encoders": crate::encoder::Encoders::available(),
-    }))
+    Json(ModelsResponse {
+        default: c.default_model.clone(),
+        models,
+        generation: c.generation,
+        loaded_at: secs(c.loaded_at),
+        encoders: crate::encoder::Encoders::available(),
+    })
 }
 
 /// `GET /healthz` (never needs the token).
 /// `status` is `degraded` while damaged logs are left out of the index (`damaged` lists them:
 /// log, file, problem, what was left out); the server still answers.
-pub async fn healthz(State(st): State<AppState>) -> Json<Value> {
+#[utoipa::path(
+    get,
+    path = "/healthz",
+    summary = "Liveness (never needs the token, never waits behind other requests); degraded while damaged logs are left out",
+    responses((status = 200, description = "Alive", body = Health)),
+)]
+pub async fn healthz(State(st): State<AppState>) -> Json<Health> {
     let c = st.catalog();
-    Json(json!({
-        "status": if c.damaged.is_empty() { "ok" } else { "degraded" },
-        "models": c.models.len(),
-        "triplets": c.triplets.metas.len(),
-        "generation": c.generation,
-        "damaged": c.damaged,
-    }))
+    Json(Health {
+        status: if c.damaged.is_empty() {
+            HealthStatus::Ok
+        } else {
+            HealthStatus::Degraded
+        },
+        models: c.models.len(),
+        triplets: c.triplets.metas.len(),
+        generation: c.generation,
+        damaged: c.damaged.clone(),
+    })
 }
 
 /// `GET /metrics`: Prometheus text.
+#[utoipa::path(
+    get,
+    path = "/metrics",
+    summary = "Prometheus text: request counts, latencies, index size",
+    responses((status = 200, description = "Prometheus text format 0.0.4", body = String, content_type = "text/plain")),
+)]
 pub async fn metrics(State(st): State<AppState>) -> impl IntoResponse {
-    use std::fmt::Write;
-    let mut body = st.metrics.render(&st.catalog());
-    let l = &st.limits;
-    body.push_str("# HELP mcrl_admitted Expensive requests running now, by gate.\n");
-    body.push_str("# TYPE mcrl_admitted gauge\n");
-    for (gate, g) in [
-        ("sql", &l.sql),
-        ("large_search", &l.large_search),
-        ("download", &l.download),
-    ] {
-        let _ = writeln!(body, "mcrl_admitted{{gate=\"{gate}\"}} {}", g.in_use());
-        let _ = writeln!(body, "mcrl_admitted_max{{gate=\"{gate}\"}} {}", g.size());
-    }
-    body.push_str("# HELP mcrl_memory_bound_bytes What resident memory stays under (README).\n");
-    body.push_str("# TYPE mcrl_memory_bound_bytes gauge\n");
-    let _ = writeln!(body, "mcrl_memory_bound_bytes {}", st.memory_bound());
-    body.push_str("# HELP mcrl_resident_bytes Resident memory now.\n");
-    body.push_str("# TYPE mcrl_resident_bytes gauge\n");
-    let _ = writeln!(
-        body,
-        "mcrl_resident_bytes {}",
-        crate::limits::rss_bytes().unwrap_or(0)
-    );
+    let body = st
+        .metrics
+        .render(&st.catalog(), &st.limits, st.memory_bound());
     (
         [(
             header::CONTENT_TYPE,
@@ -691,24 +581,6 @@ pub async fn metrics(State(st): State<AppState>) -> impl IntoResponse {
         )],
         body,
     )
-}
-
-/// `format` of a SQL request (`arrow-ipc` and `ipc` are other names for `arrow`).
-#[derive(Deserialize, Clone, Copy)]
-#[serde(rename_all = "kebab-case")]
-pub enum SqlFormat {
-    Json,
-    Arrow,
-    ArrowIpc,
-    Ipc,
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct SqlRequest {
-    pub(crate) query: String,
-    #[serde(default, deserialize_with = "present")]
-    pub(crate) format: Option<SqlFormat>,
 }
 
 /// Cancels a query's job when the request ends early (timeout, or the client went away): the
@@ -728,6 +600,16 @@ impl Drop for CancelOnDrop {
 /// `POST /v1/sql`: one read-only query; JSON or Arrow IPC by `format` or the Accept header.
 /// Runs on the SQL runtime under the SQL gate (429 when full); the time limit covers parse,
 /// plan, execution and encoding.
+#[utoipa::path(
+    post,
+    path = "/v1/sql",
+    summary = "One read-only SELECT / WITH query over logs, frames, triplets, embeddings",
+    request_body = SqlRequest,
+    responses((status = 200, description = "The rows",
+        content((SqlResult = "application/json"), (Binary = "application/vnd.apache.arrow.stream")),
+        headers(("X-Row-Count" = usize))),
+    ),
+)]
 pub async fn sql(
     State(st): State<AppState>,
     headers: HeaderMap,
@@ -753,18 +635,9 @@ pub async fn sql(
         cfg.sql_value_bytes.saturating_mul(sql::CALL_VALUES),
         std::time::Instant::now() + cfg.sql_timeout,
     );
-    let limits = sql::SqlLimits {
-        row_limit: cfg.sql_row_limit,
-        timeout: cfg.sql_timeout,
-        memory_bytes: cfg.sql_memory_bytes,
-        spill_bytes: cfg.sql_spill_bytes,
-        spill_dir: cfg.sql_spill_dir.clone(),
-        max_bytes: cfg.sql_max_bytes,
-        batch_rows: cfg.sql_batch_rows,
-        partitions: cfg.sql_threads,
-    };
     let job = st.sql_runtime.spawn({
         let (root, query, caps) = (cfg.store.clone(), req.query, caps.clone());
+        let limits = sql::SqlLimits::of(cfg);
         async move {
             let _permit = permit;
             sql::execute(root, query, format, limits, caps).await
@@ -777,7 +650,7 @@ pub async fn sql(
     let encoded = match tokio::time::timeout(cfg.sql_timeout, job).await {
         Ok(Ok(r)) => r?,
         Ok(Err(e)) if e.is_cancelled() => return Err(ApiError::Cancelled),
-        Ok(Err(e)) => return Err(ApiError::Internal(format!("SQL task failed: {e}"))),
+        Ok(Err(e)) => return Err(e.into()),
         Err(_) => return Err(ApiError::SqlTimeout(cfg.sql_timeout)),
     };
     Ok((
@@ -794,21 +667,39 @@ pub async fn sql(
 }
 
 /// `POST /v1/admin/reload`: rebuild the index now.
-pub async fn reload(State(st): State<AppState>) -> Result<Json<Value>, ApiError> {
+#[utoipa::path(
+    post,
+    path = "/v1/admin/reload",
+    summary = "Rebuild the index from the store now (it is also rebuilt when files change)",
+    responses((status = 200, description = "The new index", body = Reloaded)),
+)]
+pub async fn reload(State(st): State<AppState>) -> Result<Json<Reloaded>, ApiError> {
     let c = st.reload().await?;
-    Ok(Json(json!({
-        "generation": c.generation,
-        "models": c.models.keys().collect::<Vec<_>>(),
-        "triplets": c.triplets.metas.len(),
-    })))
+    Ok(Json(Reloaded {
+        generation: c.generation,
+        models: c.models.keys().cloned().collect(),
+        triplets: c.triplets.metas.len(),
+    }))
 }
 
+#[utoipa::path(
+    get,
+    path = "/",
+    summary = "The web page (open /?token=... once when the server has a token)",
+    responses((status = 200, description = "HTML", body = String, content_type = "text/html")),
+)]
 pub async fn index_page() -> Html<&'static str> {
     Html(INDEX_HTML)
 }
 
 /// `GET /v1/openapi.json`: generated for this server (see [`crate::openapi`]).
-pub async fn openapi(State(st): State<AppState>) -> Json<Value> {
+#[utoipa::path(
+    get,
+    path = "/v1/openapi.json",
+    summary = "This document",
+    responses((status = 200, description = "OpenAPI 3.1", body = Object)),
+)]
+pub async fn openapi(State(st): State<AppState>) -> Json<serde_json::Value> {
     Json(crate::openapi::document(&st))
 }
 

@@ -1,9 +1,11 @@
 //! `mcrl serve`: cross-modal kNN retrieval (locomotion → scene and back) and read-only SQL
 //! over the store, over HTTP (axum on tokio), with a small page at `/` to look at results.
 //!
-//! Layout: [`search`] is the exact/HNSW vector search; `catalog` the loaded, immutable view of
-//! the store (swapped whole on reload); `store` all Parquet access; `sql` the read-only SQL
-//! gate; `handlers` the endpoints; [`ApiError`] the one error type and its HTTP mapping.
+//! Layout: `mcrl_search` is the exact/HNSW vector search; `catalog` the loaded, immutable view
+//! of the store (swapped whole on reload); `store` all Parquet access; `sql` the read-only SQL
+//! gate; `requests` and `responses` the types of the API; `handlers` (and `predict`) the
+//! endpoints; `openapi` the description derived from those types; [`ApiError`] the one error
+//! type and its HTTP mapping. Modules are private: other crates use what is re-exported here.
 //! The CLI builds a [`ServeConfig`] and calls [`serve`]; tests use [`bind`] or [`router`].
 
 mod catalog;
@@ -14,11 +16,14 @@ mod limits;
 mod metrics;
 mod openapi;
 mod predict;
-pub use mcrl_search as search;
+mod requests;
+mod responses;
 mod sql;
 mod state;
 mod store;
 mod util;
+
+use mcrl_search as search;
 
 use std::future::Future;
 use std::net::SocketAddr;
@@ -81,6 +86,27 @@ pub struct ServeConfig {
 
 impl ServeConfig {
     pub const DEFAULT_ADDR: &'static str = "127.0.0.1:8080";
+    pub const DEFAULT_MAX_BODY_BYTES: usize = 2 << 20;
+    pub const DEFAULT_TIMEOUT_S: u64 = 30;
+    pub const DEFAULT_CONCURRENCY: usize = 32;
+    pub const DEFAULT_SQL_ROW_LIMIT: usize = 10_000;
+    pub const DEFAULT_SQL_TIMEOUT_S: u64 = 10;
+    pub const DEFAULT_SQL_CONCURRENCY: usize = 2;
+    pub const DEFAULT_SQL_MEMORY_MB: usize = 512;
+    pub const DEFAULT_SQL_SPILL_MB: u64 = 2048;
+    pub const DEFAULT_SQL_MAX_BYTES: usize = 64 << 20;
+    pub const DEFAULT_SQL_MAX_VALUE_KB: usize = 256;
+    pub const DEFAULT_SQL_BATCH_ROWS: usize = 256;
+    pub const DEFAULT_SEARCH_CONCURRENCY: usize = 4;
+    pub const DEFAULT_DOWNLOAD_CONCURRENCY: usize = 8;
+    /// Seconds between polls of the store (0: only `POST /v1/admin/reload`).
+    pub const DEFAULT_RELOAD_S: u64 = 5;
+    /// Smallest working memory of one query: below it DataFusion cannot plan a scan.
+    pub const MIN_SQL_MEMORY_MB: usize = 16;
+    /// Smallest SQL result cap: the JSON head of an empty result must fit.
+    pub const MIN_SQL_MAX_BYTES: usize = 1024;
+    /// A query must be able to answer its own 408 before the request's limit answers 503.
+    pub const SQL_TIMEOUT_MARGIN: Duration = Duration::from_secs(5);
 
     /// Defaults for everything but the store root.
     pub fn new(store: impl Into<PathBuf>) -> Self {
@@ -89,24 +115,46 @@ impl ServeConfig {
             addr: SocketAddr::from(([127, 0, 0, 1], 8080)),
             default_model: None,
             token: None,
-            max_body_bytes: 2 << 20,
-            request_timeout: Duration::from_secs(30),
-            concurrency: 32,
-            sql_row_limit: 10_000,
-            sql_timeout: Duration::from_secs(10),
-            sql_concurrency: 2,
+            max_body_bytes: Self::DEFAULT_MAX_BODY_BYTES,
+            request_timeout: Duration::from_secs(Self::DEFAULT_TIMEOUT_S),
+            concurrency: Self::DEFAULT_CONCURRENCY,
+            sql_row_limit: Self::DEFAULT_SQL_ROW_LIMIT,
+            sql_timeout: Duration::from_secs(Self::DEFAULT_SQL_TIMEOUT_S),
+            sql_concurrency: Self::DEFAULT_SQL_CONCURRENCY,
             sql_threads: std::thread::available_parallelism().map_or(2, |n| n.get()),
-            sql_memory_bytes: 512 << 20,
-            sql_spill_bytes: 2 << 30,
+            sql_memory_bytes: Self::DEFAULT_SQL_MEMORY_MB << 20,
+            sql_spill_bytes: Self::DEFAULT_SQL_SPILL_MB << 20,
             sql_spill_dir: None,
-            sql_max_bytes: 64 << 20,
-            sql_value_bytes: 256 << 10,
-            sql_batch_rows: 256,
-            large_search_concurrency: 4,
-            download_concurrency: 8,
+            sql_max_bytes: Self::DEFAULT_SQL_MAX_BYTES,
+            sql_value_bytes: Self::DEFAULT_SQL_MAX_VALUE_KB << 10,
+            sql_batch_rows: Self::DEFAULT_SQL_BATCH_ROWS,
+            large_search_concurrency: Self::DEFAULT_SEARCH_CONCURRENCY,
+            download_concurrency: Self::DEFAULT_DOWNLOAD_CONCURRENCY,
             index: IndexKind::Exact,
-            reload_interval: Some(Duration::from_secs(3)),
+            reload_interval: Some(Duration::from_secs(Self::DEFAULT_RELOAD_S)),
         }
+    }
+
+    /// Raises every limit to the least that works: one request, thread or query at a time,
+    /// one second, [`Self::MIN_SQL_MEMORY_MB`], [`Self::MIN_SQL_MAX_BYTES`], 1 KiB per value,
+    /// and a request time limit that leaves a query [`Self::SQL_TIMEOUT_MARGIN`] to answer
+    /// its own 408.
+    pub fn within_limits(mut self) -> Self {
+        let second = Duration::from_secs(1);
+        self.concurrency = self.concurrency.max(1);
+        self.sql_timeout = self.sql_timeout.max(second);
+        self.request_timeout = self
+            .request_timeout
+            .max(second)
+            .max(self.sql_timeout + Self::SQL_TIMEOUT_MARGIN);
+        self.sql_concurrency = self.sql_concurrency.max(1);
+        self.sql_threads = self.sql_threads.max(1);
+        self.sql_memory_bytes = self.sql_memory_bytes.max(Self::MIN_SQL_MEMORY_MB << 20);
+        self.sql_max_bytes = self.sql_max_bytes.max(Self::MIN_SQL_MAX_BYTES);
+        self.sql_value_bytes = self.sql_value_bytes.max(1 << 10);
+        self.large_search_concurrency = self.large_search_concurrency.max(1);
+        self.download_concurrency = self.download_concurrency.max(1);
+        self
     }
 }
 
@@ -282,9 +330,7 @@ async fn signal() {
 /// [`Server::local_addr`]).
 pub async fn bind(cfg: ServeConfig) -> Result<Server, ApiError> {
     let addr = cfg.addr;
-    let state = tokio::task::spawn_blocking(move || AppState::load(cfg))
-        .await
-        .map_err(|e| ApiError::Internal(format!("load task: {e}")))??;
+    let state = util::blocking(move || AppState::load(cfg)).await?;
     let listener = tokio::net::TcpListener::bind(addr).await?;
     Ok(Server { listener, state })
 }

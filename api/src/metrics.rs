@@ -7,6 +7,7 @@ use std::sync::Mutex;
 use std::time::Duration;
 
 use crate::catalog::Catalog;
+use crate::limits::Limits;
 
 const BUCKETS: [f64; 12] = [
     0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 5.0,
@@ -60,105 +61,178 @@ impl Metrics {
         }
     }
 
-    /// The Prometheus text exposition.
-    pub fn render(&self, catalog: &Catalog) -> String {
+    /// The Prometheus text exposition: requests, the index, the admission gates and memory.
+    pub fn render(&self, catalog: &Catalog, limits: &Limits, memory_bound: usize) -> String {
         let mut out = String::new();
-        let Ok(m) = self.inner.lock() else {
-            return out;
-        };
-        let esc = |s: &str| s.replace('\\', "\\\\").replace('"', "\\\"");
-        out.push_str("# HELP mcrl_http_requests_total HTTP requests served.\n");
-        out.push_str("# TYPE mcrl_http_requests_total counter\n");
-        for ((route, method, status), n) in &m.requests {
-            let _ = writeln!(
-                out,
-                "mcrl_http_requests_total{{route=\"{}\",method=\"{}\",status=\"{status}\"}} {n}",
-                esc(route),
-                esc(method)
-            );
+        if let Ok(m) = self.inner.lock() {
+            requests(&mut out, &m);
+            latency(&mut out, &m);
+            index(&mut out, catalog);
+            damage(&mut out, catalog);
+            reloads(&mut out, &m);
         }
-        out.push_str("# HELP mcrl_http_request_duration_seconds HTTP request latency.\n");
-        out.push_str("# TYPE mcrl_http_request_duration_seconds histogram\n");
-        for (route, h) in &m.latency {
-            let r = esc(route);
-            for (b, c) in BUCKETS.iter().zip(h.counts) {
-                let _ = writeln!(
-                    out,
-                    "mcrl_http_request_duration_seconds_bucket{{route=\"{r}\",le=\"{b}\"}} {c}"
-                );
-            }
-            let _ = writeln!(
-                out,
-                "mcrl_http_request_duration_seconds_bucket{{route=\"{r}\",le=\"+Inf\"}} {}",
-                h.count
-            );
-            let _ = writeln!(
-                out,
-                "mcrl_http_request_duration_seconds_sum{{route=\"{r}\"}} {}",
-                h.sum
-            );
-            let _ = writeln!(
-                out,
-                "mcrl_http_request_duration_seconds_count{{route=\"{r}\"}} {}",
-                h.count
-            );
-        }
-        out.push_str("# HELP mcrl_index_vectors Vectors loaded per model and space.\n");
-        out.push_str("# TYPE mcrl_index_vectors gauge\n");
-        for (id, model) in &catalog.models {
-            for space in ["locomotion", "scene"] {
-                let _ = writeln!(
-                    out,
-                    "mcrl_index_vectors{{model=\"{}\",space=\"{space}\"}} {}",
-                    esc(id),
-                    model.ids.len()
-                );
-            }
-        }
-        out.push_str("# HELP mcrl_index_bytes Bytes held by the exact index matrices.\n");
-        out.push_str("# TYPE mcrl_index_bytes gauge\n");
-        let bytes: usize = catalog
-            .models
-            .values()
-            .map(|m| m.locomotion.exact.size_bytes() + m.scene.exact.size_bytes())
-            .sum();
-        let _ = writeln!(out, "mcrl_index_bytes {bytes}");
-        out.push_str("# HELP mcrl_triplets Triplets whose metadata is loaded.\n");
-        out.push_str("# TYPE mcrl_triplets gauge\n");
-        let _ = writeln!(out, "mcrl_triplets {}", catalog.triplets.metas.len());
-        out.push_str(
-            "# HELP mcrl_damaged_logs Logs with a damaged file (left out whole, or one model's embeddings of them).\n",
-        );
-        out.push_str("# TYPE mcrl_damaged_logs gauge\n");
-        let logs: std::collections::BTreeSet<&str> =
-            catalog.damaged.iter().map(|d| d.log_id.as_str()).collect();
-        let _ = writeln!(out, "mcrl_damaged_logs {}", logs.len());
-        out.push_str("# HELP mcrl_damaged_file A damaged file left out of the index (`mcrl verify` repairs it).\n");
-        out.push_str("# TYPE mcrl_damaged_file gauge\n");
-        for d in &catalog.damaged {
-            let _ = writeln!(
-                out,
-                "mcrl_damaged_file{{log=\"{}\",file=\"{}\",left_out=\"{}\"}} 1",
-                esc(&d.log_id),
-                esc(&d.file),
-                esc(&d.left_out)
-            );
-        }
-        out.push_str("# HELP mcrl_index_generation Catalog generation (bumped on reload).\n");
-        out.push_str("# TYPE mcrl_index_generation gauge\n");
-        let _ = writeln!(out, "mcrl_index_generation {}", catalog.generation);
-        out.push_str("# HELP mcrl_index_reloads_total Index reloads by outcome.\n");
-        out.push_str("# TYPE mcrl_index_reloads_total counter\n");
-        let _ = writeln!(
-            out,
-            "mcrl_index_reloads_total{{outcome=\"ok\"}} {}",
-            m.reloads_ok
-        );
-        let _ = writeln!(
-            out,
-            "mcrl_index_reloads_total{{outcome=\"failed\"}} {}",
-            m.reloads_failed
-        );
+        gates(&mut out, limits);
+        memory(&mut out, memory_bound);
         out
     }
+}
+
+/// Escapes a label value.
+fn esc(s: &str) -> String {
+    s.replace('\\', "\\\\").replace('"', "\\\"")
+}
+
+/// The `# HELP` and `# TYPE` lines of one metric.
+fn head(out: &mut String, name: &str, kind: &str, help: &str) {
+    let _ = writeln!(out, "# HELP {name} {help}");
+    let _ = writeln!(out, "# TYPE {name} {kind}");
+}
+
+fn requests(out: &mut String, m: &Inner) {
+    head(
+        out,
+        "mcrl_http_requests_total",
+        "counter",
+        "HTTP requests served.",
+    );
+    for ((route, method, status), n) in &m.requests {
+        let _ = writeln!(
+            out,
+            "mcrl_http_requests_total{{route=\"{}\",method=\"{}\",status=\"{status}\"}} {n}",
+            esc(route),
+            esc(method)
+        );
+    }
+}
+
+fn latency(out: &mut String, m: &Inner) {
+    let name = "mcrl_http_request_duration_seconds";
+    head(out, name, "histogram", "HTTP request latency.");
+    for (route, h) in &m.latency {
+        let r = esc(route);
+        for (b, c) in BUCKETS.iter().zip(h.counts) {
+            let _ = writeln!(out, "{name}_bucket{{route=\"{r}\",le=\"{b}\"}} {c}");
+        }
+        let _ = writeln!(
+            out,
+            "{name}_bucket{{route=\"{r}\",le=\"+Inf\"}} {}",
+            h.count
+        );
+        let _ = writeln!(out, "{name}_sum{{route=\"{r}\"}} {}", h.sum);
+        let _ = writeln!(out, "{name}_count{{route=\"{r}\"}} {}", h.count);
+    }
+}
+
+fn index(out: &mut String, catalog: &Catalog) {
+    head(
+        out,
+        "mcrl_index_vectors",
+        "gauge",
+        "Vectors loaded per model and space.",
+    );
+    for (id, model) in &catalog.models {
+        for space in ["locomotion", "scene"] {
+            let _ = writeln!(
+                out,
+                "mcrl_index_vectors{{model=\"{}\",space=\"{space}\"}} {}",
+                esc(id),
+                model.ids.len()
+            );
+        }
+    }
+    head(
+        out,
+        "mcrl_index_bytes",
+        "gauge",
+        "Bytes held by the exact index matrices.",
+    );
+    let bytes: usize = catalog
+        .models
+        .values()
+        .map(|m| m.locomotion.exact.size_bytes() + m.scene.exact.size_bytes())
+        .sum();
+    let _ = writeln!(out, "mcrl_index_bytes {bytes}");
+    head(
+        out,
+        "mcrl_triplets",
+        "gauge",
+        "Triplets whose metadata is loaded.",
+    );
+    let _ = writeln!(out, "mcrl_triplets {}", catalog.triplets.metas.len());
+    head(
+        out,
+        "mcrl_index_generation",
+        "gauge",
+        "Catalog generation (bumped on reload).",
+    );
+    let _ = writeln!(out, "mcrl_index_generation {}", catalog.generation);
+}
+
+fn damage(out: &mut String, catalog: &Catalog) {
+    head(
+        out,
+        "mcrl_damaged_logs",
+        "gauge",
+        "Logs with a damaged file (left out whole, or one model's embeddings of them).",
+    );
+    let logs: std::collections::BTreeSet<&str> =
+        catalog.damaged.iter().map(|d| d.log_id.as_str()).collect();
+    let _ = writeln!(out, "mcrl_damaged_logs {}", logs.len());
+    head(
+        out,
+        "mcrl_damaged_file",
+        "gauge",
+        "A damaged file left out of the index (`mcrl verify` repairs it).",
+    );
+    for d in &catalog.damaged {
+        let _ = writeln!(
+            out,
+            "mcrl_damaged_file{{log=\"{}\",file=\"{}\",left_out=\"{}\"}} 1",
+            esc(&d.log_id),
+            esc(&d.file),
+            esc(&d.left_out)
+        );
+    }
+}
+
+fn reloads(out: &mut String, m: &Inner) {
+    head(
+        out,
+        "mcrl_index_reloads_total",
+        "counter",
+        "Index reloads by outcome.",
+    );
+    for (outcome, n) in [("ok", m.reloads_ok), ("failed", m.reloads_failed)] {
+        let _ = writeln!(out, "mcrl_index_reloads_total{{outcome=\"{outcome}\"}} {n}");
+    }
+}
+
+fn gates(out: &mut String, l: &Limits) {
+    head(
+        out,
+        "mcrl_admitted",
+        "gauge",
+        "Expensive requests running now, by gate.",
+    );
+    for (gate, g) in [
+        ("sql", &l.sql),
+        ("large_search", &l.large_search),
+        ("download", &l.download),
+    ] {
+        let _ = writeln!(out, "mcrl_admitted{{gate=\"{gate}\"}} {}", g.in_use());
+        let _ = writeln!(out, "mcrl_admitted_max{{gate=\"{gate}\"}} {}", g.size());
+    }
+}
+
+fn memory(out: &mut String, memory_bound: usize) {
+    head(
+        out,
+        "mcrl_memory_bound_bytes",
+        "gauge",
+        "What resident memory stays under (README).",
+    );
+    let _ = writeln!(out, "mcrl_memory_bound_bytes {memory_bound}");
+    head(out, "mcrl_resident_bytes", "gauge", "Resident memory now.");
+    let rss = crate::limits::rss_bytes().unwrap_or(0);
+    let _ = writeln!(out, "mcrl_resident_bytes {rss}");
 }

@@ -1,637 +1,340 @@
-//! The OpenAPI description, generated per request from the server's own types, limits and
-//! configuration, so that it says exactly what this server accepts and answers:
-//! request schemas list exactly the fields the request types deserialize (checked by the tests
-//! below against serde's own field lists), bounds are the constants the handlers enforce, the
-//! query forms of a search are a `oneOf` with their required fields, raw-window queries appear
-//! only when this server can encode them, the embedding length is the loaded models', and bearer
-//! auth is declared only when a token is configured. Schemathesis runs against it in the tests.
+//! The OpenAPI description. Its schemas and operations are derived (utoipa) from the request
+//! and response types and the handlers' `utoipa::path` attributes; this module then states what
+//! only the running server knows: the embedding length of the loaded models, whether raw-window
+//! queries can be encoded, the SQL limits it was started with, a stored triplet id as an
+//! example, the error answers of each operation and, when a token is configured, bearer auth.
+//! A search body is one type with exactly one query form: the forms (`SearchRequest::*_FORMS`)
+//! become a `oneOf` here, built from the type's own property schemas. Schemathesis runs against
+//! the result in the tests.
 
 use serde_json::{json, Map, Value};
+use utoipa::OpenApi;
 
-use crate::handlers::{DEFAULT_K, MAX_K, MAX_LIST_LIMIT, MAX_OFFSET};
+use crate::handlers;
+use crate::predict;
+use crate::requests::{PredictRequest, QueryForm, SearchRequest, StringOrList};
+use crate::responses::ErrorBody;
 use crate::state::AppState;
-use mcrl_schemas::channels::{N_ACTION, N_STATE, WINDOW_FRAMES};
-use mcrl_schemas::tables::SUMMARY_COLUMNS;
-
-/// The largest finite f32: numbers beyond it are refused (they are stored as f32).
-const F32_MAX: f64 = f32::MAX as f64;
 
 /// Below this, every number of an embedding may round to zero as an f32: at least one must be
 /// larger for the vector to have a direction.
 const MIN_NONZERO: f64 = 1e-30;
 
-fn number() -> Value {
-    json!({"type": "number", "minimum": -F32_MAX, "maximum": F32_MAX})
-}
+#[derive(OpenApi)]
+#[openapi(
+    info(
+        title = "mcrl serve",
+        description = "Cross-modal retrieval (locomotion <-> scene, cosine similarity on L2-normalised embeddings) and read-only SQL over an mcrl store. Errors are JSON {error, code}. Expensive requests (SQL, searches with k > 100, image and window downloads) are admitted up to a fixed number at once; more get 429 with Retry-After."
+    ),
+    paths(
+        handlers::search_scenes,
+        handlers::search_locomotion,
+        handlers::list_triplets,
+        handlers::get_triplet,
+        handlers::get_image,
+        handlers::models,
+        handlers::sql,
+        handlers::reload,
+        predict::predict_trajectory,
+        predict::list_models,
+        handlers::openapi,
+        handlers::healthz,
+        handlers::metrics,
+        handlers::index_page,
+    ),
+    components(schemas(ErrorBody, StringOrList))
+)]
+struct Derived;
 
-fn nullable(mut schema: Value) -> Value {
-    if let Some(o) = schema.as_object_mut() {
-        o.insert("nullable".into(), json!(true));
-    }
-    schema
-}
+/// The error statuses each operation can answer (besides 401 with a token).
+const ERRORS: [(&str, &str, &[u16]); 14] = [
+    ("/v1/search/scenes", "post", &[400, 404, 413, 415, 422, 429]),
+    (
+        "/v1/search/locomotion",
+        "post",
+        &[400, 404, 413, 415, 422, 429],
+    ),
+    ("/v1/triplets", "get", &[400]),
+    ("/v1/triplets/{id}", "get", &[404, 429, 503]),
+    ("/v1/triplets/{id}/image", "get", &[404, 429, 503]),
+    ("/v1/models", "get", &[]),
+    (
+        "/v1/sql",
+        "post",
+        &[400, 403, 406, 408, 413, 415, 422, 429, 503],
+    ),
+    ("/v1/admin/reload", "post", &[503]),
+    (
+        "/v1/predict/trajectory",
+        "post",
+        &[400, 404, 413, 415, 422, 429, 501, 503],
+    ),
+    ("/v1/dynamics/models", "get", &[501, 503]),
+    ("/v1/openapi.json", "get", &[]),
+    ("/healthz", "get", &[]),
+    ("/metrics", "get", &[]),
+    ("/", "get", &[]),
+];
 
-/// A window of `channels` numbers per frame, flat (frame-major) or one array per frame.
-fn window(channels: usize) -> Value {
-    json!({
-        "oneOf": [
-            {"type": "array", "items": number(),
-             "minItems": WINDOW_FRAMES * channels, "maxItems": WINDOW_FRAMES * channels,
-             "description": format!("{} numbers, frame-major", WINDOW_FRAMES * channels)},
-            {"type": "array", "minItems": WINDOW_FRAMES, "maxItems": WINDOW_FRAMES,
-             "items": {"type": "array", "items": number(), "minItems": channels, "maxItems": channels},
-             "description": format!("{WINDOW_FRAMES} frames of {channels} numbers")}
-        ]
-    })
-}
-
-fn error_response(description: &str) -> Value {
-    json!({
-        "description": description,
-        "content": {"application/json": {"schema": {"$ref": "#/components/schemas/Error"}}}
-    })
-}
-
-/// Frames of `channels` numbers, any number of frames up to the parser's cap (the length a
-/// dynamics model needs is the model's: a wrong one is a 400 that names it).
-fn frames(channels: usize, what: &str) -> Value {
-    let max_frames = WINDOW_FRAMES * N_STATE / channels;
-    json!({
-        "description": what,
-        "oneOf": [
-            {"type": "array", "items": number(), "minItems": channels,
-             "maxItems": max_frames * channels,
-             "description": format!("frames × {channels} numbers, frame-major")},
-            {"type": "array", "minItems": 1, "maxItems": WINDOW_FRAMES,
-             "items": {"type": "array", "items": number(), "minItems": channels, "maxItems": channels},
-             "description": format!("one array of {channels} numbers per frame")}
-        ]
-    })
-}
-
-/// `POST /v1/predict/trajectory`'s two request forms.
-fn predict_request() -> Value {
-    let model = json!({"type": "string", "description": "a dynamics model id (`dynamics/model=<id>/`, see GET /v1/dynamics/models)"});
-    json!({"oneOf": [
-        {"type": "object", "additionalProperties": false,
-         "required": ["model", "history", "future_action"],
-         "properties": {
-            "model": model,
-            "history": {"type": "object", "additionalProperties": false,
-                "required": ["state", "action"],
-                "properties": {
-                    "state": frames(N_STATE, "the model's history length in frames × 25 state channels (SPEC channels 2–26)"),
-                    "action": frames(N_ACTION, "the same frames × 2 (throttle, steer)")
-                }},
-            "future_action": frames(N_ACTION, "planned frames × 2 (throttle, steer), at most the model's horizon")
-         }},
-        {"type": "object", "additionalProperties": false,
-         "required": ["model", "log_id", "t_ns"],
-         "properties": {
-            "model": model,
-            "log_id": {"type": "string", "description": "a stored log"},
-            "t_ns": {"type": "integer", "format": "int64",
-                     "description": "t_ns of the last history frame (the nearest frame within 12.5 ms)"}
-         }}
-    ]})
-}
-
-/// Responses of an operation: `ok` plus the listed error statuses.
-fn responses(ok: Value, errors: &[u16], token: bool) -> Value {
-    let mut r = Map::new();
-    if let Some(o) = ok.as_object() {
-        for (k, v) in o {
-            r.insert(k.clone(), v.clone());
-        }
-    }
-    for s in errors {
-        let v = match s {
-            429 => json!({
-                "description": "Too many requests of this kind at once; retry after Retry-After seconds",
-                "headers": {"Retry-After": {"required": true, "schema": {"type": "integer", "minimum": 1}}},
-                "content": {"application/json": {"schema": {"$ref": "#/components/schemas/Error"}}}
-            }),
-            s => error_response(match s {
-                400 => "Invalid request (malformed JSON, bad value, bad SQL)",
-                403 => "SQL that is not one read-only query",
-                404 => "Unknown triplet, model or endpoint",
-                406 => "A result column cannot be written as JSON",
-                408 => "The query ran past the SQL time limit",
-                413 => "Request body larger than the server's limit",
-                415 => "Missing or wrong Content-Type",
-                422 => "Wrong field types or unknown fields; for SQL: over the row, byte, value or memory cap",
-                503 => "Temporarily unavailable (store unreadable, request timed out)",
-                _ => "Error",
-            }),
-        };
-        r.insert(s.to_string(), v);
-    }
-    if token {
-        r.insert(
-            "401".into(),
-            json!({
-                "description": "Missing or invalid bearer token",
-                "headers": {"WWW-Authenticate": {"required": true, "schema": {"type": "string"}}},
-                "content": {"application/json": {"schema": {"$ref": "#/components/schemas/Error"}}}
-            }),
-        );
-    }
-    Value::Object(r)
-}
-
-fn json_body(schema: Value) -> Value {
-    json!({"required": true, "content": {"application/json": {"schema": schema}}})
-}
-
-fn ok_json(description: &str, schema: Value) -> Value {
-    json!({"200": {"description": description, "content": {"application/json": {"schema": schema}}}})
-}
-
-/// Fields every search form may carry.
-fn common_search_fields() -> Map<String, Value> {
-    let mut m = Map::new();
-    m.insert(
-        "k".into(),
-        json!({"type": "integer", "minimum": 1, "maximum": MAX_K, "default": DEFAULT_K,
-               "description": "results to return (more than 100 at once are limited, 429)"}),
-    );
-    m.insert(
-        "model".into(),
-        json!({"type": "string", "description": "model id (default: the server's default model)"}),
-    );
-    m.insert(
-        "split".into(),
-        json!({"$ref": "#/components/schemas/StringOrList"}),
-    );
-    m.insert(
-        "log".into(),
-        json!({"$ref": "#/components/schemas/StringOrList"}),
-    );
-    m
-}
-
-/// One search form: its own fields (all required) plus the common ones.
-fn form(title: &str, own: &[(&str, Value)]) -> Value {
-    let mut props = common_search_fields();
-    for (k, v) in own {
-        props.insert(k.to_string(), v.clone());
-    }
-    json!({
-        "title": title,
-        "type": "object",
-        "additionalProperties": false,
-        "required": own.iter().map(|(k, _)| *k).collect::<Vec<_>>(),
-        "properties": props,
-    })
-}
-
-/// The embedding field for the loaded models' dimension(s).
-fn embedding(dims: (usize, usize)) -> Value {
-    json!({
-        "type": "array", "items": number(), "minItems": dims.0, "maxItems": dims.1,
-        "not": {"items": {"minimum": -MIN_NONZERO, "maximum": MIN_NONZERO}},
-        "description": "a raw embedding of the model's dimension; normalised by the server, so it must not be all zeros"
-    })
-}
-
-/// The forms of one search direction (`example`: a stored triplet id, so that clients such
-/// as Schemathesis can make a request that finds something).
-fn search_request(
-    scenes: bool,
+/// What the description says about the server it is served by.
+struct Facts {
+    /// Smallest and largest embedding dimension of the loaded models.
     dims: (usize, usize),
+    /// Whether raw windows can be encoded (libtorch and a trained default model).
     encoders: bool,
-    example: Option<&str>,
-) -> Value {
-    let mut id = json!({"type": "string", "description": "a stored triplet: its own embedding is the query"});
-    if let Some(e) = example {
-        id["example"] = json!(e);
-    }
-    let mut forms = vec![
-        form("by triplet_id", &[("triplet_id", id)]),
-        form("by embedding", &[("embedding", embedding(dims))]),
-    ];
-    if encoders {
-        if scenes {
-            forms.push(form("by state window", &[("state", window(N_STATE))]));
-        } else {
-            forms.push(form(
-                "by image and action",
-                &[
-                    (
-                        "image",
-                        json!({"type": "string", "format": "byte", "minLength": 4,
-                               "description": "base64 JPEG"}),
-                    ),
-                    ("action", window(N_ACTION)),
-                ],
+    /// A triplet that has embeddings in the default model.
+    example_id: Option<String>,
+    token: bool,
+}
+
+impl Facts {
+    fn of(st: &AppState) -> Self {
+        let catalog = st.catalog();
+        let dims = catalog
+            .models
+            .values()
+            .map(|m| m.dim)
+            .fold(None, |acc: Option<(usize, usize)>, d| {
+                Some(acc.map_or((d, d), |(lo, hi)| (lo.min(d), hi.max(d))))
+            })
+            .unwrap_or((
+                mcrl_schemas::channels::EMBED_DIM,
+                mcrl_schemas::channels::EMBED_DIM,
             ));
-        }
-    }
-    json!({"oneOf": forms})
-}
-
-fn search_result() -> Value {
-    let int = || nullable(json!({"type": "integer"}));
-    let summary: Map<String, Value> = SUMMARY_COLUMNS
-        .iter()
-        .map(|c| (c.to_string(), nullable(json!({"type": "number"}))))
-        .collect();
-    json!({
-        "type": "object",
-        "required": ["rank", "triplet_id", "score", "is_query", "log_id", "split", "image_url"],
-        "properties": {
-            "rank": {"type": "integer", "minimum": 1},
-            "triplet_id": {"type": "string"},
-            "score": {"type": "number"},
-            "is_query": {"type": "boolean", "description": "the query's own triplet (the true pair)"},
-            "log_id": nullable(json!({"type": "string"})),
-            "split": nullable(json!({"type": "string"})),
-            "window_index": int(),
-            "start_frame": int(),
-            "t_start_ns": int(),
-            "t_end_ns": int(),
-            "image_t_ns": int(),
-            "time_s": nullable(json!({"type": "number"})),
-            "image_width": int(),
-            "image_height": int(),
-            "summary": {"type": "object", "properties": summary, "additionalProperties": false},
-            "url": {"type": "string"},
-            "image_url": nullable(json!({"type": "string"}))
-        }
-    })
-}
-
-fn search_response() -> Value {
-    json!({
-        "type": "object",
-        "required": ["model", "direction", "k", "query", "results"],
-        "properties": {
-            "model": {"type": "string"},
-            "direction": {"type": "string", "enum": ["locomotion_to_scene", "scene_to_locomotion"]},
-            "k": {"type": "integer", "minimum": 1, "maximum": MAX_K},
-            "query": {"type": "object"},
-            "results": {"type": "array", "maxItems": MAX_K, "items": {"$ref": "#/components/schemas/SearchResult"}}
-        }
-    })
-}
-
-fn triplet() -> Value {
-    let mut t = search_result();
-    t["required"] = json!([
-        "triplet_id",
-        "log_id",
-        "split",
-        "models",
-        "window",
-        "url",
-        "image_url",
-        "summary"
-    ]);
-    if let Some(props) = t["properties"].as_object_mut() {
-        for k in ["rank", "score", "is_query"] {
-            props.remove(k);
-        }
-        props.insert(
-            "models".into(),
-            json!({"type": "array", "items": {"type": "string"}}),
-        );
-        props.insert(
-            "window".into(),
-            nullable(json!({
-                "type": "object",
-                "required": ["hz", "frames", "t_ns", "channels"],
-                "properties": {
-                    "hz": {"type": "integer"},
-                    "frames": {"type": "integer"},
-                    "t_ns": nullable(json!({"type": "array", "items": {"type": "integer"}})),
-                    "channels": {"type": "object", "additionalProperties": {
-                        "type": "array", "items": {"type": "number"}}}
-                }
-            })),
-        );
-    }
-    t
-}
-
-/// The description for this server as it is now.
-pub fn document(st: &AppState) -> Value {
-    let cfg = &st.cfg;
-    let token = cfg.token.is_some();
-    let catalog = st.catalog();
-    let dims = catalog
-        .models
-        .values()
-        .map(|m| m.dim)
-        .fold(None, |acc: Option<(usize, usize)>, d| {
-            Some(acc.map_or((d, d), |(lo, hi)| (lo.min(d), hi.max(d))))
-        })
-        .unwrap_or((
-            mcrl_schemas::channels::EMBED_DIM,
-            mcrl_schemas::channels::EMBED_DIM,
-        ));
-    // A triplet that has embeddings in the default model, as an example id.
-    let example_id = catalog
-        .default_model
-        .as_deref()
-        .and_then(|m| catalog.models.get(m))
-        .and_then(|m| {
+        let default = catalog
+            .default_model
+            .as_deref()
+            .and_then(|m| catalog.models.get(m));
+        let example_id = default.and_then(|m| {
             m.meta
                 .iter()
                 .position(Option::is_some)
                 .map(|row| m.ids[row].clone())
         });
-    let encoders = catalog
-        .default_model
-        .as_deref()
-        .is_some_and(|m| st.encoders.can_encode(m));
-    let search_errors = [400, 404, 413, 415, 422, 429];
-    let search_op = |scenes: bool, summary: &str, description: &str| {
-        json!({
-            "post": {
-                "summary": summary,
-                "description": description,
-                "requestBody": json_body(json!({"$ref": if scenes {
-                    "#/components/schemas/SceneSearchRequest"
-                } else {
-                    "#/components/schemas/LocomotionSearchRequest"
-                }})),
-                "responses": responses(
-                    ok_json("Top-k results, best first",
-                            json!({"$ref": "#/components/schemas/SearchResponse"})),
-                    &search_errors, token),
-            }
-        })
-    };
-    let raw_note = if encoders {
-        ""
-    } else {
-        " Queries by raw windows are not offered: this server cannot encode them (it needs a build with libtorch and a trained model in the store)."
-    };
-    let mut paths = Map::new();
-    paths.insert(
-        "/v1/search/scenes".into(),
-        search_op(
-            true,
-            "Locomotion -> scene: rank scene embeddings by cosine to a locomotion query",
-            &format!("Query by `triplet_id` (its stored locomotion embedding), a raw `embedding`{}.{raw_note}",
-                if encoders { " or a raw `state` window (240 x 25)" } else { "" }),
-        ),
-    );
-    paths.insert(
-        "/v1/search/locomotion".into(),
-        search_op(
-            false,
-            "Scene -> locomotion: rank locomotion embeddings by cosine to a scene query",
-            &format!("Query by `triplet_id` (its stored scene embedding), a raw `embedding`{}.{raw_note}",
-                if encoders { " or `image` (base64 JPEG) + `action` (240 x 2)" } else { "" }),
-        ),
-    );
-    let string_param = |name: &str, what: &str| json!({"name": name, "in": "query", "required": false, "schema": {"type": "string"}, "description": what});
-    paths.insert(
-        "/v1/triplets".into(),
-        json!({"get": {
-            "summary": "List triplet ids (paged, filterable)",
-            "parameters": [
-                string_param("split", "only this split"),
-                string_param("log", "only this log"),
-                string_param("prefix", "only ids starting with this"),
-                {"name": "limit", "in": "query", "required": false,
-                 "schema": {"type": "integer", "minimum": 1, "maximum": MAX_LIST_LIMIT, "default": 100}},
-                {"name": "offset", "in": "query", "required": false,
-                 "schema": {"type": "integer", "minimum": 0, "maximum": MAX_OFFSET, "default": 0}}
-            ],
-            "responses": responses(ok_json("Matching triplets", json!({
-                "type": "object", "required": ["total", "triplets"],
-                "properties": {
-                    "total": {"type": "integer", "minimum": 0},
-                    "triplets": {"type": "array", "maxItems": MAX_LIST_LIMIT, "items": {
-                        "type": "object",
-                        "required": ["triplet_id", "log_id", "split", "window_index"],
-                        "properties": {
-                            "triplet_id": {"type": "string"},
-                            "log_id": {"type": "string"},
-                            "split": {"type": "string"},
-                            "window_index": nullable(json!({"type": "integer"}))
-                        }}}
-                }})), &[400], token)
-        }}),
-    );
-    let mut id_param = json!({"name": "id", "in": "path", "required": true,
-                              "schema": {"type": "string", "minLength": 1}});
-    if let Some(e) = &example_id {
-        id_param["example"] = json!(e);
-    }
-    paths.insert(
-        "/v1/triplets/{id}".into(),
-        json!({"get": {
-            "summary": "Triplet metadata and its 40 Hz window, one array per channel name",
-            "parameters": [id_param.clone()],
-            "responses": responses(ok_json("The triplet",
-                json!({"$ref": "#/components/schemas/Triplet"})), &[404, 429, 503], token)
-        }}),
-    );
-    let mut image_ok = Map::new();
-    image_ok.insert(
-        "200".into(),
-        json!({
-            "description": "The stored image",
-            "headers": {
-                "ETag": {"required": true, "schema": {"type": "string"}},
-                "Cache-Control": {"required": true, "schema": {"type": "string"}}
-            },
-            "content": {
-                "image/jpeg": {"schema": {"type": "string", "format": "binary"}},
-                "image/png": {"schema": {"type": "string", "format": "binary"}}
-            }
-        }),
-    );
-    image_ok.insert(
-        "304".into(),
-        json!({"description": "Not modified (If-None-Match)"}),
-    );
-    paths.insert(
-        "/v1/triplets/{id}/image".into(),
-        json!({"get": {
-            "summary": "The stored scene JPEG (ETag, Cache-Control; If-None-Match gives 304)",
-            "parameters": [id_param,
-                {"name": "If-None-Match", "in": "header", "required": false, "schema": {"type": "string"}}],
-            "responses": responses(Value::Object(image_ok), &[404, 429, 503], token)
-        }}),
-    );
-    paths.insert(
-        "/v1/models".into(),
-        json!({"get": {
-            "summary": "Loaded models",
-            "responses": responses(ok_json("Models", json!({
-                "type": "object",
-                "required": ["default", "models", "generation", "loaded_at", "encoders"],
-                "properties": {
-                    "default": nullable(json!({"type": "string"})),
-                    "generation": {"type": "integer"},
-                    "loaded_at": {"type": "number"},
-                    "encoders": {"type": "boolean"},
-                    "models": {"type": "array", "items": {
-                        "type": "object",
-                        "required": ["id", "rows", "dim", "has_vision", "with_metadata", "default", "index"],
-                        "properties": {
-                            "id": {"type": "string"}, "rows": {"type": "integer"},
-                            "dim": {"type": "integer"}, "has_vision": {"type": "boolean"},
-                            "with_metadata": {"type": "integer"}, "default": {"type": "boolean"},
-                            "index": {"type": "string", "enum": ["exact", "hnsw"]}
-                        }}}
-                }})), &[], token)
-        }}),
-    );
-    paths.insert(
-        "/v1/sql".into(),
-        json!({"post": {
-            "summary": "One read-only SELECT / WITH query over logs, frames, triplets, embeddings",
-            "description": format!(
-                "DDL, DML, COPY, SET, EXPLAIN, external tables, several statements and table functions that read paths are refused (403). \
-                 Bounded: at most {} queries at once (429 with Retry-After), {} rows (422 row_limit_exceeded), {} MiB of encoded result \
-                 (422 result_too_large), {} MiB of working memory per query (422 sql_memory_limit), {} KiB per computed value \
-                 (422 value_too_large) and {} s for parse, plan, execution and encoding together (408). \
-                 JSON by default; Arrow IPC stream with format=arrow or Accept: application/vnd.apache.arrow.stream.",
-                cfg.sql_concurrency, cfg.sql_row_limit, cfg.sql_max_bytes >> 20,
-                cfg.sql_memory_bytes >> 20, cfg.sql_value_bytes >> 10, cfg.sql_timeout.as_secs_f64()),
-            "requestBody": json_body(json!({"$ref": "#/components/schemas/SqlRequest"})),
-            "responses": responses(json!({"200": {
-                "description": "The rows",
-                "headers": {"X-Row-Count": {"required": true, "schema": {"type": "integer", "minimum": 0}}},
-                "content": {
-                    "application/json": {"schema": {
-                        "type": "object", "required": ["columns", "rows", "row_count"],
-                        "properties": {
-                            "columns": {"type": "array", "items": {
-                                "type": "object", "required": ["name", "type"],
-                                "properties": {"name": {"type": "string"}, "type": {"type": "string"}}}},
-                            "rows": {"type": "array", "maxItems": cfg.sql_row_limit, "items": {"type": "object"}},
-                            "row_count": {"type": "integer", "minimum": 0, "maximum": cfg.sql_row_limit}
-                        }}},
-                    "application/vnd.apache.arrow.stream": {"schema": {"type": "string", "format": "binary"}}
-                }}}), &[400, 403, 406, 408, 413, 415, 422, 429, 503], token)
-        }}),
-    );
-    paths.insert(
-        "/v1/admin/reload".into(),
-        json!({"post": {
-            "summary": "Rebuild the index from the store now (it is also rebuilt when files change)",
-            "responses": responses(ok_json("The new index", json!({
-                "type": "object", "required": ["generation", "models", "triplets"],
-                "properties": {
-                    "generation": {"type": "integer"},
-                    "models": {"type": "array", "items": {"type": "string"}},
-                    "triplets": {"type": "integer"}
-                }})), &[503], token)
-        }}),
-    );
-    let unbuilt = if cfg!(feature = "torch") {
-        ""
-    } else {
-        " This server was built without libtorch: it answers 501."
-    };
-    paths.insert(
-        "/v1/predict/trajectory".into(),
-        json!({"post": {
-            "summary": "Dynamics prediction (the paper's Task 2): future poses from a history and planned controls",
-            "description": format!(
-                "Predicts the next poses (x y z qx qy qz qw in the log's frame, one per 40 Hz frame) with a model trained by \
-                 `mcrl dynamics train`. Either `history` (exactly the model's history length) and `future_action` (at most its \
-                 horizon), or `log_id` + `t_ns` of a stored log's last history frame (the answer then has the true poses and the \
-                 path so far). Lengths that do not fit the model are a 400 that names them. At most {} predictions at once \
-                 (429 with Retry-After).{unbuilt}", cfg.large_search_concurrency),
-            "requestBody": json_body(json!({"$ref": "#/components/schemas/PredictRequest"})),
-            "responses": responses(ok_json("The predicted poses", json!({"type": "object"})),
-                &[400, 404, 413, 415, 422, 429, 501, 503], token)
-        }}),
-    );
-    paths.insert(
-        "/v1/dynamics/models".into(),
-        json!({"get": {
-            "summary": "The store's dynamics models",
-            "description": format!("Each with its predictor, encoder, history and horizon, and test logs.{unbuilt}"),
-            "responses": responses(ok_json("{models: [{id, predictor, encoder, history_s, horizon_s, test_logs}]}", json!({
-                "type": "object", "required": ["models"],
-                "properties": {"models": {"type": "array", "items": {"type": "object"}}}})),
-                &[501, 503], token)
-        }}),
-    );
-    paths.insert(
-        "/v1/openapi.json".into(),
-        json!({"get": {"summary": "This document",
-            "responses": responses(ok_json("OpenAPI 3", json!({"type": "object"})), &[], token)}}),
-    );
-    paths.insert(
-        "/healthz".into(),
-        json!({"get": {
-            "summary": "Liveness (never needs the token, never waits behind other requests); degraded while damaged logs are left out",
-            "security": [],
-            "responses": ok_json("Alive", json!({
-                "type": "object", "required": ["status", "models", "triplets", "generation", "damaged"],
-                "properties": {
-                    "status": {"type": "string", "enum": ["ok", "degraded"]},
-                    "models": {"type": "integer"}, "triplets": {"type": "integer"},
-                    "generation": {"type": "integer"},
-                    "damaged": {"type": "array", "items": {"type": "object",
-                        "required": ["log_id", "file", "problem", "left_out"],
-                        "properties": {
-                            "log_id": {"type": "string"}, "file": {"type": "string"},
-                            "problem": {"type": "string"}, "left_out": {"type": "string"}
-                        }}}
-                }}))
-        }}),
-    );
-    paths.insert(
-        "/metrics".into(),
-        json!({"get": {"summary": "Prometheus text: request counts, latencies, index size",
-            "responses": responses(json!({"200": {"description": "Prometheus text format 0.0.4",
-                "content": {"text/plain": {"schema": {"type": "string"}}}}}), &[], token)}}),
-    );
-    paths.insert(
-        "/".into(),
-        json!({"get": {"summary": "The web page (open /?token=... once when the server has a token)",
-            "responses": responses(json!({"200": {"description": "HTML",
-                "content": {"text/html": {"schema": {"type": "string"}}}}}), &[], token)}}),
-    );
-
-    let mut doc = json!({
-        "openapi": "3.0.3",
-        "info": {
-            "title": "mcrl serve",
-            "version": env!("CARGO_PKG_VERSION"),
-            "description": "Cross-modal retrieval (locomotion <-> scene, cosine similarity on L2-normalised embeddings) and read-only SQL over an mcrl store. Errors are JSON {error, code}. Expensive requests (SQL, searches with k > 100, image and window downloads) are admitted up to a fixed number at once; more get 429 with Retry-After."
-        },
-        "paths": paths,
-        "components": {
-            "schemas": {
-                "Error": {
-                    "type": "object", "required": ["error", "code"],
-                    "properties": {"error": {"type": "string"}, "code": {"type": "string"}}
-                },
-                "StringOrList": {"oneOf": [{"type": "string"}, {"type": "array", "items": {"type": "string"}}]},
-                "SceneSearchRequest": search_request(true, dims, encoders, example_id.as_deref()),
-                "LocomotionSearchRequest": search_request(false, dims, encoders, example_id.as_deref()),
-                "SearchResult": search_result(),
-                "SearchResponse": search_response(),
-                "Triplet": triplet(),
-                "PredictRequest": predict_request(),
-                "SqlRequest": {
-                    "type": "object", "additionalProperties": false, "required": ["query"],
-                    "properties": {
-                        "query": {"type": "string", "pattern": "\\S", "description": "one SELECT or WITH query",
-                                  "example": "SELECT split, count(*) AS n FROM triplets GROUP BY split"},
-                        "format": {"type": "string", "enum": ["json", "arrow", "arrow-ipc", "ipc"], "default": "json"}
-                    }
-                }
-            }
+        let encoders = catalog
+            .default_model
+            .as_deref()
+            .is_some_and(|m| st.encoders.can_encode(m));
+        Self {
+            dims,
+            encoders,
+            example_id,
+            token: st.cfg.token.is_some(),
         }
-    });
-    if token {
+    }
+}
+
+/// The description for this server as it is now.
+pub fn document(st: &AppState) -> Value {
+    let facts = Facts::of(st);
+    let mut doc = match serde_json::to_value(Derived::openapi()) {
+        Ok(d) => d,
+        Err(e) => return json!({"error": format!("the OpenAPI description failed: {e}")}),
+    };
+    search_forms(&mut doc, &facts);
+    predict_forms(&mut doc);
+    refuse_nulls_in_parameters(&mut doc);
+    describe_server(&mut doc, st, &facts);
+    error_responses(&mut doc, facts.token);
+    if facts.token {
         doc["security"] = json!([{"bearer": []}]);
         doc["components"]["securitySchemes"] =
             json!({"bearer": {"type": "http", "scheme": "bearer"}});
+        doc["paths"]["/healthz"]["get"]["security"] = json!([]);
     }
     doc
+}
+
+/// One form of a request type: `fields` required, plus the `common` ones, from `properties`.
+fn form(properties: &Map<String, Value>, common: &[&str], f: &QueryForm) -> Value {
+    let props: Map<String, Value> = common
+        .iter()
+        .chain(f.fields)
+        .filter_map(|k| properties.get(*k).map(|v| (k.to_string(), v.clone())))
+        .collect();
+    json!({
+        "title": f.title,
+        "type": "object",
+        "additionalProperties": false,
+        "required": f.fields,
+        "properties": props,
+    })
+}
+
+/// `SearchRequest` becomes the two directions' `oneOf`s, with this server's embedding length
+/// and only the forms it can encode.
+fn search_forms(doc: &mut Value, facts: &Facts) {
+    let removed = doc["components"]["schemas"]
+        .as_object_mut()
+        .and_then(|s| s.remove("SearchRequest"));
+    let Some(Value::Object(mut request)) = removed else {
+        return;
+    };
+    let Some(Value::Object(mut props)) = request.remove("properties") else {
+        return;
+    };
+    if let Some(e) = props.get_mut("embedding") {
+        e["minItems"] = json!(facts.dims.0);
+        e["maxItems"] = json!(facts.dims.1);
+        e["not"] = json!({"items": {"minimum": -MIN_NONZERO, "maximum": MIN_NONZERO}});
+    }
+    if let (Some(t), Some(id)) = (props.get_mut("triplet_id"), &facts.example_id) {
+        t["example"] = json!(id);
+    }
+    for (name, forms, path) in [
+        (
+            "SceneSearchRequest",
+            &SearchRequest::SCENE_FORMS,
+            "/v1/search/scenes",
+        ),
+        (
+            "LocomotionSearchRequest",
+            &SearchRequest::LOCOMOTION_FORMS,
+            "/v1/search/locomotion",
+        ),
+    ] {
+        let one_of: Vec<Value> = forms
+            .iter()
+            .filter(|f| facts.encoders || !f.needs_encoders)
+            .map(|f| form(&props, &SearchRequest::COMMON, f))
+            .collect();
+        doc["components"]["schemas"][name] = json!({"oneOf": one_of});
+        doc["paths"][path]["post"]["requestBody"]["content"]["application/json"]["schema"] =
+            json!({"$ref": format!("#/components/schemas/{name}")});
+    }
+}
+
+/// `PredictRequest` becomes the `oneOf` of its two forms.
+fn predict_forms(doc: &mut Value) {
+    let request = &mut doc["components"]["schemas"]["PredictRequest"];
+    let Some(Value::Object(props)) = request.get("properties").cloned() else {
+        return;
+    };
+    let one_of: Vec<Value> = PredictRequest::FORMS
+        .iter()
+        .map(|f| form(&props, &PredictRequest::COMMON, f))
+        .collect();
+    *request = json!({"oneOf": one_of});
+}
+
+/// A query parameter is given or left out: it is never `null`.
+fn refuse_nulls_in_parameters(doc: &mut Value) {
+    let Some(paths) = doc["paths"].as_object_mut() else {
+        return;
+    };
+    for op in paths
+        .values_mut()
+        .filter_map(Value::as_object_mut)
+        .flat_map(|p| p.values_mut())
+    {
+        let Some(params) = op.get_mut("parameters").and_then(Value::as_array_mut) else {
+            continue;
+        };
+        for p in params {
+            if let Some(types) = p["schema"]["type"].as_array() {
+                let kept: Vec<Value> = types.iter().filter(|t| *t != "null").cloned().collect();
+                p["schema"]["type"] = match kept.as_slice() {
+                    [one] => one.clone(),
+                    _ => Value::Array(kept),
+                };
+            }
+        }
+    }
+}
+
+/// What depends on how this server was built and started: SQL limits, encoders, libtorch.
+fn describe_server(doc: &mut Value, st: &AppState, facts: &Facts) {
+    let cfg = &st.cfg;
+    doc["paths"]["/v1/sql"]["post"]["description"] = json!(format!(
+        "DDL, DML, COPY, SET, EXPLAIN, external tables, several statements and table functions that read paths are refused (403). \
+         Bounded: at most {} queries at once (429 with Retry-After), {} rows (422 row_limit_exceeded), {} MiB of encoded result \
+         (422 result_too_large), {} MiB of working memory per query (422 sql_memory_limit), {} KiB per computed value \
+         (422 value_too_large) and {} s for parse, plan, execution and encoding together (408). \
+         JSON by default; Arrow IPC stream with format=arrow or Accept: application/vnd.apache.arrow.stream.",
+        cfg.sql_concurrency, cfg.sql_row_limit, cfg.sql_max_bytes >> 20,
+        cfg.sql_memory_bytes >> 20, cfg.sql_value_bytes >> 10, cfg.sql_timeout.as_secs_f64()));
+    let result = &mut doc["components"]["schemas"]["SqlResult"]["properties"];
+    result["rows"]["maxItems"] = json!(cfg.sql_row_limit);
+    result["row_count"]["maximum"] = json!(cfg.sql_row_limit);
+    if !facts.encoders {
+        let note = " Queries by raw windows are not offered: this server cannot encode them (it needs a build with libtorch and a trained model in the store).";
+        for path in ["/v1/search/scenes", "/v1/search/locomotion"] {
+            let d = &mut doc["paths"][path]["post"]["description"];
+            *d = json!(format!("Query by `triplet_id` or a raw `embedding`.{note}"));
+        }
+    }
+    let predict = &mut doc["paths"]["/v1/predict/trajectory"]["post"]["description"];
+    let text = format!(
+        "{} At most {} predictions at once (429 with Retry-After).",
+        predict.as_str().unwrap_or_default(),
+        cfg.large_search_concurrency
+    );
+    *predict = json!(text);
+    if !cfg!(feature = "torch") {
+        let unbuilt = " This server was built without libtorch: it answers 501.";
+        for (path, method) in [
+            ("/v1/predict/trajectory", "post"),
+            ("/v1/dynamics/models", "get"),
+        ] {
+            let d = &mut doc["paths"][path][method]["description"];
+            *d = json!(format!("{}{unbuilt}", d.as_str().unwrap_or_default()));
+        }
+    }
+    if let Some(id) = &facts.example_id {
+        for path in ["/v1/triplets/{id}", "/v1/triplets/{id}/image"] {
+            if let Some(params) = doc["paths"][path]["get"]["parameters"].as_array_mut() {
+                params
+                    .iter_mut()
+                    .filter(|p| p["name"] == "id")
+                    .for_each(|p| p["example"] = json!(id));
+            }
+        }
+    }
+}
+
+fn error_description(status: u16) -> &'static str {
+    match status {
+        400 => "Invalid request (malformed JSON, bad value, bad SQL)",
+        401 => "Missing or invalid bearer token",
+        403 => "SQL that is not one read-only query",
+        404 => "Unknown triplet, model or endpoint",
+        406 => "A result column cannot be written as JSON",
+        408 => "The query ran past the SQL time limit",
+        413 => "Request body larger than the server's limit",
+        415 => "Missing or wrong Content-Type",
+        422 => {
+            "Wrong field types or unknown fields; for SQL: over the row, byte, value or memory cap"
+        }
+        429 => "Too many requests of this kind at once; retry after Retry-After seconds",
+        501 => "This build lacks the feature (libtorch)",
+        503 => "Temporarily unavailable (store unreadable, request timed out)",
+        _ => "Error",
+    }
+}
+
+/// The error answers of every operation: JSON [`ErrorBody`], with `Retry-After` on a 429 and
+/// `WWW-Authenticate` on a 401.
+fn error_responses(doc: &mut Value, token: bool) {
+    for (path, method, statuses) in ERRORS {
+        let responses = &mut doc["paths"][path][method]["responses"];
+        let with_token = (token && path != "/healthz").then_some(401);
+        for status in statuses.iter().copied().chain(with_token) {
+            let mut r = json!({
+                "description": error_description(status),
+                "content": {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorBody"}}}
+            });
+            match status {
+                429 => {
+                    r["headers"] = json!({"Retry-After": {"required": true, "schema": {"type": "integer", "minimum": 1}}})
+                }
+                401 => {
+                    r["headers"] = json!({"WWW-Authenticate": {"required": true, "schema": {"type": "string"}}})
+                }
+                _ => {}
+            }
+            responses[status.to_string()] = r;
+        }
+    }
 }
 
 #[cfg(test)]
@@ -643,8 +346,12 @@ mod tests {
     use serde::de::{self, Deserializer, Visitor};
     use serde::forward_to_deserialize_any;
 
+    use mcrl_schemas::channels::{N_ACTION, N_STATE, WINDOW_FRAMES};
+
     use super::*;
-    use crate::handlers::{ListParams, SearchRequest, SqlFormat, SqlRequest};
+    use crate::requests::{
+        History, ListParams, SqlFormat, SqlRequest, DEFAULT_K, MAX_K, MAX_LIST_LIMIT, MAX_OFFSET,
+    };
 
     /// A deserializer that only records the field (or variant) names it is asked for.
     struct Names<'a>(&'a mut Vec<&'static str>);
@@ -701,6 +408,19 @@ mod tests {
         document(&st)
     }
 
+    /// The derived document with the search forms of a server that can encode raw windows.
+    fn with_encoders(dims: (usize, usize)) -> Value {
+        let mut doc = serde_json::to_value(Derived::openapi()).expect("document");
+        let facts = Facts {
+            dims,
+            encoders: true,
+            example_id: None,
+            token: false,
+        };
+        search_forms(&mut doc, &facts);
+        doc
+    }
+
     #[test]
     fn search_forms_cover_exactly_the_request_fields() {
         let fields = names::<SearchRequest>();
@@ -708,10 +428,14 @@ mod tests {
             fields.contains("triplet_id") && fields.contains("k"),
             "{fields:?}"
         );
+        let d = with_encoders((128, 128));
         let mut described = BTreeSet::new();
-        for scenes in [true, false] {
-            let forms = search_request(scenes, (128, 128), true, None);
-            for f in forms["oneOf"].as_array().expect("forms") {
+        for name in ["SceneSearchRequest", "LocomotionSearchRequest"] {
+            let forms = d["components"]["schemas"][name]["oneOf"]
+                .as_array()
+                .expect("forms");
+            assert_eq!(forms.len(), 3, "{name}");
+            for f in forms {
                 assert_eq!(f["additionalProperties"], json!(false));
                 let props = keys(&f["properties"]);
                 for r in f["required"].as_array().expect("required") {
@@ -740,44 +464,50 @@ mod tests {
             assert!(forms.iter().all(|f| f["properties"].get("state").is_none()
                 && f["properties"].get("image").is_none()));
         }
+        assert!(d["components"]["schemas"].get("SearchRequest").is_none());
     }
 
     #[test]
     fn bounds_are_the_handlers_constants() {
-        let d = json!({
-            "scenes": search_request(true, (128, 128), true, None),
-            "locomotion": search_request(false, (128, 128), true, None),
-        });
-        let k = &d["scenes"]["oneOf"][0]["properties"]["k"];
+        let d = with_encoders((96, 128));
+        let scenes = &d["components"]["schemas"]["SceneSearchRequest"]["oneOf"];
+        let k = &scenes[0]["properties"]["k"];
         assert_eq!(k["minimum"], json!(1));
         assert_eq!(k["maximum"], json!(MAX_K));
         assert_eq!(k["default"], json!(DEFAULT_K));
-        let e = &d["scenes"]["oneOf"][1]["properties"]["embedding"];
+        let e = &scenes[1]["properties"]["embedding"];
         assert_eq!(
             (e["minItems"].clone(), e["maxItems"].clone()),
-            (json!(128), json!(128))
+            (json!(96), json!(128))
         );
-        let s = &d["scenes"]["oneOf"][2]["properties"]["state"]["oneOf"];
+        let s = &scenes[2]["properties"]["state"]["oneOf"];
         assert_eq!(s[0]["minItems"], json!(WINDOW_FRAMES * N_STATE));
         assert_eq!(s[1]["items"]["maxItems"], json!(N_STATE));
-        let a = &d["locomotion"]["oneOf"][2]["properties"]["action"]["oneOf"];
+        let locomotion = &d["components"]["schemas"]["LocomotionSearchRequest"]["oneOf"];
+        let a = &locomotion[2]["properties"]["action"]["oneOf"];
         assert_eq!(a[0]["maxItems"], json!(WINDOW_FRAMES * N_ACTION));
         let list = &served(None)["paths"]["/v1/triplets"]["get"]["parameters"];
-        let limit = list
-            .as_array()
-            .and_then(|p| p.iter().find(|p| p["name"] == "limit"))
-            .expect("limit");
+        let param = |name: &str| {
+            list.as_array()
+                .and_then(|p| p.iter().find(|p| p["name"] == name))
+                .expect("parameter")
+                .clone()
+        };
+        let limit = param("limit");
         assert_eq!(limit["schema"]["minimum"], json!(1));
         assert_eq!(limit["schema"]["maximum"], json!(MAX_LIST_LIMIT));
+        assert_eq!(param("offset")["schema"]["maximum"], json!(MAX_OFFSET));
+        assert_eq!(param("split")["schema"]["type"], json!("string"));
     }
 
     #[test]
     fn sql_and_list_schemas_match_their_types() {
         let d = served(None);
-        let sql = &d["components"]["schemas"]["SqlRequest"];
+        let schemas = &d["components"]["schemas"];
+        let sql = &schemas["SqlRequest"];
         assert_eq!(keys(&sql["properties"]), names::<SqlRequest>());
         assert_eq!(sql["additionalProperties"], json!(false));
-        let formats: BTreeSet<String> = sql["properties"]["format"]["enum"]
+        let formats: BTreeSet<String> = schemas["SqlFormat"]["enum"]
             .as_array()
             .expect("enum")
             .iter()
@@ -796,7 +526,8 @@ mod tests {
     #[test]
     fn predict_forms_cover_exactly_the_request_fields() {
         let d = served(None);
-        let forms = d["components"]["schemas"]["PredictRequest"]["oneOf"]
+        let schemas = &d["components"]["schemas"];
+        let forms = schemas["PredictRequest"]["oneOf"]
             .as_array()
             .expect("forms")
             .clone();
@@ -805,13 +536,35 @@ mod tests {
             assert_eq!(f["additionalProperties"], json!(false));
             described.extend(keys(&f["properties"]));
         }
-        assert_eq!(described, names::<crate::predict::PredictRequest>());
-        assert_eq!(
-            keys(&forms[0]["properties"]["history"]["properties"]),
-            names::<crate::predict::History>()
-        );
+        assert_eq!(described, names::<PredictRequest>());
+        let history = &schemas["History"];
+        assert_eq!(keys(&history["properties"]), names::<History>());
+        // One array of 25 numbers per frame: the shape JSON Schema can state.
+        let state = &history["properties"]["state"];
+        assert_eq!(state["type"], json!("array"));
+        assert_eq!(state["items"]["minItems"], json!(N_STATE));
+        assert_eq!(state["items"]["maxItems"], json!(N_STATE));
         assert!(d["paths"]["/v1/predict/trajectory"]["post"].is_object());
         assert!(d["paths"]["/v1/dynamics/models"]["get"].is_object());
+    }
+
+    #[test]
+    fn every_listed_operation_exists_and_answers_errors_as_json() {
+        let derived = serde_json::to_value(Derived::openapi()).expect("document");
+        for (path, method, _) in ERRORS {
+            assert!(
+                derived["paths"][path][method].is_object(),
+                "{method} {path} is not a derived operation"
+            );
+        }
+        let d = served(None);
+        let r429 = &d["paths"]["/v1/sql"]["post"]["responses"]["429"];
+        assert_eq!(r429["headers"]["Retry-After"]["required"], json!(true));
+        assert_eq!(
+            r429["content"]["application/json"]["schema"]["$ref"],
+            json!("#/components/schemas/ErrorBody")
+        );
+        assert!(d["components"]["schemas"]["ErrorBody"]["properties"]["code"].is_object());
     }
 
     #[test]
@@ -826,5 +579,8 @@ mod tests {
         assert_eq!(closed["security"], json!([{"bearer": []}]));
         assert_eq!(closed["paths"]["/healthz"]["get"]["security"], json!([]));
         assert!(closed["paths"]["/v1/models"]["get"]["responses"]["401"].is_object());
+        assert!(closed["paths"]["/healthz"]["get"]["responses"]
+            .get("401")
+            .is_none());
     }
 }

@@ -7,82 +7,49 @@
 
 use axum::extract::State;
 use axum::Json;
-use serde::Deserialize;
-use serde_json::Value;
+use mcrl_schemas::channels::{N_ACTION, N_STATE};
 
 use crate::error::ApiError;
-use crate::handlers::Window;
+use crate::requests::{Frames, PredictRequest};
+use crate::responses::{DynamicsModels, Prediction};
 use crate::state::AppState;
-use crate::util::ApiJson;
+use crate::util::{blocking, ApiJson};
 
 /// The message of the 501 answered by builds without libtorch.
 #[cfg(not(feature = "torch"))]
 const NO_TORCH: &str = "dynamics prediction needs the trained predictors, and this server was \
      built without libtorch: rebuild with `cargo build --features torch` (`make build` does)";
 
-/// A history of frames: `state` frames × 25 and `action` frames × 2 (nested or flat).
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct History {
-    state: Window,
-    action: Window,
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct PredictRequest {
-    /// The dynamics model id (`dynamics/model=<id>/`).
-    model: String,
-    /// Form 1: a history and the future actions.
-    history: Option<History>,
-    future_action: Option<Window>,
-    /// Form 2: a stored log and the `t_ns` of the last history frame.
-    log_id: Option<String>,
-    t_ns: Option<i64>,
-}
-
-/// Flattens a window of `channels` numbers per frame, checking shape and finiteness.
-fn frames(w: Window, channels: usize, what: &str) -> Result<Vec<f32>, ApiError> {
-    let flat: Vec<f64> = match w {
-        Window::Flat(v) => v,
-        Window::Nested(rows) => {
-            if let Some((i, r)) = rows.iter().enumerate().find(|(_, r)| r.len() != channels) {
+/// Flattens frames of `C` numbers frame-major, checking each frame's width and that every
+/// number is a finite f32; errors name the frame (`history.state[3]`).
+fn flatten<const C: usize>(frames: Frames<C>, what: &str) -> Result<Vec<f32>, ApiError> {
+    let rows = frames.0;
+    if rows.is_empty() {
+        return Err(ApiError::bad(format!("{what} has no frames")));
+    }
+    let mut flat = Vec::with_capacity(rows.len() * C);
+    for (i, r) in rows.iter().enumerate() {
+        if r.len() != C {
+            return Err(ApiError::bad(format!(
+                "{what}[{i}] has {} numbers; every frame has {C}",
+                r.len()
+            )));
+        }
+        for (j, x) in r.iter().enumerate() {
+            let f = *x as f32;
+            if !f.is_finite() {
                 return Err(ApiError::bad(format!(
-                    "{what}[{i}] has {} numbers; every frame has {channels}",
-                    r.len()
+                    "{what}[{i}][{j}] = {x} is not a finite 32-bit number"
                 )));
             }
-            rows.into_iter().flatten().collect()
+            flat.push(f);
         }
-    };
-    if flat.is_empty() || !flat.len().is_multiple_of(channels) {
-        return Err(ApiError::bad(format!(
-            "{what} must be frames × {channels} numbers, got {}",
-            flat.len()
-        )));
     }
-    flat.iter()
-        .enumerate()
-        .map(|(i, x)| {
-            let f = *x as f32;
-            if f.is_finite() {
-                Ok(f)
-            } else {
-                Err(ApiError::bad(format!(
-                    "{what}[{}][{}] = {x} is not a finite 32-bit number",
-                    i / channels,
-                    i % channels
-                )))
-            }
-        })
-        .collect()
+    Ok(flat)
 }
 
-/// `POST /v1/predict/trajectory`.
-pub async fn predict_trajectory(
-    State(st): State<AppState>,
-    ApiJson(req): ApiJson<PredictRequest>,
-) -> Result<Json<Value>, ApiError> {
+/// The request's form, checked: a history and the future actions, or a stored window.
+fn input(req: PredictRequest) -> Result<imp::Input, ApiError> {
     let by_window = req.history.is_some() || req.future_action.is_some();
     let by_log = req.log_id.is_some() || req.t_ns.is_some();
     if by_window == by_log {
@@ -90,58 +57,71 @@ pub async fn predict_trajectory(
             "give either `history` {state, action} + `future_action`, or `log_id` + `t_ns`",
         ));
     }
-    let input = if by_window {
+    if by_window {
         let (Some(h), Some(f)) = (req.history, req.future_action) else {
             return Err(ApiError::bad(
                 "a window request needs both `history` {state, action} and `future_action`",
             ));
         };
-        use mcrl_schemas::channels::{N_ACTION, N_STATE};
-        let state = frames(h.state, N_STATE, "history.state")?;
-        let action = frames(h.action, N_ACTION, "history.action")?;
-        let fut = frames(f, N_ACTION, "future_action")?;
-        imp::Input::Window {
-            state,
-            action,
-            future_action: fut,
-        }
-    } else {
-        let (Some(log_id), Some(t_ns)) = (req.log_id, req.t_ns) else {
-            return Err(ApiError::bad(
-                "a stored-window request needs both `log_id` and `t_ns`",
-            ));
-        };
-        imp::Input::Stored { log_id, t_ns }
+        return Ok(imp::Input::Window {
+            state: flatten::<N_STATE>(h.state, "history.state")?,
+            action: flatten::<N_ACTION>(h.action, "history.action")?,
+            future_action: flatten::<N_ACTION>(f, "future_action")?,
+        });
+    }
+    let (Some(log_id), Some(t_ns)) = (req.log_id, req.t_ns) else {
+        return Err(ApiError::bad(
+            "a stored-window request needs both `log_id` and `t_ns`",
+        ));
     };
+    Ok(imp::Input::Stored { log_id, t_ns })
+}
+
+/// `POST /v1/predict/trajectory`.
+#[utoipa::path(
+    post,
+    path = "/v1/predict/trajectory",
+    summary = "Dynamics prediction (the paper's Task 2): future poses from a history and planned controls",
+    description = "Predicts the next poses (x y z qx qy qz qw in the log's frame, one per 40 Hz frame) with a model trained by `mcrl dynamics train`. Either `history` (exactly the model's history length, one array per frame) and `future_action` (at most its horizon), or `log_id` + `t_ns` of a stored log's last history frame (the answer then has the true poses and the path so far). Lengths that do not fit the model are a 400 that names them.",
+    request_body = PredictRequest,
+    responses((status = 200, description = "The predicted poses", body = Prediction)),
+)]
+pub async fn predict_trajectory(
+    State(st): State<AppState>,
+    ApiJson(req): ApiJson<PredictRequest>,
+) -> Result<Json<Prediction>, ApiError> {
+    let model = req.model.clone();
+    let input = input(req)?;
     let permit = st.limits.predict.enter()?;
     let store = st.cfg.store.clone();
-    let model = req.model;
-    tokio::task::spawn_blocking(move || {
+    let prediction = blocking(move || {
         let _permit = permit;
         imp::predict(&store, &model, input)
     })
-    .await
-    .map_err(|e| ApiError::Internal(format!("prediction task: {e}")))?
-    .map(Json)
+    .await?;
+    Ok(Json(prediction))
 }
 
 /// `GET /v1/dynamics/models`.
-pub async fn list_models(State(st): State<AppState>) -> Result<Json<Value>, ApiError> {
+#[utoipa::path(
+    get,
+    path = "/v1/dynamics/models",
+    summary = "The store's dynamics models",
+    description = "Each with its predictor, encoder, history and horizon, and test logs.",
+    responses((status = 200, description = "The dynamics models", body = DynamicsModels)),
+)]
+pub async fn list_models(State(st): State<AppState>) -> Result<Json<DynamicsModels>, ApiError> {
     let store = st.cfg.store.clone();
-    tokio::task::spawn_blocking(move || imp::list(&store))
-        .await
-        .map_err(|e| ApiError::Internal(format!("listing task: {e}")))?
-        .map(Json)
+    Ok(Json(blocking(move || imp::list(&store)).await?))
 }
 
 #[cfg(not(feature = "torch"))]
 mod imp {
     use std::path::Path;
 
-    use serde_json::Value;
-
     use super::NO_TORCH;
     use crate::error::ApiError;
+    use crate::responses::{DynamicsModels, Prediction};
 
     // Built from the request (so bad input is still a 4xx) but never read without libtorch.
     #[allow(dead_code)]
@@ -157,11 +137,11 @@ mod imp {
         },
     }
 
-    pub fn predict(_: &Path, _: &str, _: Input) -> Result<Value, ApiError> {
+    pub fn predict(_: &Path, _: &str, _: Input) -> Result<Prediction, ApiError> {
         Err(ApiError::NotImplemented(NO_TORCH.into()))
     }
 
-    pub fn list(_: &Path) -> Result<Value, ApiError> {
+    pub fn list(_: &Path) -> Result<DynamicsModels, ApiError> {
         Err(ApiError::NotImplemented(NO_TORCH.into()))
     }
 }
@@ -175,10 +155,10 @@ mod imp {
     use std::time::SystemTime;
 
     use mcrl_dynamics::geometry::{quat, quat_err2};
-    use mcrl_dynamics::{stored_window, DynError, Pose, Predictor, SampleInput, Store};
-    use serde_json::{json, Value};
+    use mcrl_dynamics::{stored_window, Pose, Predictor, SampleInput, Store};
 
     use crate::error::ApiError;
+    use crate::responses::{self, DynamicsModel, DynamicsModels, Prediction};
 
     pub enum Input {
         Window {
@@ -201,18 +181,8 @@ mod imp {
         CACHE.get_or_init(Default::default)
     }
 
-    fn open(root: &Path) -> Result<Store, ApiError> {
-        Store::open_existing(root).map_err(|e| ApiError::Store(e.to_string()))
-    }
-
-    fn known(store: &Store) -> Result<Vec<String>, ApiError> {
-        store
-            .dynamics_models()
-            .map_err(|e| ApiError::Store(e.to_string()))
-    }
-
     fn predictor(store: &Store, model: &str) -> Result<Arc<Mutex<Predictor>>, ApiError> {
-        let models = known(store)?;
+        let models = store.dynamics_models()?;
         if !models.iter().any(|m| m == model) {
             return Err(ApiError::NotFound(format!(
                 "unknown dynamics model '{model}' (known: {}); train one with `mcrl dynamics train`",
@@ -223,9 +193,7 @@ mod imp {
                 }
             )));
         }
-        let dir = store
-            .dynamics(model)
-            .map_err(|e| ApiError::bad(e.to_string()))?;
+        let dir = store.dynamics(model)?;
         let stamp = std::fs::metadata(dir.file(mcrl_dynamics::DynamicsFile::Config))
             .and_then(|m| m.modified())
             .ok();
@@ -246,89 +214,94 @@ mod imp {
         Ok(p)
     }
 
-    fn client(e: DynError) -> ApiError {
-        match e {
-            DynError::Input(m) => ApiError::bad(m),
-            other => ApiError::Internal(other.to_string()),
-        }
+    fn poses(v: &[Pose]) -> Vec<responses::Pose> {
+        v.iter().map(|p| p.map(|x| x as f32)).collect()
     }
 
-    fn poses(v: &[Pose]) -> Value {
-        json!(v.iter().map(|p| p.map(|x| x as f32)).collect::<Vec<_>>())
+    /// Seconds after the last history frame of `steps` predicted 40 Hz poses.
+    fn times(steps: usize) -> Vec<f64> {
+        (1..=steps).map(|k| k as f64 * 0.025).collect()
     }
 
-    pub fn predict(root: &Path, model: &str, input: Input) -> Result<Value, ApiError> {
-        let store = open(root)?;
+    pub fn predict(root: &Path, model: &str, input: Input) -> Result<Prediction, ApiError> {
+        let store = Store::open_existing(root)?;
         let p = predictor(&store, model)?;
         let p = p
             .lock()
             .map_err(|_| ApiError::Internal("predictor lock poisoned".into()))?;
         let w = p.window();
         let f = p.file();
-        let mut out = json!({
-            "model": model,
-            "predictor": f.predictor.name(),
-            "encoder": f.encoder,
-            "history_s": w.history_s(),
-            "horizon_s": w.horizon_s(),
-        });
+        let mut out = Prediction {
+            model: model.to_string(),
+            predictor: f.predictor.name().to_string(),
+            encoder: f.encoder.clone(),
+            history_s: w.history_s(),
+            horizon_s: w.horizon_s(),
+            t_s: Vec::new(),
+            poses: Vec::new(),
+            log_id: None,
+            t0_ns: None,
+            t_ns: None,
+            truth: None,
+            history: None,
+            pos_rmse_m: None,
+            combined_rmse: None,
+        };
         match input {
             Input::Window {
                 state,
                 action,
                 future_action,
             } => {
-                let s = SampleInput::from_parts(&state, &action, future_action).map_err(client)?;
-                let pred = p.predict(std::slice::from_ref(&s)).map_err(client)?;
-                let steps = pred[0].len();
-                out["t_s"] = json!((1..=steps).map(|k| k as f64 * 0.025).collect::<Vec<_>>());
-                out["poses"] = poses(&pred[0]);
+                let s = SampleInput::from_parts(&state, &action, future_action)?;
+                let pred = p.predict(std::slice::from_ref(&s))?;
+                out.t_s = times(pred[0].len());
+                out.poses = poses(&pred[0]);
             }
             Input::Stored { log_id, t_ns } => {
-                let logs = store
-                    .frame_logs()
-                    .map_err(|e| ApiError::Store(e.to_string()))?;
-                if !logs.contains(&log_id) {
+                if !store.frame_logs()?.contains(&log_id) {
                     return Err(ApiError::NotFound(format!(
                         "log '{log_id}' has no frames in the store"
                     )));
                 }
-                let win = stored_window(&store, &log_id, t_ns, w).map_err(client)?;
-                let pred = p
-                    .predict(std::slice::from_ref(&win.input))
-                    .map_err(client)?;
+                let win = stored_window(&store, &log_id, t_ns, w)?;
+                let pred = p.predict(std::slice::from_ref(&win.input))?;
                 let pred = &pred[0];
-                let n = pred.len() as f64;
-                let pos2: f64 = pred
-                    .iter()
-                    .zip(&win.truth)
-                    .map(|(a, b)| (0..3).map(|c| (a[c] - b[c]).powi(2)).sum::<f64>())
-                    .sum();
-                let q2: f64 = pred
-                    .iter()
-                    .zip(&win.truth)
-                    .map(|(a, b)| quat_err2(quat(a), quat(b)))
-                    .sum();
-                out["log_id"] = json!(log_id);
-                out["t0_ns"] = json!(win.t0_ns);
-                out["t_ns"] = json!(win.t_ns);
-                out["t_s"] = json!((1..=pred.len())
-                    .map(|k| k as f64 * 0.025)
-                    .collect::<Vec<_>>());
-                out["poses"] = poses(pred);
-                out["truth"] = poses(&win.truth);
-                out["history"] = poses(&win.history);
-                out["pos_rmse_m"] = json!((pos2 / n).sqrt());
-                out["combined_rmse"] = json!(((pos2 + q2) / (7.0 * n)).sqrt());
+                let (pos_rmse, combined_rmse) = errors(pred, &win.truth);
+                out.t_s = times(pred.len());
+                out.poses = poses(pred);
+                out.log_id = Some(log_id);
+                out.t0_ns = Some(win.t0_ns);
+                out.t_ns = Some(win.t_ns.clone());
+                out.truth = Some(poses(&win.truth));
+                out.history = Some(poses(&win.history));
+                out.pos_rmse_m = Some(pos_rmse);
+                out.combined_rmse = Some(combined_rmse);
             }
         }
         Ok(out)
     }
 
-    pub fn list(root: &Path) -> Result<Value, ApiError> {
-        let store = open(root)?;
+    /// Position RMSE (m) and the combined position + quaternion RMSE of a prediction.
+    fn errors(pred: &[Pose], truth: &[Pose]) -> (f64, f64) {
+        let n = pred.len() as f64;
+        let pos2: f64 = pred
+            .iter()
+            .zip(truth)
+            .map(|(a, b)| (0..3).map(|c| (a[c] - b[c]).powi(2)).sum::<f64>())
+            .sum();
+        let q2: f64 = pred
+            .iter()
+            .zip(truth)
+            .map(|(a, b)| quat_err2(quat(a), quat(b)))
+            .sum();
+        ((pos2 / n).sqrt(), ((pos2 + q2) / (7.0 * n)).sqrt())
+    }
+
+    pub fn list(root: &Path) -> Result<DynamicsModels, ApiError> {
+        let store = Store::open_existing(root)?;
         let mut models = Vec::new();
-        for id in known(&store)? {
+        for id in store.dynamics_models()? {
             let Ok(dir) = store.dynamics(&id) else {
                 continue;
             };
@@ -338,15 +311,26 @@ mod imp {
             let Ok(f) = serde_json::from_str::<mcrl_dynamics::ModelFile>(&text) else {
                 continue;
             };
-            models.push(json!({
-                "id": id,
-                "predictor": f.predictor.name(),
-                "encoder": f.encoder,
-                "history_s": f.window.history_s(),
-                "horizon_s": f.window.horizon_s(),
-                "test_logs": f.test_logs,
-            }));
+            models.push(DynamicsModel {
+                id,
+                predictor: f.predictor.name().to_string(),
+                encoder: f.encoder,
+                history_s: f.window.history_s(),
+                horizon_s: f.window.horizon_s(),
+                test_logs: f.test_logs,
+            });
         }
-        Ok(json!({ "models": models }))
+        Ok(DynamicsModels { models })
+    }
+}
+
+/// What a dynamics error means for the client: bad input is a 400, the rest is the server's.
+#[cfg(feature = "torch")]
+impl From<mcrl_dynamics::DynError> for ApiError {
+    fn from(e: mcrl_dynamics::DynError) -> Self {
+        match e {
+            mcrl_dynamics::DynError::Input(m) => ApiError::bad(m),
+            other => ApiError::Internal(other.to_string()),
+        }
     }
 }

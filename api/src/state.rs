@@ -94,8 +94,7 @@ impl AppState {
                 generation,
             )
         })
-        .await
-        .map_err(|e| ApiError::Internal(format!("reload task failed: {e}")))?;
+        .await?;
         match built {
             Ok(c) => {
                 warn_damaged(&c);

@@ -1,11 +1,11 @@
 //! The server's door to the store: every path, table and Parquet read goes through
-//! `mcrl-store` (its typed readers) and `mcrl-sql` (its one SQL registration); this module only
-//! turns their errors into [`ApiError`]s and keeps the names the handlers use.
+//! `mcrl-store` (its typed readers) and `mcrl-sql` (its one SQL registration); this module
+//! keeps the names the handlers use (their errors become [`ApiError`]s through `From`).
 
 use std::path::Path;
 
 use datafusion::prelude::SessionContext;
-use mcrl_sql::{SqlError, StoreTables};
+use mcrl_sql::StoreTables;
 use mcrl_store::Store;
 
 use crate::error::ApiError;
@@ -13,12 +13,6 @@ use crate::error::ApiError;
 pub use mcrl_store::triplets::{TripletMeta, WindowData};
 
 type Result<T> = std::result::Result<T, ApiError>;
-
-/// A store or SQL-registration error as the server reports it (a `StoreError` reads the same
-/// through `SqlError`, which wraps it transparently).
-pub(crate) fn store_err(e: impl Into<SqlError>) -> ApiError {
-    ApiError::Store(e.into().to_string())
-}
 
 /// A fingerprint of the embeddings and triplets folders; it changes whenever a file is added,
 /// removed or rewritten.
@@ -28,16 +22,16 @@ pub fn fingerprint(root: &Path) -> u64 {
 
 /// The stored JPEG of one triplet (`None` when the file has no image column).
 pub fn read_image(path: &Path, row: u32) -> Result<Option<Vec<u8>>> {
-    mcrl_store::triplets::read_image(path, row).map_err(store_err)
+    Ok(mcrl_store::triplets::read_image(path, row)?)
 }
 
 /// The `state` and `action` windows of one triplet, when stored.
 pub fn read_window(path: &Path, row: u32) -> Result<WindowData> {
-    mcrl_store::triplets::read_window(path, row).map_err(store_err)
+    Ok(mcrl_store::triplets::read_window(path, row)?)
 }
 
 /// Registers the store's tables on a DataFusion context exactly as `mcrl sql` does (the
 /// contract schemas; an empty or missing table answers with no rows). Returns their names.
 pub async fn register_tables(ctx: &SessionContext, root: &Path) -> Result<Vec<String>> {
-    Store::at(root).register_tables(ctx).map_err(store_err)
+    Ok(Store::at(root).register_tables(ctx)?)
 }

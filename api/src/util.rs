@@ -1,6 +1,6 @@
 //! Small helpers with no better home: standard base64 decoding (for uploaded JPEGs in JSON),
-//! percent-encoding of a URL path segment, and the request extractors that turn axum's
-//! rejections into [`ApiError`]s.
+//! percent-encoding of a URL path segment, running a step on the blocking pool, and the
+//! request extractors that turn axum's rejections into [`ApiError`]s.
 
 use axum::extract::{FromRequest, FromRequestParts, Query, Request};
 use axum::http::request::Parts;
@@ -60,6 +60,13 @@ pub fn path_segment(s: &str) -> String {
     out
 }
 
+/// Runs `f` on the blocking pool (Parquet reads, searches, encoders), off the HTTP threads.
+pub async fn blocking<T: Send + 'static>(
+    f: impl FnOnce() -> Result<T, ApiError> + Send + 'static,
+) -> Result<T, ApiError> {
+    tokio::task::spawn_blocking(f).await?
+}
+
 /// `Json<T>` whose rejection is an [`ApiError`] (JSON body, the extractor's status).
 pub struct ApiJson<T>(pub T);
 
@@ -67,10 +74,8 @@ impl<S: Send + Sync, T: DeserializeOwned> FromRequest<S> for ApiJson<T> {
     type Rejection = ApiError;
 
     async fn from_request(req: Request, state: &S) -> Result<Self, ApiError> {
-        Json::<T>::from_request(req, state)
-            .await
-            .map(|Json(v)| ApiJson(v))
-            .map_err(ApiError::from)
+        let Json(v) = Json::<T>::from_request(req, state).await?;
+        Ok(ApiJson(v))
     }
 }
 
@@ -81,10 +86,8 @@ impl<S: Send + Sync, T: DeserializeOwned> FromRequestParts<S> for ApiQuery<T> {
     type Rejection = ApiError;
 
     async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, ApiError> {
-        Query::<T>::from_request_parts(parts, state)
-            .await
-            .map(|Query(v)| ApiQuery(v))
-            .map_err(|r| ApiError::bad(r.body_text()))
+        let Query(v) = Query::<T>::from_request_parts(parts, state).await?;
+        Ok(ApiQuery(v))
     }
 }
 

@@ -17,8 +17,8 @@ use arrow::array::{
     ArrayRef, FixedSizeListArray, Float32Array, Int64Array, RecordBatch, StringArray,
 };
 use arrow::datatypes::{DataType, Field, Schema};
-use mcrl_api::search;
 use mcrl_api::ServeConfig;
+use mcrl_search as search;
 use parquet::arrow::ArrowWriter;
 
 const DIM: usize = 128;

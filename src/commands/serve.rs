@@ -51,52 +51,52 @@ pub struct ServeArgs {
     #[arg(long, value_enum, default_value = "exact")]
     index: IndexArg,
     /// Largest request body in bytes (a search by image carries a base64 JPEG).
-    #[arg(long, default_value_t = 2 * 1024 * 1024)]
+    #[arg(long, default_value_t = ServeConfig::DEFAULT_MAX_BODY_BYTES)]
     max_body_bytes: usize,
     /// Requests served at once (more wait, up to --timeout-s); /healthz never waits.
-    #[arg(long, default_value_t = 32)]
+    #[arg(long, default_value_t = ServeConfig::DEFAULT_CONCURRENCY)]
     concurrency: usize,
     /// Seconds a request may take.
-    #[arg(long, default_value_t = 30)]
+    #[arg(long, default_value_t = ServeConfig::DEFAULT_TIMEOUT_S)]
     timeout_s: u64,
     /// Most rows a SQL query may return.
-    #[arg(long, default_value_t = 10_000)]
+    #[arg(long, default_value_t = ServeConfig::DEFAULT_SQL_ROW_LIMIT)]
     sql_row_limit: usize,
     /// Seconds a SQL query may take: parse, plan, execution and encoding together.
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = ServeConfig::DEFAULT_SQL_TIMEOUT_S)]
     sql_timeout_s: u64,
     /// SQL queries run at once; more are answered 429 with Retry-After.
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = ServeConfig::DEFAULT_SQL_CONCURRENCY)]
     sql_concurrency: usize,
     /// Threads that run SQL (at a lower CPU priority than the HTTP threads); default: all cores.
     #[arg(long)]
     sql_threads: Option<usize>,
     /// Working memory of one SQL query in MiB (DataFusion memory pool); sorts, aggregations
     /// and repartitions spill past it, joins and the rest fail with a 422.
-    #[arg(long, default_value_t = 512)]
+    #[arg(long, default_value_t = ServeConfig::DEFAULT_SQL_MEMORY_MB)]
     sql_memory_mb: usize,
     /// Spill files one SQL query may write, in MiB (0: no spilling).
-    #[arg(long, default_value_t = 2048)]
+    #[arg(long, default_value_t = ServeConfig::DEFAULT_SQL_SPILL_MB)]
     sql_spill_mb: u64,
     /// Folder for SQL spill files (default: the system's temporary folder).
     #[arg(long)]
     sql_spill_dir: Option<PathBuf>,
     /// Largest encoded SQL result in bytes (JSON or Arrow); larger results are a 422.
-    #[arg(long, default_value_t = 64 << 20)]
+    #[arg(long, default_value_t = ServeConfig::DEFAULT_SQL_MAX_BYTES)]
     sql_max_bytes: usize,
     /// Largest value one SQL function or aggregate may build, in KiB (repeat, lpad,
     /// array_agg, string_agg, …); larger ones are a 422.
-    #[arg(long, default_value_t = 256)]
+    #[arg(long, default_value_t = ServeConfig::DEFAULT_SQL_MAX_VALUE_KB)]
     sql_max_value_kb: usize,
     /// Searches with k > 100 served at once, and as many trajectory predictions; more are
     /// answered 429.
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = ServeConfig::DEFAULT_SEARCH_CONCURRENCY)]
     search_concurrency: usize,
     /// Image and window downloads served at once; more are answered 429.
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = ServeConfig::DEFAULT_DOWNLOAD_CONCURRENCY)]
     download_concurrency: usize,
     /// Seconds between checks of the store for new embeddings (0: only POST /v1/admin/reload).
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, default_value_t = ServeConfig::DEFAULT_RELOAD_S)]
     reload_s: u64,
 }
 
@@ -115,26 +115,23 @@ pub fn run(args: ServeArgs) -> anyhow::Result<ExitCode> {
         IndexArg::Hnsw => IndexKind::Hnsw,
     };
     cfg.max_body_bytes = args.max_body_bytes;
-    cfg.concurrency = args.concurrency.max(1);
-    cfg.request_timeout = Duration::from_secs(args.timeout_s.max(1));
+    cfg.concurrency = args.concurrency;
+    cfg.request_timeout = Duration::from_secs(args.timeout_s);
     cfg.sql_row_limit = args.sql_row_limit;
-    cfg.sql_timeout = Duration::from_secs(args.sql_timeout_s.max(1));
-    // A query must be able to answer its own 408 before the request's limit answers 503.
-    cfg.request_timeout = cfg
-        .request_timeout
-        .max(cfg.sql_timeout + Duration::from_secs(5));
-    cfg.sql_concurrency = args.sql_concurrency.max(1);
+    cfg.sql_timeout = Duration::from_secs(args.sql_timeout_s);
+    cfg.sql_concurrency = args.sql_concurrency;
     if let Some(t) = args.sql_threads {
-        cfg.sql_threads = t.max(1);
+        cfg.sql_threads = t;
     }
-    cfg.sql_memory_bytes = args.sql_memory_mb.max(16) << 20;
+    cfg.sql_memory_bytes = args.sql_memory_mb << 20;
     cfg.sql_spill_bytes = args.sql_spill_mb << 20;
     cfg.sql_spill_dir = args.sql_spill_dir;
-    cfg.sql_max_bytes = args.sql_max_bytes.max(1024);
-    cfg.sql_value_bytes = args.sql_max_value_kb.max(1) << 10;
-    cfg.large_search_concurrency = args.search_concurrency.max(1);
-    cfg.download_concurrency = args.download_concurrency.max(1);
+    cfg.sql_max_bytes = args.sql_max_bytes;
+    cfg.sql_value_bytes = args.sql_max_value_kb << 10;
+    cfg.large_search_concurrency = args.search_concurrency;
+    cfg.download_concurrency = args.download_concurrency;
     cfg.reload_interval = (args.reload_s > 0).then(|| Duration::from_secs(args.reload_s));
+    let cfg = cfg.within_limits();
     runtime.block_on(async move {
         if let (Some((store, remote)), true) = (remote, args.pull_s > 0) {
             crate::commands::remote::keep_pulling(store, remote, Duration::from_secs(args.pull_s));

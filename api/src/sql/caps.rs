@@ -484,6 +484,55 @@ fn ascii(v: Option<&ColumnarValue>) -> bool {
     }
 }
 
+/// Bytes of each row of `range` / `generate_series(start?, stop, step?)`: 8 per element.
+fn range_sizes(args: &[ColumnarValue], rows: usize) -> Option<Vec<u128>> {
+    let (start, stop, step) = match args.len() {
+        0 => return None,
+        1 => (
+            vec![Some(0); rows],
+            ints(&args[0], rows),
+            vec![Some(1.0); rows],
+        ),
+        2 => (
+            ints(&args[0], rows),
+            ints(&args[1], rows),
+            vec![Some(1.0); rows],
+        ),
+        _ => (
+            ints(&args[0], rows),
+            ints(&args[1], rows),
+            steps(&args[2], rows),
+        ),
+    };
+    let sizes = start
+        .into_iter()
+        .zip(stop)
+        .zip(step)
+        .map(|((a, b), s)| match (a, b, s) {
+            (Some(a), Some(b), Some(s)) if s != 0.0 => {
+                let span = (b as f64 - a as f64).abs();
+                // `as` saturates: an absurd count stays absurd, never wraps.
+                ((span / s.abs()) as u128 + 1).saturating_mul(8)
+            }
+            _ => 8,
+        })
+        .collect();
+    Some(sizes)
+}
+
+/// How many `$n` references a `regexp_replace` replacement has (8 when it is a column).
+fn replacement_refs(arg: Option<&ColumnarValue>) -> u128 {
+    match arg {
+        Some(ColumnarValue::Scalar(ScalarValue::Utf8(Some(r))))
+        | Some(ColumnarValue::Scalar(ScalarValue::LargeUtf8(Some(r))))
+        | Some(ColumnarValue::Scalar(ScalarValue::Utf8View(Some(r)))) => {
+            r.matches('$').count() as u128
+        }
+        Some(ColumnarValue::Array(_)) => 8,
+        _ => 0,
+    }
+}
+
 /// Estimated bytes of each output row, before the call (`None`: no estimate, check after).
 fn estimate(g: Growth, args: &[ColumnarValue], rows: usize) -> Option<Vec<u128>> {
     let rows = rows.max(1);
@@ -515,39 +564,7 @@ fn estimate(g: Growth, args: &[ColumnarValue], rows: usize) -> Option<Vec<u128>>
             let per = zip(per, bytes(2), &|p, f| p.max(f + 8));
             zip(per, count(1), &|p, n| p.saturating_mul(n))
         }
-        Growth::Range => {
-            let (start, stop, step) = match args.len() {
-                0 => return None,
-                1 => (
-                    vec![Some(0); rows],
-                    ints(&args[0], rows),
-                    vec![Some(1.0); rows],
-                ),
-                2 => (
-                    ints(&args[0], rows),
-                    ints(&args[1], rows),
-                    vec![Some(1.0); rows],
-                ),
-                _ => (
-                    ints(&args[0], rows),
-                    ints(&args[1], rows),
-                    steps(&args[2], rows),
-                ),
-            };
-            start
-                .into_iter()
-                .zip(stop)
-                .zip(step)
-                .map(|((a, b), s)| match (a, b, s) {
-                    (Some(a), Some(b), Some(s)) if s != 0.0 => {
-                        let span = (b as f64 - a as f64).abs();
-                        // `as` saturates: an absurd count stays absurd, never wraps.
-                        ((span / s.abs()) as u128 + 1).saturating_mul(8)
-                    }
-                    _ => 8,
-                })
-                .collect()
-        }
+        Growth::Range => range_sizes(args, rows)?,
         Growth::Replace => {
             let (s, from, to) = (bytes(0), bytes(1), bytes(2));
             s.into_iter()
@@ -563,15 +580,7 @@ fn estimate(g: Growth, args: &[ColumnarValue], rows: usize) -> Option<Vec<u128>>
         }
         Growth::RegexpReplace => {
             let global = flag(at(3), 'g');
-            let refs = match at(2) {
-                Some(ColumnarValue::Scalar(ScalarValue::Utf8(Some(r))))
-                | Some(ColumnarValue::Scalar(ScalarValue::LargeUtf8(Some(r))))
-                | Some(ColumnarValue::Scalar(ScalarValue::Utf8View(Some(r)))) => {
-                    r.matches('$').count() as u128
-                }
-                Some(ColumnarValue::Array(_)) => 8,
-                _ => 0,
-            };
+            let refs = replacement_refs(at(2));
             zip(bytes(0), bytes(2), &|s, r| {
                 let copies = refs.saturating_mul(s);
                 if global {

@@ -14,6 +14,7 @@ use arrow::array::RecordBatch;
 use arrow::datatypes::Schema;
 
 use crate::error::ApiError;
+use crate::responses::SqlColumn;
 
 /// Target size of one slice of a batch handed to the encoder (so that the cap is checked, and
 /// a cancelled query notices, at least this often).
@@ -72,11 +73,12 @@ impl Encoder {
         let mut buf = CappedBuf::new(cap);
         match format {
             Format::Json => {
-                let columns: Vec<serde_json::Value> = schema
+                let columns: Vec<SqlColumn> = schema
                     .fields()
                     .iter()
-                    .map(|f| {
-                        serde_json::json!({"name": f.name(), "type": f.data_type().to_string()})
+                    .map(|f| SqlColumn {
+                        name: f.name().clone(),
+                        data_type: f.data_type().to_string(),
                     })
                     .collect();
                 let head = serde_json::to_string(&columns)

@@ -236,6 +236,22 @@ pub struct SqlLimits {
     pub partitions: usize,
 }
 
+impl SqlLimits {
+    /// The limits `mcrl serve` was configured with.
+    pub fn of(cfg: &crate::ServeConfig) -> Self {
+        Self {
+            row_limit: cfg.sql_row_limit,
+            timeout: cfg.sql_timeout,
+            memory_bytes: cfg.sql_memory_bytes,
+            spill_bytes: cfg.sql_spill_bytes,
+            spill_dir: cfg.sql_spill_dir.clone(),
+            max_bytes: cfg.sql_max_bytes,
+            batch_rows: cfg.sql_batch_rows,
+            partitions: cfg.sql_threads,
+        }
+    }
+}
+
 /// Largest string or byte literal in a query: a literal is repeated for every row of a batch.
 pub const MAX_LITERAL_BYTES: usize = 64 * 1024;
 

@@ -325,9 +325,9 @@ fn triplets_images_models_health_metrics_openapi() {
         fx.triplets.len()
     )));
 
-    // OpenAPI documents every route the server has.
+    // OpenAPI (3.1, as utoipa derives it) documents every route the server has.
     let spec = srv.get("/v1/openapi.json").json();
-    assert_eq!(spec["openapi"], json!("3.0.3"));
+    assert_eq!(spec["openapi"], json!("3.1.0"));
     for p in [
         "/v1/search/scenes",
         "/v1/search/locomotion",
@@ -708,4 +708,36 @@ fn startup_errors_are_reported() {
             .status,
         200
     );
+}
+
+/// `history.state` is one array of 25 numbers per frame: a flat list is refused while parsed,
+/// and a frame of the wrong width is refused with the frame it is.
+#[test]
+fn trajectory_history_is_one_array_per_frame() {
+    let (dir, _) = store();
+    let srv = TestServer::start(config(dir.path()));
+    let body = |state: serde_json::Value| {
+        json!({"model": "m", "history": {"state": state, "action": vec![vec![0.0; 2]; 4]},
+               "future_action": [[0.1, 0.0]]})
+    };
+    let flat = srv.post_json("/v1/predict/trajectory", &body(json!(vec![0.0; 4 * 25])));
+    assert_eq!(flat.error(422), "invalid_body");
+    let mut frames = vec![vec![0.0; 25]; 4];
+    frames[2] = vec![0.0; 24];
+    let narrow = srv.post_json("/v1/predict/trajectory", &body(json!(frames)));
+    assert_eq!(narrow.error(400), "bad_request");
+    assert!(narrow.json()["error"]
+        .as_str()
+        .is_some_and(|e| e.contains("history.state[2] has 24 numbers; every frame has 25")));
+    frames[2] = vec![0.0; 26];
+    let wide = srv.post_json("/v1/predict/trajectory", &body(json!(frames)));
+    assert_eq!(wide.error(400), "bad_request");
+    assert!(wide.json()["error"]
+        .as_str()
+        .is_some_and(|e| e.contains("history.state[2] has 26 numbers")));
+    // A well-formed body gets past the shape checks: to the model lookup (no such model) or,
+    // in a build without libtorch, to the 501.
+    frames[2] = vec![0.0; 25];
+    let ok = srv.post_json("/v1/predict/trajectory", &body(json!(frames)));
+    assert!(matches!(ok.status, 404 | 501), "{}", ok.text());
 }
