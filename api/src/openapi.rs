@@ -145,20 +145,37 @@ pub fn document(st: &AppState) -> Value {
     doc
 }
 
-/// One form of a request type: `fields` required, plus the `common` ones, from `properties`.
-fn form(properties: &Map<String, Value>, common: &[&str], f: &QueryForm) -> Value {
+/// One form of a request type, from its `properties`: the form's `fields` and the `common`
+/// ones, of which the form's and those the type itself requires (`always`) are required.
+fn form(
+    properties: &Map<String, Value>,
+    always: &[Value],
+    common: &[&str],
+    f: &QueryForm,
+) -> Value {
     let props: Map<String, Value> = common
         .iter()
         .chain(f.fields)
         .filter_map(|k| properties.get(*k).map(|v| (k.to_string(), v.clone())))
         .collect();
+    let required: Vec<&str> = common
+        .iter()
+        .filter(|c| always.iter().any(|a| a == **c))
+        .chain(f.fields)
+        .copied()
+        .collect();
     json!({
         "title": f.title,
         "type": "object",
         "additionalProperties": false,
-        "required": f.fields,
+        "required": required,
         "properties": props,
     })
+}
+
+/// The fields a request type's schema requires.
+fn required_of(schema: &Value) -> Vec<Value> {
+    schema["required"].as_array().cloned().unwrap_or_default()
 }
 
 /// `SearchRequest` becomes the two directions' `oneOf`s, with this server's embedding length
@@ -170,6 +187,7 @@ fn search_forms(doc: &mut Value, facts: &Facts) {
     let Some(Value::Object(mut request)) = removed else {
         return;
     };
+    let always = required_of(&Value::Object(request.clone()));
     let Some(Value::Object(mut props)) = request.remove("properties") else {
         return;
     };
@@ -196,7 +214,7 @@ fn search_forms(doc: &mut Value, facts: &Facts) {
         let one_of: Vec<Value> = forms
             .iter()
             .filter(|f| facts.encoders || !f.needs_encoders)
-            .map(|f| form(&props, &SearchRequest::COMMON, f))
+            .map(|f| form(&props, &always, &SearchRequest::COMMON, f))
             .collect();
         doc["components"]["schemas"][name] = json!({"oneOf": one_of});
         doc["paths"][path]["post"]["requestBody"]["content"]["application/json"]["schema"] =
@@ -210,9 +228,10 @@ fn predict_forms(doc: &mut Value) {
     let Some(Value::Object(props)) = request.get("properties").cloned() else {
         return;
     };
+    let always = required_of(request);
     let one_of: Vec<Value> = PredictRequest::FORMS
         .iter()
-        .map(|f| form(&props, &PredictRequest::COMMON, f))
+        .map(|f| form(&props, &always, &PredictRequest::COMMON, f))
         .collect();
     *request = json!({"oneOf": one_of});
 }
@@ -534,6 +553,9 @@ mod tests {
         let mut described = BTreeSet::new();
         for f in &forms {
             assert_eq!(f["additionalProperties"], json!(false));
+            assert!(f["required"]
+                .as_array()
+                .is_some_and(|r| r.contains(&json!("model"))));
             described.extend(keys(&f["properties"]));
         }
         assert_eq!(described, names::<PredictRequest>());

@@ -274,6 +274,33 @@ fn embedding_schema() -> Schema {
         .into()
 }
 
+/// An optional integer that, when given, is a JSON number with no fractional part (`595.0`
+/// is the integer 595, as JSON Schema's `integer` says; `2.5` is refused).
+fn present_integer<'de, D: Deserializer<'de>>(d: D) -> Result<Option<i64>, D::Error> {
+    struct V;
+    impl<'de> Visitor<'de> for V {
+        type Value = i64;
+        fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+            f.write_str("an integer")
+        }
+        fn visit_i64<E: Error>(self, v: i64) -> Result<i64, E> {
+            Ok(v)
+        }
+        fn visit_u64<E: Error>(self, v: u64) -> Result<i64, E> {
+            i64::try_from(v).map_err(|_| E::custom(format!("{v} is too large")))
+        }
+        fn visit_f64<E: Error>(self, v: f64) -> Result<i64, E> {
+            // Beyond ±2^63 an f64 cannot be an i64; within it, integral values convert exactly.
+            if v.fract() == 0.0 && v.abs() < 9.223_372_036_854_775e18 {
+                Ok(v as i64)
+            } else {
+                Err(E::invalid_type(serde::de::Unexpected::Float(v), &self))
+            }
+        }
+    }
+    d.deserialize_any(V).map(Some)
+}
+
 /// An optional field that, when given, must not be `null`.
 fn present<'de, D: Deserializer<'de>, T: Deserialize<'de>>(d: D) -> Result<Option<T>, D::Error> {
     T::deserialize(d).map(Some)
@@ -322,7 +349,7 @@ pub struct SearchRequest {
     #[schema(nullable = false, schema_with = action_window)]
     pub action: Option<Window<N_ACTION>>,
     /// Results to return (more than 100 at once are limited, 429).
-    #[serde(default, deserialize_with = "present")]
+    #[serde(default, deserialize_with = "present_integer")]
     #[schema(nullable = false, minimum = 1, maximum = 1000, default = 10)]
     pub k: Option<i64>,
     /// Model id (default: the server's default model).
@@ -448,7 +475,7 @@ pub struct PredictRequest {
     #[schema(nullable = false)]
     pub log_id: Option<String>,
     /// `t_ns` of the last history frame (the nearest frame within 12.5 ms).
-    #[serde(default, deserialize_with = "present")]
+    #[serde(default, deserialize_with = "present_integer")]
     #[schema(nullable = false)]
     pub t_ns: Option<i64>,
 }
