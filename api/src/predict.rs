@@ -264,6 +264,7 @@ mod imp {
                         "log '{log_id}' has no frames in the store"
                     )));
                 }
+                refuse_absent_channels(root, &log_id)?;
                 let win = stored_window(&store, &log_id, t_ns, w)?;
                 let pred = p.predict(std::slice::from_ref(&win.input))?;
                 let pred = &pred[0];
@@ -280,6 +281,20 @@ mod imp {
             }
         }
         Ok(out)
+    }
+
+    /// A stored log whose topic map left channels out (SPEC §11) has nulls where a dynamics
+    /// model reads numbers: refuse it, naming the channels, rather than predict from zeros.
+    fn refuse_absent_channels(root: &Path, log_id: &str) -> Result<(), ApiError> {
+        let entry = mcrl_store::Store::at(root).catalog_entry(log_id)?;
+        match entry {
+            Some(e) if !e.absent_channels.is_empty() => Err(ApiError::BadRequest(format!(
+                "log '{log_id}' lacks the channels {} (its topic map left them out), and a \
+                 dynamics model reads all 27; send `history` and `future_action` instead",
+                e.absent_channels.join(", ")
+            ))),
+            _ => Ok(()),
+        }
     }
 
     /// Position RMSE (m) and the combined position + quaternion RMSE of a prediction.

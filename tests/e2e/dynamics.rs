@@ -13,7 +13,9 @@ use std::net::TcpStream;
 use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
 
-use crate::common::{python, run_mcrl, scratch, stderr, stdout, synth_logs, synth_mcap_files};
+use crate::common::{
+    ingest_json, python, run_mcrl, scratch, stderr, stdout, synth_logs, synth_mcap_files,
+};
 
 /// The three combined figures of SPEC §8.
 const FIGURES: [&str; 3] = ["rmse_pooled", "rmse_tartandrive", "rmse_authors"];
@@ -416,6 +418,28 @@ fn dynamics_train_eval_and_predict_over_http() {
         assert_eq!(st, want, "{body}: {r}");
         assert!(r["error"].as_str().unwrap().contains(needle), "{body}: {r}");
     }
+
+    // A stored log whose topic map left channels out (SPEC §11) is refused, naming them. Its
+    // own split keeps it out of the other tests' train and test logs.
+    let fixtures =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/third_party");
+    let bag = fixtures.join("rosbag.js/example-bz2.bag");
+    let map = fixtures.join("turtlesim.toml");
+    let (json, o) = ingest_json(
+        &[bag.as_path()],
+        &store,
+        &["--topics", map.to_str().unwrap(), "--split", "absent"],
+    );
+    assert!(o.status.success(), "{json} {}", stderr(&o));
+    let log = json["logs"][0]["log_id"].as_str().unwrap();
+    let body = format!(r#"{{"model": "kbm", "log_id": "{log}", "t_ns": 1}}"#);
+    let (st, r) = http(port, "POST", "/v1/predict/trajectory", &body).unwrap();
+    assert_eq!(st, 400, "{r}");
+    let error = r["error"].as_str().unwrap();
+    assert!(
+        error.contains(&format!("log '{log}' lacks the channels")) && error.contains("shock_fl"),
+        "{r}"
+    );
 }
 
 /// The SimCLR baseline through the binary, in a store of its own (the HTTP test counts the
