@@ -584,9 +584,9 @@ impl Remote {
 ///
 /// ```no_run
 /// # async fn f() -> Result<(), mcrl_store::StoreError> {
-/// let (store, remote) = mcrl_store::remote::prepare_local("s3://fleet/store", None)?;
+/// let (store, remote) = mcrl_store::prepare_local("s3://fleet/store", None)?;
 /// if let Some(remote) = &remote {
-///     remote.pull(&store, &mcrl_store::remote::ALL_TABLES).await?;
+///     remote.pull(&store, &mcrl_store::ALL_TABLES).await?;
 /// }
 /// # Ok(()) }
 /// ```
