@@ -595,24 +595,7 @@ mod run {
     /// cannot hand the folder over).
     fn train_and_embed_in_the_trainer_image(store: &Path, flags: &[String]) {
         use std::os::unix::fs::MetadataExt;
-        let train = [
-            "train",
-            "--store",
-            "/data/store",
-            "--model-id",
-            "tiny",
-            "--device",
-            "cpu",
-            "--vision",
-            "swin-nano",
-            "--epochs",
-            "1",
-            "--batch-size",
-            "8",
-            "--splits",
-            "train,test",
-            "--json",
-        ];
+        let train = tiny_train_args("/data/store", "8", &["--json"]);
         let report: serde_json::Value =
             serde_json::from_str(&docker_run("mcrl:trainer", flags, &train))
                 .expect("train --json prints its report");

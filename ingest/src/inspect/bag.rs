@@ -4,13 +4,12 @@
 
 use std::collections::BTreeMap;
 use std::path::Path;
-use std::sync::Arc;
 
 use bytes::Bytes;
 
 use super::records::{Cursor, LogFile};
-use super::{ChannelInfo, Collected};
-use crate::source::chunks::{decompress, ChunkJob, Compression};
+use super::{decompress_chunk, ChannelInfo, ChunkSpan, Collected};
+use crate::source::chunks::Compression;
 use crate::source::{SourceError, BAG_MAGIC};
 
 const OP_MESSAGE_DATA: u8 = 0x02;
@@ -254,37 +253,21 @@ impl Walk {
         chunk: &ChunkRef,
     ) -> Result<Option<Bytes>, SourceError> {
         let compression = match chunk.compression.as_str() {
-            "none" => Compression::None,
-            "bz2" => Compression::Bz2,
-            "lz4" => Compression::Lz4Frame,
-            other => {
-                let message = format!(
-                    "the chunk at byte {} uses compression {other:?}, which mcrl cannot read",
-                    chunk.offset
-                );
-                self.collected.problem("corrupt", message);
-                return Ok(None);
-            }
+            "none" => Some(Compression::None),
+            "bz2" => Some(Compression::Bz2),
+            "lz4" => Some(Compression::Lz4Frame),
+            _ => None,
         };
-        let compressed = file
-            .read_at(chunk.data_offset, chunk.data_len)?
-            .ok_or_else(|| file.corrupt(chunk.offset, "the chunk runs past the end of the file"))?;
-        let job = ChunkJob {
-            path: Arc::from(file.path()),
+        let span = ChunkSpan {
             offset: chunk.offset,
+            data_offset: chunk.data_offset,
+            data_len: chunk.data_len,
+            compression_name: &chunk.compression,
             compression,
-            compressed: Bytes::from(compressed),
             uncompressed_size: chunk.size,
             crc: None,
-            partial: false,
         };
-        match decompress(&job) {
-            Ok(records) => Ok(Some(records)),
-            Err(e) => {
-                self.collected.problem("corrupt", e.to_string());
-                Ok(None)
-            }
-        }
+        decompress_chunk(&mut self.collected, file, span)
     }
 
     fn chunk_records(

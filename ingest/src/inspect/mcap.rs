@@ -4,13 +4,12 @@
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
-use std::sync::Arc;
 
 use bytes::Bytes;
 
 use super::records::{Cursor, LogFile};
-use super::{ChannelInfo, Collected};
-use crate::source::chunks::{decompress, ChunkJob, Compression};
+use super::{decompress_chunk, ChannelInfo, ChunkSpan, Collected};
+use crate::source::chunks::Compression;
 use crate::source::{SourceError, MCAP_MAGIC};
 
 const OP_HEADER: u8 = 0x01;
@@ -307,41 +306,21 @@ impl Walk {
         verify: bool,
     ) -> Result<Option<Bytes>, SourceError> {
         let compression = match chunk.compression.as_str() {
-            "" => Compression::None,
-            "zstd" => Compression::Zstd,
-            "lz4" => Compression::Lz4Frame,
-            other => {
-                let message = format!(
-                    "the chunk at byte {} uses compression {other:?}, which mcrl cannot read",
-                    chunk.offset
-                );
-                self.collected.problem("corrupt", message);
-                return Ok(None);
-            }
+            "" => Some(Compression::None),
+            "zstd" => Some(Compression::Zstd),
+            "lz4" => Some(Compression::Lz4Frame),
+            _ => None,
         };
-        let compressed = file
-            .read_at(chunk.records_offset, chunk.records_len)?
-            .ok_or_else(|| file.corrupt(chunk.offset, "the chunk runs past the end of the file"))?;
-        let job = ChunkJob {
-            path: Arc::from(file.path()),
+        let span = ChunkSpan {
             offset: chunk.offset,
+            data_offset: chunk.records_offset,
+            data_len: chunk.records_len,
+            compression_name: &chunk.compression,
             compression,
-            compressed: Bytes::from(compressed),
             uncompressed_size: chunk.uncompressed_size,
             crc: (verify && chunk.crc != 0).then_some(chunk.crc),
-            partial: false,
         };
-        match decompress(&job) {
-            Ok(records) => Ok(Some(records)),
-            Err(e @ SourceError::ChunkCrc { .. }) => {
-                self.collected.problem("crc", e.to_string());
-                Ok(None)
-            }
-            Err(e) => {
-                self.collected.problem("corrupt", e.to_string());
-                Ok(None)
-            }
-        }
+        decompress_chunk(&mut self.collected, file, span)
     }
 
     /// Walks a decompressed chunk; returns how many messages it holds.

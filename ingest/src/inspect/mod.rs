@@ -14,7 +14,13 @@ use std::path::Path;
 use mcrl_schemas::{TopicMap, Upsampling, CHANNELS};
 use serde::Serialize;
 
+use std::sync::Arc;
+
+use bytes::Bytes;
+
+use crate::source::chunks::{decompress, ChunkJob, Compression};
 use crate::source::{file_kind, LogFormat, SourceError};
+use records::LogFile;
 
 /// The report on one log file.
 #[derive(Clone, Debug, Serialize)]
@@ -110,6 +116,56 @@ pub(crate) struct ChannelInfo {
     pub topic: String,
     pub type_name: String,
     pub encoding: String,
+}
+
+/// Where one chunk's compressed records lie in the file (bag or MCAP), and how to check them.
+pub(crate) struct ChunkSpan<'a> {
+    pub offset: u64,
+    pub data_offset: u64,
+    pub data_len: u64,
+    /// The container's name for the compression, for the problem it makes when unknown.
+    pub compression_name: &'a str,
+    /// `None` when mcrl cannot read `compression_name`.
+    pub compression: Option<Compression>,
+    pub uncompressed_size: u64,
+    pub crc: Option<u32>,
+}
+
+/// A chunk's records, decompressed (and CRC-checked where `span.crc` is set). A compression
+/// mcrl cannot read or a chunk that fails to decompress is recorded as a `corrupt` problem and
+/// gives `None`, so that inspection goes on; only a failed read of the file is an error.
+pub(crate) fn decompress_chunk(
+    collected: &mut Collected,
+    file: &mut LogFile,
+    span: ChunkSpan<'_>,
+) -> Result<Option<Bytes>, SourceError> {
+    let Some(compression) = span.compression else {
+        let message = format!(
+            "the chunk at byte {} uses compression {:?}, which mcrl cannot read",
+            span.offset, span.compression_name
+        );
+        collected.problem("corrupt", message);
+        return Ok(None);
+    };
+    let compressed = file
+        .read_at(span.data_offset, span.data_len)?
+        .ok_or_else(|| file.corrupt(span.offset, "the chunk runs past the end of the file"))?;
+    let job = ChunkJob {
+        path: Arc::from(file.path()),
+        offset: span.offset,
+        compression,
+        compressed: Bytes::from(compressed),
+        uncompressed_size: span.uncompressed_size,
+        crc: span.crc,
+        partial: false,
+    };
+    match decompress(&job) {
+        Ok(records) => Ok(Some(records)),
+        Err(e) => {
+            collected.problem("corrupt", e.to_string());
+            Ok(None)
+        }
+    }
 }
 
 /// What a reader gathers from one file, turned into a [`FileReport`] at the end.
