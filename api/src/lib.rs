@@ -3,10 +3,11 @@
 //!
 //! Layout: `mcrl_search` is the exact/HNSW vector search; `catalog` the loaded, immutable view
 //! of the store (swapped whole on reload); `store` all Parquet access; `sql` the read-only SQL
-//! gate; `requests` and `responses` the types of the API; `handlers` (and `predict`) the
-//! endpoints; `openapi` the description derived from those types; [`ApiError`] the one error
-//! type and its HTTP mapping. Modules are private: other crates use what is re-exported here.
-//! The CLI builds a [`ServeConfig`] and calls [`serve`]; tests use [`bind`] or [`router`].
+//! gate; `requests` and `responses` the types of the API; `handlers` (and `predict`,
+//! `segmentation`) the endpoints; `openapi` the description derived from those types;
+//! [`ApiError`] the one error type and its HTTP mapping. Modules are private: other crates
+//! use what is re-exported here. The CLI builds a [`ServeConfig`] and calls [`serve`]; tests
+//! use [`bind`] or [`router`].
 
 mod catalog;
 mod encoder;
@@ -18,6 +19,7 @@ mod openapi;
 mod predict;
 mod requests;
 mod responses;
+mod segmentation;
 mod sql;
 mod state;
 mod store;
@@ -180,6 +182,11 @@ pub fn router(state: AppState) -> Router {
         .route("/v1/admin/reload", post(handlers::reload))
         .route("/v1/predict/trajectory", post(predict::predict_trajectory))
         .route("/v1/dynamics/models", get(predict::list_models))
+        .route("/v1/segmentation/models", get(segmentation::list_models))
+        .route(
+            "/v1/segmentation/{model}/examples/{sequence}/{name}/{kind}",
+            get(segmentation::get_example),
+        )
         .route_layer(middleware::from_fn_with_state(state.clone(), track))
         .fallback(handlers::not_found)
         .method_not_allowed_fallback(handlers::method_not_allowed);

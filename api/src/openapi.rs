@@ -12,8 +12,9 @@ use utoipa::OpenApi;
 
 use crate::handlers;
 use crate::predict;
-use crate::requests::{PredictRequest, QueryForm, SearchRequest, StringOrList};
+use crate::requests::{ExamplePicture, PredictRequest, QueryForm, SearchRequest, StringOrList};
 use crate::responses::ErrorBody;
+use crate::segmentation;
 use crate::state::AppState;
 
 /// Below this, every number of an embedding may round to zero as an f32: at least one must be
@@ -37,17 +38,19 @@ const MIN_NONZERO: f64 = 1e-30;
         handlers::reload,
         predict::predict_trajectory,
         predict::list_models,
+        segmentation::list_models,
+        segmentation::get_example,
         handlers::openapi,
         handlers::healthz,
         handlers::metrics,
         handlers::index_page,
     ),
-    components(schemas(ErrorBody, StringOrList))
+    components(schemas(ErrorBody, StringOrList, ExamplePicture))
 )]
 struct Derived;
 
 /// The error statuses each operation can answer (besides 401 with a token).
-const ERRORS: [(&str, &str, &[u16]); 14] = [
+const ERRORS: [(&str, &str, &[u16]); 16] = [
     ("/v1/search/scenes", "post", &[400, 404, 413, 415, 422, 429]),
     (
         "/v1/search/locomotion",
@@ -70,6 +73,12 @@ const ERRORS: [(&str, &str, &[u16]); 14] = [
         &[400, 404, 413, 415, 422, 429, 501, 503],
     ),
     ("/v1/dynamics/models", "get", &[501, 503]),
+    ("/v1/segmentation/models", "get", &[]),
+    (
+        "/v1/segmentation/{model}/examples/{sequence}/{name}/{kind}",
+        "get",
+        &[400, 404, 429, 503],
+    ),
     ("/v1/openapi.json", "get", &[]),
     ("/healthz", "get", &[]),
     ("/metrics", "get", &[]),
@@ -316,7 +325,7 @@ fn error_description(status: u16) -> &'static str {
         400 => "Invalid request (malformed JSON, bad value, bad SQL)",
         401 => "Missing or invalid bearer token",
         403 => "SQL that is not one read-only query",
-        404 => "Unknown triplet, model or endpoint",
+        404 => "Unknown triplet, model, example or endpoint",
         406 => "A result column cannot be written as JSON",
         408 => "The query ran past the SQL time limit",
         413 => "Request body larger than the server's limit",

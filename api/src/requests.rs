@@ -487,3 +487,32 @@ impl PredictRequest {
         QueryForm::stored("by stored log", &["log_id", "t_ns"]),
     ];
 }
+
+/// Which picture of a segmentation example `GET /v1/segmentation/{model}/examples/...` answers.
+#[derive(Clone, Copy, Debug, ToSchema)]
+#[schema(rename_all = "lowercase")]
+pub enum ExamplePicture {
+    /// The input image.
+    Image,
+    /// The true mask (traversable white).
+    Truth,
+    /// The predicted mask (traversable white).
+    Prediction,
+}
+
+impl ExamplePicture {
+    pub const NAMES: [&'static str; 3] = ["image", "truth", "prediction"];
+
+    /// The picture a path segment names; anything else is the request's fault.
+    pub fn parse(kind: &str) -> Result<Self, crate::error::ApiError> {
+        match kind {
+            "image" => Ok(Self::Image),
+            "truth" => Ok(Self::Truth),
+            "prediction" => Ok(Self::Prediction),
+            other => Err(crate::error::ApiError::bad(format!(
+                "an example has no picture {other:?}: ask for one of {}",
+                Self::NAMES.join(", ")
+            ))),
+        }
+    }
+}

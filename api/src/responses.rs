@@ -362,3 +362,38 @@ pub struct DynamicsModel {
 pub struct DynamicsModels {
     pub models: Vec<DynamicsModel>,
 }
+
+/// Table 3's metrics of the traversable class on a segmentation model's testing split
+/// (fractions in [0, 1]), as `mcrl segment eval` wrote them in `metrics.json`.
+#[derive(Serialize, serde::Deserialize, ToSchema)]
+pub struct SegmentationMetrics {
+    pub accuracy: f64,
+    pub precision: f64,
+    pub recall: f64,
+    pub f_score: f64,
+    pub iou: f64,
+    /// Test images the metrics are over.
+    pub images: u64,
+}
+
+/// A test image published with the model: its input, true mask and predicted mask are at
+/// `/v1/segmentation/{model}/examples/{sequence}/{name}/{image|truth|prediction}`.
+#[derive(Serialize, ToSchema)]
+pub struct SegmentationExample {
+    pub sequence: String,
+    pub name: String,
+}
+
+/// A freespace segmentation model (`mcrl segment train`, evaluated by `mcrl segment eval`).
+#[derive(Serialize, ToSchema)]
+pub struct SegmentationModel {
+    pub id: String,
+    pub metrics: SegmentationMetrics,
+    pub examples: Vec<SegmentationExample>,
+}
+
+/// `GET /v1/segmentation/models`: the evaluated models, by id.
+#[derive(Serialize, ToSchema)]
+pub struct SegmentationModels {
+    pub models: Vec<SegmentationModel>,
+}

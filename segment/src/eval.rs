@@ -3,6 +3,8 @@
 //! full-resolution label; the confusion matrix is summed over every pixel of every image.
 //! Each mask is written as `predictions/<sequence>/<name>.png` in gt_image's convention
 //! (traversable white, else black), with the metrics in `metrics.json` beside `config.json`.
+//! The first test images and their true masks are copied into `examples/`, so that the server,
+//! which knows only the store, can show an image with its true and predicted mask.
 //!
 //! OFF-Net's `test.py` compares at the label's quarter resolution, nearest-upsampled; here
 //! the label keeps its own resolution, so thin borders count as they are drawn.
@@ -116,6 +118,27 @@ fn predict_one(
     write_mask(&dir.join(format!("{}.png", sample.name)), w, h, &mask)
 }
 
+/// Copies the first [`SegFolder::EXAMPLE_COUNT`] test images and their true masks, byte for
+/// byte, into a new `examples/` and publishes it.
+fn publish_examples(folder: &SegFolder, test: &[Sample]) -> Result<(), SegError> {
+    let staging = folder.begin_examples()?;
+    for sample in test.iter().take(SegFolder::EXAMPLE_COUNT) {
+        let dir = staging.join(&sample.sequence);
+        std::fs::create_dir_all(&dir).map_err(SegError::write(&dir))?;
+        for (from, name) in [
+            (&sample.image, format!("{}.png", sample.name)),
+            (&sample.label, format!("{}_fillcolor.png", sample.name)),
+        ] {
+            let to = dir.join(name);
+            std::fs::copy(from, &to).map_err(|e| SegError::Write {
+                path: to.clone(),
+                reason: format!("copying {} failed: {e}", from.display()),
+            })?;
+        }
+    }
+    folder.publish_examples()
+}
+
 /// Evaluates a trained network on the testing split and writes its predictions and metrics.
 pub fn evaluate(cfg: &SegEvalConfig) -> Result<SegEvalReport, SegError> {
     let started = Instant::now();
@@ -147,6 +170,7 @@ pub fn evaluate(cfg: &SegEvalConfig) -> Result<SegEvalReport, SegError> {
     }
     bar.finish_and_clear();
     folder.publish_predictions()?;
+    publish_examples(&folder, &test)?;
     let report = SegEvalReport {
         model_id: cfg.model_id.clone(),
         split: Split::Testing.folder().to_string(),

@@ -6,10 +6,12 @@
 //! train.json            the training report (loss and validation metrics per epoch)
 //! metrics.json          `mcrl segment eval`'s report on the testing split
 //! predictions/<sequence>/<name>.png   each test image's mask, traversable white, else black
+//! examples/<sequence>/<name>.png      the first test images, copied from the dataset, with
+//! examples/<sequence>/<name>_fillcolor.png   their true masks, so the server can show them
 //! ```
 //!
 //! The folder is the store's [`ModelDir`]: files are synced beside their final name and
-//! renamed into place, and the predictions folder is swapped whole, so a reader never sees half
+//! renamed into place, and the predictions and examples folders are swapped whole, so a reader never sees half
 //! a file or a mix of two evaluations, even after a power loss.
 
 use std::path::{Path, PathBuf};
@@ -28,6 +30,10 @@ impl SegFolder {
     pub const TRAIN_REPORT: &'static str = "train.json";
     pub const METRICS: &'static str = "metrics.json";
     pub const PREDICTIONS: &'static str = "predictions";
+    pub const EXAMPLES: &'static str = "examples";
+    /// How many test images (the first, in the testing split's sorted order) are copied into
+    /// `examples/`.
+    pub const EXAMPLE_COUNT: usize = 3;
 
     pub fn new(store: &Path, model_id: &str) -> Result<Self, SegError> {
         Ok(Self {
@@ -68,6 +74,17 @@ impl SegFolder {
     /// Replaces `predictions/` by the folder from [`Self::begin_predictions`].
     pub fn publish_predictions(&self) -> Result<(), SegError> {
         self.folder.commit_folder(Self::PREDICTIONS)?;
+        Ok(())
+    }
+
+    /// An empty folder to copy the examples into before [`Self::publish_examples`].
+    pub fn begin_examples(&self) -> Result<PathBuf, SegError> {
+        Ok(self.folder.begin_folder(Self::EXAMPLES)?)
+    }
+
+    /// Replaces `examples/` by the folder from [`Self::begin_examples`].
+    pub fn publish_examples(&self) -> Result<(), SegError> {
+        self.folder.commit_folder(Self::EXAMPLES)?;
         Ok(())
     }
 

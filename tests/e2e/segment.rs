@@ -4,8 +4,15 @@
 //! every pixel traversable; every predicted mask is a PNG of its label's size, and the IoU
 //! recomputed here from those PNGs and the labels alone matches the report. A backbone from a
 //! `mcrl train`-ed model loads its every tensor; an unknown init model is a clear error.
+//! `mcrl serve` on the evaluated store lists the model with its metrics and answers each
+//! published example's image, true mask and predicted mask as the very PNG files, and the page
+//! has the section that shows them.
 
+use std::io::{Read, Write};
+use std::net::TcpStream;
 use std::path::{Path, PathBuf};
+use std::process::{Child, Stdio};
+use std::time::{Duration, Instant};
 
 use crate::common::{run_mcrl, scratch, stderr, synth_mcap_files};
 
@@ -176,6 +183,7 @@ fn a_tiny_run_learns_and_its_table_recomputes_from_the_masks() {
     )
     .expect("JSON");
     assert_eq!(stored["iou"], m["iou"]);
+    served_examples_are_the_stored_files(&data, &store, "rnd", &m);
 
     let o = run_mcrl(&[
         "segment",
@@ -189,6 +197,135 @@ fn a_tiny_run_learns_and_its_table_recomputes_from_the_masks() {
     ]);
     assert!(!o.status.success());
     assert!(stderr(&o).contains("nosuch"), "{}", stderr(&o));
+}
+
+struct KillOnDrop(Child);
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// One HTTP/1.0 GET (so the body is neither chunked nor kept alive): status and body bytes.
+fn get(port: u16, path: &str) -> Option<(u16, Vec<u8>)> {
+    let mut s = TcpStream::connect(("127.0.0.1", port)).ok()?;
+    s.set_read_timeout(Some(Duration::from_secs(60))).ok()?;
+    s.write_all(format!("GET {path} HTTP/1.0\r\nHost: 127.0.0.1\r\n\r\n").as_bytes())
+        .ok()?;
+    let mut buf = Vec::new();
+    s.read_to_end(&mut buf).ok()?;
+    let end = buf.windows(4).position(|w| w == b"\r\n\r\n")?;
+    let head = String::from_utf8_lossy(&buf[..end]).to_string();
+    let status = head.split(' ').nth(1)?.parse().ok()?;
+    Some((status, buf[end + 4..].to_vec()))
+}
+
+fn serve(store: &Path) -> (u16, KillOnDrop) {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map(|a| a.port())
+        .expect("a free port");
+    let child = crate::common::mcrl()
+        .args(["serve", "--store", store.to_str().expect("utf-8")])
+        .args(["--addr", &format!("127.0.0.1:{port}")])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("mcrl serve");
+    let guard = KillOnDrop(child);
+    let t = Instant::now();
+    while get(port, "/healthz").map(|r| r.0) != Some(200) {
+        assert!(t.elapsed() < Duration::from_secs(60), "serve did not start");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    (port, guard)
+}
+
+/// The models list carries `metrics.json`'s numbers; each picture of each example decodes and
+/// is byte for byte the dataset's image and label and the stored prediction; names that could
+/// leave the model folder are refused; the page has the segmentation section.
+fn served_examples_are_the_stored_files(
+    data: &Path,
+    store: &Path,
+    id: &str,
+    report: &serde_json::Value,
+) {
+    let (port, _serve) = serve(store);
+    let (status, body) = get(port, "/v1/segmentation/models").expect("models");
+    let list: serde_json::Value = serde_json::from_slice(&body).expect("models JSON");
+    assert_eq!(status, 200, "{list}");
+    let model = &list["models"][0];
+    assert_eq!(model["id"], id, "{list}");
+    for key in [
+        "accuracy",
+        "precision",
+        "recall",
+        "f_score",
+        "iou",
+        "images",
+    ] {
+        assert_eq!(model["metrics"][key], report[key], "{key}: {list}");
+    }
+    let examples = model["examples"].as_array().expect("examples");
+    assert_eq!(examples.len(), 3, "the first three test images: {list}");
+    for ex in examples {
+        let (seq, name) = (
+            ex["sequence"].as_str().expect("seq"),
+            ex["name"].as_str().expect("name"),
+        );
+        let test = data.join("testing").join(seq);
+        for (kind, file) in [
+            ("image", test.join("image_data").join(format!("{name}.png"))),
+            (
+                "truth",
+                test.join("gt_image").join(format!("{name}_fillcolor.png")),
+            ),
+            (
+                "prediction",
+                store.join(format!(
+                    "segmentation/model={id}/predictions/{seq}/{name}.png"
+                )),
+            ),
+        ] {
+            let url = format!("/v1/segmentation/{id}/examples/{seq}/{name}/{kind}");
+            let (status, png) = get(port, &url).expect(&url);
+            assert_eq!(status, 200, "{url}: {}", String::from_utf8_lossy(&png));
+            assert_eq!(png, std::fs::read(&file).expect("stored file"), "{url}");
+            image::load_from_memory_with_format(&png, image::ImageFormat::Png).expect(&url);
+        }
+    }
+    for bad in [
+        format!("/v1/segmentation/{id}/examples/%2e%2e/metrics/image"),
+        format!("/v1/segmentation/%2e%2e/examples/a/b/image"),
+        format!("/v1/segmentation/{id}/examples/../../config/image"),
+    ] {
+        let (status, _) = get(port, &bad).expect(&bad);
+        assert!(status == 400 || status == 404, "{bad}: {status}");
+    }
+    let (status, body) =
+        get(port, &format!("/v1/segmentation/{id}/examples/a/b/mask")).expect("kind");
+    assert_eq!(status, 400);
+    assert!(String::from_utf8_lossy(&body).contains("mask"));
+    let (status, body) =
+        get(port, &format!("/v1/segmentation/{id}/examples/a/b/truth")).expect("example");
+    assert_eq!(status, 404);
+    assert!(String::from_utf8_lossy(&body).contains("a/b"));
+    let (status, body) = get(port, "/v1/segmentation/nosuch/examples/a/b/image").expect("model");
+    assert_eq!(status, 404);
+    assert!(String::from_utf8_lossy(&body).contains("nosuch"));
+    let (status, page) = get(port, "/").expect("page");
+    assert_eq!(status, 200);
+    let page = String::from_utf8_lossy(&page);
+    assert!(
+        page.contains("Freespace segmentation (Task 3)"),
+        "the page has the section"
+    );
+    assert!(
+        page.contains("/v1/segmentation/models"),
+        "the page loads the models"
+    );
 }
 
 /// `mcrl train` on the synth logs (one epoch of swin-nano), then its vision encoder as the
