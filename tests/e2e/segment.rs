@@ -243,6 +243,29 @@ fn serve(store: &Path) -> (u16, KillOnDrop) {
     (port, guard)
 }
 
+/// Names that could leave the model folder, an unknown picture, example or model.
+fn refusals(port: u16, id: &str) {
+    for bad in [
+        format!("/v1/segmentation/{id}/examples/%2e%2e/metrics/image"),
+        format!("/v1/segmentation/%2e%2e/examples/a/b/image"),
+        format!("/v1/segmentation/{id}/examples/../../config/image"),
+    ] {
+        let (status, _) = get(port, &bad).expect(&bad);
+        assert!(status == 400 || status == 404, "{bad}: {status}");
+    }
+    let (status, body) =
+        get(port, &format!("/v1/segmentation/{id}/examples/a/b/mask")).expect("kind");
+    assert_eq!(status, 400);
+    assert!(String::from_utf8_lossy(&body).contains("mask"));
+    let (status, body) =
+        get(port, &format!("/v1/segmentation/{id}/examples/a/b/truth")).expect("example");
+    assert_eq!(status, 404);
+    assert!(String::from_utf8_lossy(&body).contains("a/b"));
+    let (status, body) = get(port, "/v1/segmentation/nosuch/examples/a/b/image").expect("model");
+    assert_eq!(status, 404);
+    assert!(String::from_utf8_lossy(&body).contains("nosuch"));
+}
+
 /// The models list carries `metrics.json`'s numbers; each picture of each example decodes and
 /// is byte for byte the dataset's image and label and the stored prediction; names that could
 /// leave the model folder are refused; the page has the segmentation section.
@@ -296,25 +319,7 @@ fn served_examples_are_the_stored_files(
             image::load_from_memory_with_format(&png, image::ImageFormat::Png).expect(&url);
         }
     }
-    for bad in [
-        format!("/v1/segmentation/{id}/examples/%2e%2e/metrics/image"),
-        format!("/v1/segmentation/%2e%2e/examples/a/b/image"),
-        format!("/v1/segmentation/{id}/examples/../../config/image"),
-    ] {
-        let (status, _) = get(port, &bad).expect(&bad);
-        assert!(status == 400 || status == 404, "{bad}: {status}");
-    }
-    let (status, body) =
-        get(port, &format!("/v1/segmentation/{id}/examples/a/b/mask")).expect("kind");
-    assert_eq!(status, 400);
-    assert!(String::from_utf8_lossy(&body).contains("mask"));
-    let (status, body) =
-        get(port, &format!("/v1/segmentation/{id}/examples/a/b/truth")).expect("example");
-    assert_eq!(status, 404);
-    assert!(String::from_utf8_lossy(&body).contains("a/b"));
-    let (status, body) = get(port, "/v1/segmentation/nosuch/examples/a/b/image").expect("model");
-    assert_eq!(status, 404);
-    assert!(String::from_utf8_lossy(&body).contains("nosuch"));
+    refusals(port, id);
     let (status, page) = get(port, "/").expect("page");
     assert_eq!(status, 200);
     let page = String::from_utf8_lossy(&page);

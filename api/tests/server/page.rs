@@ -1,5 +1,6 @@
 //! The web page in real headless Chromium: the loaded DOM has the k retrieved scene cells with
-//! exactly one (the true pair) framed red, and a screenshot of it is not blank and shows red.
+//! exactly one (the true pair) framed red, and a screenshot of it is not blank and shows red;
+//! with a segmentation model in the store, its section shows its row and three pictures.
 //! Skips, saying so, only when no Chromium is installed (`apt-get install -y chromium`).
 
 use std::path::{Path, PathBuf};
@@ -69,6 +70,25 @@ fn section<'a>(dom: &'a str, id: &str) -> &'a str {
     &rest[..end]
 }
 
+/// A segmentation model folder as `mcrl segment eval` leaves it: metrics and one example.
+fn write_segmentation_model(root: &Path) {
+    let m = root.join("segmentation/model=seg");
+    let png = |path: PathBuf, v: u8| {
+        std::fs::create_dir_all(path.parent().expect("parent")).expect("mkdir");
+        image::RgbImage::from_pixel(8, 4, image::Rgb([v, v, v]))
+            .save(&path)
+            .expect("png");
+    };
+    png(m.join("examples/seq/0001.png"), 90);
+    png(m.join("examples/seq/0001_fillcolor.png"), 255);
+    png(m.join("predictions/seq/0001.png"), 0);
+    std::fs::write(
+        m.join("metrics.json"),
+        r#"{"accuracy":0.9,"precision":0.8,"recall":0.7,"f_score":0.75,"iou":0.6,"images":1}"#,
+    )
+    .expect("metrics.json");
+}
+
 #[test]
 fn page_shows_the_grid_with_the_true_pair_framed_red() {
     let Some(bin) = chromium() else {
@@ -76,6 +96,7 @@ fn page_shows_the_grid_with_the_true_pair_framed_red() {
         return;
     };
     let (dir, fx) = store();
+    write_segmentation_model(dir.path());
     let srv = TestServer::start(config(dir.path()));
     let k = 6;
     let id = &fx.triplets[PER_LOG + 2].0;
@@ -87,6 +108,19 @@ fn page_shows_the_grid_with_the_true_pair_framed_red() {
     assert!(
         dom.contains("data-ready=\"1\""),
         "page did not finish: {dom}"
+    );
+    let seg = section(&dom, "segrows");
+    assert!(seg.contains("<td>seg</td><td>90.00</td>"), "{seg}");
+    let pictures = section(&dom, "segexample");
+    for kind in ["image", "truth", "prediction"] {
+        assert!(
+            pictures.contains(&format!("/v1/segmentation/seg/examples/seq/0001/{kind}")),
+            "{pictures}"
+        );
+    }
+    assert!(
+        !dom.contains("<section id=\"segmentation\" hidden"),
+        "shown"
     );
     let scenes = section(&dom, "scenes");
     assert_eq!(scenes.matches("class=\"cell").count(), k, "{scenes}");
