@@ -51,8 +51,8 @@ const PLAIN_NAME: &str = "^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,199}$";
 fn plain(what: &str, value: &str) -> Result<(), ApiError> {
     check_name(NameKind::Model, value).map_err(|_| {
         ApiError::bad(format!(
-            "the {what} {value:?} must be a plain name of letters, digits, '_', '-' or '.' \
-             (not starting with '.')"
+            "the {what} {value:?} must be a plain name of letters, digits, '_', '-' or '.', \
+             not starting with '.' ({PLAIN_NAME})"
         ))
     })
 }

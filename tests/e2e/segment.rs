@@ -247,7 +247,7 @@ fn serve(store: &Path) -> (u16, KillOnDrop) {
 fn refusals(port: u16, id: &str) {
     for bad in [
         format!("/v1/segmentation/{id}/examples/%2e%2e/metrics/image"),
-        format!("/v1/segmentation/%2e%2e/examples/a/b/image"),
+        "/v1/segmentation/%2e%2e/examples/a/b/image".to_string(),
         format!("/v1/segmentation/{id}/examples/../../config/image"),
     ] {
         let (status, _) = get(port, &bad).expect(&bad);
